@@ -1,0 +1,179 @@
+"""Tests of the shared test machinery: domain locks, the ros_domain/ros_env fixtures, processes."""
+
+from __future__ import annotations
+
+import os
+import select
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+from domain_lock import DOMAIN_MAX, DOMAIN_MIN, _try_lock, acquire_domain
+from proc_utils import output, start_process, stop_process, wait_for
+
+TEST_DIR = Path(__file__).resolve().parent
+
+_LOCKER = textwrap.dedent(
+    """
+    import sys
+    sys.path.insert(0, sys.argv[1])
+    from domain_lock import acquire_domain
+    lock = acquire_domain(timeout=20.0)
+    print(lock.domain_id, flush=True)
+    sys.stdin.read()  # hold the lock until the parent closes our stdin
+    """
+)
+
+
+def _readline(proc: subprocess.Popen[str], timeout: float) -> str:
+    ready, _, _ = select.select([proc.stdout], [], [], timeout)
+    assert ready, "locker process printed nothing in time"
+    assert proc.stdout is not None
+    return proc.stdout.readline()
+
+
+def test_concurrent_lockers_get_distinct_domains() -> None:
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _LOCKER, str(TEST_DIR)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(4)
+    ]
+    try:
+        ids = [int(_readline(p, timeout=30.0)) for p in procs]
+        # while the children hold theirs, this process gets yet another one
+        with acquire_domain(timeout=10.0) as mine:
+            ids.append(mine.domain_id)
+        assert len(set(ids)) == len(ids), ids
+        assert all(DOMAIN_MIN <= i <= DOMAIN_MAX for i in ids)
+    finally:
+        for p in procs:
+            assert p.stdin is not None
+            p.stdin.close()
+        for p in procs:
+            p.wait(timeout=10.0)
+
+
+def test_lock_excludes_within_one_process_and_is_released() -> None:
+    a = acquire_domain(timeout=10.0)
+    b = acquire_domain(timeout=10.0)
+    try:
+        assert a.domain_id != b.domain_id
+        assert _try_lock(a.domain_id) is None  # held
+    finally:
+        b.release()
+    a_id = a.domain_id
+    a.release()
+    again = _try_lock(a_id)
+    assert again is not None, "released domain should be free again"
+    again.release()
+
+
+def test_ros_domain_fixture_sets_env(ros_domain: int, ros_env: dict[str, str]) -> None:
+    assert DOMAIN_MIN <= ros_domain <= DOMAIN_MAX
+    assert os.environ["ROS_DOMAIN_ID"] == str(ros_domain)
+    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    assert _try_lock(ros_domain) is None, "fixture's domain must stay locked during the test"
+    assert ros_env["ROS_DOMAIN_ID"] == str(ros_domain)
+    assert ros_env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    assert ros_env["PYTHONUNBUFFERED"] == "1"
+    ros_env["X_DFLS_PROBE"] = "1"
+    assert "X_DFLS_PROBE" not in os.environ, "ros_env must be a copy"
+
+
+def test_fixture_restores_env_after_test(tmp_path: Path) -> None:
+    """Run an inner pytest session with the real conftest: env is restored after each test."""
+    for name in ("conftest.py", "domain_lock.py"):
+        shutil.copy(TEST_DIR / name, tmp_path / name)
+    (tmp_path / "pytest.ini").write_text("[pytest]\n")
+    (tmp_path / "test_inner.py").write_text(
+        textwrap.dedent(
+            """
+            import os
+            SESSION = os.environ["ROS_DOMAIN_ID"]
+
+            def test_a(ros_domain):
+                assert os.environ["ROS_DOMAIN_ID"] == str(ros_domain) != SESSION
+
+            def test_b():
+                assert os.environ["ROS_DOMAIN_ID"] == SESSION
+                assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+            """
+        )
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
+    res = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(tmp_path)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "2 passed" in res.stdout
+
+
+def test_stop_process_escalates_and_kills_group(tmp_path: Path) -> None:
+    """A leader that ignores SIGINT/SIGTERM and has a child: both end, within the bound."""
+    child_pid_file = tmp_path / "child.pid"
+    script = textwrap.dedent(
+        f"""
+        import signal, subprocess, sys, time
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+        open({str(child_pid_file)!r}, "w").write(str(child.pid))
+        print("ready", flush=True)
+        time.sleep(600)
+        """
+    )
+    proc = start_process([sys.executable, "-c", script], env=dict(os.environ))
+    wait_for(lambda: "ready" in output(proc)[0], timeout=30.0, message=lambda: str(output(proc)))
+    child_pid = int(child_pid_file.read_text())
+    t0 = time.monotonic()
+    rc = stop_process(proc, timeout=1.0)
+    assert time.monotonic() - t0 < 10.0
+    assert rc == -signal.SIGKILL
+
+    def child_gone() -> bool:
+        try:
+            os.kill(child_pid, 0)
+        except ProcessLookupError:
+            return True
+        # a killed child reparented to init may linger as a zombie for a moment
+        stat = Path(f"/proc/{child_pid}/stat")
+        return not stat.exists() or stat.read_text().split(") ")[-1].startswith("Z")
+
+    wait_for(child_gone, timeout=10.0, message="child of the stopped group to die")
+
+
+def test_stop_process_sigint_is_enough_for_a_polite_process() -> None:
+    script = textwrap.dedent(
+        """
+        import time
+        try:
+            print("up", flush=True)
+            time.sleep(600)
+        except KeyboardInterrupt:
+            print("bye", flush=True)
+        """
+    )
+    proc = start_process([sys.executable, "-c", script])
+    wait_for(lambda: "up" in output(proc)[0], timeout=30.0)
+    assert stop_process(proc, timeout=10.0) == 0
+    assert "bye" in output(proc)[0]
+
+
+def test_wait_for_returns_value_and_times_out_with_message() -> None:
+    assert wait_for(lambda: 42, timeout=1.0) == 42
+    with pytest.raises(TimeoutError, match="the moon"):
+        wait_for(lambda: False, timeout=0.2, interval=0.01, message="the moon")
