@@ -81,6 +81,15 @@ def test_colcon_build_and_run_installed_script(tmp_path: Path) -> None:
     marker = prefix / "share" / "ament_index" / "resource_index" / "packages" / "dfls_ros"
     assert marker.is_file(), "ament index marker missing: ros2 run would not find dfls_ros"
 
+    # every module of the source tree is installed (a sub-package without __init__.py is not)
+    site = next(prefix.glob("lib/python3*/site-packages"))
+    missing = sorted(
+        str(f.relative_to(REPO))
+        for f in (REPO / "dfls_ros").rglob("*.py")
+        if "__pycache__" not in f.parts and not (site / f.relative_to(REPO)).is_file()
+    )
+    assert not missing, f"not installed by colcon (missing __init__.py?): {missing}"
+
     # run from outside the source tree: the package and its config come from the install space
     probe = (
         "import dfls_ros, dfls_ros.paths as p; "
