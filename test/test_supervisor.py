@@ -261,6 +261,17 @@ def test_lambda_trip_after_delay_only():
     assert sup.status_bits() & Status.LAMBDA_RANGE
 
 
+def test_lambda_trip_waits_until_lambda_was_in_range_once():
+    sup = SafetySupervisor(SupervisorConfig(lambda_trip_delay=0.1))
+    sup.observe(60.0, 0.33, 0.0)  # idle: very rich, outside the range
+    assert sup.request_arm(0.0)[0]
+    run(sup, 0.0, 1.0, 0.01, cmd=(0.3, 0.002), lam=0.33)
+    assert sup.state == DeviceState.ARMED  # warm-up from idle does not trip
+    run(sup, 1.0, 1.1, 0.01, cmd=(0.3, 0.002), lam=0.9)
+    run(sup, 1.1, 1.25, 0.01, cmd=(0.3, 0.002), lam=0.33)
+    assert sup.state == DeviceState.FAULT and sup.last_trip == TripReason.LAMBDA_RANGE
+
+
 def test_invalid_measurement_while_armed_faults():
     sup = armed_supervisor()
     sup.command(0.3, 0.002, 0.0)

@@ -11,6 +11,10 @@ States (``protocol.DeviceState``)::
     any but ESTOP --over-speed / lambda out of range / invalid sensor--> FAULT (latched)
     FAULT --clear (condition gone)--> DISARMED
 
+The lambda trip (out of [lambda_min, lambda_max] for ``lambda_trip_delay``) is checked only in
+ARMED and only once lambda has been inside the range since arming: at idle (5 %, minimum fuel)
+the mixture is far outside the controller's range and arming must still be possible.
+
 Outside ARMED the output is the safe set-point (idle throttle 5 %, minimum fuel 0.0011 kg/s) at
 once, without rate limiting; in ARMED the output follows the last valid command, clamped to the
 actuator range (paper sec. 4: TPS 5..90 %, fuel 0.0011..0.0055 kg/s) and slewed by the rate
@@ -129,6 +133,7 @@ class SafetySupervisor:
         self._speed = math.nan
         self._lambda = math.nan
         self._lambda_bad_since: float | None = None
+        self._lambda_seen_ok = False
 
     # ----------------------------------------------------------------- requests
     def request_arm(self, now: float) -> tuple[bool, TripReason]:
@@ -149,6 +154,7 @@ class SafetySupervisor:
         self._t_armed = now
         self._stale = False
         self._lambda_bad_since = None
+        self._lambda_seen_ok = False
         self.counters["arms"] += 1
         return True, TripReason.NONE
 
@@ -225,8 +231,10 @@ class SafetySupervisor:
             self.counters["overspeed_trips"] += 1
             self._enter(DeviceState.FAULT, TripReason.OVERSPEED)
             return
-        if self.state == DeviceState.ARMED and not (c.lambda_min <= self._lambda
-                                                    <= c.lambda_max):
+        in_range = c.lambda_min <= self._lambda <= c.lambda_max
+        if self.state == DeviceState.ARMED and in_range:
+            self._lambda_seen_ok = True
+        if self.state == DeviceState.ARMED and not in_range and self._lambda_seen_ok:
             if self._lambda_bad_since is None:
                 self._lambda_bad_since = now
             if now - self._lambda_bad_since >= c.lambda_trip_delay:
