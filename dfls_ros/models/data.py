@@ -1,0 +1,387 @@
+"""Training, validation and test data for the engine networks (paper section 3.4, Fig. 4).
+
+* Excitation: multi-level random steps (APRBS) in TPS [5, 90] % and fuel injection
+  [0.0011, 0.0055] kg/s with random hold times, applied to the plant and sampled every 0.1 s.
+  Mode ``'independent'``: TPS and fuel are independent APRBS. Mode ``'lambda_band'`` (default):
+  each hold draws a TPS level and a target lambda in ``lambda_band``, and the fuel level is the
+  one giving that lambda at steady state (from ``plant.steady_state``), so the data cover the
+  engine's usable envelope instead of mostly far-lean / far-rich corners; a fraction ``p_free``
+  of the fuel levels is still drawn uniformly over the full fuel range. Level pairs whose steady
+  state is a stalled engine are re-drawn (see :func:`excitation`).
+* Samples: h(t) = [TPS(t), m_fi(t), n(t), lambda(t)], p(t) = [Q_eng(t+1), n(t+1), lambda(t+1)],
+  where TPS(t), m_fi(t) are the inputs applied (after clamping) over [t, t+0.1 s] and n, lambda,
+  Q_eng the plant outputs at t and t+0.1 s.
+* Split: one trajectory of ``n_samples`` = 1000 pairs, the first 950 for training and the last
+  50 (contiguous, noise-free) for validation, as in the paper; plus an independent test set of
+  ``n_test_traj`` fresh trajectories (different seed), each with ``test_warmup`` leading samples
+  that only initialise the Elman context and are excluded from every metric.
+* Normalisation: all signals to [-1, 1] by min-max bounds of the noise-free 1000-sample data
+  (inputs: the actuator limits for TPS and m_fi).
+* Noise: Gaussian white noise on the normalised training samples at a given SNR. Definition:
+  for each noisy channel k, with z_k the 950 normalised noise-free training values,
+  P_k = mean(z_k^2) (signal power of the normalised signal, as MATLAB ``awgn(x, snr,
+  'measured')``) and the noise is N(0, sigma_k^2), sigma_k^2 = P_k / 10^(SNR_dB/10), iid per
+  sample. ``noise_on`` = 'outputs' (default: the targets p; the inputs h stay clean),
+  'inputs' or 'both'. SNR = inf means no noise.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from dfls_ros.models.scaling import MinMaxScaler
+
+__all__ = [
+    "DataConfig",
+    "EngineDataset",
+    "SyntheticEngine",
+    "add_noise",
+    "aprbs",
+    "generate_dataset",
+    "make_pairs",
+    "simulate",
+]
+
+TPS_LIMITS = (5.0, 90.0)            # %
+FUEL_LIMITS = (0.0011, 0.0055)      # kg/s
+
+
+class PlantLike(Protocol):
+    """What the data generator needs from a plant (dfls_ros.plant.DFLSPlant fits)."""
+
+    def reset(self, u: tuple[float, float]) -> Any: ...
+    def step(self, u: tuple[float, float], dt: float = 0.1) -> Any: ...
+    def steady_state(self, u: tuple[float, float]) -> Any: ...
+
+
+@dataclass
+class DataConfig:
+    """Excitation, split and noise settings (defaults = the paper's, see module docstring)."""
+
+    seed: int = 0
+    test_seed: int | None = None      # default: seed + 1000
+    n_samples: int = 1000
+    n_train: int = 950
+    dt: float = 0.1                   # s
+    tps_limits: tuple[float, float] = TPS_LIMITS
+    fuel_limits: tuple[float, float] = FUEL_LIMITS
+    hold_s: tuple[float, float] = (0.3, 4.0)      # s, uniform random hold time per level
+    mode: str = "lambda_band"
+    lambda_band: tuple[float, float] = (0.65, 1.35)
+    p_free: float = 0.2
+    reject_stall: bool = True
+    speed_min: float = 150.0                      # rad/s, steady state below it = stalled
+    lambda_accept: tuple[float, float] = (0.55, 1.6)
+    n_test_traj: int = 4
+    test_len: int = 250
+    test_warmup: int = 20
+    snr_db: float = 5.0
+    noise_on: str = "outputs"
+
+    def resolved_test_seed(self) -> int:
+        return self.seed + 1000 if self.test_seed is None else int(self.test_seed)
+
+
+@dataclass
+class EngineDataset:
+    """Pairs (physical units), scalers, normalised noisy training data and the test set."""
+
+    config: DataConfig
+    h_train: np.ndarray               # (950, 4) clean
+    p_train: np.ndarray               # (950, 3) clean
+    h_val: np.ndarray                 # (50, 4)
+    p_val: np.ndarray                 # (50, 3)
+    h_test: list[np.ndarray]          # per trajectory (test_len + warmup, 4)
+    p_test: list[np.ndarray]
+    in_scaler: MinMaxScaler
+    out_scaler: MinMaxScaler
+    z_train: np.ndarray               # normalised, noisy as configured
+    y_train: np.ndarray
+    noise_sigma: dict[str, list[float]] = field(default_factory=dict)
+
+    @property
+    def h_test_eval(self) -> np.ndarray:
+        w = self.config.test_warmup
+        return np.vstack([h[w:] for h in self.h_test])
+
+    @property
+    def p_test_eval(self) -> np.ndarray:
+        w = self.config.test_warmup
+        return np.vstack([p[w:] for p in self.p_test])
+
+    def summary(self) -> dict[str, Any]:
+        """Ranges and settings, for the report and the model metadata."""
+        allh = np.vstack([self.h_train, self.h_val])
+        allp = np.vstack([self.p_train, self.p_val])
+        return {
+            "config": asdict(self.config),
+            "h_min": allh.min(axis=0).tolist(),
+            "h_max": allh.max(axis=0).tolist(),
+            "p_min": allp.min(axis=0).tolist(),
+            "p_max": allp.max(axis=0).tolist(),
+            "noise_sigma_normalised": self.noise_sigma,
+        }
+
+
+def aprbs(
+    rng: np.random.Generator, n: int, lo: float, hi: float, hold: tuple[int, int]
+) -> np.ndarray:
+    """Amplitude-modulated pseudo-random step signal: uniform levels, uniform hold lengths.
+
+    ``hold`` = (min, max) samples per level, inclusive.
+    """
+    out = np.empty(n)
+    i = 0
+    while i < n:
+        k = int(rng.integers(hold[0], hold[1] + 1))
+        out[i:i + k] = rng.uniform(lo, hi)
+        i += k
+    return out
+
+
+def _hold_samples(cfg: DataConfig) -> tuple[int, int]:
+    return (max(1, int(round(cfg.hold_s[0] / cfg.dt))), max(1, int(round(cfg.hold_s[1] / cfg.dt))))
+
+
+def fuel_for_lambda(plant: PlantLike, tps: float, lam: float, cfg: DataConfig) -> float:
+    """Fuel [kg/s] whose steady state at ``tps`` has lambda ~ ``lam`` (fixed point, clamped)."""
+    lo, hi = cfg.fuel_limits
+    f = 0.5 * (lo + hi)
+    for _ in range(4):
+        ss = plant.steady_state(u=(tps, f))
+        f_new = float(np.clip(f * float(ss.lambda_) / lam, lo, hi))
+        if abs(f_new - f) < 1e-7:
+            f = f_new
+            break
+        f = f_new
+    return f
+
+
+def _acceptable(plant: PlantLike, u: tuple[float, float], cfg: DataConfig) -> bool:
+    """Steady state of u is a running engine (not stalled) with lambda in ``lambda_accept``."""
+    ss = plant.steady_state(u=u)
+    lam_lo, lam_hi = cfg.lambda_accept
+    return bool(ss.engine_speed >= cfg.speed_min and lam_lo <= ss.lambda_ <= lam_hi)
+
+
+def excitation(rng: np.random.Generator, n: int, cfg: DataConfig, plant: PlantLike) -> np.ndarray:
+    """(n, 2) input sequence [TPS %, fuel kg/s] of random levels held for random times.
+
+    Each hold draws a TPS level uniformly in ``tps_limits`` and a fuel level: uniformly in
+    ``fuel_limits`` ('independent' mode, or with probability ``p_free`` in 'lambda_band' mode),
+    else the fuel whose steady state has a lambda drawn uniformly in ``lambda_band``. With
+    ``reject_stall`` a level pair is re-drawn (up to 50 times) when its steady state is a
+    stalled engine or has lambda outside ``lambda_accept``: the data then cover the running
+    engine, where the controller works.
+    """
+    if cfg.mode not in ("independent", "lambda_band"):
+        raise ValueError(f"unknown excitation mode {cfg.mode!r}")
+    hold = _hold_samples(cfg)
+    u = np.empty((n, 2))
+    i = 0
+    while i < n:
+        k = int(rng.integers(hold[0], hold[1] + 1))
+        for _ in range(50):
+            tps = float(rng.uniform(*cfg.tps_limits))
+            if cfg.mode == "independent" or rng.uniform() < cfg.p_free:
+                fuel = float(rng.uniform(*cfg.fuel_limits))
+            else:
+                fuel = fuel_for_lambda(plant, tps, float(rng.uniform(*cfg.lambda_band)), cfg)
+            if not cfg.reject_stall or _acceptable(plant, (tps, fuel), cfg):
+                break
+        u[i:i + k] = (tps, fuel)
+        i += k
+    return u
+
+
+def simulate(plant: PlantLike, u: np.ndarray, dt: float) -> dict[str, np.ndarray]:
+    """Reset at the steady state of u[0], apply u[i] over [t_i, t_i + dt]; signals (n+1,)."""
+    n = u.shape[0]
+    sig = {k: np.empty(n + 1) for k in ("tps", "fuel", "speed", "lambda", "torque")}
+    out = plant.reset(u=(float(u[0, 0]), float(u[0, 1])))
+    sig["speed"][0], sig["lambda"][0], sig["torque"][0] = (
+        out.engine_speed, out.lambda_, out.engine_torque)
+    for i in range(n):
+        out = plant.step(u=(float(u[i, 0]), float(u[i, 1])), dt=dt)
+        sig["tps"][i], sig["fuel"][i] = out.throttle, out.fuel_flow   # applied, after clamp
+        sig["speed"][i + 1], sig["lambda"][i + 1], sig["torque"][i + 1] = (
+            out.engine_speed, out.lambda_, out.engine_torque)
+    sig["tps"][n], sig["fuel"][n] = sig["tps"][n - 1], sig["fuel"][n - 1]
+    return sig
+
+
+def make_pairs(sig: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """h (n, 4) = [TPS, m_fi, n, lambda](t), p (n, 3) = [Q_eng, n, lambda](t+1)."""
+    h = np.column_stack([sig["tps"][:-1], sig["fuel"][:-1], sig["speed"][:-1], sig["lambda"][:-1]])
+    p = np.column_stack([sig["torque"][1:], sig["speed"][1:], sig["lambda"][1:]])
+    return h, p
+
+
+def add_noise(
+    y: np.ndarray, snr_db: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """(y + noise, sigma per column) with sigma_k^2 = mean(y_k^2) / 10^(snr_db/10)."""
+    y = np.asarray(y, dtype=float)
+    if not math.isfinite(snr_db):
+        return y.copy(), np.zeros(y.shape[1])
+    sigma = np.sqrt(np.mean(y * y, axis=0) / 10.0 ** (snr_db / 10.0))
+    return y + rng.standard_normal(y.shape) * sigma[None, :], sigma
+
+
+def plant_factory(seed: int = 0) -> PlantLike:
+    """A fresh :class:`dfls_ros.plant.DFLSPlant` with the default parameters (deterministic)."""
+    from dfls_ros.plant import DFLSPlant, load_plant_params
+
+    try:
+        return DFLSPlant(load_plant_params(), seed=seed)  # type: ignore[call-arg]
+    except TypeError:  # the plant has no random parts and takes no seed
+        return DFLSPlant(load_plant_params())
+
+
+def generate_dataset(
+    plant_factory: Callable[[int], PlantLike], cfg: DataConfig | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> EngineDataset:
+    """Simulate the training/validation trajectory and the test trajectories; scale; add noise.
+
+    ``plant_factory(seed)`` returns a fresh plant. Seeds: training trajectory and noise use
+    ``cfg.seed``, the test trajectories ``cfg.resolved_test_seed()``.
+    """
+    cfg = cfg or DataConfig()
+    if not 0 < cfg.n_train < cfg.n_samples:
+        raise ValueError("need 0 < n_train < n_samples")
+    rng = np.random.default_rng(cfg.seed)
+    plant = plant_factory(cfg.seed)
+    u = excitation(rng, cfg.n_samples, cfg, plant)
+    h, p = make_pairs(simulate(plant, u, cfg.dt))
+    if progress:
+        progress("training trajectory")
+    trng = np.random.default_rng(cfg.resolved_test_seed())
+    h_test, p_test = [], []
+    for k in range(cfg.n_test_traj):
+        tplant = plant_factory(cfg.resolved_test_seed() + k)
+        tu = excitation(trng, cfg.test_len + cfg.test_warmup, cfg, tplant)
+        th, tp = make_pairs(simulate(tplant, tu, cfg.dt))
+        h_test.append(th)
+        p_test.append(tp)
+    if progress:
+        progress("test trajectories")
+    lo_in = np.array([cfg.tps_limits[0], cfg.fuel_limits[0], h[:, 2].min(), h[:, 3].min()])
+    hi_in = np.array([cfg.tps_limits[1], cfg.fuel_limits[1], h[:, 2].max(), h[:, 3].max()])
+    in_scaler = MinMaxScaler(lo_in, hi_in)
+    out_scaler = MinMaxScaler.fit(p)
+    ntr = cfg.n_train
+    z = in_scaler.transform(h[:ntr])
+    y = out_scaler.transform(p[:ntr])
+    nrng = np.random.default_rng([cfg.seed, 5])
+    sig: dict[str, list[float]] = {}
+    if cfg.noise_on in ("outputs", "both"):
+        y, s = add_noise(y, cfg.snr_db, nrng)
+        sig["outputs"] = s.tolist()
+    if cfg.noise_on in ("inputs", "both"):
+        z, s = add_noise(z, cfg.snr_db, nrng)
+        sig["inputs"] = s.tolist()
+    if cfg.noise_on not in ("outputs", "inputs", "both"):
+        raise ValueError(f"noise_on must be outputs|inputs|both, got {cfg.noise_on!r}")
+    return EngineDataset(
+        config=cfg,
+        h_train=h[:ntr], p_train=p[:ntr], h_val=h[ntr:], p_val=p[ntr:],
+        h_test=h_test, p_test=p_test,
+        in_scaler=in_scaler, out_scaler=out_scaler,
+        z_train=z, y_train=y, noise_sigma=sig,
+    )
+
+
+# ---------------------------------------------------------------------- synthetic system
+@dataclass(frozen=True)
+class _SynthOut:
+    t: float
+    engine_speed: float
+    engine_torque: float
+    lambda_: float
+    throttle: float
+    fuel_flow: float
+    clamped: bool
+
+
+class SyntheticEngine:
+    """A small nonlinear engine-like system with the plant's interface (for plant-free tests).
+
+    States: crankshaft speed w [rad/s], mixture lambda (first-order lag, tau 0.2 s).
+    Air m_as = 0.075 (1 - exp(-TPS/25)) (0.6 + 0.4 w/600) kg/s, lambda_ss = m_as/(14.7 m_f),
+    efficiency eta(lambda) = 0.3 exp(-((lambda - 0.9)/0.35)^2), torque
+    Q = 43e6 eta m_f / w - (2 + 0.01 w), load 1.5e-4 w^2, inertia 0.5 kg m^2; RK4, 10 substeps.
+    """
+
+    def __init__(self, seed: int = 0) -> None:
+        self.seed = seed
+        self.t = 0.0
+        self.x = np.array([600.0, 1.0])
+        self.u = (40.0, 0.003)
+
+    @staticmethod
+    def _clamp(u: tuple[float, float]) -> tuple[tuple[float, float], bool]:
+        tps = float(np.clip(u[0], *TPS_LIMITS))
+        f = float(np.clip(u[1], *FUEL_LIMITS))
+        return (tps, f), (tps, f) != (float(u[0]), float(u[1]))
+
+    @staticmethod
+    def _lam_ss(w: float, u: tuple[float, float]) -> float:
+        air = 0.075 * (1.0 - math.exp(-u[0] / 25.0)) * (0.6 + 0.4 * w / 600.0)
+        return air / (14.7 * u[1])
+
+    @staticmethod
+    def _torque(w: float, lam: float, u: tuple[float, float]) -> float:
+        eta = 0.3 * math.exp(-(((lam - 0.9) / 0.35) ** 2))
+        return 43e6 * eta * u[1] / w - (2.0 + 0.01 * w)
+
+    def _f(self, x: np.ndarray, u: tuple[float, float]) -> np.ndarray:
+        w = max(x[0], 50.0)
+        q = self._torque(w, x[1], u)
+        return np.array([(q - 1.5e-4 * w * w) / 0.5, (self._lam_ss(w, u) - x[1]) / 0.2])
+
+    def _out(self, clamped: bool = False) -> _SynthOut:
+        w, lam = float(self.x[0]), float(self.x[1])
+        return _SynthOut(self.t, w, self._torque(max(w, 50.0), lam, self.u), lam,
+                         self.u[0], self.u[1], clamped)
+
+    def steady_state(self, u: tuple[float, float]) -> _SynthOut:
+        uc, clamped = self._clamp(u)
+        saved = (self.x.copy(), self.u, self.t)
+        self.u = uc
+        x = np.array([600.0, 1.0])
+        for _ in range(400):     # explicit Euler, 40 s: time constants are < 3 s
+            x = x + 0.1 * self._f(x, uc)
+            x[0] = max(x[0], 50.0)
+        self.x = x
+        out = self._out(clamped)
+        self.x, self.u, self.t = saved
+        return out
+
+    def reset(self, u: tuple[float, float]) -> _SynthOut:
+        ss = self.steady_state(u)
+        self.x = np.array([ss.engine_speed, ss.lambda_])
+        self.u = self._clamp(u)[0]
+        self.t = 0.0
+        return self._out()
+
+    def step(self, u: tuple[float, float], dt: float = 0.1) -> _SynthOut:
+        self.u, clamped = self._clamp(u)
+        n_sub = 10
+        hh = dt / n_sub
+        x = self.x
+        for _ in range(n_sub):
+            k1 = self._f(x, self.u)
+            k2 = self._f(x + 0.5 * hh * k1, self.u)
+            k3 = self._f(x + 0.5 * hh * k2, self.u)
+            k4 = self._f(x + hh * k3, self.u)
+            x = x + hh / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x[0] = max(x[0], 50.0)
+        self.x = x
+        self.t += dt
+        return self._out(clamped)
