@@ -192,7 +192,8 @@ DIAG_COUNTERS: tuple[str, ...] = (
     "garbage_bytes", "truncated", "seq_gaps", "frames_lost", "stale_frames", "seq_resets",
     "commands_accepted", "commands_rejected", "commands_ignored", "commands_clamped",
     "rate_limited", "watchdog_trips", "overspeed_trips", "lambda_trips", "sensor_trips",
-    "estops", "arms", "arms_refused", "overruns", "tx_frames",
+    "estops", "arms", "arms_refused", "overruns", "tx_frames", "disarms", "clears",
+    "clears_refused", "measurements_invalid", "plant_errors", "tx_errors",
 )
 
 

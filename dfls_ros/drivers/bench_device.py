@@ -1,0 +1,330 @@
+"""Emulated bench electronics: the plant behind the safety supervisor, on the UDP wire protocol.
+
+A plain process (not a ROS node), standing in for the box a real bench would have between its
+engine and the network: it samples the plant (:class:`dfls_ros.plant.DFLSPlant`, stepped at
+``1/rate``), sends a TELEMETRY frame per step to ``--peer``, a DIAG frame once a second, takes
+SETPOINT and ARM/DISARM/ESTOP/CLEAR frames on ``--port`` (answering each request with an ACK to
+its sender) and applies to the actuators only what :class:`SafetySupervisor` lets through.
+Protocol: :mod:`dfls_ros.drivers.protocol`, docs/bench_protocol.md.
+
+Usage::
+
+    bench_device --port 47810 --peer 127.0.0.1:47811 --rate 20 [--plant-params FILE]
+                 [--supervisor-config FILE] [--seed N] [--duration S]
+
+Prints one line ``bench_device ready port=<udp port> ...`` on stdout once it is serving, and
+exits 0 on SIGINT/SIGTERM (actuators to the safe set-point first), 2 on bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import logging
+import math
+import random
+import select
+import signal
+import socket
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from dfls_ros.drivers import protocol as proto
+from dfls_ros.drivers.protocol import FrameType, Status
+from dfls_ros.drivers.supervisor import SafetySupervisor, SupervisorConfig
+
+LOG = logging.getLogger("bench_device")
+Address = tuple[str, int]
+
+HOST_TO_DEVICE = (FrameType.SETPOINT, *sorted(proto.REQUEST_TYPES))
+MAX_CATCH_UP_STEPS = 5  # after a stall, at most this many plant steps are run at once
+
+
+class BenchDevice:
+    """Device logic without sockets or clocks (``now`` is passed in, ``send`` is injected).
+
+    Parameters
+    ----------
+    plant
+        An object with ``reset(u)`` and ``step(u, dt)`` returning a ``PlantOutput``
+        (u = (TPS %, fuel kg/s)), e.g. :class:`dfls_ros.plant.DFLSPlant`.
+    supervisor
+        The safety supervisor whose output drives the plant.
+    send
+        ``send(data, address)``: transmits one datagram.
+    peer
+        Telemetry / DIAG destination.
+    rate
+        Plant step and telemetry rate, Hz.
+    """
+
+    def __init__(self, plant: Any, supervisor: SafetySupervisor,
+                 send: Callable[[bytes, Address], None], peer: Address, rate: float,
+                 now: float, clock_ns: Callable[[], int] = time.monotonic_ns,
+                 thrust_noise: float = 0.0, lambda_noise: float = 0.0, seed: int = 0,
+                 diag_period: float = 1.0) -> None:
+        self.plant = plant
+        self.sup = supervisor
+        self._send = send
+        self.peer = peer
+        self.period = 1.0 / rate
+        self.decoder = proto.StreamDecoder(accept_types=HOST_TO_DEVICE)
+        self.encoder = proto.FrameEncoder(clock_ns=clock_ns)
+        self.counters = {"overruns": 0, "tx_errors": 0, "plant_errors": 0, "steps": 0}
+        self._rng = random.Random(seed)
+        self._thrust_noise = float(thrust_noise)
+        self._lambda_noise = float(lambda_noise)
+        self._diag_period = float(diag_period)
+        self._next_diag = now
+        self._overrun_flag = False
+        thr, fuel = supervisor.output
+        self.last = plant.reset(u=(100.0 * thr, fuel))
+        supervisor.observe(self.last.engine_speed, self.last.lambda_, now)
+
+    # ----------------------------------------------------------------- link
+    def _tx(self, ftype: FrameType, payload: proto.Payload, addr: Address) -> None:
+        _, data = self.encoder.encode(ftype, payload)
+        try:
+            self._send(data, addr)
+        except OSError:
+            self.counters["tx_errors"] += 1
+
+    def handle_datagram(self, data: bytes, addr: Address, now: float) -> None:
+        """Decode one received datagram and act on every valid frame in it."""
+        for frame in self.decoder.feed_datagram(data):
+            if frame.type == FrameType.SETPOINT:
+                sp = frame.payload
+                self.sup.command(sp.throttle, sp.fuel_flow, now)
+                continue
+            handler = {
+                FrameType.ARM: self.sup.request_arm,
+                FrameType.DISARM: self.sup.request_disarm,
+                FrameType.ESTOP: self.sup.request_estop,
+                FrameType.CLEAR: self.sup.request_clear,
+            }[frame.type]
+            accepted, reason = handler(now)
+            if frame.type == FrameType.ARM:
+                LOG.info("ARM %s%s", "accepted" if accepted else "refused: ",
+                         "" if accepted else reason.name)
+            else:
+                LOG.info("%s -> state %s", frame.type.name, self.sup.state.name)
+            ack = proto.Ack(frame.seq, int(frame.type), accepted, int(reason),
+                            int(self.sup.state))
+            self._tx(FrameType.ACK, ack, addr)
+
+    # ----------------------------------------------------------------- periodic
+    def note_overrun(self, missed: int) -> None:
+        self.counters["overruns"] += missed
+        self._overrun_flag = True
+
+    def tick(self, now: float, steps: int = 1) -> proto.Telemetry:
+        """One period: supervisor -> actuators -> plant ``steps`` x ``1/rate`` -> telemetry."""
+        out = self.last
+        for _ in range(steps):
+            thr, fuel = self.sup.update(now)
+            try:
+                out = self.plant.step(u=(100.0 * thr, fuel), dt=self.period)
+            except (ValueError, ArithmeticError):
+                self.counters["plant_errors"] += 1
+                self.sup.request_estop(now)
+                break
+            self.counters["steps"] += 1
+        self.last = out
+        self.sup.observe(out.engine_speed, out.lambda_, now)
+        self.sup.update(now)  # a trip found by observe() takes effect in this frame's status
+        status = self.sup.status_bits()
+        if self._overrun_flag:
+            status |= int(Status.OVERRUN)
+            self._overrun_flag = False
+        lam, thrust = out.lambda_, out.thrust
+        if self._lambda_noise > 0:
+            lam += self._rng.gauss(0.0, self._lambda_noise)
+        if self._thrust_noise > 0:
+            thrust += self._rng.gauss(0.0, self._thrust_noise)
+        tel = proto.Telemetry(out.engine_speed, out.engine_torque, lam, thrust,
+                              out.manifold_pressure, out.throttle / 100.0, out.fuel_flow, status)
+        self._tx(FrameType.TELEMETRY, tel, self.peer)
+        if now >= self._next_diag:
+            self._next_diag = now + self._diag_period
+            self._tx(FrameType.DIAG, self.diag(), self.peer)
+        return tel
+
+    def diag(self) -> proto.Diag:
+        c: dict[str, int] = {}
+        c.update(self.decoder.stats.as_dict())
+        c.update(self.sup.counters)
+        c.update(self.counters)
+        c["tx_frames"] = self.encoder.frames_sent + 1  # this DIAG frame included
+        return proto.Diag(int(self.sup.state), int(self.sup.last_trip), c)
+
+    def shutdown(self, now: float) -> None:
+        """Actuators to the safe set-point (disarm; a latched state stays latched)."""
+        self.sup.request_disarm(now)
+        self.sup.update(now)
+
+
+# --------------------------------------------------------------------------- process
+def parse_address(text: str, default_host: str = "127.0.0.1") -> Address:
+    """``HOST:PORT`` or ``PORT`` -> (host, port); ValueError if malformed."""
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        host, port = default_host, text
+    port_i = int(port)
+    if not 0 < port_i < 65536:
+        raise ValueError(f"port out of range: {port_i}")
+    socket.inet_aton(host or default_host)
+    return host or default_host, port_i
+
+
+def _make_plant(plant_params: str | None, seed: int) -> Any:
+    from dfls_ros.plant import DFLSPlant, load_plant_params
+
+    params = load_plant_params(plant_params) if plant_params else load_plant_params()
+    if "seed" in inspect.signature(DFLSPlant).parameters:
+        return DFLSPlant(params, seed=seed)
+    return DFLSPlant(params)
+
+
+def load_supervisor_config(path: str | None) -> SupervisorConfig:
+    """YAML mapping of :class:`SupervisorConfig` fields (optionally under ``supervisor:``)."""
+    if not path:
+        return SupervisorConfig().validate()
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping of supervisor parameters")
+    if isinstance(data.get("supervisor"), dict):
+        data = data["supervisor"]
+    return SupervisorConfig.from_mapping(data)
+
+
+def build_arg_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="bench_device",
+        description="Emulated DFLS bench electronics: plant + safety supervisor on UDP "
+                    "(docs/bench_protocol.md).")
+    ap.add_argument("--port", type=int, default=proto.DEFAULT_DEVICE_PORT,
+                    help="UDP port to receive set-points/requests on (0: any free port)")
+    ap.add_argument("--bind", default="127.0.0.1", help="address to bind (default loopback)")
+    ap.add_argument("--peer", default=f"127.0.0.1:{proto.DEFAULT_HOST_PORT}",
+                    help="HOST:PORT that receives telemetry and DIAG frames")
+    ap.add_argument("--rate", type=float, default=20.0,
+                    help="plant step and telemetry rate, Hz (default 20, the contract's rate)")
+    ap.add_argument("--plant-params", default=None,
+                    help="YAML overrides of config/plant.yaml")
+    ap.add_argument("--supervisor-config", default=None,
+                    help="YAML mapping of supervisor limits (SupervisorConfig fields)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of plant and sensor noise")
+    ap.add_argument("--thrust-noise", type=float, default=0.0,
+                    help="std of additive thrust measurement noise, N")
+    ap.add_argument("--lambda-noise", type=float, default=0.0,
+                    help="std of additive lambda measurement noise")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="exit after this many seconds (default: run until signalled)")
+    ap.add_argument("--log-level", default="INFO")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_arg_parser()
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                        format="[%(name)s] %(levelname)s: %(message)s", stream=sys.stderr)
+    try:
+        if not (math.isfinite(args.rate) and 0.5 <= args.rate <= 1000.0):
+            raise ValueError(f"--rate must be within 0.5..1000 Hz, got {args.rate}")
+        if not 0 <= args.port < 65536:
+            raise ValueError(f"--port out of range: {args.port}")
+        for name in ("thrust_noise", "lambda_noise"):
+            v = getattr(args, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {v}")
+        peer = parse_address(args.peer)
+        sup_cfg = load_supervisor_config(args.supervisor_config)
+        plant = _make_plant(args.plant_params, args.seed)
+    except (ValueError, OSError, KeyError, TypeError, yaml.YAMLError) as exc:
+        print(f"bench_device: error: {exc}", file=sys.stderr)
+        return 2
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind((args.bind, args.port))
+    except OSError as exc:
+        print(f"bench_device: error: cannot bind UDP {args.bind}:{args.port}: {exc}",
+              file=sys.stderr)
+        sock.close()
+        return 2
+    sock.setblocking(False)
+    port = sock.getsockname()[1]
+
+    stop = {"flag": False}
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop["flag"] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    # wake select() at once on a signal
+    wake_r, wake_w = socket.socketpair()
+    wake_r.setblocking(False)
+    wake_w.setblocking(False)
+    signal.set_wakeup_fd(wake_w.fileno(), warn_on_full_buffer=False)
+
+    clock = time.monotonic
+    t0 = clock()
+    sup = SafetySupervisor(sup_cfg, now=t0)
+    dev = BenchDevice(plant, sup, lambda d, a: sock.sendto(d, a), peer, args.rate, now=t0,
+                      thrust_noise=args.thrust_noise, lambda_noise=args.lambda_noise,
+                      seed=args.seed)
+    print(f"bench_device ready port={port} peer={peer[0]}:{peer[1]} rate={args.rate:g}",
+          flush=True)
+    LOG.info("serving on udp %s:%d, telemetry to %s:%d at %g Hz", args.bind, port, *peer,
+             args.rate)
+    period = 1.0 / args.rate
+    next_t = t0 + period
+    end_t = t0 + args.duration if args.duration is not None else math.inf
+    try:
+        while not stop["flag"] and clock() < end_t:
+            now = clock()
+            if now < next_t:
+                ready, _, _ = select.select([sock, wake_r], [], [], next_t - now)
+                if wake_r in ready:
+                    try:
+                        wake_r.recv(64)
+                    except BlockingIOError:
+                        pass
+                if sock in ready:
+                    while True:
+                        try:
+                            data, addr = sock.recvfrom(65535)
+                        except (BlockingIOError, InterruptedError):
+                            break
+                        except OSError:  # e.g. ICMP port unreachable reported late
+                            break
+                        dev.handle_datagram(data, addr, clock())
+                continue
+            missed = int((now - next_t) / period)
+            if missed:
+                dev.note_overrun(missed)
+            steps = 1 + min(missed, MAX_CATCH_UP_STEPS - 1)
+            next_t += (1 + missed) * period
+            dev.tick(now, steps=steps)
+    finally:
+        dev.shutdown(clock())
+        signal.set_wakeup_fd(-1)
+        sock.close()
+        wake_r.close()
+        wake_w.close()
+        d = dev.diag().counters
+        LOG.info("stopped: state %s, %d steps, %d rx frames, %d crc errors, %d overruns",
+                 sup.state.name, dev.counters["steps"], d["rx_frames"], d["crc_errors"],
+                 d["overruns"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
