@@ -1,0 +1,93 @@
+# The bench interface contract: every topic between the bench (simulated or real) and the
+# controller. SI units on the wire (REP-103). `dfls_ros/interface.py` is the only code that reads
+# this file; a test checks the running graph against it.
+#
+# direction: bench_to_controller | controller_to_bench | reference_to_controller |
+#            controller_to_observer
+# qos: sensor = best_effort, keep_last(5), volatile
+#      command = reliable, keep_last(1), volatile
+#      latched = reliable, keep_last(1), transient_local
+version: 1
+namespace: /dfls
+topics:
+  - name: /dfls/engine/shaft
+    type: sensor_msgs/msg/JointState
+    direction: bench_to_controller
+    rate_hz: 20.0
+    qos: sensor
+    frame_id: crankshaft
+    signals:
+      - {name: engine_speed, field: "velocity[0]", unit: rad/s,
+         meaning: "crankshaft angular speed (torque and speed measuring unit)"}
+      - {name: engine_torque, field: "effort[0]", unit: N.m,
+         meaning: "engine brake torque Q_eng, eq. (2)"}
+  - name: /dfls/engine/lambda
+    type: std_msgs/msg/Float64
+    direction: bench_to_controller
+    rate_hz: 20.0
+    qos: sensor
+    signals:
+      - {name: lambda, field: data, unit: "1",
+         meaning: "normalised air-fuel ratio, eq. (3) (wide-band lambda sensor)"}
+  - name: /dfls/engine/manifold_pressure
+    type: sensor_msgs/msg/FluidPressure
+    direction: bench_to_controller
+    rate_hz: 20.0
+    qos: sensor
+    frame_id: intake_manifold
+    signals:
+      - {name: manifold_pressure, field: fluid_pressure, unit: Pa,
+         meaning: "intake manifold absolute pressure"}
+  - name: /dfls/engine/actuators
+    type: sensor_msgs/msg/JointState
+    direction: bench_to_controller
+    rate_hz: 20.0
+    qos: sensor
+    frame_id: ecu
+    joint_names: [throttle, fuel_injector]
+    signals:
+      - {name: throttle_actual, field: "position[0]", unit: "1",
+         meaning: "measured throttle opening as a fraction 0..1 (TPS/100)"}
+      - {name: fuel_flow_actual, field: "velocity[1]", unit: kg/s,
+         meaning: "measured fuel injection mass flow"}
+  - name: /dfls/fan/thrust
+    type: geometry_msgs/msg/WrenchStamped
+    direction: bench_to_controller
+    rate_hz: 20.0
+    qos: sensor
+    frame_id: force_meter
+    signals:
+      - {name: thrust, field: wrench.force.z, unit: N,
+         meaning: "ducted fan thrust T_DF measured by the force meter (up is +z)"}
+  - name: /dfls/cmd/actuators
+    type: std_msgs/msg/Float64MultiArray
+    direction: controller_to_bench
+    rate_hz: 10.0
+    qos: command
+    signals:
+      - {name: throttle_cmd, field: "data[0]", unit: "1",
+         meaning: "throttle set-point as a fraction 0..1 (TPS/100), limits 0.05..0.90"}
+      - {name: fuel_flow_cmd, field: "data[1]", unit: kg/s,
+         meaning: "fuel injection set-point, limits 0.0011..0.0055"}
+  - name: /dfls/reference
+    type: trajectory_msgs/msg/JointTrajectory
+    direction: reference_to_controller
+    rate_hz: 10.0
+    qos: latched
+    joint_names: [thrust, lambda]
+    signals:
+      - {name: thrust_ref, field: "points[k].positions[0]", unit: N,
+         meaning: "thrust reference at header.stamp + points[k].time_from_start (preview)"}
+      - {name: lambda_ref, field: "points[k].positions[1]", unit: "1",
+         meaning: "normalised AFR reference (preview)"}
+  - name: /dfls/controller/prediction
+    type: trajectory_msgs/msg/JointTrajectory
+    direction: controller_to_observer
+    rate_hz: 10.0
+    qos: command
+    joint_names: [thrust, lambda]
+    signals:
+      - {name: thrust_pred, field: "points[k].positions[0]", unit: N,
+         meaning: "controller's predicted thrust over its horizon"}
+      - {name: lambda_pred, field: "points[k].positions[1]", unit: "1",
+         meaning: "controller's predicted lambda over its horizon"}
