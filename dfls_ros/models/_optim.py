@@ -8,12 +8,70 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+import ctypes
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Adam", "LMResult", "levenberg_marquardt"]
+__all__ = ["Adam", "LMResult", "blas_threads", "levenberg_marquardt", "single_blas"]
+
+_BLAS_FUNCS: tuple | None = None
+_SET_NAMES = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+              "openblas_set_num_threads64_", "openblas_set_num_threads")
+
+
+def _blas_funcs() -> tuple:
+    """(get, set) thread-count functions of the OpenBLAS that numpy loaded, or (None, None)."""
+    global _BLAS_FUNCS
+    if _BLAS_FUNCS is None:
+        _BLAS_FUNCS = (None, None)
+        try:
+            with open("/proc/self/maps") as fh:
+                paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower()
+                                and ".so" in ln})
+            for path in paths:
+                lib = ctypes.CDLL(path)
+                for name in _SET_NAMES:
+                    get_name = name.replace("set_", "get_")
+                    if hasattr(lib, name) and hasattr(lib, get_name):
+                        _BLAS_FUNCS = (getattr(lib, get_name), getattr(lib, name))
+                        return _BLAS_FUNCS
+        except (OSError, IndexError):
+            pass
+    return _BLAS_FUNCS
+
+
+def single_blas(fn: Callable) -> Callable:
+    """Decorator: run ``fn`` under :func:`blas_threads` (1)."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with blas_threads(1):
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+@contextlib.contextmanager
+def blas_threads(n: int = 1) -> Iterator[None]:
+    """Limit OpenBLAS to ``n`` threads inside the block (no-op if it cannot be found).
+
+    The networks' matrices are small (<= 3000 x 220): on a loaded 2-core machine OpenBLAS's
+    worker threads make them 10x slower, and one thread also makes training bit-reproducible.
+    """
+    get, set_ = _blas_funcs()
+    if get is None:
+        yield
+        return
+    old = int(get())
+    set_(int(n))
+    try:
+        yield
+    finally:
+        set_(old)
 
 
 @dataclass

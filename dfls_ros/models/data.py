@@ -314,8 +314,8 @@ class SyntheticEngine:
 
     States: crankshaft speed w [rad/s], mixture lambda (first-order lag, tau 0.2 s).
     Air m_as = 0.075 (1 - exp(-TPS/25)) (0.6 + 0.4 w/600) kg/s, lambda_ss = m_as/(14.7 m_f),
-    efficiency eta(lambda) = 0.3 exp(-((lambda - 0.9)/0.35)^2), torque
-    Q = 43e6 eta m_f / w - (2 + 0.01 w), load 1.5e-4 w^2, inertia 0.5 kg m^2; RK4, 10 substeps.
+    efficiency eta(lambda) = 0.12 + 0.18 exp(-((lambda - 0.9)/0.35)^2), torque
+    Q = 43e6 eta m_f / w - (1 + 0.004 w), load 1.5e-4 w^2, inertia 0.5 kg m^2; RK4, 10 substeps.
     """
 
     def __init__(self, seed: int = 0) -> None:
@@ -337,8 +337,8 @@ class SyntheticEngine:
 
     @staticmethod
     def _torque(w: float, lam: float, u: tuple[float, float]) -> float:
-        eta = 0.3 * math.exp(-(((lam - 0.9) / 0.35) ** 2))
-        return 43e6 * eta * u[1] / w - (2.0 + 0.01 * w)
+        eta = 0.12 + 0.18 * math.exp(-(((lam - 0.9) / 0.35) ** 2))
+        return 43e6 * eta * u[1] / w - (1.0 + 0.004 * w)
 
     def _f(self, x: np.ndarray, u: tuple[float, float]) -> np.ndarray:
         w = max(x[0], 50.0)

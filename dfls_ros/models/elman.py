@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from dfls_ros.models._optim import Adam
+from dfls_ros.models._optim import Adam, single_blas
 from dfls_ros.models.base import N_IN, N_OUT, EngineModel, check_shape
 from dfls_ros.models.mlp import nguyen_widrow
 from dfls_ros.models.scaling import MinMaxScaler
@@ -115,6 +115,7 @@ class ElmanModel(EngineModel):
 
     # ------------------------------------------------------------------ training
     @classmethod
+    @single_blas
     def fit(
         cls,
         z: np.ndarray,

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from dfls_ros.models._optim import levenberg_marquardt
+from dfls_ros.models._optim import levenberg_marquardt, single_blas
 from dfls_ros.models.base import N_IN, N_OUT, EngineModel, check_shape
 from dfls_ros.models.scaling import MinMaxScaler
 
@@ -80,6 +80,7 @@ class MLPModel(EngineModel):
 
     # ------------------------------------------------------------------ training
     @classmethod
+    @single_blas
     def fit(
         cls,
         z: np.ndarray,

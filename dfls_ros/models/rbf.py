@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from dfls_ros.models._optim import levenberg_marquardt
+from dfls_ros.models._optim import levenberg_marquardt, single_blas
 from dfls_ros.models.base import N_IN, N_OUT, EngineModel, check_shape
 from dfls_ros.models.scaling import MinMaxScaler
 
@@ -243,6 +243,7 @@ class RBFModel(EngineModel):
 
     # ------------------------------------------------------------------ training
     @classmethod
+    @single_blas
     def fit(
         cls,
         z: np.ndarray,
@@ -252,7 +253,7 @@ class RBFModel(EngineModel):
         *,
         n_centres: int = 25,
         r_neighbours: int = 2,
-        width_scale: float | str = "auto",
+        width_scale: float | str = 1.0,
         output_terms: str = "linear",
         refine: bool = True,
         max_iter: int = 60,
@@ -266,7 +267,9 @@ class RBFModel(EngineModel):
 
         1. centres: k-means (k-means++ seeded with ``seed``) on z;
         2. radii: r-nearest-neighbour heuristic x ``width_scale`` ('auto': the value of
-           0.5..3 with the lowest held-out error of the least-squares fit);
+           0.5..4 with the lowest held-out error of the least-squares fit; wide Gaussians fit
+           well by least squares but are ill-conditioned for the joint refinement, so the
+           default is the plain heuristic, 1.0);
         3. output weights: ridge-regularised linear least squares (``ridge`` on normalised data);
         4. if ``refine``: Levenberg-Marquardt on centres, log-radii and output weights, early
            stopped on a random ``val_fraction`` of the training samples; then the output weights
@@ -301,7 +304,7 @@ class RBFModel(EngineModel):
 
         if width_scale == "auto":
             best = (np.inf, 1.0)
-            for ws in (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0):
+            for ws in (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0):
                 s = base_radii * ws
                 coef = lstsq(design(z[tr_idx], centres, s), y[tr_idx])
                 e = design(z[val_idx], centres, s) @ coef - y[val_idx]
@@ -372,7 +375,7 @@ class RBFModel(EngineModel):
         def unpack(theta):
             parts = np.split(theta, splits)
             c = parts[0].reshape(J, N_IN)
-            s = np.exp(parts[1])
+            s = np.exp(np.clip(parts[1], -30.0, 30.0))
             lw_ = parts[2].reshape(N_OUT, J)
             b_ = parts[3] if use_b else np.zeros(N_OUT)
             w_ = parts[3 + use_b].reshape(N_OUT, N_IN) if use_w else np.zeros((N_OUT, N_IN))
@@ -385,7 +388,8 @@ class RBFModel(EngineModel):
             c, s, lw_, b_, w_ = unpack(theta)
             d = zz[:, None, :] - c[None]
             d2 = np.sum(d * d, axis=2)
-            phi = np.exp(-d2 / s[None] ** 2)
+            with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+                phi = np.exp(-d2 / s[None] ** 2)   # a rejected LM trial may overflow
             out = phi @ lw_.T + b_ + zz @ w_.T
             return out, (c, s, lw_, d, d2, phi)
 
