@@ -1,0 +1,413 @@
+r"""Condensed MPC quadratic programme of the paper's cost, eq. (16), solved with OSQP.
+
+Entry points: :class:`MPCSettings` (horizons, weights, limits, scaling, solver tolerances),
+:class:`AffineModel` (one step's linear prediction model), :func:`prediction_matrices`
+(vectorised condensing), :class:`CondensedQP` (OSQP set up once, then ``solve(model, ref)``).
+
+Prediction model (affine, in deviations from the linearisation point)
+--------------------------------------------------------------------
+With the current state :math:`x_0`, the previous input :math:`u_{-1}` and the model's own
+one-step prediction :math:`x_1 = f(x_0, u_{-1})`, write :math:`\delta x_j = x_j - x_0`,
+:math:`\delta u_j = u_j - u_{-1}`:
+
+.. math::
+
+    \delta x_{j+1} = A\,\delta x_j + B\,\delta u_j + c, \qquad c = x_1 - x_0 \;(+\,d_x),
+    \qquad \delta x_0 = 0,
+
+    y_j = y_1 + C(\delta x_j - c) + d_y ,
+
+so the prediction is exact at the linearisation point (:math:`y_1 = g(x_1)` for
+:math:`\delta u = 0`), eqs. (17)-(18) with the affine term. The input moves
+:math:`\Delta u_m = u_m - u_{m-1}`, m = 0 .. Nc-1, are the decision variables; the input is
+held after Nc. Condensing (``S_k = I + A + ... + A^{k-1}``):
+
+.. math::
+
+    Y = Y_f + G\,\Delta U, \quad G_{jm} = C S_{j-m} B \;(m < j), \quad
+    Y_{f,j} = y_1 + C (S_j - I) c + d_y, \quad j = N_1 .. N_2 .
+
+Cost, eq. (16), on scaled signals (each signal mapped affinely so its range ``[lo, hi]`` in
+``MPCSettings.scale_*`` becomes [-1, 1]; the increments only see the factor ``2/(hi - lo)``):
+
+.. math::
+
+    Z = \epsilon \sum_{j=N_1}^{N_2} \|\tilde y_j - \tilde r_j\|^2
+        + \xi \sum_{m=0}^{N_c-1} \|\Delta\tilde u_m\|^2
+        + \rho_2 \|s\|^2 + \rho_1 \mathbf 1^T s .
+
+QP variables ``z = [Delta u~_0 .. Delta u~_{Nc-1}, s_T, s_lambda]`` (``Nc*nu + ny``).
+Constraints, rows in this order:
+
+1. hard input limits ``u_min <= u_{-1} + sum_{i<=m} Delta u_i <= u_max``, m < Nc (``Nc*nu``);
+2. soft upper output limits ``y~_j - s <= y~_max`` (``N*ny``);
+3. soft lower output limits ``y~_j + s >= y~_min`` (``N*ny``);
+4. ``s >= 0`` (``ny``).
+
+OSQP is set up once with the full (dense) sparsity pattern of P (upper triangle) and A, structural
+zeros stored explicitly, and each step only calls ``update(q, l, u, Px, Ax)``; it is warm-started
+from the shifted previous plan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from dfls_ros.units import KGF
+
+__all__ = ["AffineModel", "CondensedQP", "MPCSettings", "QPResult", "prediction_matrices"]
+
+
+@dataclass
+class MPCSettings:
+    """Horizons, weights, limits, scaling and solver settings of the MPC (SI units).
+
+    Defaults are the paper's (section 4.3); ``config/ampc.yaml`` holds the values in use.
+    """
+
+    dt: float = 0.1
+    """Control period [s] (the network's sampling interval)."""
+    n1: int = 1
+    """First predicted sample in the tracking cost, N1."""
+    n2: int = 8
+    """Last predicted sample in the tracking cost (prediction horizon), N2."""
+    nc: int = 3
+    """Control horizon Nc: number of free input moves; the input is held afterwards."""
+    epsilon: float = 0.8
+    """Weight of the scaled output tracking errors, eq. (16)."""
+    xi: float = 0.5
+    """Weight of the scaled input increments, eq. (16)."""
+    output_weights: tuple[float, float] = (1.0, 1.0)
+    """Relative weights [thrust, lambda] inside the epsilon term (paper: equal)."""
+    u_min: tuple[float, float] = (5.0, 0.0011)
+    """Hard lower input limits [TPS %, fuel kg/s]."""
+    u_max: tuple[float, float] = (90.0, 0.0055)
+    """Hard upper input limits [TPS %, fuel kg/s]."""
+    y_min: tuple[float, float] = (0.0, 0.68)
+    """Soft lower output limits [thrust N, lambda]."""
+    y_max: tuple[float, float] = (150.0 * KGF, 1.26)
+    """Soft upper output limits [thrust N, lambda]."""
+    scale_u: tuple[tuple[float, float], tuple[float, float]] = ((5.0, 90.0), (0.0011, 0.0055))
+    """Range [lo, hi] per input mapped to [-1, 1] for the cost."""
+    scale_y: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 150.0 * KGF), (0.68, 1.26))
+    """Range [lo, hi] per output mapped to [-1, 1] for the cost."""
+    slack_quadratic: float = 1.0e3
+    """rho_2: quadratic penalty on the scaled output-limit slacks."""
+    slack_linear: float = 1.0e2
+    """rho_1: linear (exact) penalty on the scaled output-limit slacks."""
+    eps_abs: float = 1.0e-4
+    """OSQP absolute tolerance, scaled units (1e-4 of half the lambda range = 3e-5 in lambda,
+    0.0075 kgf in thrust); polishing then makes the active set exact."""
+    eps_rel: float = 1.0e-4
+    """OSQP relative tolerance."""
+    max_iter: int = 400
+    """OSQP iteration limit; hitting it counts as a solver failure (fallback)."""
+    polishing: bool = True
+    """OSQP solution polishing: pays when input limits are active (ADMM alone then needs
+    hundreds of iterations to reach 1e-6; polished 1e-4 solves are exact and faster)."""
+    rho: float = 0.1
+    """OSQP initial ADMM step size."""
+    adaptive_rho: bool = True
+    """OSQP adaptive rho."""
+    time_limit: float = 0.0
+    """OSQP time limit per solve [s] (0 = none)."""
+    extra: dict[str, Any] = field(default_factory=dict)
+    """Further OSQP settings passed through verbatim."""
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> MPCSettings:
+        """Settings from a mapping; unknown keys raise ValueError naming them."""
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown MPC settings {sorted(unknown)}")
+        kw: dict[str, Any] = {}
+        for k, v in d.items():
+            if isinstance(v, list):
+                v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+            kw[k] = v
+        s = cls(**kw)
+        s.validate()
+        return s
+
+    def validate(self) -> None:
+        """Raise ValueError on inconsistent settings."""
+        if not (self.dt > 0):
+            raise ValueError(f"dt must be > 0, got {self.dt}")
+        if not (1 <= self.n1 <= self.n2):
+            raise ValueError(f"need 1 <= n1 <= n2, got n1={self.n1}, n2={self.n2}")
+        if not (1 <= self.nc <= self.n2):
+            raise ValueError(f"need 1 <= nc <= n2, got nc={self.nc}")
+        if self.epsilon <= 0 or self.xi <= 0:
+            raise ValueError("epsilon and xi must be > 0")
+        for name in ("u_min", "u_max", "y_min", "y_max", "output_weights"):
+            if len(getattr(self, name)) != 2:
+                raise ValueError(f"{name} must have 2 entries")
+        if np.any(np.asarray(self.u_min) >= np.asarray(self.u_max)):
+            raise ValueError("u_min must be < u_max")
+        if np.any(np.asarray(self.y_min) >= np.asarray(self.y_max)):
+            raise ValueError("y_min must be < y_max")
+        for name in ("scale_u", "scale_y"):
+            r = np.asarray(getattr(self, name), dtype=float)
+            if r.shape != (2, 2) or np.any(r[:, 1] <= r[:, 0]):
+                raise ValueError(f"{name} must be [[lo, hi], [lo, hi]] with hi > lo")
+
+
+@dataclass
+class AffineModel:
+    """One step's prediction model (see the module docstring), physical units.
+
+    Attributes
+    ----------
+    A, B, C : arrays (nx, nx), (nx, nu), (ny, nx)
+        LPV matrices at the linearisation point, eqs. (22)-(24).
+    c : array (nx,)
+        One-step state increment of the free response, ``x_1 - x_0`` (+ state disturbance).
+    y1 : array (ny,)
+        Output at the one-step prediction, ``g(x_1)`` (+ output disturbance).
+    u_prev : array (nu,)
+        Input applied over the last period, the linearisation input.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    c: np.ndarray
+    y1: np.ndarray
+    u_prev: np.ndarray
+
+
+def prediction_matrices(
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, c: np.ndarray, n2: int, nc: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Condensed step-response blocks and free response, vectorised.
+
+    Returns
+    -------
+    CSB : (n2 + 1, ny, nu) array
+        ``C S_k B`` for k = 1 .. n2 in rows 0 .. n2-1, and a zero block in row n2 (used for the
+        structurally zero blocks of G).
+    free : (n2, ny) array
+        ``C (S_j - I) c`` for j = 1 .. n2.
+    """
+    nx = A.shape[0]
+    S = np.empty((n2, nx, nx))
+    S[0] = np.eye(nx)
+    for k in range(1, n2):
+        S[k] = A @ S[k - 1]
+        S[k].flat[:: nx + 1] += 1.0
+    CS = C @ S  # (n2, ny, nx)
+    csb = np.zeros((n2 + 1, C.shape[0], B.shape[1]))
+    csb[:n2] = CS @ B
+    free = CS @ c - C @ c
+    return csb, free
+
+
+@dataclass
+class QPResult:
+    """Outcome of one QP solve."""
+
+    ok: bool
+    du: np.ndarray
+    """Input moves (nc, nu) in physical units."""
+    u_plan: np.ndarray
+    """Planned inputs (nc, nu) in physical units."""
+    y_pred: np.ndarray
+    """Predicted outputs (n2, ny) at j = 1 .. n2, physical units."""
+    slack: np.ndarray
+    """Output-limit slacks (ny,), scaled units."""
+    status: str
+    iterations: int
+    solve_s: float
+
+
+class CondensedQP:
+    """The condensed QP of eq. (16) on an OSQP instance that is set up once.
+
+    Parameters
+    ----------
+    settings : MPCSettings
+    nx : int
+        State dimension of the prediction models to be passed (3 for the RBF-LPV model).
+    """
+
+    def __init__(self, settings: MPCSettings, nx: int = 3) -> None:
+        settings.validate()
+        self.s = s = settings
+        self.nx, self.nu, self.ny = nx, 2, 2
+        nu, ny, n2, nc = self.nu, self.ny, s.n2, s.nc
+        self.nv = nc * nu + ny  # decision variables
+        self.nr = n2 * ny  # predicted outputs
+        su = np.asarray(s.scale_u, dtype=float)
+        sy = np.asarray(s.scale_y, dtype=float)
+        self._ku = 2.0 / (su[:, 1] - su[:, 0])  # scaled per physical, inputs
+        self._ky = 2.0 / (sy[:, 1] - sy[:, 0])  # scaled per physical, outputs
+        self._oy = -1.0 - sy[:, 0] * self._ky  # offset of the output scaling
+        self._ku_rep = np.tile(self._ku, nc)
+        self._umin = np.asarray(s.u_min, dtype=float)
+        self._umax = np.asarray(s.u_max, dtype=float)
+        ymin_s = np.asarray(s.y_min) * self._ky + self._oy
+        ymax_s = np.asarray(s.y_max) * self._ky + self._oy
+        self._ymin_s = np.tile(ymin_s, n2)
+        self._ymax_s = np.tile(ymax_s, n2)
+        # tracking weight per predicted output (zero before N1)
+        w = np.tile(np.asarray(s.output_weights, dtype=float), (n2, 1))
+        w[: s.n1 - 1] = 0.0
+        self._w = s.epsilon * w.reshape(-1)
+        # index map G block (j, m) -> CSB row j - m - 1 (or the zero row n2 when m >= j)
+        j = np.arange(1, n2 + 1)[:, None]
+        m = np.arange(nc)[None, :]
+        self._gidx = np.where(m < j, j - m - 1, n2)
+        # block scaling of G: scaled output per scaled input
+        self._gscale = self._ky[:, None] / self._ku[None, :]  # (ny, nu)
+        # --- constant parts of the constraint matrix
+        nuc = nc * nu
+        m_rows = nuc + 2 * self.nr + ny
+        self.m = m_rows
+        Ad = np.zeros((m_rows, self.nv))
+        Ad[:nuc, :nuc] = np.kron(np.tril(np.ones((nc, nc))), np.eye(nu))  # scaled sums
+        Ad[nuc : nuc + self.nr, nuc:] = -np.tile(np.eye(ny), (n2, 1))
+        Ad[nuc + self.nr : nuc + 2 * self.nr, nuc:] = np.tile(np.eye(ny), (n2, 1))
+        Ad[nuc + 2 * self.nr :, nuc:] = np.eye(ny)
+        self._Ad = Ad
+        # sparsity patterns: dense, structural zeros kept explicitly
+        pat_a = sp.csc_matrix(np.ones_like(Ad))
+        self._a_rows, self._a_cols = self._csc_index(pat_a)
+        pat_p = sp.triu(sp.csc_matrix(np.ones((self.nv, self.nv))), format="csc")
+        self._p_rows, self._p_cols = self._csc_index(pat_p)
+        self._Pd = np.zeros((self.nv, self.nv))
+        self._Pd[nuc:, nuc:] = 2.0 * s.slack_quadratic * np.eye(ny)
+        self._q = np.zeros(self.nv)
+        self._q[nuc:] = s.slack_linear
+        self._l = np.full(m_rows, -np.inf)
+        self._u = np.full(m_rows, np.inf)
+        self._l[nuc + 2 * self.nr :] = 0.0
+        self._xi_eye = 2.0 * s.xi * np.eye(nuc)
+        # a neutral problem to set up with (its values are replaced before every solve)
+        self._Pd[:nuc, :nuc] = self._xi_eye
+        P0 = sp.csc_matrix(
+            (self._Pd[self._p_rows, self._p_cols], pat_p.indices, pat_p.indptr),
+            shape=pat_p.shape,
+        )
+        A0 = sp.csc_matrix((Ad[self._a_rows, self._a_cols], pat_a.indices, pat_a.indptr),
+                           shape=pat_a.shape)
+        l0 = self._l.copy()
+        u0 = self._u.copy()
+        l0[:nuc] = -1.0
+        u0[:nuc] = 1.0
+        self.solver = osqp.OSQP()
+        opts = dict(
+            eps_abs=s.eps_abs,
+            eps_rel=s.eps_rel,
+            max_iter=s.max_iter,
+            polishing=s.polishing,
+            warm_starting=True,
+            rho=s.rho,
+            adaptive_rho=s.adaptive_rho,
+            verbose=False,
+        )
+        if s.time_limit > 0:
+            opts["time_limit"] = s.time_limit
+        opts.update(s.extra)
+        self.solver.setup(P0, self._q.copy(), A0, l0, u0, **opts)
+        self._z_prev: np.ndarray | None = None
+        self._fail_next = 0  # test hook: number of upcoming solves to report as failed
+
+    @staticmethod
+    def _csc_index(m: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
+        """(row, col) of every stored entry of a CSC matrix, in storage order."""
+        cols = np.repeat(np.arange(m.shape[1]), np.diff(m.indptr))
+        return m.indices.copy(), cols
+
+    # ---------------------------------------------------------------- per step
+    def solve(self, model: AffineModel, reference: np.ndarray) -> QPResult:
+        """Build this step's QP from ``model`` and solve it.
+
+        Parameters
+        ----------
+        model : AffineModel
+        reference : (n2, 2) array
+            [thrust N, lambda] for j = 1 .. n2.
+        """
+        s = self.s
+        n2, nc, nu = s.n2, s.nc, self.nu
+        nuc = nc * nu
+        csb, free = prediction_matrices(model.A, model.B, model.C, model.c, n2, nc)
+        csb *= self._gscale  # scaled outputs per scaled input moves
+        G = csb[self._gidx].transpose(0, 2, 1, 3).reshape(self.nr, nuc)
+        yf = ((free + model.y1) * self._ky + self._oy).reshape(-1)  # scaled free response
+        rs = (np.asarray(reference, dtype=float) * self._ky + self._oy).reshape(-1)
+        return self._solve_scaled(G, yf, rs, np.asarray(model.u_prev, dtype=float))
+
+    def _solve_scaled(
+        self, G: np.ndarray, yf: np.ndarray, rs: np.ndarray, u_prev: np.ndarray
+    ) -> QPResult:
+        s = self.s
+        nc, nu, ny, nr = s.nc, self.nu, self.ny, self.nr
+        nuc = nc * nu
+        wG = G * self._w[:, None]
+        H = G.T @ wG
+        H *= 2.0
+        H += self._xi_eye
+        self._Pd[:nuc, :nuc] = H
+        self._q[:nuc] = 2.0 * (yf - rs) @ wG
+        Ad = self._Ad
+        Ad[nuc : nuc + nr, :nuc] = G
+        Ad[nuc + nr : nuc + 2 * nr, :nuc] = G
+        du_lo = np.tile((self._umin - u_prev) * self._ku, nc)
+        du_hi = np.tile((self._umax - u_prev) * self._ku, nc)
+        self._l[:nuc] = du_lo
+        self._u[:nuc] = du_hi
+        self._u[nuc : nuc + nr] = self._ymax_s - yf
+        self._l[nuc + nr : nuc + 2 * nr] = self._ymin_s - yf
+        self.solver.update(
+            q=self._q,
+            l=self._l,
+            u=self._u,
+            Px=self._Pd[self._p_rows, self._p_cols],
+            Ax=Ad[self._a_rows, self._a_cols],
+        )
+        if self._z_prev is not None:  # shifted previous plan as the primal warm start
+            z0 = np.empty(self.nv)
+            z0[: nuc - nu] = self._z_prev[nu:nuc]
+            z0[nuc - nu : nuc] = 0.0
+            z0[nuc:] = 0.0
+            self.solver.warm_start(x=z0)
+        res = self.solver.solve(raise_error=False)
+        info = res.info
+        status = str(info.status)
+        z = res.x
+        ok = (
+            info.status_val
+            in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+            and z is not None
+            and bool(np.all(np.isfinite(z)))
+        )
+        if self._fail_next > 0:
+            self._fail_next -= 1
+            ok, status = False, "injected failure"
+        if not ok:
+            self._z_prev = None
+            nan = np.full((nc, nu), np.nan)
+            return QPResult(False, nan, nan, np.full((s.n2, ny), np.nan), np.full(ny, np.nan),
+                            status, int(info.iter), float(info.run_time))
+        self._z_prev = z.copy()
+        du = (z[:nuc] / self._ku_rep).reshape(nc, nu)
+        u_plan = u_prev + np.cumsum(du, axis=0)
+        y_s = (yf + G @ z[:nuc]).reshape(s.n2, ny)
+        y_pred = (y_s - self._oy) / self._ky
+        return QPResult(True, du, u_plan, y_pred, z[nuc:].copy(), status, int(info.iter),
+                        float(info.run_time))
+
+    def reset(self) -> None:
+        """Forget the warm start (e.g. after a fallback or a mode change)."""
+        self._z_prev = None
+
+    def inject_failures(self, n: int) -> None:
+        """Report the next ``n`` solves as failed (for testing the fallback path)."""
+        self._fail_next = int(n)

@@ -1,0 +1,142 @@
+"""AMPC on the synthetic engine: closed-loop tracking, fallback on injected solver failure,
+rejected measurements, config from dicts, the estimator's offset removal."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dfls_ros.control.ampc import AMPC, AMPCConfig, Measurement
+from dfls_ros.control.estimator import DisturbanceEstimator, EstimatorSettings
+from dfls_ros.control.lpv import EngineLPV, FrozenLPV, PowerMatchedOutput
+from dfls_ros.control.synthetic import SyntheticEngine, SyntheticFan, SyntheticPlant
+from dfls_ros.units import KGF
+
+U0 = np.array([30.0, 0.0025])
+
+
+def _controller(**cfg) -> AMPC:
+    lpv = EngineLPV(SyntheticEngine(), PowerMatchedOutput(SyntheticFan()))
+    return AMPC(AMPCConfig.from_dict(cfg), lpv)
+
+
+def _meas(o: np.ndarray) -> Measurement:
+    return Measurement(engine_torque=o[0], engine_speed=o[1], lambda_=o[2], thrust=o[3])
+
+
+def _loop(ctl: AMPC, plant: SyntheticPlant, thrust_kgf: float, lam: float, n: int = 120,
+          seed: int = 0):
+    rng = np.random.default_rng(seed)
+    o = plant.reset(U0)
+    ctl.reset(U0)
+    ref = np.tile([thrust_kgf * KGF, lam], (8, 1))
+    out = []
+    for _ in range(n):
+        noisy = o + np.array([0, 0, rng.normal(0, 0.005 * 0.29), rng.normal(0, 0.375 * KGF)])
+        cmd = ctl.step(_meas(noisy), ref)
+        assert np.isfinite(cmd.tps) and np.isfinite(cmd.fuel)
+        o = plant.step(cmd.u)
+        out.append(o.copy())
+    return np.array(out)
+
+
+def test_closed_loop_tracks_setpoint():
+    ctl = _controller()
+    out = _loop(ctl, SyntheticPlant(), 70.0, 0.95)
+    tail = out[-30:]
+    assert np.abs(tail[:, 3] / KGF - 70.0).max() < 0.7
+    assert np.abs(tail[:, 2] - 0.95).max() < 0.01
+    assert ctl.stats["fallbacks"] == 0
+
+
+def test_estimator_removes_constant_offset():
+    """Efficiency 10 % below the model's and a 3 kgf load on the meter: no steady error with
+    the estimator, a clear one without (the paper's setting)."""
+    plant = SyntheticPlant(thrust_offset=-3.0 * KGF).mismatched(eta0=0.198)
+    on = _loop(_controller(), plant, 70.0, 0.95)[-20:]
+    off = _loop(_controller(estimator={"enabled": False}), plant, 70.0, 0.95)[-20:]
+    assert abs(np.mean(on[:, 3]) / KGF - 70.0) < 0.3
+    assert abs(np.mean(on[:, 2]) - 0.95) < 0.003
+    assert abs(np.mean(off[:, 3]) / KGF - 70.0) > 2.0
+
+
+def test_estimator_filter_converges_to_constant_innovation():
+    est = DisturbanceEstimator(EstimatorSettings(state_gain=(0.5, 0.5, 0.5),
+                                                 output_gain=(0.5, 0.0)))
+    for _ in range(60):
+        dx, dy = est.update(np.array([1.0, 2.0, 0.01]), np.zeros(3), np.array([5.0, 1.0]),
+                            np.array([4.0, 1.0]))
+    np.testing.assert_allclose(dx, [1.0, 2.0, 0.01], rtol=1e-9)
+    np.testing.assert_allclose(dy, [1.0, 0.0], rtol=1e-9)
+    off = DisturbanceEstimator(EstimatorSettings(enabled=False))
+    dx, dy = off.update(np.ones(3), np.zeros(3), np.ones(2), np.zeros(2))
+    assert not np.any(dx) and not np.any(dy)
+
+
+def test_fallback_on_injected_solver_failure():
+    ctl = _controller()
+    plant = SyntheticPlant()
+    o = plant.reset(U0)
+    ref = np.tile([60 * KGF, 0.95], (8, 1))
+    cmd = ctl.step(_meas(o), ref)
+    assert not cmd.fallback
+    plan = ctl._plan.copy()
+    ctl.qp.inject_failures(4)
+    cmds = [ctl.step(_meas(o), ref) for _ in range(4)]
+    assert all(c.fallback for c in cmds)
+    np.testing.assert_allclose(cmds[0].u, plan[1])  # shifted previous plan ...
+    np.testing.assert_allclose(cmds[1].u, plan[2])
+    np.testing.assert_allclose(cmds[2].u, plan[2])  # ... then hold the last safe input
+    assert "hold" in cmds[3].reason
+    assert ctl.stats["fallbacks"] == 4 and ctl.stats["solver_failures"] == 4
+    assert not ctl.step(_meas(o), ref).fallback  # recovers on the next good solve
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"engine_torque": np.nan},
+        {"engine_speed": np.inf},
+        {"lambda_": 9.0},
+        {"thrust": -1e6},
+    ],
+)
+def test_bad_measurement_gives_safe_command(bad):
+    ctl = _controller()
+    o = SyntheticPlant().reset(U0)
+    good = _meas(o)
+    ref = np.tile([60 * KGF, 0.95], (8, 1))
+    first = ctl.step(good, ref)
+    m = {"engine_torque": good.engine_torque, "engine_speed": good.engine_speed,
+         "lambda_": good.lambda_, "thrust": good.thrust, **bad}
+    cmd = ctl.step(m, ref)
+    assert cmd.fallback and "measurement" in cmd.reason
+    assert np.all(np.isfinite(cmd.u))
+    assert 5.0 <= cmd.tps <= 90.0 and 0.0011 <= cmd.fuel <= 0.0055
+    assert ctl.stats["rejected_measurements"] == 1
+    assert np.all(np.isfinite(first.u))
+
+
+def test_bad_reference_and_first_step_without_plan():
+    ctl = _controller(u_init=[20.0, 0.002])
+    cmd = ctl.step(_meas(SyntheticPlant().reset(U0)), np.full((8, 2), np.nan))
+    assert cmd.fallback and cmd.u.tolist() == [20.0, 0.002]
+
+
+def test_config_from_nested_and_dotted_dicts():
+    a = AMPCConfig.from_dict({"mpc": {"n2": 10, "epsilon": 0.7}, "estimator": {"enabled": False}})
+    b = AMPCConfig.from_dict({"mpc.n2": 10, "mpc.epsilon": 0.7, "estimator.enabled": False})
+    assert a == b and a.mpc.n2 == 10 and not a.estimator.enabled
+    with pytest.raises(ValueError, match="unknown"):
+        AMPCConfig.from_dict({"mpc": {"bogus": 1}})
+    with pytest.raises(ValueError, match="output_map"):
+        AMPCConfig.from_dict({"output_map": "torque"})
+
+
+def test_short_preview_is_held_and_frozen_model_runs():
+    lpv = EngineLPV(SyntheticEngine(), PowerMatchedOutput(SyntheticFan()))
+    o = SyntheticPlant().reset(U0)
+    frozen = FrozenLPV(lpv.linearise(o[:3], U0))
+    ctl = AMPC(AMPCConfig(), frozen)
+    cmd = ctl.step(_meas(o), np.array([60 * KGF, 0.95]))
+    assert not cmd.fallback and cmd.y_pred.shape == (8, 2)
