@@ -1,0 +1,15 @@
+# bench_driver (dfls_ros/drivers/bench_driver.py): ROS 2 lifecycle driver between the bench wire
+# protocol (UDP, docs/bench_protocol.md) and the bench interface contract (bench_interface.yaml).
+# Use: bench_driver --ros-args --params-file config/bench_driver.yaml
+# Every value is checked at start (clear error, exit code 2); unknown keys are an error too.
+bench_driver:
+  ros__parameters:
+    device_host: 127.0.0.1      # IPv4 address of the bench device (bench_device --bind)
+    device_port: 47810          # its UDP port (bench_device --port)
+    local_host: 127.0.0.1       # address this driver binds (bench_device --peer HOST:PORT)
+    local_port: 47811           # UDP port for telemetry/ACK/DIAG (0: any free port)
+    telemetry_timeout: 0.25     # s, steady clock: no TELEMETRY frame this long -> ERROR (5 periods at 20 Hz)
+    request_timeout: 0.3        # s, wait for the ACK of an arm/disarm/estop/clear request, per attempt
+    request_retries: 2          # extra attempts when no ACK arrives
+    diagnostics_period: 1.0     # s, /diagnostics publication period (steady clock)
+    autostart: true             # configure + activate at start (false: wait for a lifecycle manager)

@@ -1,0 +1,666 @@
+"""ROS 2 lifecycle driver node: bench wire protocol (UDP) <-> the bench interface contract.
+
+``bench_driver`` makes a protocol-speaking bench (``bench_device``, or a real bench with the
+same protocol) look exactly like the simulated bench nodes: it publishes the bench_to_controller
+topics of ``config/bench_interface.yaml`` from every TELEMETRY frame, forwards
+``/dfls/cmd/actuators`` as SETPOINT frames, and gives ROS access to the bench's safety
+supervisor (the authority on who may move the engine):
+
+* ``~/arm``, ``~/disarm``, ``~/estop``, ``~/clear_estop`` (std_srvs/Trigger; each waits for the
+  device's ACK, bounded by ``request_timeout`` x (1 + ``request_retries``));
+* ``/dfls/estop`` (std_msgs/Bool, reliable + transient_local, i.e. latched): ``True`` from
+  anyone e-stops the bench; ``False`` does nothing (clearing takes the ``~/clear_estop``
+  service, then ``~/arm``);
+* ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, every ``diagnostics_period``): link status
+  (CRC errors, sequence gaps, lost frames, telemetry timeouts, rejected commands...) and the
+  device's supervisor state and counters from its DIAG frames.
+
+Lifecycle: configure (bind the UDP socket, start the receiver thread, create topics and
+services) -> activate (publish telemetry, forward commands, allow arming) -> deactivate (disarm
+the bench, stop forwarding) -> cleanup (close everything). ``autostart: true`` runs configure
+and activate at start. The telemetry watchdog runs on the steady clock (also under
+``use_sim_time``): no TELEMETRY frame for ``telemetry_timeout`` -> diagnostics ERROR and a count.
+Parameters: ``config/bench_driver.yaml`` (``--ros-args --params-file``), validated at start
+(clear error, exit code 2).
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import WrenchStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import FluidPressure, JointState
+from std_msgs.msg import Bool, Float64, Float64MultiArray
+from std_srvs.srv import Trigger
+
+from dfls_ros.drivers import protocol as proto
+from dfls_ros.drivers.protocol import DeviceState, FrameType, Status, TripReason
+
+NODE_NAME = "bench_driver"
+DEVICE_TO_HOST = (FrameType.TELEMETRY, FrameType.DIAG, FrameType.ACK)
+
+
+# --------------------------------------------------------------------------- contract helper
+# Private stand-in for dfls_ros/interface.py (message <-> signal conversion of
+# config/bench_interface.yaml); switch to it once it exists. Names, types, frame ids, fields and
+# QoS below are those of the contract (version 1).
+SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
+                        reliability=ReliabilityPolicy.BEST_EFFORT,
+                        durability=DurabilityPolicy.VOLATILE)
+COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+TOPIC_SHAFT = "/dfls/engine/shaft"
+TOPIC_LAMBDA = "/dfls/engine/lambda"
+TOPIC_MANIFOLD = "/dfls/engine/manifold_pressure"
+TOPIC_ACTUATORS = "/dfls/engine/actuators"
+TOPIC_THRUST = "/dfls/fan/thrust"
+TOPIC_CMD = "/dfls/cmd/actuators"
+TOPIC_ESTOP = "/dfls/estop"
+
+
+class _ContractMessages:
+    """Builds the bench_to_controller messages from one TELEMETRY payload (SI units)."""
+
+    TOPICS: tuple[tuple[str, type], ...] = (
+        (TOPIC_SHAFT, JointState), (TOPIC_LAMBDA, Float64), (TOPIC_MANIFOLD, FluidPressure),
+        (TOPIC_ACTUATORS, JointState), (TOPIC_THRUST, WrenchStamped))
+
+    @staticmethod
+    def build(tel: proto.Telemetry, stamp: Any) -> dict[str, Any]:
+        shaft = JointState()
+        shaft.header.stamp = stamp
+        shaft.header.frame_id = "crankshaft"
+        shaft.name = ["crankshaft"]
+        shaft.velocity = [float(tel.engine_speed)]  # velocity[0]: rad/s
+        shaft.effort = [float(tel.engine_torque)]  # effort[0]: N.m
+        lam = Float64(data=float(tel.lambda_))
+        mp = FluidPressure()
+        mp.header.stamp = stamp
+        mp.header.frame_id = "intake_manifold"
+        mp.fluid_pressure = float(tel.manifold_pressure)  # Pa
+        act = JointState()
+        act.header.stamp = stamp
+        act.header.frame_id = "ecu"
+        act.name = ["throttle", "fuel_injector"]
+        act.position = [float(tel.throttle), 0.0]  # position[0]: fraction 0..1
+        act.velocity = [0.0, float(tel.fuel_flow)]  # velocity[1]: kg/s
+        thrust = WrenchStamped()
+        thrust.header.stamp = stamp
+        thrust.header.frame_id = "force_meter"
+        thrust.wrench.force.z = float(tel.thrust)  # N, up is +z
+        return {TOPIC_SHAFT: shaft, TOPIC_LAMBDA: lam, TOPIC_MANIFOLD: mp,
+                TOPIC_ACTUATORS: act, TOPIC_THRUST: thrust}
+
+    @staticmethod
+    def command(msg: Float64MultiArray) -> tuple[float, float] | None:
+        """(throttle fraction, fuel kg/s) from data[0], data[1]; None if malformed/non-finite."""
+        data = list(msg.data)
+        if len(data) < 2:
+            return None
+        thr, fuel = float(data[0]), float(data[1])
+        if not (math.isfinite(thr) and math.isfinite(fuel)):
+            return None
+        return thr, fuel
+
+
+# --------------------------------------------------------------------------- parameters
+@dataclass(frozen=True)
+class DriverParams:
+    device_host: str = "127.0.0.1"
+    device_port: int = proto.DEFAULT_DEVICE_PORT
+    local_host: str = "127.0.0.1"
+    local_port: int = proto.DEFAULT_HOST_PORT
+    telemetry_timeout: float = 0.25  # s (5 periods at 20 Hz)
+    request_timeout: float = 0.3  # s per attempt
+    request_retries: int = 2
+    diagnostics_period: float = 1.0  # s
+    autostart: bool = False
+
+    def validate(self) -> DriverParams:
+        errors = []
+        for name in ("device_host", "local_host"):
+            try:
+                socket.inet_aton(getattr(self, name))
+            except OSError:
+                errors.append(f"{name} must be an IPv4 address, got {getattr(self, name)!r}")
+        if not 0 < self.device_port < 65536:
+            errors.append(f"device_port must be 1..65535, got {self.device_port}")
+        if not 0 <= self.local_port < 65536:
+            errors.append(f"local_port must be 0..65535 (0: any), got {self.local_port}")
+        for name in ("telemetry_timeout", "request_timeout", "diagnostics_period"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 < v <= 60.0):
+                errors.append(f"{name} must be in (0, 60] s, got {v}")
+        if not 0 <= self.request_retries <= 10:
+            errors.append(f"request_retries must be 0..10, got {self.request_retries}")
+        if errors:
+            raise ValueError("; ".join(errors))
+        return self
+
+
+PARAM_NAMES = tuple(DriverParams.__dataclass_fields__)
+
+
+def _coerce_params(values: dict[str, Any]) -> DriverParams:
+    """Type-check parameter values (int accepted for float) -> DriverParams (not validated)."""
+    defaults = DriverParams()
+    out: dict[str, Any] = {}
+    for name, v in values.items():
+        want = type(getattr(defaults, name))
+        ok = (isinstance(v, bool) if want is bool else
+              isinstance(v, int) and not isinstance(v, bool) if want is int else
+              isinstance(v, (int, float)) and not isinstance(v, bool) if want is float else
+              isinstance(v, str))
+        if not ok:
+            raise ValueError(f"parameter {name} must be a {want.__name__}, got {v!r}")
+        out[name] = float(v) if want is float else v
+    return DriverParams(**out)
+
+
+# --------------------------------------------------------------------------- UDP link
+class DeviceLink:
+    """UDP socket + receiver thread + request/ACK matching (no ROS; used by the node)."""
+
+    def __init__(self, params: DriverParams,
+                 on_telemetry: Callable[[proto.Frame], None],
+                 on_diag: Callable[[proto.Frame], None]) -> None:
+        self.params = params
+        self.device = (params.device_host, params.device_port)
+        self._on_telemetry = on_telemetry
+        self._on_diag = on_diag
+        self.decoder = proto.StreamDecoder(accept_types=DEVICE_TO_HOST)
+        self.encoder = proto.FrameEncoder()
+        self.lock = threading.Lock()
+        self._acks: dict[int, proto.Ack] = {}
+        self._ack_cv = threading.Condition(self.lock)
+        self.counters = {"foreign_datagrams": 0, "tx_errors": 0, "rx_datagrams": 0}
+        self.last_latency_s = math.nan  # one-way, meaningful only on one host
+        self.max_latency_s = 0.0
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((params.local_host, params.local_port))
+        except OSError:
+            self.sock.close()
+            raise
+        self.sock.setblocking(False)
+        self.local_port = self.sock.getsockname()[1]
+        self._stop_r, self._stop_w = socket.socketpair()
+        self._thread = threading.Thread(target=self._rx_loop, name="bench_link_rx",
+                                        daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        try:
+            self._stop_w.send(b"x")
+        except OSError:
+            pass
+        self._thread.join(timeout=2.0)
+        for s in (self.sock, self._stop_r, self._stop_w):
+            s.close()
+
+    def send(self, ftype: FrameType, payload: proto.Payload | None = None) -> int:
+        with self.lock:
+            seq, data = self.encoder.encode(ftype, payload)
+        try:
+            self.sock.sendto(data, self.device)
+        except OSError:
+            with self.lock:
+                self.counters["tx_errors"] += 1
+        return seq
+
+    def request(self, ftype: FrameType) -> proto.Ack | None:
+        """Send a request frame, wait for its ACK (retrying); None if the device is silent."""
+        for _ in range(1 + self.params.request_retries):
+            seq = self.send(ftype)
+            deadline = time.monotonic() + self.params.request_timeout
+            with self._ack_cv:
+                while seq not in self._acks:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._ack_cv.wait(left)
+                ack = self._acks.pop(seq, None)
+            if ack is not None:
+                return ack
+        return None
+
+    def _rx_loop(self) -> None:
+        while True:
+            try:
+                ready, _, _ = select.select([self.sock, self._stop_r], [], [], 0.5)
+            except (OSError, ValueError):
+                return
+            if self._stop_r in ready:
+                return
+            if self.sock not in ready:
+                continue
+            while True:
+                try:
+                    data, addr = self.sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    break
+                self._handle(data, addr)
+
+    def _handle(self, data: bytes, addr: tuple[str, int]) -> None:
+        if addr[1] != self.device[1] or (addr[0] != self.device[0]
+                                         and self.device[0] != "0.0.0.0"):
+            with self.lock:
+                self.counters["foreign_datagrams"] += 1
+            return
+        now_ns = time.monotonic_ns()
+        with self.lock:
+            self.counters["rx_datagrams"] += 1
+            frames = self.decoder.feed_datagram(data)
+        for f in frames:
+            if f.type == FrameType.TELEMETRY:
+                lat = (now_ns - f.t_ns) * 1e-9
+                self.last_latency_s = lat
+                if 0 <= lat < 10.0:
+                    self.max_latency_s = max(self.max_latency_s, lat)
+                self._on_telemetry(f)
+            elif f.type == FrameType.DIAG:
+                self._on_diag(f)
+            elif f.type == FrameType.ACK:
+                with self._ack_cv:
+                    self._acks[f.payload.acked_seq] = f.payload
+                    if len(self._acks) > 64:  # answers nobody waits for any more
+                        for k in list(self._acks)[:-64]:
+                            del self._acks[k]
+                    self._ack_cv.notify_all()
+
+
+# --------------------------------------------------------------------------- node
+class BenchDriver(LifecycleNode):
+    """Lifecycle node translating the bench protocol to the bench interface contract."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        defaults = DriverParams()
+        dyn = ParameterDescriptor(dynamic_typing=True)
+        for name in PARAM_NAMES:
+            self.declare_parameter(name, getattr(defaults, name), dyn)
+        self.params = _coerce_params({n: self.get_parameter(n).value for n in PARAM_NAMES})
+        self.steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._link: DeviceLink | None = None
+        self._pubs: dict[str, Any] = {}
+        self._entities: list[Any] = []
+        self._active = False
+        self._lock = threading.Lock()
+        self._reset_stats()
+
+    def _reset_stats(self) -> None:
+        self.stats = {
+            "telemetry_frames": 0, "telemetry_timeouts": 0, "telemetry_invalid": 0,
+            "commands_forwarded": 0, "commands_rejected": 0, "commands_while_inactive": 0,
+            "estop_requests": 0, "requests_unanswered": 0,
+        }
+        self._last_tel_steady: float | None = None
+        self._tel_lost = True
+        self._last_status = 0
+        self._device_diag: proto.Diag | None = None
+
+    def unknown_parameter_overrides(self) -> list[str]:
+        """Names given in the params file / command line that this node does not declare."""
+        overrides = getattr(self, "_parameter_overrides", {}) or {}
+        known = set(PARAM_NAMES) | {"use_sim_time", "start_type_description_service"}
+        return sorted(n for n in overrides if n not in known and not n.startswith("qos_"))
+
+    # ------------------------------------------------------------------ lifecycle
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        p = self.params
+        try:
+            self._link = DeviceLink(p, self._on_telemetry, self._on_diag)
+        except OSError as exc:
+            self.get_logger().error(
+                f"cannot bind UDP {p.local_host}:{p.local_port}: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self._reset_stats()
+        for topic, mtype in _ContractMessages.TOPICS:
+            self._pubs[topic] = self.create_lifecycle_publisher(mtype, topic, SENSOR_QOS)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._entities = [
+            self._diag_pub,
+            self.create_subscription(Float64MultiArray, TOPIC_CMD, self._on_command,
+                                     COMMAND_QOS),
+            self.create_subscription(Bool, TOPIC_ESTOP, self._on_estop_topic, LATCHED_QOS),
+            self.create_service(Trigger, "~/arm", self._srv(FrameType.ARM)),
+            self.create_service(Trigger, "~/disarm", self._srv(FrameType.DISARM)),
+            self.create_service(Trigger, "~/estop", self._srv(FrameType.ESTOP)),
+            self.create_service(Trigger, "~/clear_estop", self._srv(FrameType.CLEAR)),
+            self.create_timer(min(0.05, p.telemetry_timeout / 2), self._watchdog,
+                              clock=self.steady),
+            self.create_timer(p.diagnostics_period, self._publish_diagnostics,
+                              clock=self.steady),
+        ]
+        self.get_logger().info(
+            f"configured: udp {p.local_host}:{self._link.local_port} <-> device "
+            f"{p.device_host}:{p.device_port}")
+        return super().on_configure(state)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        with self._lock:
+            self._active = True
+        self.get_logger().info("active: publishing telemetry, forwarding commands")
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        with self._lock:
+            self._active = False
+        self._disarm_device("deactivate")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._teardown()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self._active:
+            self._active = False
+            self._disarm_device("shutdown")
+        self._teardown()
+        return super().on_shutdown(state)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._active = False
+        self._disarm_device("error")
+        self._teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+    def shutdown_link(self, why: str) -> None:
+        """Disarm the bench if active, then release the socket and ROS entities."""
+        if self._active:
+            self._active = False
+            self._disarm_device(why)
+        self._teardown()
+
+    def _teardown(self) -> None:
+        for ent in self._entities:
+            destroy = {
+                "Subscription": self.destroy_subscription, "Service": self.destroy_service,
+                "Timer": self.destroy_timer, "Publisher": self.destroy_publisher,
+            }.get(type(ent).__name__)
+            if destroy is not None:
+                destroy(ent)
+        self._entities = []
+        for pub in self._pubs.values():
+            self.destroy_lifecycle_publisher(pub)
+        self._pubs = {}
+        if self._link is not None:
+            self._link.close()
+            self._link = None
+
+    def _disarm_device(self, why: str) -> None:
+        link = self._link
+        if link is None:
+            return
+        ack = link.request(FrameType.DISARM)
+        if ack is None:
+            self.stats["requests_unanswered"] += 1
+            self.get_logger().warning(f"{why}: device did not acknowledge DISARM")
+        else:
+            self.get_logger().info(f"{why}: device disarmed "
+                                   f"(state {DeviceState(ack.state).name})")
+
+    # ------------------------------------------------------------------ link callbacks
+    def _on_telemetry(self, frame: proto.Frame) -> None:
+        tel: proto.Telemetry = frame.payload
+        with self._lock:
+            self.stats["telemetry_frames"] += 1
+            self._last_tel_steady = time.monotonic()
+            if self._tel_lost and self.stats["telemetry_frames"] > 1:
+                self.get_logger().info("telemetry restored")
+            self._tel_lost = False
+            self._last_status = tel.status
+            finite = all(math.isfinite(v) for v in (
+                tel.engine_speed, tel.engine_torque, tel.lambda_, tel.thrust,
+                tel.manifold_pressure, tel.throttle, tel.fuel_flow))
+            if not finite:
+                self.stats["telemetry_invalid"] += 1  # passed on: the controller judges
+            active = self._active
+        if not active:
+            return
+        msgs = _ContractMessages.build(tel, self.get_clock().now().to_msg())
+        for topic, msg in msgs.items():
+            pub = self._pubs.get(topic)
+            if pub is not None:
+                pub.publish(msg)
+
+    def _on_diag(self, frame: proto.Frame) -> None:
+        with self._lock:
+            self._device_diag = frame.payload
+
+    # ------------------------------------------------------------------ ROS callbacks
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        cmd = _ContractMessages.command(msg)
+        with self._lock:
+            if cmd is None:
+                self.stats["commands_rejected"] += 1
+                return
+            if not self._active or self._link is None:
+                self.stats["commands_while_inactive"] += 1
+                return
+            self.stats["commands_forwarded"] += 1
+            link = self._link
+        link.send(FrameType.SETPOINT, proto.Setpoint(cmd[0], cmd[1]))
+
+    def _on_estop_topic(self, msg: Bool) -> None:
+        if not msg.data:
+            return
+        self.stats["estop_requests"] += 1
+        self.get_logger().warning(f"e-stop requested on {TOPIC_ESTOP}")
+        link = self._link
+        if link is None:
+            return
+        link.send(FrameType.ESTOP)  # immediately, then confirmed in the background
+
+        def confirm() -> None:
+            if link.request(FrameType.ESTOP) is None:
+                self.stats["requests_unanswered"] += 1
+                self.get_logger().error("device did not acknowledge ESTOP")
+
+        threading.Thread(target=confirm, name="estop_confirm", daemon=True).start()
+
+    def _srv(self, ftype: FrameType) -> Callable[[Any, Any], Any]:
+        def handler(request: Trigger.Request, response: Trigger.Response) -> Any:
+            link = self._link
+            if link is None:
+                response.success, response.message = False, "driver not configured"
+                return response
+            if ftype == FrameType.ARM and not self._active:
+                response.success, response.message = False, "driver not active: not arming"
+                return response
+            if ftype == FrameType.ARM and self._tel_lost:
+                response.success, response.message = False, "no telemetry: not arming"
+                return response
+            if ftype == FrameType.ESTOP:
+                self.stats["estop_requests"] += 1
+            ack = link.request(ftype)
+            if ack is None:
+                self.stats["requests_unanswered"] += 1
+                response.success = False
+                response.message = f"{ftype.name}: no ACK from device"
+            else:
+                response.success = bool(ack.accepted)
+                response.message = (f"{ftype.name} {'accepted' if ack.accepted else 'refused'}"
+                                    f"; state {DeviceState(ack.state).name}")
+                if not ack.accepted:
+                    response.message += f"; reason {TripReason(ack.reason).name}"
+            log = self.get_logger().info if response.success else self.get_logger().warning
+            log(f"~/{ftype.name.lower()}: {response.message}")
+            return response
+
+        return handler
+
+    # ------------------------------------------------------------------ watchdog, diagnostics
+    def _watchdog(self) -> None:
+        with self._lock:
+            last = self._last_tel_steady
+            now = time.monotonic()
+            lost = last is None or now - last > self.params.telemetry_timeout
+            if lost and not self._tel_lost:
+                self._tel_lost = True
+                self.stats["telemetry_timeouts"] += 1
+                self.get_logger().error(
+                    f"telemetry lost: nothing for {self.params.telemetry_timeout:.3f} s")
+
+    def diagnostics_status(self) -> list[DiagnosticStatus]:
+        link = self._link
+        with self._lock:
+            stats = dict(self.stats)
+            lost = self._tel_lost
+            status = self._last_status
+            ddiag = self._device_diag
+            age = (time.monotonic() - self._last_tel_steady
+                   if self._last_tel_steady is not None else math.inf)
+        dec = link.decoder.stats.as_dict() if link is not None else {}
+        lnk = dict(link.counters) if link is not None else {}
+        st = DiagnosticStatus()
+        st.name = f"{self.get_name()}: link"
+        p = self.params
+        st.hardware_id = f"udp://{p.device_host}:{p.device_port}"
+        dev_state = _state_from_status(status)
+        if link is None:
+            st.level, st.message = DiagnosticStatus.STALE, "not configured"
+        elif lost:
+            st.level, st.message = DiagnosticStatus.ERROR, "telemetry lost"
+        elif dev_state == DeviceState.FAULT:
+            st.level, st.message = DiagnosticStatus.ERROR, "bench tripped (FAULT)"
+        elif dev_state == DeviceState.ESTOP:
+            st.level, st.message = DiagnosticStatus.WARN, "bench e-stop latched"
+        else:
+            st.level, st.message = DiagnosticStatus.OK, f"bench {dev_state.name}"
+        values: dict[str, Any] = {
+            "lifecycle_active": self._active, "device_state": dev_state.name,
+            "status_bits": _status_names(status), "telemetry_age_s": f"{age:.3f}",
+            "latency_last_ms": f"{1e3 * link.last_latency_s:.3f}" if link else "nan",
+            "latency_max_ms": f"{1e3 * link.max_latency_s:.3f}" if link else "nan",
+        }
+        values.update(stats)
+        values.update({k: dec[k] for k in ("rx_frames", "crc_errors", "bad_version",
+                                           "bad_length", "unknown_type", "resyncs",
+                                           "garbage_bytes", "truncated", "seq_gaps",
+                                           "frames_lost", "stale_frames", "seq_resets")
+                       if k in dec})
+        values.update(lnk)
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        out = [st]
+        if ddiag is not None:
+            ds = DiagnosticStatus()
+            ds.name = f"{self.get_name()}: device supervisor"
+            ds.hardware_id = st.hardware_id
+            dstate = DeviceState(ddiag.state) if ddiag.state in DeviceState._value2member_map_ \
+                else DeviceState.FAULT
+            ds.level = {DeviceState.FAULT: DiagnosticStatus.ERROR,
+                        DeviceState.ESTOP: DiagnosticStatus.WARN}.get(dstate,
+                                                                      DiagnosticStatus.OK)
+            trip = (TripReason(ddiag.last_trip).name
+                    if ddiag.last_trip in TripReason._value2member_map_ else str(ddiag.last_trip))
+            ds.message = f"{dstate.name} (last trip {trip})"
+            ds.values = [KeyValue(key="state", value=dstate.name),
+                         KeyValue(key="last_trip", value=trip)] + [
+                KeyValue(key=f"device_{k}", value=str(v)) for k, v in ddiag.counters.items()]
+            out.append(ds)
+        return out
+
+    def _publish_diagnostics(self) -> None:
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = self.diagnostics_status()
+        self._diag_pub.publish(arr)
+
+
+def _state_from_status(status: int) -> DeviceState:
+    s = Status(status & 0xFFFFFFFF)
+    if s & Status.ESTOP:
+        return DeviceState.ESTOP
+    if s & Status.FAULT:
+        return DeviceState.FAULT
+    if s & Status.ARMED:
+        return DeviceState.ARMED
+    return DeviceState.DISARMED
+
+
+def _status_names(status: int) -> str:
+    return "|".join(f.name for f in Status if status & f) or "0"
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console entry point: parse ROS args, validate parameters, spin until SIGINT/SIGTERM."""
+    # Own signal handling (not rclpy's): the context must stay valid until the bench is
+    # disarmed and the node torn down, so that this is logged and done cleanly.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    node: BenchDriver | None = None
+    code = 0
+    try:
+        try:
+            node = BenchDriver()
+            node.params.validate()
+            unknown = node.unknown_parameter_overrides()
+            if unknown:
+                raise ValueError(f"unknown parameter(s) for {NODE_NAME}: {', '.join(unknown)}"
+                                 f" (known: {', '.join(PARAM_NAMES)})")
+        except (ValueError, TypeError, ParameterException) as exc:
+            msg = f"{NODE_NAME}: invalid parameters: {exc}"
+            if node is not None:
+                node.get_logger().fatal(msg)
+            print(msg, file=sys.stderr)
+            return 2
+        if node.params.autostart:
+            node.trigger_configure()
+            if node._link is None:
+                node.get_logger().fatal("autostart: configure failed")
+                return 1
+            node.trigger_activate()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            try:
+                node.shutdown_link("exit")
+            except Exception as exc:  # noqa: BLE001 - best effort on the way out
+                print(f"{NODE_NAME}: error during shutdown: {exc}", file=sys.stderr)
+                code = 1
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
