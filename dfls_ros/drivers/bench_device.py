@@ -67,7 +67,7 @@ class BenchDevice:
                  send: Callable[[bytes, Address], None], peer: Address, rate: float,
                  now: float, clock_ns: Callable[[], int] = time.monotonic_ns,
                  thrust_noise: float = 0.0, lambda_noise: float = 0.0, seed: int = 0,
-                 diag_period: float = 1.0) -> None:
+                 diag_period: float = 1.0, accept_from: str | None = None) -> None:
         self.plant = plant
         self.sup = supervisor
         self._send = send
@@ -75,7 +75,9 @@ class BenchDevice:
         self.period = 1.0 / rate
         self.decoder = proto.StreamDecoder(accept_types=HOST_TO_DEVICE)
         self.encoder = proto.FrameEncoder(clock_ns=clock_ns)
-        self.counters = {"overruns": 0, "tx_errors": 0, "plant_errors": 0, "steps": 0}
+        self.counters = {"overruns": 0, "tx_errors": 0, "plant_errors": 0, "steps": 0,
+                         "foreign_datagrams": 0}
+        self.accept_from = accept_from
         self._rng = random.Random(seed)
         self._thrust_noise = float(thrust_noise)
         self._lambda_noise = float(lambda_noise)
@@ -96,6 +98,9 @@ class BenchDevice:
 
     def handle_datagram(self, data: bytes, addr: Address, now: float) -> None:
         """Decode one received datagram and act on every valid frame in it."""
+        if self.accept_from is not None and addr[0] != self.accept_from:
+            self.counters["foreign_datagrams"] += 1
+            return
         for frame in self.decoder.feed_datagram(data):
             if frame.type == FrameType.SETPOINT:
                 sp = frame.payload
@@ -212,6 +217,9 @@ def build_arg_parser() -> argparse.ArgumentParser:
     ap.add_argument("--bind", default="127.0.0.1", help="address to bind (default loopback)")
     ap.add_argument("--peer", default=f"127.0.0.1:{proto.DEFAULT_HOST_PORT}",
                     help="HOST:PORT that receives telemetry and DIAG frames")
+    ap.add_argument("--accept-from", default=None,
+                    help="only this source address may send set-points/requests "
+                         "(default: the --peer host; 'any' to accept all)")
     ap.add_argument("--rate", type=float, default=20.0,
                     help="plant step and telemetry rate, Hz (default 20, the contract's rate)")
     ap.add_argument("--plant-params", default=None,
@@ -244,6 +252,11 @@ def main(argv: list[str] | None = None) -> int:
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {v}")
         peer = parse_address(args.peer)
+        accept_from = peer[0] if args.accept_from is None else args.accept_from
+        if accept_from == "any":
+            accept_from = None
+        else:
+            socket.inet_aton(accept_from)
         sup_cfg = load_supervisor_config(args.supervisor_config)
         plant = _make_plant(args.plant_params, args.seed)
     except (ValueError, OSError, KeyError, TypeError, yaml.YAMLError) as exc:
@@ -279,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     sup = SafetySupervisor(sup_cfg, now=t0)
     dev = BenchDevice(plant, sup, lambda d, a: sock.sendto(d, a), peer, args.rate, now=t0,
                       thrust_noise=args.thrust_noise, lambda_noise=args.lambda_noise,
-                      seed=args.seed)
+                      seed=args.seed, accept_from=accept_from)
     print(f"bench_device ready port={port} peer={peer[0]}:{peer[1]} rate={args.rate:g}",
           flush=True)
     LOG.info("serving on udp %s:%d, telemetry to %s:%d at %g Hz", args.bind, port, *peer,

@@ -34,7 +34,7 @@ Frame (all little-endian, packed, no padding)::
     18+n   4    crc         CRC-32 over bytes [0, 18+n) (sync .. end of payload)
 
 Checksum: CRC-32/ISO-HDLC (the IEEE 802.3 / zlib CRC: poly 0x04C11DB7 reflected, init and
-xor-out 0xFFFFFFFF). Chosen over CRC-16/CCITT because for our frame lengths (<= 1 kbit) it has
+xor-out 0xFFFFFFFF). Chosen over CRC-16/CCITT because for our frame lengths (<= 1264 bits) it has
 Hamming distance >= 5 (CRC-16/CCITT: 4), detects every burst up to 32 bits and lets only
 2^-32 of random corruptions through (CRC-16: 2^-16); it is in the Python standard library in C
 (``zlib.crc32``) and in the CRC unit of common bench microcontrollers (e.g. STM32), and four
@@ -194,6 +194,7 @@ DIAG_COUNTERS: tuple[str, ...] = (
     "rate_limited", "watchdog_trips", "overspeed_trips", "lambda_trips", "sensor_trips",
     "estops", "arms", "arms_refused", "overruns", "tx_frames", "disarms", "clears",
     "clears_refused", "measurements_invalid", "plant_errors", "tx_errors",
+    "foreign_datagrams",
 )
 
 
