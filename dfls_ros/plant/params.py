@@ -1,0 +1,180 @@
+"""Plant parameters: ``config/plant.yaml`` -> validated, read-only attribute objects.
+
+The default YAML file is the schema: every parameter has a ``value``, a ``unit`` and a
+``meaning``; an override (dict or YAML file of the same nesting) may change values of existing
+keys only, so a typo fails loudly instead of being ignored.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from dfls_ros.paths import config_file
+
+DEFAULT_FILE = "plant.yaml"
+
+
+class Section:
+    """One read-only group of parameters (attribute access, values in SI)."""
+
+    __slots__ = ("_name", "_values", "_units")
+
+    def __init__(self, name: str, values: dict[str, float], units: dict[str, str]) -> None:
+        object.__setattr__(self, "_name", name)
+        object.__setattr__(self, "_values", dict(values))
+        object.__setattr__(self, "_units", dict(units))
+
+    def __getattr__(self, key: str) -> float:
+        try:
+            return self._values[key]
+        except KeyError:
+            raise AttributeError(f"plant parameter '{self._name}.{key}' does not exist") from None
+
+    def __setattr__(self, key: str, value: Any) -> None:
+        raise AttributeError("plant parameters are read-only; use overrides when loading")
+
+    def unit(self, key: str) -> str:
+        return self._units[key]
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self._values)
+
+
+class PlantParams:
+    """All plant parameters, one :class:`Section` per YAML group (``params.fan.R_tip``)."""
+
+    def __init__(self, tree: Mapping[str, Mapping[str, Mapping[str, Any]]], source: str) -> None:
+        self.source = source
+        self._sections: dict[str, Section] = {}
+        for sec_name, entries in tree.items():
+            values = {k: float(v["value"]) for k, v in entries.items()}
+            units = {k: str(v.get("unit", "")) for k, v in entries.items()}
+            self._sections[sec_name] = Section(sec_name, values, units)
+        self._tree = copy.deepcopy(dict(tree))
+
+    def __getattr__(self, key: str) -> Section:
+        sections = self.__dict__.get("_sections", {})
+        if key in sections:
+            return sections[key]
+        raise AttributeError(f"plant parameter group '{key}' does not exist")
+
+    def as_dict(self) -> dict[str, dict[str, float]]:
+        """Plain nested {group: {name: value}} (for metadata and hashing)."""
+        return {name: sec.as_dict() for name, sec in self._sections.items()}
+
+
+def _read_yaml(path: Path) -> Any:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return yaml.safe_load(fh)
+    except FileNotFoundError:
+        raise ValueError(f"plant parameter file not found: {path}") from None
+    except yaml.YAMLError as exc:
+        raise ValueError(f"plant parameter file {path} is not valid YAML: {exc}") from None
+
+
+def _apply_overrides(tree: dict, overrides: Mapping[str, Any], origin: str) -> None:
+    for group, entries in overrides.items():
+        if group not in tree:
+            raise ValueError(f"{origin}: unknown plant parameter group '{group}'")
+        if not isinstance(entries, Mapping):
+            raise ValueError(f"{origin}: group '{group}' must be a mapping of parameters")
+        for key, val in entries.items():
+            if key not in tree[group]:
+                raise ValueError(f"{origin}: unknown plant parameter '{group}.{key}'")
+            if isinstance(val, Mapping):
+                val = val.get("value")
+            tree[group][key]["value"] = val
+
+
+def _validate(tree: Mapping[str, Any], origin: str) -> None:
+    if not isinstance(tree, Mapping) or not tree:
+        raise ValueError(f"{origin}: expected a mapping of parameter groups")
+    for group, entries in tree.items():
+        if not isinstance(entries, Mapping):
+            raise ValueError(f"{origin}: group '{group}' must be a mapping")
+        for key, spec in entries.items():
+            if not isinstance(spec, Mapping) or "value" not in spec:
+                raise ValueError(f"{origin}: '{group}.{key}' needs a 'value' (and unit, meaning)")
+            val = spec["value"]
+            if isinstance(val, str):  # PyYAML (YAML 1.1) reads '1.2e-3' without a sign as str
+                try:
+                    val = spec["value"] = float(val)
+                except ValueError:
+                    pass
+            if isinstance(val, bool) or not isinstance(val, (int, float)):
+                raise ValueError(f"{origin}: '{group}.{key}' = {val!r} is not a number")
+            if not math.isfinite(float(val)):
+                raise ValueError(f"{origin}: '{group}.{key}' = {val!r} is not finite")
+
+
+def load_plant_params(
+    path: str | Path | None = None,
+    overrides: Mapping[str, Any] | str | Path | None = None,
+) -> PlantParams:
+    """Load plant parameters.
+
+    Parameters
+    ----------
+    path
+        Full parameter file; default ``config/plant.yaml``.
+    overrides
+        Dict ``{group: {name: value}}`` or a YAML file of that shape changing existing keys.
+
+    Raises
+    ------
+    ValueError
+        Missing/invalid file, unknown key, or a non-finite value (the message names it).
+    """
+    base = Path(path) if path is not None else config_file(DEFAULT_FILE)
+    tree = _read_yaml(base)
+    _validate(tree, str(base))
+    source = str(base)
+    if overrides is not None:
+        if isinstance(overrides, (str, Path)):
+            origin = str(overrides)
+            over = _read_yaml(Path(overrides))
+            if over is None:
+                over = {}
+            if not isinstance(over, Mapping):
+                raise ValueError(f"{origin}: expected a mapping of parameter groups")
+        else:
+            origin, over = "overrides", overrides
+        _apply_overrides(tree, over, origin)
+        _validate(tree, origin)
+        source += f" + {origin}"
+    params = PlantParams(tree, source)
+    check_physical(params)
+    return params
+
+
+def check_physical(p: PlantParams) -> None:
+    """Reject parameter sets that are finite but physically meaningless (clear ValueError)."""
+    positive = [
+        ("ambient", "p_amb"), ("ambient", "T_amb"), ("ambient", "R_air"), ("manifold", "V_m"),
+        ("manifold", "T_m"), ("scavenging", "V_d"), ("scavenging", "eta_del"),
+        ("fuel", "tau_film"), ("fuel", "L_th"), ("fuel", "H_u"), ("combustion", "eta_max"),
+        ("combustion", "tau_d"), ("crankshaft", "I_engine"), ("transmission", "gear_ratio"),
+        ("fan", "R_tip"), ("fan", "I_fan"), ("fan", "rho_air"), ("fan", "area_ratio"),
+        ("integration", "h_max"), ("throttle", "d_throttle"),
+    ]
+    for group, key in positive:
+        if getattr(getattr(p, group), key) <= 0.0:
+            raise ValueError(f"plant parameter '{group}.{key}' must be > 0")
+    if not 0.0 <= p.fuel.X_film < 1.0:
+        raise ValueError("plant parameter 'fuel.X_film' must be in [0, 1)")
+    if not p.fan.R_hub < p.fan.R_tip:
+        raise ValueError("plant parameter 'fan.R_hub' must be below 'fan.R_tip'")
+    a = p.actuators
+    if not (0.0 <= a.tps_min < a.tps_max <= 100.0):
+        raise ValueError("actuator limits need 0 <= tps_min < tps_max <= 100 %")
+    if not (0.0 < a.fuel_min < a.fuel_max):
+        raise ValueError("actuator limits need 0 < fuel_min < fuel_max")
+    if p.ambient.gamma <= 1.0:
+        raise ValueError("plant parameter 'ambient.gamma' must be > 1")
