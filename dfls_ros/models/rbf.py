@@ -258,7 +258,8 @@ class RBFModel(EngineModel):
         refine: bool = True,
         max_iter: int = 60,
         val_fraction: float = 0.15,
-        ridge: float = 1e-6,
+        ridge: float | str = "gcv",
+        prior: str | None = None,
         seed: int = 0,
         meta: Mapping[str, Any] | None = None,
         progress: Any = None,
@@ -270,20 +271,48 @@ class RBFModel(EngineModel):
            0.5..4 with the lowest held-out error of the least-squares fit; wide Gaussians fit
            well by least squares but are ill-conditioned for the joint refinement, so the
            default is the plain heuristic, 1.0);
-        3. output weights: ridge-regularised linear least squares (``ridge`` on normalised data);
+        3. output weights: ridge-regularised linear least squares, penalty
+           ``ridge * N * ||coef||^2`` on the normalised design; ``ridge='gcv'`` (default)
+           picks it per output from {0, 1e-9 .. 1} by generalised cross-validation on all
+           samples (Golub, Heath & Wahba 1979), 'auto' by the held-out error, a number fixes
+           it;
         4. if ``refine``: Levenberg-Marquardt on centres, log-radii and output weights, early
            stopped on a random ``val_fraction`` of the training samples; then the output weights
-           are refitted by least squares on all samples.
+           are refitted by least squares (same ridge) on all samples.
+
+        ``prior='persistence'`` (default with ``output_terms='linear'``): the linear term is
+        fitted as a correction to n(t+1) = n(t), lambda(t+1) = lambda(t), so the ridge shrinks
+        towards "no change" rather than towards zero. The model form (and so its Jacobian) is
+        unchanged: LW phi + b + W z, with the persistence map folded into W and b.
         """
         if output_terms not in OUTPUT_TERMS:
             raise ValueError(f"output_terms must be one of {OUTPUT_TERMS}")
+        if prior is None:
+            prior = "persistence" if output_terms == "linear" else "none"
+        if prior not in ("none", "persistence"):
+            raise ValueError("prior must be 'none' or 'persistence'")
+        if prior == "persistence" and output_terms != "linear":
+            raise ValueError("prior='persistence' needs output_terms='linear'")
         z = np.asarray(z, dtype=float)
         y = np.asarray(y, dtype=float)
         rng = np.random.default_rng(seed)
         n = z.shape[0]
+        tuning = refine or width_scale == "auto" or ridge == "auto"  # holdout needed
         perm = rng.permutation(n)
-        n_val = int(round(val_fraction * n)) if refine or width_scale == "auto" else 0
+        n_val = int(round(val_fraction * n)) if tuning else 0
         val_idx, tr_idx = np.sort(perm[:n_val]), np.sort(perm[n_val:])
+
+        # persistence prior y0 = A0 z + c0 (rows n, lambda), in normalised units
+        A0 = np.zeros((N_OUT, N_IN))
+        c0 = np.zeros(N_OUT)
+        if prior == "persistence":
+            for out_k, in_k in ((1, 2), (2, 3)):
+                # y = (x - out_lo) * out_scale - 1 with x = in_lo + (z + 1) * in_inv_scale
+                g = in_scaler.inv_scale[in_k] * out_scaler.scale[out_k]
+                A0[out_k, in_k] = g
+                c0[out_k] = (in_scaler.lo[in_k] + in_scaler.inv_scale[in_k]
+                             - out_scaler.lo[out_k]) * out_scaler.scale[out_k] - 1.0
+        t = y - (z @ A0.T + c0)
 
         centres = kmeans(z, n_centres, rng)
         base_radii = rnn_radii(centres, r_neighbours)
@@ -297,25 +326,60 @@ class RBFModel(EngineModel):
                 cols.append(zz)
             return np.hstack(cols)
 
-        def lstsq(G: np.ndarray, t: np.ndarray) -> np.ndarray:
+        def lstsq(G: np.ndarray, tt: np.ndarray, lam: float | np.ndarray) -> np.ndarray:
+            """Ridge solution (ncols, 3); ``lam`` scalar or one value per output column."""
+            lam_k = np.broadcast_to(np.asarray(lam, dtype=float), (N_OUT,))
             A = G.T @ G
-            A[np.diag_indices_from(A)] += ridge * max(1.0, float(np.trace(A)) / A.shape[0])
-            return np.linalg.solve(A, G.T @ t)          # (ncols, 3)
+            Gt = G.T @ tt
+            jitter = 1e-10 * np.trace(A) / A.shape[0]
+            out = np.empty((G.shape[1], N_OUT))
+            for k in range(N_OUT):
+                Ak = A.copy()
+                Ak[np.diag_indices_from(Ak)] += lam_k[k] * G.shape[0] + jitter
+                out[:, k] = np.linalg.solve(Ak, Gt[:, k])
+            return out
 
+        def holdout_mse(s: np.ndarray, lam: float) -> float:
+            coef = lstsq(design(z[tr_idx], centres, s), t[tr_idx], lam)
+            e = design(z[val_idx], centres, s) @ coef - t[val_idx]
+            return float(np.mean(e * e))
+
+        ridge_grid = (0.0, *np.logspace(-9, 0, 28).tolist())
+
+        def gcv(s: np.ndarray) -> tuple[float, np.ndarray]:
+            """(summed GCV score, ridge per output) by generalised cross-validation, per output."""
+            G = design(z, centres, s)
+            U, sv, _ = np.linalg.svd(G, full_matrices=False)
+            ut = U.T @ t                                      # (ncols, 3)
+            base = np.sum(t * t, axis=0) - np.sum(ut * ut, axis=0)   # outside range(G)
+            best = np.full(N_OUT, np.inf)
+            lam_k = np.zeros(N_OUT)
+            for r in ridge_grid:
+                f = sv**2 / (sv**2 + r * n + 1e-12 * sv[0] ** 2)
+                rss = base + np.sum(((1.0 - f)[:, None] * ut) ** 2, axis=0)
+                score = n * rss / (n - f.sum()) ** 2
+                better = score < best
+                best[better] = score[better]
+                lam_k[better] = r
+            return float(best.sum()), lam_k
+
+        lam0 = 1e-6 if ridge in ("auto", "gcv") else float(ridge)
         if width_scale == "auto":
-            best = (np.inf, 1.0)
-            for ws in (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0):
-                s = base_radii * ws
-                coef = lstsq(design(z[tr_idx], centres, s), y[tr_idx])
-                e = design(z[val_idx], centres, s) @ coef - y[val_idx]
-                mse = float(np.mean(e * e))
-                if mse < best[0]:
-                    best = (mse, ws)
-            ws_used = best[1]
+            widths = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0)
+            if ridge == "gcv":
+                ws_used = min((gcv(base_radii * ws)[0], ws) for ws in widths)[1]
+            else:
+                ws_used = min((holdout_mse(base_radii * ws, lam0), ws) for ws in widths)[1]
         else:
             ws_used = float(width_scale)
         radii = base_radii * ws_used
-        coef = lstsq(design(z, centres, radii), y)
+        if ridge == "gcv":
+            lam = gcv(radii)[1]
+        elif ridge == "auto":
+            lam = np.full(N_OUT, min((holdout_mse(radii, r), r) for r in ridge_grid)[1])
+        else:
+            lam = np.full(N_OUT, lam0)
+        coef = lstsq(design(z, centres, radii), t, lam)
         J = n_centres
 
         def unpack_coef(cf: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -328,11 +392,13 @@ class RBFModel(EngineModel):
         lm_info: dict[str, Any] = {}
         if refine:
             lw, b, w, centres, radii, lm_info = cls._refine(
-                z, y, tr_idx, val_idx, centres, radii, lw, b, w, output_terms,
+                z, t, tr_idx, val_idx, centres, radii, lw, b, w, output_terms,
                 max_iter=max_iter, progress=progress,
             )
-            coef = lstsq(design(z, centres, radii), y)
+            coef = lstsq(design(z, centres, radii), t, lam)
             lw, b, w = unpack_coef(coef)
+        w = w + A0
+        b = b + c0
         info = dict(meta or {})
         info.setdefault("training", {})
         info["training"] = dict(
@@ -341,9 +407,11 @@ class RBFModel(EngineModel):
             r_neighbours=r_neighbours,
             width_scale=ws_used,
             output_terms=output_terms,
+            prior=prior,
             refine=refine,
             val_fraction=val_fraction,
-            ridge=ridge,
+            ridge=[float(v) for v in lam],
+            ridge_mode=ridge if isinstance(ridge, str) else "fixed",
             seed=seed,
             n_train=int(n),
             **lm_info,
