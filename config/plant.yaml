@@ -84,4 +84,4 @@ actuators:
   fuel_max: {value: 0.0055, unit: kg/s, meaning: fuel injection upper limit}
 
 integration:
-  h_max: {value: 0.005, unit: s, meaning: largest internal RK4 step}
+  h_max: {value: 0.0033, unit: s, meaning: "largest internal step (RK4 for the slow states, exponential Euler for the manifold, Strang splitting)"}

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import expm
 from scipy.optimize import brentq
 
 from dfls_ros.plant.engine import TwoStrokeMVEM
@@ -27,7 +28,6 @@ from dfls_ros.plant.params import PlantParams, load_plant_params
 STATE_NAMES = ("manifold_pressure", "fuel_film", "fuel_delay_1", "fuel_delay_2",
                "fuel_delay_3", "engine_speed")
 STATE_UNITS = ("Pa", "kg", "kg/s", "kg/s", "kg/s", "rad/s")
-_SLOW = range(5)  # indices of the non-stiff states [m_ff, m_d1, m_d2, m_d3, omega]
 
 
 @dataclass(frozen=True)
@@ -84,6 +84,7 @@ class DFLSPlant:
         self._x = [p.ambient.p_amb, 0.0, 0.0, 0.0, 0.0, self._omega_min]
         self._u = (a.tps_min, a.fuel_min)
         self._clamped = False
+        self._fuel_cache: dict[float, tuple[tuple, ...]] = {}
 
     # -- inputs --------------------------------------------------------------------------
     def clamp(self, u: Sequence[float]) -> tuple[tuple[float, float], bool]:
@@ -102,26 +103,23 @@ class DFLSPlant:
     # -- model ---------------------------------------------------------------------------
     def _powers(self, p_m: float, m_fd: float, omega: float) -> tuple[float, ...]:
         """(clipped speed, m_as, lambda, P_ind, P_f) at the given states (shared by all)."""
-        e = self.engine
         w = omega if omega > self._omega_min else self._omega_min
-        m_as = e.k_port * p_m * w
-        lam = m_as / (m_fd * e.l_th) if m_fd > 0.0 else 10.0  # eq. (3)
-        dr = m_as / (e.rho_amb_vd * w)
-        p_ind = e.indicated_power(m_fd, lam, w, dr)
-        return w, m_as, lam, p_ind, e.friction_power(w, p_m)
+        return (w, *self.engine.shaft_terms(p_m, m_fd, w))
 
     def _slow_rates(self, y: list[float], p_m: float, fuel: float) -> list[float]:
         """d/dt of [m_ff, m_d1, m_d2, m_d3, omega] with the manifold pressure held."""
         e = self.engine
         m_ff, d1, d2, d3, omega = y
-        w, _, _, p_ind, p_fric = self._powers(p_m, d3, omega)
-        m_fc = (1.0 - e.x_film) * fuel + m_ff / e.tau_film
+        w = omega if omega > self._omega_min else self._omega_min
+        _, _, p_ind, p_fric = e.shaft_terms(p_m, d3, w)
+        evaporation = m_ff / e.tau_film
+        m_fc = (1.0 - e.x_film) * fuel + evaporation
         rate = e.delay_rate
         p_load = self.fan.power_at_speed(omega / self._gear)
         domega = (p_ind - p_fric - p_load) / (self._inertia * w)  # eq. (1)
         if omega <= self._omega_min and domega < 0.0:
             domega = 0.0  # stalled: the model does not run the engine backwards
-        return [e.x_film * fuel - m_ff / e.tau_film, rate * (m_fc - d1), rate * (d1 - d2),
+        return [e.x_film * fuel - evaporation, rate * (m_fc - d1), rate * (d1 - d2),
                 rate * (d2 - d3), domega]
 
     def _manifold_step(self, p_m: float, area: float, omega: float, tau: float) -> float:
@@ -140,23 +138,74 @@ class DFLSPlant:
             return p_m + f * tau
         return p_m + f * (-math.expm1(-a * tau)) / a
 
+    def _shaft_accel(self, omega: float, p_m: float, m_fd: float) -> float:
+        """domega/dt [rad/s^2] of eq. (1) for the coupled shaft."""
+        w = omega if omega > self._omega_min else self._omega_min
+        _, _, p_ind, p_fric = self.engine.shaft_terms(p_m, m_fd, w)
+        domega = (p_ind - p_fric - self.fan.power_at_speed(omega / self._gear)) / (
+            self._inertia * w)
+        return 0.0 if omega <= self._omega_min and domega < 0.0 else domega
+
+    def _fuel_propagator(self, h: float) -> tuple[tuple, ...]:
+        """Exact flow of the linear fuel path z = [m_ff, m_d1, m_d2, m_d3] over h/2 and h.
+
+        ``dz/dt = M z + b m_fi`` (wall film then the Erlang delay chain) is linear with the
+        injection held, so ``z(t + s) = E(s) z + g(s) m_fi`` with ``E = expm(M s)``,
+        ``g = M^-1 (E - I) b``. Cached per substep length.
+        """
+        cached = self._fuel_cache.get(h)
+        if cached is None:
+            e = self.engine
+            r, tf, xf = e.delay_rate, e.tau_film, e.x_film
+            m = np.array([[-1.0 / tf, 0, 0, 0], [r / tf, -r, 0, 0], [0, r, -r, 0],
+                          [0, 0, r, -r]])
+            b = np.array([xf, r * (1.0 - xf), 0.0, 0.0])
+            mats = []
+            for s in (0.5 * h, h):
+                big = expm(m * s)
+                mats += [big, np.linalg.solve(m, (big - np.eye(4)) @ b)]
+            # plain-float rows: 4x4 numpy products cost more than the arithmetic here
+            cached = tuple(tuple(map(tuple, a.tolist())) if a.ndim == 2 else tuple(a.tolist())
+                           for a in mats)
+            self._fuel_cache[h] = cached
+        return cached
+
     def _integrate(self, x: list[float], area: float, fuel: float, dt: float) -> list[float]:
-        """Strang splitting per substep: manifold half step, RK4 of the rest, manifold half."""
+        """Advance the state dt seconds with the inputs held.
+
+        Per substep h (Strang splitting): manifold half step (exponential Euler), then the
+        fuel path exactly (linear) and the shaft speed by RK4 using the exact fuel path at the
+        RK4 stage times, then the second manifold half step.
+        """
         n_sub = max(1, math.ceil(dt / self._h_max - 1e-9))
         h = dt / n_sub
-        p_m, y = x[0], x[1:]
-        f = self._slow_rates
+        e_half, g_half, e_full, g_full = self._fuel_propagator(h)
+        z0, z1, z2, z3 = x[1:5]
+        p_m, omega = x[0], x[5]
+        accel = self._shaft_accel
+        r3 = e_half[3]
+        q0, q1, q2, q3 = e_full
+        gh3, (g0, g1, g2, g3) = g_half[3] * fuel, g_full
         for _ in range(n_sub):
-            p_m = self._manifold_step(p_m, area, y[4], 0.5 * h)
-            k1 = f(y, p_m, fuel)
-            k2 = f([y[i] + 0.5 * h * k1[i] for i in _SLOW], p_m, fuel)
-            k3 = f([y[i] + 0.5 * h * k2[i] for i in _SLOW], p_m, fuel)
-            k4 = f([y[i] + h * k3[i] for i in _SLOW], p_m, fuel)
-            y = [y[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) for i in _SLOW]
-            if y[4] < self._omega_min:
-                y[4] = self._omega_min
-            p_m = self._manifold_step(p_m, area, y[4], 0.5 * h)
-        return [p_m, *y]
+            p_m = self._manifold_step(p_m, area, omega, 0.5 * h)
+            d3_0 = z3
+            d3_half = r3[0] * z0 + r3[1] * z1 + r3[2] * z2 + r3[3] * z3 + gh3
+            z0, z1, z2, z3 = (
+                q0[0] * z0 + g0 * fuel,
+                q1[0] * z0 + q1[1] * z1 + g1 * fuel,
+                q2[0] * z0 + q2[1] * z1 + q2[2] * z2 + g2 * fuel,
+                q3[0] * z0 + q3[1] * z1 + q3[2] * z2 + q3[3] * z3 + g3 * fuel,
+            )
+            d3_1 = z3
+            k1 = accel(omega, p_m, d3_0)
+            k2 = accel(omega + 0.5 * h * k1, p_m, d3_half)
+            k3 = accel(omega + 0.5 * h * k2, p_m, d3_half)
+            k4 = accel(omega + h * k3, p_m, d3_1)
+            omega += h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            if omega < self._omega_min:
+                omega = self._omega_min
+            p_m = self._manifold_step(p_m, area, omega, 0.5 * h)
+        return [p_m, z0, z1, z2, z3, omega]
 
     def _output(self, x: Sequence[float], u: tuple[float, float], clamped: bool) -> PlantOutput:
         p_m, omega = x[0], x[5]
@@ -232,6 +281,49 @@ class DFLSPlant:
         (tps, fuel), clamped = self.clamp(u)
         x = self._equilibrium_state((tps, fuel))
         return self._output(x, (tps, fuel), clamped)
+
+    def operating_point(self, thrust: float, lam: float) -> tuple[float, float]:
+        """Inputs (TPS %, fuel kg/s) whose equilibrium gives ``thrust`` [N] at ``lam``.
+
+        Inverse of :meth:`steady_state`: the fan fixes the speed for the thrust, lambda fixes
+        fuel per air, and the power balance fixes the manifold pressure, hence the throttle
+        area. Raises ValueError if the point is outside the actuator box.
+        """
+        if not (math.isfinite(thrust) and math.isfinite(lam) and thrust > 0.0 and lam > 0.0):
+            raise ValueError(f"operating point needs finite thrust > 0 and lambda > 0, "
+                             f"got {thrust!r}, {lam!r}")
+        e, fan = self.engine, self.fan
+        top = 5.0 * float(fan.speed_grid[-1])
+        fan_speed = brentq(lambda w: fan.thrust_at_speed(w) - thrust, 1.0, top)
+        omega = fan_speed * self._gear
+        p_load = fan.power_at_speed(fan_speed)
+
+        def net(p_m: float) -> float:
+            air = e.delivered_air(p_m, omega)
+            _, _, p_ind, p_fric = e.shaft_terms(p_m, air / (lam * e.l_th), omega)
+            return p_ind - p_fric - p_load
+
+        grid = np.linspace(2e3, e.p_amb * 0.9999, 120)
+        values = [net(float(x)) for x in grid]
+        for i in range(len(grid) - 1):
+            if values[i] < 0.0 <= values[i + 1]:
+                p_m = brentq(net, float(grid[i]), float(grid[i + 1]), xtol=1e-6)
+                break
+        else:
+            raise ValueError(f"no equilibrium with thrust {thrust:.1f} N at lambda {lam:.3f}")
+        air = e.delivered_air(p_m, omega)
+        fuel = air / (lam * e.l_th)
+        area = air / e.throttle_flow(1.0, p_m)[0]
+        opening = (area - e.a_idle) / e.a_max
+        if not 0.0 <= opening < 1.0:
+            raise ValueError(f"thrust {thrust:.1f} N at lambda {lam:.3f} needs a throttle area "
+                             "outside the throttle's range")
+        tps = e.tps_closed + (100.0 - e.tps_closed) * math.acos(1.0 - opening) / (0.5 * math.pi)
+        (tps_c, fuel_c), clamped = self.clamp((tps, fuel))
+        if clamped:
+            raise ValueError(f"thrust {thrust:.1f} N at lambda {lam:.3f} needs TPS {tps:.1f} % "
+                             f"and fuel {fuel:.5f} kg/s, outside the actuator limits")
+        return tps, fuel
 
     def reset(self, u: Sequence[float] | None = None, t: float = 0.0) -> PlantOutput:
         """Put the plant at the equilibrium of u (default: idle, minimum inputs); time = t."""

@@ -149,6 +149,31 @@ class TwoStrokeMVEM:
         return (self.fmep_0 + self.fmep_2 * x * x + pump) * self.v_d_2pi * omega
 
 
+    def shaft_terms(self, p_m: float, m_fd: float, w: float) -> tuple[float, float, float, float]:
+        """(m_as, lambda, P_ind, P_f) at manifold pressure, delayed fuel and speed w > 0.
+
+        The integrator's hot path: the same composition as :meth:`delivered_air`, eq. (3),
+        :meth:`indicated_power` and :meth:`friction_power` (a test keeps them equal), written
+        out with local variables because Python function calls dominate the plant's cost.
+        """
+        m_as = self.k_port * p_m * w
+        lam = m_as / (m_fd * self.l_th) if m_fd > 0.0 else 10.0
+        dr = m_as / (self.rho_amb_vd * w)
+        g = 1.0 - self.k_lambda * (lam - self.lambda_pmax) ** 2
+        f_lam = lam * g / self.lambda_norm if g > 0.0 else 0.0
+        eta_sc = 1.0 / (1.0 + (self.omega_sc / w) ** self.n_sc)
+        z = (dr - self.dr_50) / self.dr_width
+        eta_dr = 0.0 if z < -60.0 else 1.0 / (1.0 + math.exp(-z))
+        x = w / self.omega_ref
+        detune = 1.0 - x if x < 1.0 else 0.0
+        k_f = self.k_f0 + self.k_f_dr * dr + self.k_f_n * detune * detune
+        k_f = 0.0 if k_f < 0.0 else (0.9 if k_f > 0.9 else k_f)
+        p_ind = self.h_u * self.eta_max * f_lam * eta_sc * eta_dr * (1.0 - k_f) * m_fd
+        pump = self.k_pump * (self.p_amb - p_m) if p_m < self.p_amb else 0.0
+        p_fric = (self.fmep_0 + self.fmep_2 * x * x + pump) * self.v_d_2pi * w
+        return m_as, lam, p_ind, p_fric
+
+
 def normalised_afr(air_flow: float, fuel_flow: float, l_th: float) -> float:
     """Normalised air-fuel ratio, eq. (3): lambda = m_as / (m_f L_th)."""
     return air_flow / (fuel_flow * l_th)

@@ -124,7 +124,15 @@ class DuctedFan:
 
     def power_at_speed(self, fan_speed: float) -> float:
         """Absorbed power P_UDF = Omega Q [W], eq. (6) (2 pi n Q with n in rev/s)."""
-        return self.torque_at_speed(fan_speed) * fan_speed
+        x = (fan_speed - self._w0) / self._dw  # inlined _coeffs: this is the plant's hot path
+        if x <= 0.0:
+            kq = self._kq[0]
+        else:
+            i = int(x)
+            if i >= self._n - 1:
+                i = self._n - 2
+            kq = self._kq[i] + (x - i) * (self._kq[i + 1] - self._kq[i])
+        return kq * fan_speed * fan_speed * fan_speed
 
     def speed_for_power(self, power: float) -> float:
         """Fan speed [rad/s] at which the fan absorbs ``power`` [W] (inverse of eq. 6)."""
