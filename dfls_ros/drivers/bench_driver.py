@@ -201,6 +201,10 @@ class DeviceLink:
         self.max_latency_s = 0.0
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        except OSError:
+            pass  # keep the default buffer
+        try:
             self.sock.bind((params.local_host, params.local_port))
         except OSError:
             self.sock.close()
@@ -510,8 +514,11 @@ class BenchDriver(LifecycleNode):
                                     f"; state {DeviceState(ack.state).name}")
                 if not ack.accepted:
                     response.message += f"; reason {TripReason(ack.reason).name}"
-            log = self.get_logger().info if response.success else self.get_logger().warning
-            log(f"~/{ftype.name.lower()}: {response.message}")
+            # (rclpy loggers need one severity per call site)
+            if response.success:
+                self.get_logger().info(f"~/{ftype.name.lower()}: {response.message}")
+            else:
+                self.get_logger().warning(f"~/{ftype.name.lower()}: {response.message}")
             return response
 
         return handler
