@@ -57,6 +57,8 @@ class PlantLike(Protocol):
     def reset(self, u: tuple[float, float]) -> Any: ...
     def step(self, u: tuple[float, float], dt: float = 0.1) -> Any: ...
     def steady_state(self, u: tuple[float, float]) -> Any: ...
+    def get_state(self) -> np.ndarray: ...
+    def set_state(self, snapshot: np.ndarray) -> None: ...
 
 
 @dataclass
@@ -74,9 +76,12 @@ class DataConfig:
     mode: str = "lambda_band"
     lambda_band: tuple[float, float] = (0.65, 1.35)
     p_free: float = 0.2
-    reject_stall: bool = True
-    speed_min: float = 150.0                      # rad/s, steady state below it = stalled
+    reject_stall: bool = True                     # envelope guard, see excite()
+    max_step: tuple[float, float] | None = (15.0, 0.2)   # |dTPS| %, |d lambda target| per hold
+    speed_min: float = 150.0                      # rad/s, below it = stalled
+    torque_min: float = 2.0                       # N.m, brake torque floor of the envelope
     lambda_accept: tuple[float, float] = (0.55, 1.6)
+    max_trials: int = 30
     n_test_traj: int = 4
     test_len: int = 250
     test_warmup: int = 20
@@ -163,40 +168,122 @@ def fuel_for_lambda(plant: PlantLike, tps: float, lam: float, cfg: DataConfig) -
 
 
 def _acceptable(plant: PlantLike, u: tuple[float, float], cfg: DataConfig) -> bool:
-    """Steady state of u is a running engine (not stalled) with lambda in ``lambda_accept``."""
+    """Steady state of u is in the running envelope (speed, torque, lambda; see excite())."""
     ss = plant.steady_state(u=u)
     lam_lo, lam_hi = cfg.lambda_accept
-    return bool(ss.engine_speed >= cfg.speed_min and lam_lo <= ss.lambda_ <= lam_hi)
+    return bool(ss.engine_speed >= cfg.speed_min and ss.engine_torque >= cfg.torque_min
+                and lam_lo <= ss.lambda_ <= lam_hi)
 
 
-def excitation(rng: np.random.Generator, n: int, cfg: DataConfig, plant: PlantLike) -> np.ndarray:
-    """(n, 2) input sequence [TPS %, fuel kg/s] of random levels held for random times.
+def excite(
+    rng: np.random.Generator, n: int, cfg: DataConfig, plant: PlantLike
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Excite the plant for ``n`` samples; (n, 2) inputs [TPS %, fuel kg/s] and the signals.
 
-    Each hold draws a TPS level uniformly in ``tps_limits`` and a fuel level: uniformly in
-    ``fuel_limits`` ('independent' mode, or with probability ``p_free`` in 'lambda_band' mode),
-    else the fuel whose steady state has a lambda drawn uniformly in ``lambda_band``. With
-    ``reject_stall`` a level pair is re-drawn (up to 50 times) when its steady state is a
-    stalled engine or has lambda outside ``lambda_accept``: the data then cover the running
-    engine, where the controller works.
+    Random levels held for random times. Each hold draws a TPS level uniformly in
+    ``tps_limits`` and a fuel level: uniformly in ``fuel_limits`` ('independent' mode, or with
+    probability ``p_free`` in 'lambda_band' mode), else the fuel whose steady state has a lambda
+    drawn uniformly in ``lambda_band``. With ``max_step`` = (dTPS, dlambda) the TPS level and the
+    target lambda are drawn within that distance of the previous hold's (a random walk over the
+    same ranges).
+
+    Envelope guard (``reject_stall``), as on a real test bench: a candidate level pair is
+    re-drawn (up to ``max_trials`` times, then the previous level is held) if its steady state
+    is stalled (n < ``speed_min``) or has lambda outside ``lambda_accept``, or if the transient
+    it causes (simulated from a plant snapshot) leaves the running envelope: brake torque below
+    ``torque_min``, lambda outside ``lambda_accept``, or speed below ``speed_min``. Unguarded,
+    full-range jumps drive the MVEM through stalls, lambda 0.26 and negative brake torque (the
+    fan's inertia motoring the engine after a throttle chop), which are not the operating
+    conditions the networks are for and make a percentage error meaningless. A candidate whose
+    transient leaves the envelope is approached by halving the step (TPS and target lambda
+    halfway from the previous level) while the step is > 2 % TPS, so that the data still reach
+    the low-speed region by staircases instead of only covering high throttle.
     """
     if cfg.mode not in ("independent", "lambda_band"):
         raise ValueError(f"unknown excitation mode {cfg.mode!r}")
     hold = _hold_samples(cfg)
+    tps_lo, tps_hi = cfg.tps_limits
+    lam_lo, lam_hi = cfg.lambda_band
     u = np.empty((n, 2))
+    sig = {k: np.empty(n + 1) for k in ("tps", "fuel", "speed", "lambda", "torque")}
+
+    def draw(prev: tuple[float, float] | None) -> tuple[float, float, float]:
+        if cfg.max_step is None or prev is None:
+            tps = float(rng.uniform(tps_lo, tps_hi))
+            lam = float(rng.uniform(lam_lo, lam_hi))
+        else:
+            dt_, dl_ = cfg.max_step
+            tps = float(rng.uniform(max(tps_lo, prev[0] - dt_), min(tps_hi, prev[0] + dt_)))
+            lam = float(rng.uniform(max(lam_lo, prev[1] - dl_), min(lam_hi, prev[1] + dl_)))
+        if cfg.mode == "independent" or rng.uniform() < cfg.p_free:
+            fuel = float(rng.uniform(*cfg.fuel_limits))
+        else:
+            fuel = fuel_for_lambda(plant, tps, lam, cfg)
+        return tps, lam, fuel
+
+    def record(i: int, out: Any) -> None:
+        sig["speed"][i], sig["lambda"][i], sig["torque"][i] = (
+            out.engine_speed, out.lambda_, out.engine_torque)
+
+    def in_envelope(out: Any) -> bool:
+        return bool(out.engine_torque >= cfg.torque_min and out.engine_speed >= cfg.speed_min
+                    and cfg.lambda_accept[0] <= out.lambda_ <= cfg.lambda_accept[1])
+
+    # first level: steady state only
+    for _ in range(cfg.max_trials):
+        tps, lam, fuel = draw(None)
+        if not cfg.reject_stall or _acceptable(plant, (tps, fuel), cfg):
+            break
+    record(0, plant.reset(u=(tps, fuel)))
+    prev = (tps, lam)
+    cur = (tps, fuel)
     i = 0
+    first = True
     while i < n:
-        k = int(rng.integers(hold[0], hold[1] + 1))
-        for _ in range(50):
-            tps = float(rng.uniform(*cfg.tps_limits))
-            if cfg.mode == "independent" or rng.uniform() < cfg.p_free:
-                fuel = float(rng.uniform(*cfg.fuel_limits))
+        k = min(int(rng.integers(hold[0], hold[1] + 1)), n - i)
+        chosen: tuple[float, float] | None = None
+        outs: list[Any] = []
+        target: tuple[float, float] | None = None     # rejected candidate to approach
+        for _ in range(1 if first else cfg.max_trials):
+            if first:
+                tps, lam, fuel = cur[0], prev[1], cur[1]
+            elif target is not None:
+                # the transient to the candidate left the envelope: try halfway (a staircase)
+                tps, lam = 0.5 * (prev[0] + target[0]), 0.5 * (prev[1] + target[1])
+                fuel = (fuel_for_lambda(plant, tps, lam, cfg) if cfg.mode == "lambda_band"
+                        else 0.5 * (cur[1] + fuel))
+                target = (tps, lam) if abs(tps - prev[0]) > 2.0 else None
             else:
-                fuel = fuel_for_lambda(plant, tps, float(rng.uniform(*cfg.lambda_band)), cfg)
-            if not cfg.reject_stall or _acceptable(plant, (tps, fuel), cfg):
+                tps, lam, fuel = draw(prev)
+            if cfg.reject_stall and not _acceptable(plant, (tps, fuel), cfg):
+                target = None
+                continue
+            snap = plant.get_state() if cfg.reject_stall else None
+            outs = [plant.step(u=(tps, fuel), dt=cfg.dt) for _ in range(k)]
+            if snap is None or all(in_envelope(o) for o in outs):
+                chosen = (tps, fuel)
                 break
-        u[i:i + k] = (tps, fuel)
+            plant.set_state(snap)
+            if target is None:
+                target = (tps, lam)
+        first = False
+        if chosen is None:   # nothing acceptable: hold the previous level (steady, safe)
+            tps, fuel = cur
+            lam = prev[1]
+            outs = [plant.step(u=cur, dt=cfg.dt) for _ in range(k)]
+        prev, cur = (tps, lam), (tps, fuel)
+        for j, out in enumerate(outs):
+            u[i + j] = (out.throttle, out.fuel_flow)        # applied, after clamping
+            record(i + j + 1, out)
         i += k
-    return u
+    sig["tps"][:n], sig["fuel"][:n] = u[:, 0], u[:, 1]
+    sig["tps"][n], sig["fuel"][n] = u[-1, 0], u[-1, 1]
+    return u, sig
+
+
+def excitation(rng: np.random.Generator, n: int, cfg: DataConfig, plant: PlantLike) -> np.ndarray:
+    """The (n, 2) input sequence of :func:`excite` (the plant is left at its end state)."""
+    return excite(rng, n, cfg, plant)[0]
 
 
 def simulate(plant: PlantLike, u: np.ndarray, dt: float) -> dict[str, np.ndarray]:
@@ -257,16 +344,14 @@ def generate_dataset(
         raise ValueError("need 0 < n_train < n_samples")
     rng = np.random.default_rng(cfg.seed)
     plant = plant_factory(cfg.seed)
-    u = excitation(rng, cfg.n_samples, cfg, plant)
-    h, p = make_pairs(simulate(plant, u, cfg.dt))
+    h, p = make_pairs(excite(rng, cfg.n_samples, cfg, plant)[1])
     if progress:
         progress("training trajectory")
     trng = np.random.default_rng(cfg.resolved_test_seed())
     h_test, p_test = [], []
     for k in range(cfg.n_test_traj):
         tplant = plant_factory(cfg.resolved_test_seed() + k)
-        tu = excitation(trng, cfg.test_len + cfg.test_warmup, cfg, tplant)
-        th, tp = make_pairs(simulate(tplant, tu, cfg.dt))
+        th, tp = make_pairs(excite(trng, cfg.test_len + cfg.test_warmup, cfg, tplant)[1])
         h_test.append(th)
         p_test.append(tp)
     if progress:
@@ -362,6 +447,13 @@ class SyntheticEngine:
         out = self._out(clamped)
         self.x, self.u, self.t = saved
         return out
+
+    def get_state(self) -> np.ndarray:
+        return np.array([*self.x, self.t, *self.u])
+
+    def set_state(self, snapshot: np.ndarray) -> None:
+        snap = np.asarray(snapshot, dtype=float)
+        self.x, self.t, self.u = snap[:2].copy(), float(snap[2]), (float(snap[3]), float(snap[4]))
 
     def reset(self, u: tuple[float, float]) -> _SynthOut:
         ss = self.steady_state(u)
