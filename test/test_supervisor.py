@@ -245,25 +245,25 @@ def test_lambda_trip_after_delay_only():
     sup = armed_supervisor(lambda_trip_delay=0.2)
     # a 0.15 s lean excursion does not trip
     run(sup, 0.0, 0.3, 0.01, cmd=(0.5, 0.003))
-    run(sup, 0.3, 0.45, 0.01, cmd=(0.5, 0.003), lam=1.5)
+    run(sup, 0.3, 0.45, 0.01, cmd=(0.5, 0.003), lam=1.6)
     run(sup, 0.45, 0.6, 0.01, cmd=(0.5, 0.003))
     assert sup.state == DeviceState.ARMED
     # a rich excursion held for 0.2 s trips
-    run(sup, 0.6, 0.79, 0.01, cmd=(0.5, 0.003), lam=0.5)
+    run(sup, 0.6, 0.79, 0.01, cmd=(0.5, 0.003), lam=0.4)
     assert sup.state == DeviceState.ARMED
-    run(sup, 0.79, 0.81, 0.01, cmd=(0.5, 0.003), lam=0.5)
+    run(sup, 0.79, 0.81, 0.01, cmd=(0.5, 0.003), lam=0.4)
     assert sup.state == DeviceState.FAULT and sup.last_trip == TripReason.LAMBDA_RANGE
     assert sup.output == SAFE and sup.counters["lambda_trips"] == 1
     # lambda is not checked while disarmed (the idle mixture may be anything); clear works
     assert sup.request_clear(0.9)[0]
-    sup.observe(300.0, 0.5, 1.0)
+    sup.observe(300.0, 0.4, 1.0)
     assert sup.state == DeviceState.DISARMED
     assert sup.status_bits() & Status.LAMBDA_RANGE
 
 
 def test_lambda_trip_waits_until_lambda_was_in_range_once():
     sup = SafetySupervisor(SupervisorConfig(lambda_trip_delay=0.1))
-    sup.observe(60.0, 0.33, 0.0)  # idle: very rich, outside the range
+    sup.observe(60.0, 0.33, 0.0)  # e.g. a stalled idle: very rich, outside the range
     assert sup.request_arm(0.0)[0]
     run(sup, 0.0, 1.0, 0.01, cmd=(0.3, 0.002), lam=0.33)
     assert sup.state == DeviceState.ARMED  # warm-up from idle does not trip

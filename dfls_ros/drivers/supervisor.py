@@ -12,8 +12,8 @@ States (``protocol.DeviceState``)::
     FAULT --clear (condition gone)--> DISARMED
 
 The lambda trip (out of [lambda_min, lambda_max] for ``lambda_trip_delay``) is checked only in
-ARMED and only once lambda has been inside the range since arming: at idle (5 %, minimum fuel)
-the mixture is far outside the controller's range and arming must still be possible.
+ARMED and only once lambda has been inside the range since arming, so that a bench whose idle
+mixture lies outside the range (a stalled or cold engine) can still be armed and brought up.
 
 Outside ARMED the output is the safe set-point (idle throttle 5 %, minimum fuel 0.0011 kg/s) at
 once, without rate limiting; in ARMED the output follows the last valid command, clamped to the
@@ -51,9 +51,12 @@ class SupervisorConfig:
     command_timeout: float = 0.5  # s, command watchdog
     watchdog_action: str = "disarm"  # "disarm" | "hold"
     overspeed: float = 750.0  # rad/s (7160 rpm; rated 680 rad/s = 6500 rpm)
-    lambda_min: float = 0.60  # -, trip below (controller constraint 0.68, paper sec. 4)
-    lambda_max: float = 1.40  # -, trip above (controller constraint 1.26)
-    lambda_trip_delay: float = 0.5  # s, lambda must stay out of range this long to trip
+    # lambda trip: wider and slower than the controller's constraint 0.68..1.26 (paper sec. 4):
+    # a spool-up from idle runs rich (< 0.45) for about 1 s in the plant; the trip is for a
+    # sustained mixture fault (flooding, lean burn), not for transients
+    lambda_min: float = 0.45  # -, trip below
+    lambda_max: float = 1.45  # -, trip above
+    lambda_trip_delay: float = 2.0  # s, lambda must stay out of range this long to trip
     measurement_timeout: float = 0.5  # s, measurements older than this: invalid
 
     def validate(self) -> SupervisorConfig:
