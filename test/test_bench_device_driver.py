@@ -677,3 +677,79 @@ def test_link_loss_puts_device_in_safe_state_within_watchdog(ros_env, probe, sup
     assert rc_drv == 0, output(drv)
     assert rc_dev == 0, output(dev)
 
+
+
+# ============================================================================ in-process
+class _FakeOut:
+    def __init__(self, tps: float, fuel: float) -> None:
+        self.engine_speed, self.engine_torque, self.lambda_ = 300.0, 20.0, 0.9
+        self.thrust, self.manifold_pressure = 300.0, 90000.0
+        self.throttle, self.fuel_flow = tps, fuel
+
+
+class _FakePlant:
+    def __init__(self) -> None:
+        self.fail = False
+        self.inputs: list[tuple[float, float]] = []
+
+    def reset(self, u):
+        return _FakeOut(*u)
+
+    def step(self, u, dt):
+        if self.fail:
+            raise ValueError("boom")
+        self.inputs.append(tuple(u))
+        return _FakeOut(*u)
+
+
+def _device(**kw):
+    from dfls_ros.drivers.bench_device import BenchDevice
+    from dfls_ros.drivers.supervisor import SafetySupervisor
+
+    sent: list[tuple[bytes, tuple[str, int]]] = []
+    plant = _FakePlant()
+    dev = BenchDevice(plant, SafetySupervisor(now=0.0), lambda d, a: sent.append((d, a)),
+                      ("127.0.0.1", 9), 20.0, now=0.0, **kw)
+    return dev, plant, sent
+
+
+def _frames(sent, addr=None):
+    dec = p.StreamDecoder()
+    return [f for d, a in sent if addr is None or a == addr for f in dec.feed_datagram(d)]
+
+
+def test_bench_device_logic_units_acks_and_foreign_senders():
+    dev, plant, sent = _device(accept_from="127.0.0.1")
+    enc = p.FrameEncoder()
+    dev.handle_datagram(enc.encode(FrameType.ARM)[1], ("127.0.0.1", 5555), 0.01)
+    (ack,) = [f for f in _frames(sent, ("127.0.0.1", 5555)) if f.type == FrameType.ACK]
+    assert ack.payload.accepted and ack.payload.acked_seq == 0
+    # a set-point from another host is ignored and counted
+    dev.handle_datagram(enc.encode(FrameType.SETPOINT, p.Setpoint(0.5, 0.003))[1],
+                        ("10.0.0.9", 5555), 0.02)
+    assert dev.counters["foreign_datagrams"] == 1 and dev.sup.counters["commands_accepted"] == 0
+    dev.handle_datagram(enc.encode(FrameType.SETPOINT, p.Setpoint(0.5, 0.003))[1],
+                        ("127.0.0.1", 5555), 0.03)
+    for k in range(1, 30):
+        tel = dev.tick(0.03 + 0.05 * k)
+        dev.handle_datagram(enc.encode(FrameType.SETPOINT, p.Setpoint(0.5, 0.003))[1],
+                            ("127.0.0.1", 5555), 0.03 + 0.05 * k)
+    # the plant gets TPS in %, the wire carries the fraction
+    assert plant.inputs[-1] == pytest.approx((50.0, 0.003))
+    assert tel.throttle == pytest.approx(0.5) and tel.status & Status.ARMED
+    tels = [f for f in _frames(sent, ("127.0.0.1", 9)) if f.type == FrameType.TELEMETRY]
+    assert len(tels) == 29
+    assert any(f.type == FrameType.DIAG for f in _frames(sent, ("127.0.0.1", 9)))
+
+
+def test_bench_device_plant_error_estops_and_overrun_is_flagged():
+    dev, plant, sent = _device()
+    dev.sup.request_arm(0.0)
+    dev.note_overrun(3)
+    tel = dev.tick(0.05)
+    assert tel.status & Status.OVERRUN and dev.counters["overruns"] == 3
+    assert not dev.tick(0.1).status & Status.OVERRUN
+    plant.fail = True
+    tel = dev.tick(0.15)
+    assert dev.sup.state == DeviceState.ESTOP and dev.counters["plant_errors"] == 1
+    assert tel.status & Status.ESTOP
