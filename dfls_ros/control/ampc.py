@@ -81,7 +81,9 @@ class Command:
     y_pred: np.ndarray
     """Predicted [thrust N, lambda] at j = 1 .. N2 (NaN rows when not available)."""
     compute_s: float
-    """Time spent in ``step`` [s]."""
+    """Wall-clock time spent in ``step`` [s]."""
+    compute_cpu_s: float = float("nan")
+    """CPU time of this thread spent in ``step`` [s] (immune to preemption on a busy host)."""
 
     @property
     def u(self) -> np.ndarray:
@@ -214,6 +216,7 @@ class AMPC:
         self.stats = {"steps": 0, "fallbacks": 0, "rejected_measurements": 0,
                       "rejected_references": 0, "solver_failures": 0}
         self.last_result = None
+        self._c0 = time.thread_time()
 
     # ---------------------------------------------------------------- inputs
     def _state(self, m: Any) -> tuple[np.ndarray | None, np.ndarray | None, str]:
@@ -265,6 +268,8 @@ class AMPC:
             Never NaN; ``fallback`` tells whether it is the optimiser's.
         """
         t0 = time.perf_counter()
+        c0 = time.thread_time()
+        self._c0 = c0
         self.stats["steps"] += 1
         x, y, why = self._state(measurement)
         if x is None:
@@ -310,7 +315,7 @@ class AMPC:
         self.u_prev = u
         self.u_safe = u.copy()
         return Command(float(u[0]), float(u[1]), False, "", res.y_pred,
-                       time.perf_counter() - t0)
+                       time.perf_counter() - t0, time.thread_time() - c0)
 
     def _fallback(self, reason: str, t0: float) -> Command:
         """Shifted previous plan while one is left, else hold the last safe input."""
@@ -330,7 +335,8 @@ class AMPC:
             u = np.clip(np.asarray(self.config.u_init, dtype=float), self._umin, self._umax)
         self.u_prev = u.copy()
         nan = np.full((self.settings.n2, 2), np.nan)
-        return Command(float(u[0]), float(u[1]), True, reason, nan, time.perf_counter() - t0)
+        return Command(float(u[0]), float(u[1]), True, reason, nan, time.perf_counter() - t0,
+                       time.thread_time() - self._c0)
 
 
 def build_ampc(
@@ -366,24 +372,14 @@ def build_ampc(
         engine_model = RBFModel.load(_path(config.model_file))
     ratio = None
     if fan is None or config.output_map == "speed":
-        from dfls_ros.plant import DFLSPlant, load_plant_params
+        from dfls_ros.plant import DuctedFan, load_plant_params
 
         params = load_plant_params(_path(config.plant_file))
         if fan is None:
-            fan = DFLSPlant(params, seed=0).fan
-        ratio = _speed_ratio(params)
+            fan = DuctedFan(params)
+        ratio = 1.0 / float(params.transmission.gear_ratio)  # fan speed per engine speed
     lpv: LPVSource = EngineLPV(engine_model, make_output_map(config.output_map, fan, ratio))
     if frozen_at is not None:
         x, u = frozen_at
         lpv = FrozenLPV(lpv.linearise(np.asarray(x, float), np.asarray(u, float)))
     return AMPC(config, lpv)
-
-
-def _speed_ratio(params: Any) -> float:
-    """Fan speed per engine speed from the plant parameters (belt drive)."""
-    for obj in (getattr(params, "fan", None), getattr(params, "drive", None), params):
-        for name in ("gear_ratio", "belt_ratio", "ratio", "speed_ratio"):
-            v = getattr(obj, name, None) if obj is not None else None
-            if isinstance(v, int | float) and v > 0:
-                return float(v)
-    raise ValueError("no fan/engine speed ratio found in the plant parameters")

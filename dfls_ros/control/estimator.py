@@ -81,9 +81,13 @@ class DisturbanceEstimator:
         self.s = settings or EstimatorSettings()
         self.s.validate()
         self.nx = nx
-        self._lx = np.asarray(self.s.state_gain, dtype=float)[:nx]
+        if nx == 3:
+            self._lx = np.asarray(self.s.state_gain, dtype=float)
+            self._cx = np.asarray(self.s.max_state, dtype=float)
+        else:  # a full-state model (successive linearisation): only the output disturbance
+            self._lx = np.zeros(nx)
+            self._cx = np.zeros(nx)
         self._ly = np.asarray(self.s.output_gain, dtype=float)
-        self._cx = np.asarray(self.s.max_state, dtype=float)[:nx]
         self._cy = np.asarray(self.s.max_output, dtype=float)
         self.reset()
 

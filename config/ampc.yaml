@@ -1,0 +1,48 @@
+# RBF-LPV adaptive MPC settings (dfls_ros.control.ampc.AMPCConfig). SI units; paths relative
+# to config/. Paper section 4.3: N1 = 1, N2 = 8, Nc = 3, epsilon = 0.8, xi = 0.5; TPS 5-90 %,
+# fuel 0.0011-0.0055 kg/s (hard); thrust 0-150 kgf, lambda 0.68-1.26 (soft).
+# The ROS node (config/ampc_controller.yaml) passes the same keys as dotted parameters
+# (mpc.n2, estimator.enabled, ...); AMPCConfig.from_dict accepts both shapes.
+
+model_file: models/rbf_engine.npz    # trained RBF engine network: A, B, one-step prediction
+plant_file: plant.yaml               # the controller's (nominal) fan model for C
+output_map: power                    # C of eq. (24): power (paper) | speed (fan-speed based)
+u_init: [10.0, 0.0015]               # [TPS %, fuel kg/s] held until the first solve
+
+measurement_limits:                  # outside (or non-finite) -> rejected, fallback command
+  engine_torque: [-100.0, 500.0]     # N.m
+  engine_speed: [0.0, 2000.0]        # rad/s
+  lambda_: [0.3, 3.0]                # -
+  thrust: [-500.0, 5000.0]           # N
+
+mpc:
+  dt: 0.1                            # s, control period = network sampling interval
+  n1: 1
+  n2: 8
+  nc: 3
+  epsilon: 0.8                       # weight on scaled output tracking errors, eq. (16)
+  xi: 0.5                            # weight on scaled input increments, eq. (16)
+  output_weights: [1.0, 1.0]         # [thrust, lambda] inside epsilon (paper: equal)
+  u_min: [5.0, 0.0011]               # hard: TPS %, fuel kg/s
+  u_max: [90.0, 0.0055]
+  y_min: [0.0, 0.68]                 # soft: thrust N, lambda
+  y_max: [1470.9975, 1.26]           # 150 kgf = 1470.9975 N
+  # cost scaling: each range -> [-1, 1] (the constraint ranges, as the paper normalises
+  # every signal to [-1, 1]); thrust 150 kgf full range, lambda 0.58
+  scale_u: [[5.0, 90.0], [0.0011, 0.0055]]
+  scale_y: [[0.0, 1470.9975], [0.68, 1.26]]
+  slack_quadratic: 1000.0            # rho_2 on scaled slacks
+  slack_linear: 100.0                # rho_1 on scaled slacks (exact penalty)
+  eps_abs: 1.0e-4                    # OSQP tolerances on the scaled QP, with polishing
+  eps_rel: 1.0e-4
+  polishing: true
+  max_iter: 400
+  rho: 0.1
+  adaptive_rho: true
+
+estimator:
+  enabled: true                      # false = the paper's exact setting (no offset removal)
+  state_gain: [0.3, 0.3, 0.3]        # per step, [Q_eng, n, lambda] one-step prediction error
+  output_gain: [0.1, 0.0]            # per step, [thrust (force meter vs fan map), lambda]
+  max_state: [20.0, 50.0, 0.1]       # clip |d_x| [N.m, rad/s, -]
+  max_output: [200.0, 0.1]           # clip |d_y| [N, -]

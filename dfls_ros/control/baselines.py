@@ -1,0 +1,367 @@
+r"""Baseline controllers on the same plant, cost and constraints as the AMPC.
+
+Entry points: :func:`make_controller` (name -> controller, the registry ``dfls-sim`` and the
+benchmark use), :func:`steady_state_inputs` (trim), :class:`SuccessiveLinearisationMPC`,
+:class:`PILookupController`; the linear MPC is :func:`dfls_ros.control.ampc.build_ampc` with
+``frozen_at``; the NMPC peer is :mod:`dfls_ros.control.nmpc` (needs CasADi, benchmark only).
+
+Controllers (all share ``reset(u0)``, ``step(measurement, reference_preview) -> Command`` and a
+``stats`` dict):
+
+``ampc``
+    The paper's RBF-LPV AMPC with the disturbance estimator (``config/ampc.yaml``).
+``ampc-paper``
+    The same with the estimator off: the paper's exact setting.
+``ampc-speed``
+    The AMPC with the speed-based C matrix (``output_map: speed``).
+``linear-mpc``
+    The same QP with the LPV model frozen at the initial operating point (the paper's
+    comparison). ``linear-mpc-paper``: estimator off, as in the paper.
+``sl-mpc``
+    Successive linearisation: A, B, C of the *true plant equations* (a nominal copy of the
+    plant, full 6-state model) by finite differences every step; it is given the plant's full
+    state (an idealisation in its favour: no observer).
+``pi-lut``
+    Feedforward from an inverse steady-state look-up table (TPS, fuel) = LUT(T_ref, lambda_ref)
+    plus two PI loops (thrust -> TPS, lambda -> fuel), the industrial practice the paper's
+    introduction describes.
+``nmpc``
+    CasADi + IPOPT on the RBF network and the fan map, same cost and constraints.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from dfls_ros.control.ampc import AMPC, AMPCConfig, Command, Measurement, build_ampc
+from dfls_ros.control.lpv import Linearisation
+
+__all__ = [
+    "CONTROLLERS",
+    "PILookupController",
+    "PlantLPV",
+    "SuccessiveLinearisationMPC",
+    "make_controller",
+    "steady_state_inputs",
+]
+
+
+# ------------------------------------------------------------------------------------- trim
+def steady_state_inputs(
+    plant: Any,
+    thrust: float,
+    lam: float,
+    u_guess: tuple[float, float] = (30.0, 0.0025),
+    tol: tuple[float, float] = (0.05, 2e-4),
+    max_iter: int = 30,
+) -> np.ndarray:
+    """Inputs [TPS %, fuel kg/s] whose equilibrium has thrust [N] and lambda [-] (trim).
+
+    Damped Newton on ``plant.steady_state`` in scaled inputs with a finite-difference
+    Jacobian; the result is clipped to the actuator limits (so an unreachable target gives the
+    nearest limit). ``tol`` = (thrust N, lambda).
+    """
+    lo = np.array(plant.u_min, dtype=float)
+    hi = np.array(plant.u_max, dtype=float)
+    span = hi - lo
+    z = (np.clip(np.asarray(u_guess, float), lo, hi) - lo) / span
+    target = np.array([thrust, lam])
+    wy = np.array([1.0 / 100.0, 10.0])  # ~ equal scale for the residuals
+
+    def res(zz: np.ndarray) -> np.ndarray:
+        o = plant.steady_state(tuple(lo + np.clip(zz, 0.0, 1.0) * span))
+        return np.array([o.thrust, o.lambda_]) - target
+
+    r = res(z)
+    for _ in range(max_iter):
+        if abs(r[0]) < tol[0] and abs(r[1]) < tol[1]:
+            break
+        J = np.empty((2, 2))
+        for i in range(2):
+            dz = np.zeros(2)
+            dz[i] = 1e-3 if z[i] < 0.5 else -1e-3
+            J[:, i] = (res(z + dz) - r) / dz[i]
+        step = np.linalg.lstsq(J * wy[:, None], -r * wy, rcond=None)[0]
+        alpha = 1.0
+        for _ in range(8):  # backtracking on the weighted residual
+            zn = np.clip(z + alpha * step, 0.0, 1.0)
+            rn = res(zn)
+            if np.linalg.norm(rn * wy) < np.linalg.norm(r * wy):
+                break
+            alpha *= 0.5
+        if np.allclose(zn, z):
+            break
+        z, r = zn, rn
+    return lo + z * span
+
+
+# ---------------------------------------------------------------- successive linearisation
+class PlantLPV:
+    """Finite-difference linearisation of the plant's own equations (6 states), each step.
+
+    ``x`` is the plant's state vector (:data:`dfls_ros.plant.dfls.STATE_NAMES`), the output is
+    ``y = [thrust, lambda]`` from ``plant.output()``; D = 0 (neither output depends on u
+    directly). Cost per call: 1 + 6 + 2 plant steps of dt and 7 output evaluations.
+    """
+
+    nx = 6
+    _DX = np.array([50.0, 2e-6, 2e-6, 2e-6, 2e-6, 0.5])  # Pa, kg, kg/s x3, rad/s
+    _DU = np.array([0.05, 2e-6])  # %, kg/s
+
+    def __init__(self, plant: Any, dt: float = 0.1) -> None:
+        self.plant, self.dt = plant, dt
+
+    def _snap(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.concatenate((x, [0.0], u))
+
+    def _step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        self.plant.set_state(self._snap(x, u))
+        self.plant.step(tuple(u), self.dt)
+        return self.plant.get_state()[: self.nx]
+
+    def _out(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        self.plant.set_state(self._snap(x, u))
+        o = self.plant.output()
+        return np.array([o.thrust, o.lambda_])
+
+    def linearise(self, x: np.ndarray, u: np.ndarray) -> Linearisation:
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        x1 = self._step(x, u)
+        A = np.empty((self.nx, self.nx))
+        for i in range(self.nx):
+            e = np.zeros(self.nx)
+            e[i] = self._DX[i]
+            A[:, i] = (self._step(x + e, u) - x1) / self._DX[i]
+        B = np.empty((self.nx, 2))
+        for i in range(2):
+            e = np.zeros(2)
+            e[i] = self._DU[i] if u[i] < 0.5 * (self.plant.u_min[i] + self.plant.u_max[i]) \
+                else -self._DU[i]
+            B[:, i] = (self._step(x, u + e) - x1) / e[i]
+        y1 = self._out(x1, u)
+        C = np.empty((2, self.nx))
+        for i in range(self.nx):
+            e = np.zeros(self.nx)
+            e[i] = self._DX[i]
+            C[:, i] = (self._out(x1 + e, u) - y1) / self._DX[i]
+        return Linearisation(A, B, C, x, u, x1, y1)
+
+
+class SuccessiveLinearisationMPC(AMPC):
+    """The AMPC's QP on a finite-difference linearisation of the plant equations each step.
+
+    Call :meth:`observe` with the plant's ``get_state()`` snapshot before each :meth:`step`
+    (the simulator does); the measurement is still validated as for the AMPC.
+    """
+
+    needs_plant_state = True
+
+    def __init__(self, config: AMPCConfig | Mapping[str, Any], model_plant: Any) -> None:
+        cfg = config if isinstance(config, AMPCConfig) else AMPCConfig.from_dict(config)
+        super().__init__(cfg, PlantLPV(model_plant, cfg.mpc.dt))
+        self._full: np.ndarray | None = None
+
+    def observe(self, snapshot: np.ndarray) -> None:
+        """The plant's full state (``DFLSPlant.get_state()``), used as the model state."""
+        self._full = np.asarray(snapshot, dtype=float)[: self.lpv.nx].copy()
+
+    def _state(self, m: Any):
+        x, y, why = super()._state(m)
+        if x is None:
+            return x, y, why
+        if self._full is None:
+            return None, None, "no plant state observed"
+        return self._full, y, ""
+
+
+# ------------------------------------------------------------------------------ PI + LUT
+@functools.lru_cache(maxsize=4)
+def _steady_state_grid(params_key: str, n_tps: int, n_fuel: int):
+    from dfls_ros.plant import DFLSPlant, load_plant_params
+
+    plant = DFLSPlant(load_plant_params(overrides=_unkey(params_key)))
+    tps = np.linspace(plant.u_min[0], plant.u_max[0], n_tps)
+    fuel = np.linspace(plant.u_min[1], plant.u_max[1], n_fuel)
+    U, Y = [], []
+    for a in tps:
+        for f in fuel:
+            o = plant.steady_state((float(a), float(f)))
+            if o.engine_speed > 1.05 * plant.params.crankshaft.omega_min:
+                U.append((a, f))
+                Y.append((o.thrust, o.lambda_))
+    return np.array(U), np.array(Y)
+
+
+def _key(overrides: Mapping[str, Any] | None) -> str:
+    import json
+
+    return json.dumps(overrides or {}, sort_keys=True)
+
+
+def _unkey(key: str) -> dict[str, Any] | None:
+    import json
+
+    d = json.loads(key)
+    return d or None
+
+
+class PILookupController:
+    r"""Feedforward inverse steady-state LUT + PI feedback (thrust -> TPS, lambda -> fuel).
+
+    The LUT is calibrated once on the *nominal* plant (a grid of equilibria, inverted by
+    piecewise-linear interpolation over (T, lambda)); the PI loops correct model mismatch:
+
+    .. math::
+
+        TPS = TPS_{ff} + K_{pT} e_T + K_{iT} \sum e_T\,dt, \qquad
+        \dot m_{fi} = \dot m_{fi,ff} (1 - K_{p\lambda} e_\lambda
+                                        - K_{i\lambda} \sum e_\lambda dt)
+
+    with :math:`e_T = (T^{ref} - T)/T_{scale}`, :math:`e_\lambda = \lambda^{ref} - \lambda`,
+    integrators clamped (anti-windup) when the input saturates.
+    """
+
+    def __init__(
+        self,
+        config: AMPCConfig | None = None,
+        plant_overrides: Mapping[str, Any] | None = None,
+        gains: Mapping[str, float] | None = None,
+        grid: tuple[int, int] = (14, 14),
+    ) -> None:
+        from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+
+        self.config = config or AMPCConfig()
+        g = {"kp_t": 8.0, "ki_t": 12.0, "kp_l": 0.6, "ki_l": 2.5, "t_scale": 80 * 9.80665}
+        g.update(gains or {})
+        self.g = g
+        U, Y = _steady_state_grid(_key(plant_overrides), *grid)
+        ys = Y / np.array([g["t_scale"], 1.0])
+        self._lin = LinearNDInterpolator(ys, U)
+        self._near = NearestNDInterpolator(ys, U)
+        self._umin = np.asarray(self.config.mpc.u_min, dtype=float)
+        self._umax = np.asarray(self.config.mpc.u_max, dtype=float)
+        self.dt = self.config.mpc.dt
+        self.reset(self.config.u_init)
+
+    def feedforward(self, thrust: float, lam: float) -> np.ndarray:
+        q = np.array([[thrust / self.g["t_scale"], lam]])
+        u = self._lin(q)[0]
+        if not np.all(np.isfinite(u)):
+            u = self._near(q)[0]
+        return np.asarray(u, dtype=float)
+
+    def reset(self, u0: Any = None) -> None:
+        self.u_prev = np.asarray(u0 if u0 is not None else self.config.u_init, dtype=float)
+        self.i_t = 0.0
+        self.i_l = 0.0
+        self.stats = {"steps": 0, "fallbacks": 0, "rejected_measurements": 0}
+
+    def step(self, measurement: Any, reference_preview: Any) -> Command:
+        t0 = time.perf_counter()
+        c0 = time.thread_time()
+        self.stats["steps"] += 1
+        nan = np.full((self.config.mpc.n2, 2), np.nan)
+        try:
+            m = Measurement.from_any(measurement)
+            ok = np.isfinite([m.thrust, m.lambda_]).all() and 0.3 < m.lambda_ < 3.0
+        except (KeyError, AttributeError, TypeError, ValueError):
+            ok = False
+        r = np.asarray(reference_preview, dtype=float).reshape(-1, 2)[0]
+        if not ok or not np.all(np.isfinite(r)):
+            self.stats["fallbacks"] += 1
+            self.stats["rejected_measurements"] += 1
+            u = self.u_prev
+            return Command(float(u[0]), float(u[1]), True, "invalid input -> hold", nan,
+                           time.perf_counter() - t0, time.thread_time() - c0)
+        g = self.g
+        e_t = (r[0] - m.thrust) / g["t_scale"]
+        e_l = r[1] - m.lambda_
+        ff = self.feedforward(r[0], r[1])
+        i_t = self.i_t + e_t * self.dt
+        i_l = self.i_l + e_l * self.dt
+        tps = ff[0] + 100.0 * (g["kp_t"] * e_t + g["ki_t"] * i_t) / 10.0
+        fuel = ff[1] * (1.0 - g["kp_l"] * e_l - g["ki_l"] * i_l)
+        u = np.array([tps, fuel])
+        uc = np.clip(u, self._umin, self._umax)
+        if uc[0] == u[0]:  # anti-windup: integrate only while not saturated
+            self.i_t = i_t
+        if uc[1] == u[1]:
+            self.i_l = i_l
+        self.u_prev = uc
+        return Command(float(uc[0]), float(uc[1]), False, "", nan, time.perf_counter() - t0,
+                       time.thread_time() - c0)
+
+
+# ------------------------------------------------------------------------------ registry
+def _ampc(cfg: AMPCConfig, **changes: Any) -> AMPCConfig:
+    import dataclasses
+
+    est = dataclasses.replace(cfg.estimator, **changes.pop("estimator", {}))
+    return dataclasses.replace(cfg, estimator=est, **changes)
+
+
+def make_controller(
+    name: str,
+    config: AMPCConfig | None = None,
+    *,
+    x0: np.ndarray | None = None,
+    u0: np.ndarray | None = None,
+    engine_model: Any = None,
+    plant_overrides: Mapping[str, Any] | None = None,
+) -> Any:
+    """A controller by name (see the module docstring for the names).
+
+    Parameters
+    ----------
+    config : the AMPC config (default ``config/ampc.yaml``); baselines share its settings.
+    x0, u0 : the initial engine state [Q, n, lambda] and input: the linear MPC's operating point.
+    engine_model : an already loaded RBF model (saves loading it again).
+    plant_overrides : the *controller's* plant parameters for sl-mpc / pi-lut (default nominal:
+        the controller does not know the simulated plant's mismatch).
+    """
+    from dfls_ros.control.ampc import load_ampc_config
+
+    cfg = config if config is not None else load_ampc_config()
+    if name == "ampc":
+        return build_ampc(cfg, engine_model=engine_model)
+    if name == "ampc-paper":
+        return build_ampc(_ampc(cfg, estimator={"enabled": False}), engine_model=engine_model)
+    if name == "ampc-speed":
+        return build_ampc(_ampc(cfg, output_map="speed"), engine_model=engine_model)
+    if name in ("linear-mpc", "linear-mpc-paper"):
+        if x0 is None or u0 is None:
+            raise ValueError("linear-mpc needs the operating point x0, u0")
+        c = cfg if name == "linear-mpc" else _ampc(cfg, estimator={"enabled": False})
+        return build_ampc(c, engine_model=engine_model, frozen_at=(x0, u0))
+    if name == "sl-mpc":
+        from dfls_ros.plant import DFLSPlant, load_plant_params
+
+        model_plant = DFLSPlant(load_plant_params(overrides=plant_overrides))
+        return SuccessiveLinearisationMPC(cfg, model_plant)
+    if name == "pi-lut":
+        return PILookupController(cfg, plant_overrides)
+    if name == "nmpc":
+        from dfls_ros.control.nmpc import build_nmpc
+
+        return build_nmpc(cfg, engine_model=engine_model)
+    raise ValueError(f"unknown controller {name!r}; known: {sorted(CONTROLLERS)}")
+
+
+CONTROLLERS: dict[str, str] = {
+    "ampc": "RBF-LPV AMPC + disturbance estimator",
+    "ampc-paper": "RBF-LPV AMPC, estimator off (the paper's setting)",
+    "ampc-speed": "RBF-LPV AMPC with the speed-based C",
+    "linear-mpc": "linear MPC frozen at the initial operating point (+ estimator)",
+    "linear-mpc-paper": "linear MPC frozen at the initial operating point, estimator off",
+    "sl-mpc": "successive-linearisation MPC on the plant equations (finite differences)",
+    "pi-lut": "PI + inverse steady-state look-up table",
+    "nmpc": "CasADi/IPOPT NMPC on the RBF network (benchmark only)",
+}
+
+ControllerFactory = Callable[..., Any]
