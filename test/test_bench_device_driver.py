@@ -144,7 +144,7 @@ def test_device_bad_arguments_exit_2(tmp_path: Path):
     bad_sup = tmp_path / "bad.yaml"
     bad_sup.write_text("comand_timeout: 0.5\n")
     for args in (["--rate", "0"], ["--peer", "nohost:1"], ["--peer", "127.0.0.1:70000"],
-                 ["--supervisor-config", str(bad_sup)], ["--thrust-noise", "-1"]):
+                 ["--supervisor-config", str(bad_sup)], ["--noise-thrust", "-1"]):
         proc = start_process([PY, "-m", "dfls_ros.drivers.bench_device", "--port", "0",
                               *args], cwd=ROOT)
         try:
@@ -301,7 +301,8 @@ class Probe:
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Bool, Float64MultiArray
 
-        from dfls_ros.drivers.bench_driver import COMMAND_QOS, LATCHED_QOS, SENSOR_QOS
+        from dfls_ros.drivers.bench_driver import LATCHED_QOS
+        from dfls_ros.interface import load_interface
 
         self.rclpy = rclpy
         self.ctx = rclpy.Context()
@@ -315,14 +316,16 @@ class Probe:
         self.cmd: tuple[float, float] | None = None
         self._clients: dict[str, object] = {}
         n = self.node
+        bi = load_interface()
         n.create_subscription(JointState, "/dfls/engine/actuators",
                               lambda m: self.actuators.append((time.monotonic(), m)),
-                              SENSOR_QOS)
-        n.create_subscription(JointState, "/dfls/engine/shaft", self.shaft.append, SENSOR_QOS)
+                              bi.qos("/dfls/engine/actuators"))
+        n.create_subscription(JointState, "/dfls/engine/shaft", self.shaft.append,
+                              bi.qos("/dfls/engine/shaft"))
         n.create_subscription(DiagnosticArray, "/diagnostics",
                               lambda m: self.diags.append((time.monotonic(), m)), 10)
         self.cmd_pub = n.create_publisher(Float64MultiArray, "/dfls/cmd/actuators",
-                                          COMMAND_QOS)
+                                          bi.qos("/dfls/cmd/actuators"))
         self.estop_pub = n.create_publisher(Bool, "/dfls/estop", LATCHED_QOS)
         self._Float64MultiArray = Float64MultiArray
         self._Bool = Bool
@@ -742,6 +745,19 @@ def test_bench_device_logic_units_acks_and_foreign_senders():
     assert any(f.type == FrameType.DIAG for f in _frames(sent, ("127.0.0.1", 9)))
 
 
+def test_bench_device_sensor_noise_is_seeded():
+    tels = []
+    for seed in (1, 1, 2):
+        dev, _, _ = _device(noise={"thrust": 5.0, "lambda_": 0.01}, seed=seed)
+        tels.append([dev.tick(0.05 * k) for k in range(1, 20)])
+    assert tels[0] == tels[1] and tels[0] != tels[2]
+    thr = [t.thrust for t in tels[0]]
+    assert max(thr) != min(thr) and abs(sum(thr) / len(thr) - 300.0) < 5.0
+    assert all(t.engine_speed == 300.0 for t in tels[0])  # no noise asked on speed
+    with pytest.raises(ValueError, match="noise channel"):
+        _device(noise={"rpm": 1.0})
+
+
 def test_bench_device_plant_error_estops_and_overrun_is_flagged():
     dev, plant, sent = _device()
     dev.sup.request_arm(0.0)
@@ -753,3 +769,27 @@ def test_bench_device_plant_error_estops_and_overrun_is_flagged():
     tel = dev.tick(0.15)
     assert dev.sup.state == DeviceState.ESTOP and dev.counters["plant_errors"] == 1
     assert tel.status & Status.ESTOP
+
+
+def test_driver_messages_follow_the_contract():
+    from std_msgs.msg import Float64MultiArray
+
+    from dfls_ros.drivers.bench_driver import _ContractMessages
+    from dfls_ros.interface import load_interface
+
+    bi = load_interface()
+    cm = _ContractMessages(bi)
+    assert sorted(cm.topics) == sorted(t.name for t in bi.by_direction("bench_to_controller"))
+    tel = p.Telemetry(612.5, 41.25, 0.82, 784.5, 65000.0, 0.355, 0.0031, 0)
+    msgs = cm.build(tel, 1_500_000_000)
+    got = {}
+    for topic, msg in msgs.items():
+        assert isinstance(msg, bi.msg_type(topic))
+        got.update(bi.decode(topic, msg))
+    assert got == {"engine_speed": 612.5, "engine_torque": 41.25, "lambda": 0.82,
+                   "thrust": 784.5, "manifold_pressure": 65000.0, "throttle_actual": 0.355,
+                   "fuel_flow_actual": 0.0031}
+    assert msgs["/dfls/fan/thrust"].header.stamp.sec == 1
+    assert cm.command(Float64MultiArray(data=[0.3, 0.002])) == (0.3, 0.002)
+    for bad in ([], [0.3], [float("nan"), 0.002], [0.3, float("inf")]):
+        assert cm.command(Float64MultiArray(data=bad)) is None

@@ -10,7 +10,7 @@ Protocol: :mod:`dfls_ros.drivers.protocol`, docs/bench_protocol.md.
 Usage::
 
     bench_device --port 47810 --peer 127.0.0.1:47811 --rate 20 [--plant-params FILE]
-                 [--supervisor-config FILE] [--seed N] [--duration S]
+                 [--supervisor-config FILE] [--seed N] [--noise-lambda STD ...] [--duration S]
 
 Prints one line ``bench_device ready port=<udp port> ...`` on stdout once it is serving, and
 exits 0 on SIGINT/SIGTERM (actuators to the safe set-point first), 2 on bad arguments.
@@ -41,6 +41,8 @@ from dfls_ros.drivers.supervisor import SafetySupervisor, SupervisorConfig
 LOG = logging.getLogger("bench_device")
 Address = tuple[str, int]
 
+#: measured channels that can get additive Gaussian sensor noise (std in SI units)
+NOISE_CHANNELS = ("engine_speed", "engine_torque", "lambda_", "thrust", "manifold_pressure")
 HOST_TO_DEVICE = (FrameType.SETPOINT, *sorted(proto.REQUEST_TYPES))
 MAX_CATCH_UP_STEPS = 5  # after a stall, at most this many plant steps are run at once
 
@@ -66,7 +68,7 @@ class BenchDevice:
     def __init__(self, plant: Any, supervisor: SafetySupervisor,
                  send: Callable[[bytes, Address], None], peer: Address, rate: float,
                  now: float, clock_ns: Callable[[], int] = time.monotonic_ns,
-                 thrust_noise: float = 0.0, lambda_noise: float = 0.0, seed: int = 0,
+                 noise: dict[str, float] | None = None, seed: int = 0,
                  diag_period: float = 1.0, accept_from: str | None = None) -> None:
         self.plant = plant
         self.sup = supervisor
@@ -79,8 +81,10 @@ class BenchDevice:
                          "foreign_datagrams": 0}
         self.accept_from = accept_from
         self._rng = random.Random(seed)
-        self._thrust_noise = float(thrust_noise)
-        self._lambda_noise = float(lambda_noise)
+        self._noise = {k: float(v) for k, v in (noise or {}).items() if v}
+        unknown = set(self._noise) - set(NOISE_CHANNELS)
+        if unknown:
+            raise ValueError(f"unknown noise channel(s): {sorted(unknown)}")
         self._diag_period = float(diag_period)
         self._next_diag = now
         self._overrun_flag = False
@@ -146,13 +150,15 @@ class BenchDevice:
         if self._overrun_flag:
             status |= int(Status.OVERRUN)
             self._overrun_flag = False
-        lam, thrust = out.lambda_, out.thrust
-        if self._lambda_noise > 0:
-            lam += self._rng.gauss(0.0, self._lambda_noise)
-        if self._thrust_noise > 0:
-            thrust += self._rng.gauss(0.0, self._thrust_noise)
-        tel = proto.Telemetry(out.engine_speed, out.engine_torque, lam, thrust,
-                              out.manifold_pressure, out.throttle / 100.0, out.fuel_flow, status)
+        meas = {"engine_speed": out.engine_speed, "engine_torque": out.engine_torque,
+                "lambda_": out.lambda_, "thrust": out.thrust,
+                "manifold_pressure": out.manifold_pressure}
+        for ch in NOISE_CHANNELS:  # fixed order: reproducible for a given seed
+            if ch in self._noise:
+                meas[ch] += self._rng.gauss(0.0, self._noise[ch])
+        tel = proto.Telemetry(meas["engine_speed"], meas["engine_torque"], meas["lambda_"],
+                              meas["thrust"], meas["manifold_pressure"], out.throttle / 100.0,
+                              out.fuel_flow, status)
         self._tx(FrameType.TELEMETRY, tel, self.peer)
         if now >= self._next_diag:
             self._next_diag = now + self._diag_period
@@ -227,10 +233,16 @@ def build_arg_parser() -> argparse.ArgumentParser:
     ap.add_argument("--supervisor-config", default=None,
                     help="YAML mapping of supervisor limits (SupervisorConfig fields)")
     ap.add_argument("--seed", type=int, default=0, help="seed of plant and sensor noise")
-    ap.add_argument("--thrust-noise", type=float, default=0.0,
-                    help="std of additive thrust measurement noise, N")
-    ap.add_argument("--lambda-noise", type=float, default=0.0,
+    ap.add_argument("--noise-speed", type=float, default=0.0,
+                    help="std of additive engine speed measurement noise, rad/s")
+    ap.add_argument("--noise-torque", type=float, default=0.0,
+                    help="std of additive engine torque measurement noise, N.m")
+    ap.add_argument("--noise-lambda", type=float, default=0.0,
                     help="std of additive lambda measurement noise")
+    ap.add_argument("--noise-thrust", type=float, default=0.0,
+                    help="std of additive thrust measurement noise, N")
+    ap.add_argument("--noise-pressure", type=float, default=0.0,
+                    help="std of additive manifold pressure measurement noise, Pa")
     ap.add_argument("--duration", type=float, default=None,
                     help="exit after this many seconds (default: run until signalled)")
     ap.add_argument("--log-level", default="INFO")
@@ -247,10 +259,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--rate must be within 0.5..1000 Hz, got {args.rate}")
         if not 0 <= args.port < 65536:
             raise ValueError(f"--port out of range: {args.port}")
-        for name in ("thrust_noise", "lambda_noise"):
-            v = getattr(args, name)
+        noise = {"engine_speed": args.noise_speed, "engine_torque": args.noise_torque,
+                 "lambda_": args.noise_lambda, "thrust": args.noise_thrust,
+                 "manifold_pressure": args.noise_pressure}
+        for name, v in noise.items():
             if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {v}")
+                raise ValueError(f"noise std of {name} must be >= 0, got {v}")
         peer = parse_address(args.peer)
         accept_from = peer[0] if args.accept_from is None else args.accept_from
         if accept_from == "any":
@@ -291,8 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = clock()
     sup = SafetySupervisor(sup_cfg, now=t0)
     dev = BenchDevice(plant, sup, lambda d, a: sock.sendto(d, a), peer, args.rate, now=t0,
-                      thrust_noise=args.thrust_noise, lambda_noise=args.lambda_noise,
-                      seed=args.seed, accept_from=accept_from)
+                      noise=noise, seed=args.seed, accept_from=accept_from)
     print(f"bench_device ready port={port} peer={peer[0]}:{peer[1]} rate={args.rate:g}",
           flush=True)
     LOG.info("serving on udp %s:%d, telemetry to %s:%d at %g Hz", args.bind, port, *peer,

@@ -39,7 +39,6 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
@@ -47,83 +46,62 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import FluidPressure, JointState
-from std_msgs.msg import Bool, Float64, Float64MultiArray
+from std_msgs.msg import Bool, Float64MultiArray
 from std_srvs.srv import Trigger
 
 from dfls_ros.drivers import protocol as proto
 from dfls_ros.drivers.protocol import DeviceState, FrameType, Status, TripReason
+from dfls_ros.interface import BenchInterface, InterfaceError, load_interface
 
 NODE_NAME = "bench_driver"
 DEVICE_TO_HOST = (FrameType.TELEMETRY, FrameType.DIAG, FrameType.ACK)
 
 
-# --------------------------------------------------------------------------- contract helper
-# Private stand-in for dfls_ros/interface.py (message <-> signal conversion of
-# config/bench_interface.yaml); switch to it once it exists. Names, types, frame ids, fields and
-# QoS below are those of the contract (version 1).
-SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
-                        reliability=ReliabilityPolicy.BEST_EFFORT,
-                        durability=DurabilityPolicy.VOLATILE)
-COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+# --------------------------------------------------------------------------- contract
+# Topic names, types, fields and QoS come from dfls_ros.interface (config/bench_interface.yaml);
+# only /dfls/estop, which is not a bench<->controller signal, is defined here.
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-TOPIC_SHAFT = "/dfls/engine/shaft"
-TOPIC_LAMBDA = "/dfls/engine/lambda"
-TOPIC_MANIFOLD = "/dfls/engine/manifold_pressure"
-TOPIC_ACTUATORS = "/dfls/engine/actuators"
-TOPIC_THRUST = "/dfls/fan/thrust"
 TOPIC_CMD = "/dfls/cmd/actuators"
 TOPIC_ESTOP = "/dfls/estop"
 
 
 class _ContractMessages:
-    """Builds the bench_to_controller messages from one TELEMETRY payload (SI units)."""
+    """TELEMETRY payload <-> the contract's messages, through :class:`BenchInterface`."""
 
-    TOPICS: tuple[tuple[str, type], ...] = (
-        (TOPIC_SHAFT, JointState), (TOPIC_LAMBDA, Float64), (TOPIC_MANIFOLD, FluidPressure),
-        (TOPIC_ACTUATORS, JointState), (TOPIC_THRUST, WrenchStamped))
+    def __init__(self, bi: BenchInterface | None = None) -> None:
+        self.bi = bi or load_interface()
+        self.topics = [t.name for t in self.bi.by_direction("bench_to_controller")]
+        known = {s.name for t in self.topics for s in self.bi.topic(t).signals}
+        missing = set(TELEMETRY_SIGNALS) ^ known
+        if missing:
+            raise InterfaceError(f"bench_to_controller signals do not match the TELEMETRY "
+                                 f"frame: {sorted(missing)}")
 
-    @staticmethod
-    def build(tel: proto.Telemetry, stamp: Any) -> dict[str, Any]:
-        shaft = JointState()
-        shaft.header.stamp = stamp
-        shaft.header.frame_id = "crankshaft"
-        shaft.name = ["crankshaft"]
-        shaft.velocity = [float(tel.engine_speed)]  # velocity[0]: rad/s
-        shaft.effort = [float(tel.engine_torque)]  # effort[0]: N.m
-        lam = Float64(data=float(tel.lambda_))
-        mp = FluidPressure()
-        mp.header.stamp = stamp
-        mp.header.frame_id = "intake_manifold"
-        mp.fluid_pressure = float(tel.manifold_pressure)  # Pa
-        act = JointState()
-        act.header.stamp = stamp
-        act.header.frame_id = "ecu"
-        act.name = ["throttle", "fuel_injector"]
-        act.position = [float(tel.throttle), 0.0]  # position[0]: fraction 0..1
-        act.velocity = [0.0, float(tel.fuel_flow)]  # velocity[1]: kg/s
-        thrust = WrenchStamped()
-        thrust.header.stamp = stamp
-        thrust.header.frame_id = "force_meter"
-        thrust.wrench.force.z = float(tel.thrust)  # N, up is +z
-        return {TOPIC_SHAFT: shaft, TOPIC_LAMBDA: lam, TOPIC_MANIFOLD: mp,
-                TOPIC_ACTUATORS: act, TOPIC_THRUST: thrust}
+    def build(self, tel: proto.Telemetry, stamp_ns: int) -> dict[str, Any]:
+        values = {name: float(getattr(tel, attr)) for name, attr in TELEMETRY_SIGNALS.items()}
+        return {t: self.bi.encode(t, {s.name: values[s.name] for s in self.bi.topic(t).signals},
+                                  stamp_ns) for t in self.topics}
 
-    @staticmethod
-    def command(msg: Float64MultiArray) -> tuple[float, float] | None:
-        """(throttle fraction, fuel kg/s) from data[0], data[1]; None if malformed/non-finite."""
-        data = list(msg.data)
-        if len(data) < 2:
+    def command(self, msg: Any) -> tuple[float, float] | None:
+        """(throttle fraction, fuel kg/s) of a command; None if malformed or non-finite."""
+        try:
+            v = self.bi.decode(TOPIC_CMD, msg)
+        except (InterfaceError, TypeError, ValueError):
             return None
-        thr, fuel = float(data[0]), float(data[1])
+        thr, fuel = v["throttle_cmd"], v["fuel_flow_cmd"]
         if not (math.isfinite(thr) and math.isfinite(fuel)):
             return None
         return thr, fuel
+
+
+#: contract signal name -> Telemetry attribute (SI on both sides)
+TELEMETRY_SIGNALS = {
+    "engine_speed": "engine_speed", "engine_torque": "engine_torque", "lambda": "lambda_",
+    "manifold_pressure": "manifold_pressure", "throttle_actual": "throttle",
+    "fuel_flow_actual": "fuel_flow", "thrust": "thrust",
+}
 
 
 # --------------------------------------------------------------------------- parameters
@@ -310,6 +288,7 @@ class BenchDriver(LifecycleNode):
             self.declare_parameter(name, getattr(defaults, name), dyn)
         self.params = _coerce_params({n: self.get_parameter(n).value for n in PARAM_NAMES})
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._contract = _ContractMessages()
         self._link: DeviceLink | None = None
         self._pubs: dict[str, Any] = {}
         self._entities: list[Any] = []
@@ -344,13 +323,15 @@ class BenchDriver(LifecycleNode):
                 f"cannot bind UDP {p.local_host}:{p.local_port}: {exc}")
             return TransitionCallbackReturn.FAILURE
         self._reset_stats()
-        for topic, mtype in _ContractMessages.TOPICS:
-            self._pubs[topic] = self.create_lifecycle_publisher(mtype, topic, SENSOR_QOS)
+        bi = self._contract.bi
+        for topic in self._contract.topics:
+            self._pubs[topic] = self.create_lifecycle_publisher(bi.msg_type(topic), topic,
+                                                                bi.qos(topic))
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._entities = [
             self._diag_pub,
             self.create_subscription(Float64MultiArray, TOPIC_CMD, self._on_command,
-                                     COMMAND_QOS),
+                                     bi.qos(TOPIC_CMD)),
             self.create_subscription(Bool, TOPIC_ESTOP, self._on_estop_topic, LATCHED_QOS),
             self.create_service(Trigger, "~/arm", self._srv(FrameType.ARM)),
             self.create_service(Trigger, "~/disarm", self._srv(FrameType.DISARM)),
@@ -448,7 +429,7 @@ class BenchDriver(LifecycleNode):
             active = self._active
         if not active:
             return
-        msgs = _ContractMessages.build(tel, self.get_clock().now().to_msg())
+        msgs = self._contract.build(tel, self.get_clock().now().nanoseconds)
         for topic, msg in msgs.items():
             pub = self._pubs.get(topic)
             if pub is not None:
@@ -460,7 +441,7 @@ class BenchDriver(LifecycleNode):
 
     # ------------------------------------------------------------------ ROS callbacks
     def _on_command(self, msg: Float64MultiArray) -> None:
-        cmd = _ContractMessages.command(msg)
+        cmd = self._contract.command(msg)
         with self._lock:
             if cmd is None:
                 self.stats["commands_rejected"] += 1
@@ -639,7 +620,8 @@ def main(args: list[str] | None = None) -> int:
                 raise ValueError(f"unknown parameter(s) for {NODE_NAME}: {', '.join(unknown)}"
                                  f" (known: {', '.join(PARAM_NAMES)})")
         except (ValueError, TypeError, ParameterException) as exc:
-            msg = f"{NODE_NAME}: invalid parameters: {exc}"
+            what = "bench interface" if isinstance(exc, InterfaceError) else "parameters"
+            msg = f"{NODE_NAME}: invalid {what}: {exc}"
             if node is not None:
                 node.get_logger().fatal(msg)
             print(msg, file=sys.stderr)
