@@ -79,7 +79,7 @@ class DataConfig:
     reject_stall: bool = True                     # envelope guard, see excite()
     max_step: tuple[float, float] | None = (15.0, 0.2)   # |dTPS| %, |d lambda target| per hold
     speed_min: float = 150.0                      # rad/s, below it = stalled
-    torque_min: float = 2.0                       # N.m, brake torque floor of the envelope
+    torque_min: float = 0.5                       # N.m, brake torque floor of the envelope
     lambda_accept: tuple[float, float] = (0.55, 1.6)
     max_trials: int = 30
     n_test_traj: int = 4
@@ -183,9 +183,11 @@ def excite(
     Random levels held for random times. Each hold draws a TPS level uniformly in
     ``tps_limits`` and a fuel level: uniformly in ``fuel_limits`` ('independent' mode, or with
     probability ``p_free`` in 'lambda_band' mode), else the fuel whose steady state has a lambda
-    drawn uniformly in ``lambda_band``. With ``max_step`` = (dTPS, dlambda) the TPS level and the
-    target lambda are drawn within that distance of the previous hold's (a random walk over the
-    same ranges).
+    drawn uniformly in ``lambda_band``. With ``max_step`` = (dTPS, dlambda) (default) the TPS
+    level moves by a random 30-100 % of dTPS towards a goal level (once reached, a new goal is
+    drawn uniformly in the lowest or, alternately, the highest 30 % of ``tps_limits``: staircase
+    sweeps over the whole range between low and high throttle), and the
+    target lambda is drawn within dlambda of the previous one.
 
     Envelope guard (``reject_stall``), as on a real test bench: a candidate level pair is
     re-drawn (up to ``max_trials`` times, then the previous level is held) if its steady state
@@ -207,13 +209,25 @@ def excite(
     u = np.empty((n, 2))
     sig = {k: np.empty(n + 1) for k in ("tps", "fuel", "speed", "lambda", "torque")}
 
+    goal = [float(rng.uniform(tps_lo, tps_hi))]
+
     def draw(prev: tuple[float, float] | None) -> tuple[float, float, float]:
         if cfg.max_step is None or prev is None:
             tps = float(rng.uniform(tps_lo, tps_hi))
             lam = float(rng.uniform(lam_lo, lam_hi))
         else:
+            # goal-directed staircase: steps of up to max_step towards a TPS goal drawn
+            # uniformly over the range (new goal when reached), so that 1000 samples sweep the
+            # whole envelope several times with bench-like moderate steps
             dt_, dl_ = cfg.max_step
-            tps = float(rng.uniform(max(tps_lo, prev[0] - dt_), min(tps_hi, prev[0] + dt_)))
+            if abs(goal[0] - prev[0]) < 1.0:   # alternate low / high goals: full sweeps
+                band = 0.3 * (tps_hi - tps_lo)
+                mid = 0.5 * (tps_lo + tps_hi)
+                goal[0] = float(rng.uniform(tps_lo, tps_lo + band) if goal[0] >= mid
+                                else rng.uniform(tps_hi - band, tps_hi))
+            step = float(rng.uniform(0.3, 1.0)) * dt_
+            gap = goal[0] - prev[0]
+            tps = float(np.clip(prev[0] + np.sign(gap) * min(step, abs(gap)), tps_lo, tps_hi))
             lam = float(rng.uniform(max(lam_lo, prev[1] - dl_), min(lam_hi, prev[1] + dl_)))
         if cfg.mode == "independent" or rng.uniform() < cfg.p_free:
             fuel = float(rng.uniform(*cfg.fuel_limits))
