@@ -299,14 +299,13 @@ class AMPC:
             c = c + d_x
             y1 = y1 + lin.C @ d_x + d_y
         model = AffineModel(lin.A, lin.B, lin.C, c, y1, u_prev)
-        if not (np.all(np.isfinite(lin.A)) and np.all(np.isfinite(lin.B))
-                and np.all(np.isfinite(lin.C)) and np.all(np.isfinite(c))
-                and np.all(np.isfinite(y1))):
+        # one finite check for all of them: any NaN/inf makes the sum non-finite
+        if not math.isfinite(lin.A.sum() + lin.B.sum() + lin.C.sum() + c.sum() + y1.sum()):
             self.stats["solver_failures"] += 1
             return self._fallback("non-finite prediction model", t0)
         res = self.qp.solve(model, ref)
         self.last_result = res
-        if not res.ok or not np.all(np.isfinite(res.u_plan)):
+        if not res.ok or not math.isfinite(res.u_plan.sum()):
             self.stats["solver_failures"] += 1
             return self._fallback(f"QP: {res.status}", t0)
         plan = np.clip(res.u_plan, self._umin, self._umax)

@@ -36,13 +36,17 @@ Cost, eq. (16), on scaled signals (each signal mapped affinely so its range ``[l
         + \xi \sum_{m=0}^{N_c-1} \|\Delta\tilde u_m\|^2
         + \rho_2 \|s\|^2 + \rho_1 \mathbf 1^T s .
 
-QP variables ``z = [Delta u~_0 .. Delta u~_{Nc-1}, s_T, s_lambda]`` (``Nc*nu + ny``).
-Constraints, rows in this order:
+QP variables ``z = [Delta u~_0 .. Delta u~_{Nc-1}, s_hi (ny), s_lo (ny)]`` (``Nc*nu + 2 ny``):
+one upper and one lower slack per output, shared by all predicted samples. Constraints, rows in
+this order:
 
 1. hard input limits ``u_min <= u_{-1} + sum_{i<=m} Delta u_i <= u_max``, m < Nc (``Nc*nu``);
-2. soft upper output limits ``y~_j - s <= y~_max`` (``N*ny``);
-3. soft lower output limits ``y~_j + s >= y~_min`` (``N*ny``);
-4. ``s >= 0`` (``ny``).
+2. soft output limits, one two-sided row per predicted output,
+   ``y~_min <= y~_j - s_hi + s_lo <= y~_max`` (``N*ny``);
+3. ``s_hi, s_lo >= 0`` (``2 ny``).
+
+The slacks enter the cost as :math:`\rho_2 \|s\|^2 + \rho_1 \mathbf 1^T s` with large
+weights, so they are zero whenever the limits can be met and the QP is always feasible.
 
 OSQP is set up once with the full (dense) sparsity pattern of P (upper triangle) and A, structural
 zeros stored explicitly, and each step only calls ``update(q, l, u, Px, Ax)``; it is warm-started
@@ -59,6 +63,8 @@ import osqp
 import scipy.sparse as sp
 
 from dfls_ros.units import KGF
+
+_OK_STATUS = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
 __all__ = ["AffineModel", "CondensedQP", "MPCSettings", "QPResult", "prediction_matrices"]
 
@@ -182,6 +188,17 @@ class AffineModel:
     u_prev: np.ndarray
 
 
+def _cs_blocks(A: np.ndarray, C: np.ndarray, n2: int) -> np.ndarray:
+    """``C S_k`` for k = 1 .. n2, ``S_k = I + A + ... + A^{k-1}``: (n2, ny, nx)."""
+    nx = A.shape[0]
+    S = np.empty((n2, nx, nx))
+    S[0] = np.eye(nx)
+    for k in range(1, n2):
+        np.matmul(A, S[k - 1], out=S[k])
+        S[k].flat[:: nx + 1] += 1.0
+    return C @ S
+
+
 def prediction_matrices(
     A: np.ndarray, B: np.ndarray, C: np.ndarray, c: np.ndarray, n2: int, nc: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -195,17 +212,10 @@ def prediction_matrices(
     free : (n2, ny) array
         ``C (S_j - I) c`` for j = 1 .. n2.
     """
-    nx = A.shape[0]
-    S = np.empty((n2, nx, nx))
-    S[0] = np.eye(nx)
-    for k in range(1, n2):
-        S[k] = A @ S[k - 1]
-        S[k].flat[:: nx + 1] += 1.0
-    CS = C @ S  # (n2, ny, nx)
+    CS = _cs_blocks(A, C, n2)
     csb = np.zeros((n2 + 1, C.shape[0], B.shape[1]))
-    csb[:n2] = CS @ B
-    free = CS @ c - C @ c
-    return csb, free
+    np.matmul(CS, B, out=csb[:n2])
+    return csb, CS @ c - C @ c
 
 
 @dataclass
@@ -241,7 +251,7 @@ class CondensedQP:
         self.s = s = settings
         self.nx, self.nu, self.ny = nx, 2, 2
         nu, ny, n2, nc = self.nu, self.ny, s.n2, s.nc
-        self.nv = nc * nu + ny  # decision variables
+        self.nv = nc * nu + 2 * ny  # decision variables
         self.nr = n2 * ny  # predicted outputs
         su = np.asarray(s.scale_u, dtype=float)
         sy = np.asarray(s.scale_y, dtype=float)
@@ -267,13 +277,13 @@ class CondensedQP:
         self._gscale = self._ky[:, None] / self._ku[None, :]  # (ny, nu)
         # --- constant parts of the constraint matrix
         nuc = nc * nu
-        m_rows = nuc + 2 * self.nr + ny
+        m_rows = nuc + self.nr + 2 * ny
         self.m = m_rows
         Ad = np.zeros((m_rows, self.nv))
         Ad[:nuc, :nuc] = np.kron(np.tril(np.ones((nc, nc))), np.eye(nu))  # scaled sums
-        Ad[nuc : nuc + self.nr, nuc:] = -np.tile(np.eye(ny), (n2, 1))
-        Ad[nuc + self.nr : nuc + 2 * self.nr, nuc:] = np.tile(np.eye(ny), (n2, 1))
-        Ad[nuc + 2 * self.nr :, nuc:] = np.eye(ny)
+        Ad[nuc : nuc + self.nr, nuc : nuc + ny] = -np.tile(np.eye(ny), (n2, 1))  # s_hi
+        Ad[nuc : nuc + self.nr, nuc + ny :] = np.tile(np.eye(ny), (n2, 1))  # s_lo
+        Ad[nuc + self.nr :, nuc:] = np.eye(2 * ny)
         self._Ad = Ad
         # sparsity patterns: dense, structural zeros kept explicitly
         pat_a = sp.csc_matrix(np.ones_like(Ad))
@@ -281,12 +291,12 @@ class CondensedQP:
         pat_p = sp.triu(sp.csc_matrix(np.ones((self.nv, self.nv))), format="csc")
         self._p_rows, self._p_cols = self._csc_index(pat_p)
         self._Pd = np.zeros((self.nv, self.nv))
-        self._Pd[nuc:, nuc:] = 2.0 * s.slack_quadratic * np.eye(ny)
+        self._Pd[nuc:, nuc:] = 2.0 * s.slack_quadratic * np.eye(2 * ny)
         self._q = np.zeros(self.nv)
         self._q[nuc:] = s.slack_linear
         self._l = np.full(m_rows, -np.inf)
         self._u = np.full(m_rows, np.inf)
-        self._l[nuc + 2 * self.nr :] = 0.0
+        self._l[nuc + self.nr :] = 0.0
         self._xi_eye = 2.0 * s.xi * np.eye(nuc)
         # a neutral problem to set up with (its values are replaced before every solve)
         self._Pd[:nuc, :nuc] = self._xi_eye
@@ -315,8 +325,24 @@ class CondensedQP:
             opts["time_limit"] = s.time_limit
         opts.update(s.extra)
         self.solver.setup(P0, self._q.copy(), A0, l0, u0, **opts)
+        inf = float(self.solver.constant("OSQP_INFTY"))
+        self._l[np.isinf(self._l)] = -inf
+        self._u[np.isinf(self._u)] = inf
+        self._ext = self._probe_extension()
         self._z_prev: np.ndarray | None = None
+        self._last_abc: tuple = (None, None, None)
+        self._G = np.zeros((self.nr, nuc))
+        self._free_cs = np.zeros((n2, ny, nx))
+        self._csb = np.zeros((n2 + 1, ny, nu))  # last row stays zero (structural zeros of G)
         self._fail_next = 0  # test hook: number of upcoming solves to report as failed
+
+    def _probe_extension(self) -> Any:
+        """The osqp extension solver object if it has the calls we use, else None."""
+        ext = getattr(self.solver, "_solver", None)
+        needed = ("update_data_vec", "update_data_mat", "warm_start", "solve", "solution", "info")
+        if ext is None or not all(hasattr(ext, n) for n in needed):
+            return None
+        return ext
 
     @staticmethod
     def _csc_index(m: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
@@ -333,60 +359,68 @@ class CondensedQP:
         model : AffineModel
         reference : (n2, 2) array
             [thrust N, lambda] for j = 1 .. n2.
+
+        If ``model.A``, ``B`` and ``C`` are the very objects of the previous call (a frozen
+        model), G, P and A are reused and only q, l, u are updated.
         """
         s = self.s
         n2, nc, nu = s.n2, s.nc, self.nu
         nuc = nc * nu
-        csb, free = prediction_matrices(model.A, model.B, model.C, model.c, n2, nc)
-        csb *= self._gscale  # scaled outputs per scaled input moves
-        G = csb[self._gidx].transpose(0, 2, 1, 3).reshape(self.nr, nuc)
+        same = (model.A is self._last_abc[0] and model.B is self._last_abc[1]
+                and model.C is self._last_abc[2])
+        if same:
+            CS = self._free_cs
+            G = self._G
+        else:
+            CS = _cs_blocks(model.A, model.C, n2)
+            csb = self._csb
+            np.matmul(CS, model.B, out=csb[:n2])
+            csb[:n2] *= self._gscale  # scaled outputs per scaled input moves
+            G = csb[self._gidx].transpose(0, 2, 1, 3).reshape(self.nr, nuc)
+        free = CS @ model.c - model.C @ model.c
         yf = ((free + model.y1) * self._ky + self._oy).reshape(-1)  # scaled free response
         rs = (np.asarray(reference, dtype=float) * self._ky + self._oy).reshape(-1)
-        return self._solve_scaled(G, yf, rs, np.asarray(model.u_prev, dtype=float))
+        res = self._solve_scaled(G, yf, rs, np.asarray(model.u_prev, dtype=float),
+                                 update_matrices=not same)
+        if not same:
+            self._G = G
+            self._free_cs = CS
+            self._last_abc = (model.A, model.B, model.C)
+        return res
 
     def _solve_scaled(
-        self, G: np.ndarray, yf: np.ndarray, rs: np.ndarray, u_prev: np.ndarray
+        self, G: np.ndarray, yf: np.ndarray, rs: np.ndarray, u_prev: np.ndarray,
+        update_matrices: bool = True,
     ) -> QPResult:
         s = self.s
         nc, nu, ny, nr = s.nc, self.nu, self.ny, self.nr
         nuc = nc * nu
         wG = G * self._w[:, None]
-        H = G.T @ wG
-        H *= 2.0
-        H += self._xi_eye
-        self._Pd[:nuc, :nuc] = H
+        if update_matrices:
+            H = G.T @ wG
+            H *= 2.0
+            H += self._xi_eye
+            self._Pd[:nuc, :nuc] = H
+            self._Ad[nuc : nuc + nr, :nuc] = G
         self._q[:nuc] = 2.0 * (yf - rs) @ wG
-        Ad = self._Ad
-        Ad[nuc : nuc + nr, :nuc] = G
-        Ad[nuc + nr : nuc + 2 * nr, :nuc] = G
-        du_lo = np.tile((self._umin - u_prev) * self._ku, nc)
-        du_hi = np.tile((self._umax - u_prev) * self._ku, nc)
-        self._l[:nuc] = du_lo
-        self._u[:nuc] = du_hi
+        lo = (self._umin - u_prev) * self._ku
+        hi = (self._umax - u_prev) * self._ku
+        self._l[:nuc] = np.tile(lo, nc)
+        self._u[:nuc] = np.tile(hi, nc)
         self._u[nuc : nuc + nr] = self._ymax_s - yf
-        self._l[nuc + nr : nuc + 2 * nr] = self._ymin_s - yf
-        self.solver.update(
-            q=self._q,
-            l=self._l,
-            u=self._u,
-            Px=self._Pd[self._p_rows, self._p_cols],
-            Ax=Ad[self._a_rows, self._a_cols],
-        )
+        self._l[nuc : nuc + nr] = self._ymin_s - yf
+        Px = self._Pd[self._p_rows, self._p_cols] if update_matrices else None
+        Ax = self._Ad[self._a_rows, self._a_cols] if update_matrices else None
+        z0 = None
         if self._z_prev is not None:  # shifted previous plan as the primal warm start
-            z0 = np.empty(self.nv)
+            z0 = np.zeros(self.nv)
             z0[: nuc - nu] = self._z_prev[nu:nuc]
-            z0[nuc - nu : nuc] = 0.0
-            z0[nuc:] = 0.0
-            self.solver.warm_start(x=z0)
-        res = self.solver.solve(raise_error=False)
-        info = res.info
+        z, info = self._run_osqp(Px, Ax, z0)
         status = str(info.status)
-        z = res.x
         ok = (
-            info.status_val
-            in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+            info.status_val in _OK_STATUS
             and z is not None
-            and bool(np.all(np.isfinite(z)))
+            and bool(np.isfinite(z).all())
         )
         if self._fail_next > 0:
             self._fail_next -= 1
@@ -396,17 +430,47 @@ class CondensedQP:
             nan = np.full((nc, nu), np.nan)
             return QPResult(False, nan, nan, np.full((s.n2, ny), np.nan), np.full(ny, np.nan),
                             status, int(info.iter), float(info.run_time))
-        self._z_prev = z.copy()
+        self._z_prev = z
         du = (z[:nuc] / self._ku_rep).reshape(nc, nu)
         u_plan = u_prev + np.cumsum(du, axis=0)
         y_s = (yf + G @ z[:nuc]).reshape(s.n2, ny)
         y_pred = (y_s - self._oy) / self._ky
-        return QPResult(True, du, u_plan, y_pred, z[nuc:].copy(), status, int(info.iter),
+        slack = z[nuc : nuc + ny] + z[nuc + ny :]
+        return QPResult(True, du, u_plan, y_pred, slack, status, int(info.iter),
                         float(info.run_time))
+
+    def _run_osqp(self, Px: np.ndarray | None, Ax: np.ndarray | None,
+                  z0: np.ndarray | None) -> tuple[np.ndarray | None, Any]:
+        """update + warm start + solve.
+
+        osqp-python's public ``update``/``solve`` wrap the C calls in bookkeeping for its
+        derivative feature (info copied into a namespace, infinities clamped, caches): ~60 us
+        of the ~130 us per step here. When the extension object is reachable, call it directly
+        (bounds are kept finite at +-OSQP_INFTY by this class); otherwise use the public API.
+        """
+        ext = self._ext
+        if ext is not None:
+            ext.update_data_vec(q=self._q, l=self._l, u=self._u)
+            if Px is not None:
+                ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+            if z0 is not None:
+                ext.warm_start(z0, None)
+            ext.solve()
+            x = ext.solution.x
+            return (None if x is None else np.array(x)), ext.info
+        kw: dict[str, Any] = {"q": self._q, "l": self._l, "u": self._u}
+        if Px is not None:
+            kw.update(Px=Px, Ax=Ax)
+        self.solver.update(**kw)
+        if z0 is not None:
+            self.solver.warm_start(x=z0)
+        res = self.solver.solve(raise_error=False)
+        return res.x, res.info
 
     def reset(self) -> None:
         """Forget the warm start (e.g. after a fallback or a mode change)."""
         self._z_prev = None
+        self._last_abc = (None, None, None)
 
     def inject_failures(self, n: int) -> None:
         """Report the next ``n`` solves as failed (for testing the fallback path)."""
