@@ -1,0 +1,218 @@
+"""Two hosts on one machine: controller and bench in two network namespaces, DDS over a veth.
+
+The test makes two namespaces joined by one veth pair (the only addresses they have, plus their
+own loopback), runs bench_device + bench_driver + a monitor in the bench namespace and a
+stand-in controller (test/bench_netns_agent.py: 10 Hz commands, telemetry watchdog, Trigger
+calls) in the controller namespace, then cuts the veth:
+
+* the graph works across the namespaces (telemetry one way, commands and services the other);
+* cutting the link puts the bench in its safe state within its watchdog time and the
+  controller in ERROR (no telemetry);
+* restoring it brings telemetry and commands back, but the bench moves only after re-arming.
+
+Skipped, with the reason, where network namespaces cannot be created (not root, no CAP_NET_ADMIN,
+no ``ip``). DDS: ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` (multicast discovery on the veth) and
+``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``, so that Fast DDS's shared-memory transport, which ignores
+network namespaces, cannot carry the traffic past the cut.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+from proc_utils import output, start_process, stop_process, wait_for
+
+ROOT = Path(__file__).resolve().parents[1]
+AGENT = Path(__file__).resolve().parent / "bench_netns_agent.py"
+PY = sys.executable
+SAFE_THROTTLE = 0.05
+WATCHDOG = 0.5  # s, device command timeout
+BENCH_IP, CTRL_IP = "10.237.0.1", "10.237.0.2"
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=20,
+                          check=check)
+
+
+class Netns:
+    """Two namespaces and a veth pair between them; removed by :meth:`close`."""
+
+    def __init__(self) -> None:
+        tag = f"{os.getpid() % 100000}"
+        self.bench, self.ctrl = f"dflsb{tag}", f"dflsc{tag}"
+        self.vb, self.vc = f"dvb{tag}", f"dvc{tag}"
+        self.made: list[str] = []
+        for ns in (self.bench, self.ctrl):
+            _ip("netns", "add", ns)
+            self.made.append(ns)
+        _ip("link", "add", self.vb, "type", "veth", "peer", "name", self.vc)
+        _ip("link", "set", self.vb, "netns", self.bench)
+        _ip("link", "set", self.vc, "netns", self.ctrl)
+        for ns, dev, addr in ((self.bench, self.vb, BENCH_IP), (self.ctrl, self.vc, CTRL_IP)):
+            _ip("-n", ns, "addr", "add", f"{addr}/30", "dev", dev)
+            _ip("-n", ns, "link", "set", "lo", "up")
+            _ip("-n", ns, "link", "set", dev, "up")
+            self._routes(ns, dev)
+
+    @staticmethod
+    def _routes(ns: str, dev: str) -> None:
+        # multicast (DDS discovery) has no route in a bare namespace
+        _ip("-n", ns, "route", "replace", "224.0.0.0/4", "dev", dev)
+
+    def cut(self) -> None:
+        _ip("-n", self.ctrl, "link", "set", self.vc, "down")
+
+    def restore(self) -> None:
+        _ip("-n", self.ctrl, "link", "set", self.vc, "up")
+        self._routes(self.ctrl, self.vc)
+        self._routes(self.bench, self.vb)  # routes over a downed link may have been flushed
+
+    def exec(self, ns: str) -> list[str]:
+        return ["ip", "netns", "exec", ns]
+
+    def close(self) -> None:
+        for ns in self.made:
+            _ip("netns", "del", ns, check=False)
+
+
+@pytest.fixture
+def netns():
+    if shutil.which("ip") is None:
+        pytest.skip("network namespaces: the 'ip' tool (iproute2) is not installed")
+    probe = f"dflsprobe{os.getpid() % 100000}"
+    r = _ip("netns", "add", probe, check=False)
+    if r.returncode != 0:
+        pytest.skip(f"network namespaces not available here: 'ip netns add' failed: "
+                    f"{r.stderr.strip() or r.stdout.strip()} (needs root / CAP_NET_ADMIN)")
+    _ip("netns", "del", probe, check=False)
+    ns = Netns()
+    try:
+        yield ns
+    finally:
+        ns.close()
+
+
+class Lines:
+    """Parsed stdout lines of an agent."""
+
+    def __init__(self, proc: subprocess.Popen[bytes]) -> None:
+        self.proc = proc
+
+    def events(self, kind: str) -> list[list[str]]:
+        out, _ = output(self.proc)
+        return [ln.split(" ", 4)[1:] for ln in out.splitlines() if ln.startswith(kind + " ")]
+
+    def tel(self) -> list[tuple[float, float]]:
+        return [(float(t), float(v)) for t, v in self.events("tel")]
+
+
+def _start_ctrl(env: dict[str, str], prefix: list[str]) -> subprocess.Popen[bytes]:
+    """Like proc_utils.start_process, but with a stdin pipe for ``call`` lines."""
+    out = tempfile.NamedTemporaryFile(prefix="dfls_proc_", suffix=".out", delete=False)
+    err = tempfile.NamedTemporaryFile(prefix="dfls_proc_", suffix=".err", delete=False)
+    try:
+        proc = subprocess.Popen([*prefix, PY, str(AGENT), "--mode", "ctrl", "--cmd", "0.45",
+                                 "0.003"], env=env, cwd=ROOT, stdin=subprocess.PIPE,
+                                stdout=out, stderr=err, start_new_session=True)
+    finally:
+        out.close()
+        err.close()
+    proc.stdout_path = Path(out.name)  # type: ignore[attr-defined]
+    proc.stderr_path = Path(err.name)  # type: ignore[attr-defined]
+    return proc
+
+
+def _call(proc: subprocess.Popen[bytes], name: str) -> None:
+    assert proc.stdin is not None
+    proc.stdin.write(f"call {name}\n".encode())
+    proc.stdin.flush()
+
+
+@pytest.mark.timeout(120)
+def test_two_namespaces_over_dds_link_cut_and_restore(netns: Netns, ros_env, tmp_path):
+    env = dict(ros_env)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
+    env["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
+    env.pop("ROS_STATIC_PEERS", None)
+    sup = tmp_path / "supervisor.yaml"
+    sup.write_text("supervisor:\n  lambda_min: 0.01\n  lambda_max: 100.0\n")
+    bench = netns.exec(netns.bench)
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        dev = start_process([*bench, PY, "-m", "dfls_ros.drivers.bench_device", "--port",
+                             "47810", "--peer", "127.0.0.1:47811", "--supervisor-config",
+                             str(sup)], env=env, cwd=ROOT)
+        procs.append(dev)
+        drv = start_process([*bench, PY, "-m", "dfls_ros.drivers.bench_driver", "--ros-args",
+                             "--params-file", str(ROOT / "config" / "bench_driver.yaml"),
+                             "-p", "diagnostics_period:=0.2"], env=env, cwd=ROOT)
+        procs.append(drv)
+        mon_p = start_process([*bench, PY, str(AGENT), "--mode", "monitor"], env=env, cwd=ROOT)
+        procs.append(mon_p)
+        ctrl_p = _start_ctrl(env, netns.exec(netns.ctrl))
+        procs.append(ctrl_p)
+        mon, ctrl = Lines(mon_p), Lines(ctrl_p)
+
+        def alive() -> str:
+            return "; ".join(f"{p.args[4:7]} rc={p.poll()} err={output(p)[1][-400:]!r}"
+                             for p in procs)
+
+        # the graph works across the namespaces: telemetry reaches the controller
+        wait_for(lambda: len(ctrl.tel()) >= 5, 40.0,
+                 message=lambda: f"telemetry in the controller namespace: {alive()}")
+        assert all(v == SAFE_THROTTLE for _, v in mon.tel())  # disarmed: commands ignored
+        # the arming service, called from the controller namespace
+        _call(ctrl_p, "arm")
+        srv = wait_for(lambda: ctrl.events("srv"), 30.0, message=lambda: f"arm reply: {alive()}")
+        assert srv[-1][1] == "arm" and srv[-1][2] == "True", srv
+        wait_for(lambda: mon.tel() and mon.tel()[-1][1] == pytest.approx(0.45), 15.0,
+                 message=lambda: f"bench follows the controller: {mon.tel()[-3:]}")
+
+        # cut the link
+        t_cut = time.monotonic()
+        netns.cut()
+        safe = wait_for(lambda: next(((t, v) for t, v in mon.tel()
+                                      if t > t_cut and v == SAFE_THROTTLE), None), 10.0,
+                        message="bench safe after the cut")
+        # the last command crossed the veth before t_cut; + DDS delivery and one 50 ms step
+        assert safe[0] - t_cut <= WATCHDOG + 0.3, safe[0] - t_cut
+        wait_for(lambda: any(float(t) > t_cut and s == "ERROR" for t, s in ctrl.events("state")),
+                 10.0, message="controller in ERROR (no telemetry)")
+        wait_for(lambda: any(float(t) > safe[0] and st == "DISARMED"
+                             for t, st, _ in mon.events("diag")), 10.0,
+                 message="bench reports DISARMED")
+
+        # restore: telemetry and commands flow again, the bench stays at idle until re-armed
+        t_back = time.monotonic()
+        netns.restore()
+        wait_for(lambda: any(float(t) > t_back and s == "OK" for t, s in ctrl.events("state")),
+                 30.0, message=lambda: f"telemetry back in the controller: {alive()}")
+
+        def forwarded_after_restore() -> bool:
+            d = [(float(t), int(n)) for t, _, n in mon.events("diag") if float(t) > t_back]
+            return len(d) >= 2 and d[-1][1] > d[0][1]
+
+        wait_for(forwarded_after_restore, 30.0, message="commands cross the veth again")
+        t_check = time.monotonic()
+        wait_for(lambda: len([t for t, _ in mon.tel() if t > t_check]) >= 20, 10.0,
+                 message="telemetry after restore")
+        assert all(v == SAFE_THROTTLE for t, v in mon.tel() if t > t_cut + 1.0)
+        n_srv = len(ctrl.events("srv"))
+        _call(ctrl_p, "arm")
+        wait_for(lambda: len(ctrl.events("srv")) > n_srv, 30.0, message="second arm reply")
+        assert ctrl.events("srv")[-1][2] == "True"
+        t_arm = time.monotonic()
+        wait_for(lambda: any(t > t_arm and v == pytest.approx(0.45) for t, v in mon.tel()),
+                 15.0, message="bench resumes only after re-arming")
+    finally:
+        codes = [stop_process(p) for p in reversed(procs)]
+    assert all(c == 0 for c in codes), [(p.args, c, output(p)[1][-500:])
+                                        for p, c in zip(reversed(procs), codes, strict=True)]
