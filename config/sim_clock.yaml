@@ -1,0 +1,9 @@
+# ROS 2 parameters of sim_clock (lockstep simulated time).
+sim_clock:
+  ros__parameters:
+    step_s: 0.05                # = the sensor period of engine_sim
+    speed: 0.0                  # 0 = as fast as possible; 1.0 = real time
+    duration_s: 0.0
+    participants: [engine_sim]
+    ack_timeout_s: 2.0
+    start_timeout_s: 30.0

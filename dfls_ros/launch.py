@@ -1,0 +1,521 @@
+"""``dfls-bench``: the emulated bench run (the main job behind ``make bench``).
+
+Starts every node as its own OS process with its ``config/<node>.yaml`` (plus a generated
+params file with this run's settings), waits until the graph is up, runs a profile (default:
+the paper's take-off preparation), records every topic to ``bags/<profile>_<timestamp>/``,
+stops everything cleanly and prints a summary: tracking error ranges beside the paper's, loop
+timing, the bag and the plots.
+
+Modes: real time (default; the profile starts by the reference node's ``~/start`` service once
+the graph is up) or ``--sim-time`` (lockstep ``/clock`` from ``sim_clock``; ``--speed X`` paces
+it, ``--max-speed`` runs as fast as the graph allows; two runs with the same seed give the same
+messages). Discovery defaults to this host only (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``)
+on a non-default domain (``--domain-id``, default 42), see ``docs/security.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from dfls_ros.paths import bags_dir, config_dir
+
+BENCH_NODES = ("engine_sim", "fan_sim")
+GRAPH_NODES = (*BENCH_NODES, "reference_profile", "ampc_controller")
+PAPER_RANGES = {"thrust_rel_err_pct": (-3.5, 1.0), "afr_rel_err_pct": (-2.1, 2.2)}
+DEFAULT_DOMAIN_ID = 42
+
+
+class LaunchError(RuntimeError):
+    """The graph could not be started or a node died (the message says which and why)."""
+
+
+# ---------------------------------------------------------------------------- processes
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log: Path
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            lines = self.log.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+
+def start_child(name: str, argv: list[str], env: dict[str, str], log_dir: Path) -> Child:
+    log = log_dir / f"{name}.log"
+    fh = open(log, "wb")
+    proc = subprocess.Popen(argv, env=env, stdout=fh, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+    fh.close()
+    return Child(name, proc, log)
+
+
+def stop_child(child: Child, timeout: float = 8.0) -> int | None:
+    """SIGINT (clean shutdown), then SIGTERM, then SIGKILL of its process group; bounded."""
+    for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
+        if child.proc.poll() is not None:
+            break
+        try:
+            os.killpg(child.proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            child.proc.wait(timeout=wait)
+        except subprocess.TimeoutExpired:
+            continue
+    return child.proc.poll()
+
+
+def node_argv(module: str, param_files: list[Path]) -> list[str]:
+    argv = [sys.executable, "-m", module, "--ros-args"]
+    for f in param_files:
+        argv += ["--params-file", str(f)]
+    return argv
+
+
+# ---------------------------------------------------------------------------- the monitor
+@dataclass
+class RunData:
+    """What the launcher's monitor node saw (for the summary; the bag has everything)."""
+
+    truth: list[tuple[int, float, float, float, float, float, float]] = field(
+        default_factory=list)   # t_ns, speed, torque, lambda, thrust(map), tps, fuel
+    thrust_truth: dict[int, float] = field(default_factory=dict)
+    thrust_meas: dict[int, float] = field(default_factory=dict)
+    lambda_meas: dict[int, float] = field(default_factory=dict)
+    reference: dict[int, tuple[float, float]] = field(default_factory=dict)
+    commands: list[tuple[int, float, float]] = field(default_factory=list)  # recv ns, u
+    solve_ms: list[float] = field(default_factory=list)
+    latency_ms: list[float] = field(default_factory=list)
+    control_ns: list[int] = field(default_factory=list)
+    fallbacks: int = 0
+    safe_periods: int = 0
+    profile_start_ns: int | None = None
+    clock_ns: int = 0
+
+
+def make_monitor(data: RunData):
+    """An rclpy node in the launcher's process that collects the summary's signals."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.node import Node
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Header
+
+    from dfls_ros.interface import load_interface, stamp_to_ns
+    from dfls_ros.nodes.engine_sim import TRUTH_TOPIC
+    from dfls_ros.nodes.fan_sim import THRUST_TRUTH_TOPIC
+    from dfls_ros.nodes.reference_profile import PROFILE_START_TOPIC
+
+    bi = load_interface()
+    node = Node("dfls_bench_monitor")
+    reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+
+    def truth_cb(msg: JointState) -> None:
+        p = list(msg.position)
+        data.truth.append((stamp_to_ns(msg.header.stamp), p[0], p[1], p[2], p[3], p[4], p[5]))
+
+    def thrust_truth_cb(msg: Any) -> None:
+        data.thrust_truth[stamp_to_ns(msg.header.stamp)] = float(msg.wrench.force.z)
+
+    def thrust_cb(msg: Any) -> None:
+        data.thrust_meas[stamp_to_ns(msg.header.stamp)] = bi.decode("/dfls/fan/thrust",
+                                                                    msg)["thrust"]
+
+    def lambda_cb(msg: Any) -> None:
+        data.lambda_meas[node.get_clock().now().nanoseconds] = float(msg.data)
+
+    def ref_cb(msg: Any) -> None:
+        _, times, values = bi.decode_trajectory("/dfls/reference", msg)
+        for t, v in zip(times.tolist(), values.tolist(), strict=True):
+            data.reference[int(t)] = (v[0], v[1])
+
+    def cmd_cb(msg: Any) -> None:
+        d = list(msg.data)
+        if len(d) == 2:
+            data.commands.append((time.monotonic_ns(), 100.0 * d[0], d[1]))
+
+    def diag_cb(msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            if st.name != "ampc_controller":
+                continue
+            kv = {k.key: k.value for k in st.values}
+            for key, dest in (("solve_ms", data.solve_ms), ("latency_ms", data.latency_ms)):
+                try:
+                    dest.append(float(kv[key]))
+                except (KeyError, ValueError):
+                    pass
+            try:
+                data.control_ns.append(int(kv["control_time_ns"]))
+                data.fallbacks = int(kv.get("fallbacks", data.fallbacks))
+                data.safe_periods = int(kv.get("safe_periods", data.safe_periods))
+            except (KeyError, ValueError):
+                pass
+
+    def start_cb(msg: Header) -> None:
+        data.profile_start_ns = stamp_to_ns(msg.stamp)
+
+    def clock_cb(msg: Clock) -> None:
+        data.clock_ns = stamp_to_ns(msg.clock)
+
+    node.create_subscription(JointState, TRUTH_TOPIC, truth_cb, reliable)
+    node.create_subscription(bi.msg_type("/dfls/fan/thrust"), THRUST_TRUTH_TOPIC,
+                             thrust_truth_cb, reliable)
+    node.create_subscription(bi.msg_type("/dfls/fan/thrust"), "/dfls/fan/thrust", thrust_cb,
+                             bi.qos("/dfls/fan/thrust"))
+    node.create_subscription(bi.msg_type("/dfls/engine/lambda"), "/dfls/engine/lambda",
+                             lambda_cb, bi.qos("/dfls/engine/lambda"))
+    node.create_subscription(bi.msg_type("/dfls/reference"), "/dfls/reference", ref_cb,
+                             bi.qos("/dfls/reference"))
+    node.create_subscription(bi.msg_type("/dfls/cmd/actuators"), "/dfls/cmd/actuators",
+                             cmd_cb, bi.qos("/dfls/cmd/actuators"))
+    node.create_subscription(DiagnosticArray, "/diagnostics", diag_cb, 50)
+    node.create_subscription(Header, PROFILE_START_TOPIC, start_cb,
+                             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    node.create_subscription(Clock, "/clock", clock_cb, reliable)
+    return node
+
+
+def summarise(data: RunData, t_skip: float = 2.0) -> dict[str, Any]:
+    """Tracking metrics of the run (dfls_ros.metrics, the same keys as dfls-sim --json)."""
+    from dfls_ros.metrics import percentiles_ms, tracking_metrics
+
+    if not data.truth or data.profile_start_ns is None or not data.reference:
+        raise LaunchError("the run produced no data to summarise (see the node logs)")
+    rows = np.array(data.truth, dtype=float)
+    t_ns = rows[:, 0].astype(np.int64)
+    keep = t_ns >= data.profile_start_ns
+    rows, t_ns = rows[keep], t_ns[keep]
+    ref_t = np.array(sorted(data.reference), dtype=np.int64)
+    ref_v = np.array([data.reference[t] for t in ref_t.tolist()])
+    ref = np.column_stack([np.interp(t_ns, ref_t, ref_v[:, j]) for j in range(2)])
+    thrust = np.array([data.thrust_truth.get(int(t), r) for t, r in zip(t_ns, rows[:, 4],
+                                                                         strict=True)])
+    out = np.column_stack([thrust, rows[:, 3]])
+    t = (t_ns - data.profile_start_ns) * 1e-9
+    m = tracking_metrics(t, ref, out, inputs=rows[:, 5:7],
+                         step_s=np.asarray(data.solve_ms) * 1e-3, fallbacks=data.fallbacks,
+                         t_skip=t_skip)
+    m["safe_periods"] = data.safe_periods
+    m["sensor_to_command_ms"] = percentiles_ms(np.asarray(data.latency_ms) * 1e-3)
+    if len(data.commands) > 2:
+        gaps = np.diff([c[0] for c in data.commands]) * 1e-9
+        m["command_period_wall_ms"] = percentiles_ms(gaps)
+    if len(data.control_ns) > 2:
+        periods = np.diff(np.array(data.control_ns, dtype=np.int64)) * 1e-9
+        m["control_period_jitter_ms"] = percentiles_ms(np.abs(periods - 0.1))
+    m["commands_nonfinite"] = int(sum(not (math.isfinite(c[1]) and math.isfinite(c[2]))
+                                      for c in data.commands))
+    return m
+
+
+def print_summary(m: dict[str, Any], args: argparse.Namespace, run_dir: Path | None) -> None:
+    def rng(key: str) -> str:
+        v = m.get(key, {})
+        return f"{v.get('min', float('nan')):+.2f} % .. {v.get('max', float('nan')):+.2f} %"
+
+    p_t, p_a = PAPER_RANGES["thrust_rel_err_pct"], PAPER_RANGES["afr_rel_err_pct"]
+    lines = [
+        "",
+        f"== dfls-bench: {args.profile} / {args.controller} / "
+        f"{'sim time' if args.sim_time else 'real time'} ==",
+        f"thrust relative error  {rng('thrust_rel_err_pct'):>22}   paper {p_t[0]:+.1f} % .. "
+        f"{p_t[1]:+.1f} %",
+        f"AFR relative error     {rng('afr_rel_err_pct'):>22}   paper {p_a[0]:+.1f} % .. "
+        f"{p_a[1]:+.1f} %",
+        f"thrust RMSE {m['thrust_rmse_kgf']:.3f} kgf, AFR RMSE {m['afr_rmse']:.4f}, "
+        f"diverged: {m['diverged']}, fallbacks: {m['fallbacks']}, "
+        f"safe periods: {m['safe_periods']}",
+        f"controller step  p50 {m['step_ms']['p50']:.2f} ms  p99 {m['step_ms']['p99']:.2f} ms",
+        f"sensor->command  p50 {m['sensor_to_command_ms']['p50']:.2f} ms  "
+        f"p99 {m['sensor_to_command_ms']['p99']:.2f} ms",
+    ]
+    if "control_period_jitter_ms" in m:
+        j = m["control_period_jitter_ms"]
+        lines.append(f"control period jitter  p50 {j['p50']:.2f} ms  p99 {j['p99']:.2f} ms")
+    if run_dir is not None:
+        lines.append(f"run directory: {run_dir}")
+    print("\n".join(lines), flush=True)
+
+
+# ---------------------------------------------------------------------------- the run
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="dfls-bench",
+        description="Run the emulated DFLS bench: every node in its own process, a reference "
+                    "profile, all traffic recorded to an MCAP bag, a summary at the end.")
+    ap.add_argument("--profile", default="takeoff_preparation",
+                    help="profile name in config/profiles/ or a YAML file")
+    ap.add_argument("--controller", default="ampc",
+                    help="ampc | ampc-paper | ampc-speed | linear-mpc | sl-mpc | pi-lut")
+    ap.add_argument("--duration", type=float, help="run length [s] (default: the profile's)")
+    ap.add_argument("--plant-params", help="YAML overriding the simulated plant's parameters "
+                                           "(the controller keeps its model)")
+    ap.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    ap.add_argument("--no-record", action="store_true", help="do not record a bag")
+    ap.add_argument("--sim-time", action="store_true", help="lockstep simulated time (/clock)")
+    speed = ap.add_mutually_exclusive_group()
+    speed.add_argument("--speed", type=float, default=1.0,
+                       help="sim-time pacing: sim seconds per wall second (default 1)")
+    speed.add_argument("--max-speed", action="store_true",
+                       help="sim time as fast as the graph allows")
+    ap.add_argument("--out", help="run directory (default bags/<profile>_<timestamp>)")
+    ap.add_argument("--json", help="write the summary metrics JSON here ('-' = stdout)")
+    ap.add_argument("--domain-id", type=int,
+                    help=f"ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or {DEFAULT_DOMAIN_ID})")
+    ap.add_argument("--live", action="store_true", help="also start the Foxglove bridge")
+    ap.add_argument("--startup-timeout", type=float, default=60.0,
+                    help="wall-clock bound on the graph coming up [s]")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+def _write_params(path: Path, node: str, params: dict[str, Any]) -> Path:
+    path.write_text(yaml.safe_dump({node: {"ros__parameters": params}}, sort_keys=False))
+    return path
+
+
+def _env(args: argparse.Namespace) -> dict[str, str]:
+    env = dict(os.environ)
+    if args.domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(args.domain_id)
+    env.setdefault("ROS_DOMAIN_ID", str(DEFAULT_DOMAIN_ID))
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from dfls_ros.control.baselines import steady_state_inputs
+    from dfls_ros.plant import DFLSPlant, load_plant_params
+    from dfls_ros.profiles import load_profile
+
+    profile = load_profile(args.profile)
+    duration = float(args.duration if args.duration is not None else profile.duration_s)
+    if not duration > 0:
+        raise LaunchError("--duration must be > 0")
+    plant_file = str(Path(args.plant_params).resolve()) if args.plant_params else ""
+    bench = DFLSPlant(load_plant_params(overrides=plant_file or None))
+    u0 = steady_state_inputs(bench, *profile.value(0.0))
+    stamp = datetime.now().strftime("%Y%m%d_%H%M%S")
+    run_dir = Path(args.out) if args.out else bags_dir() / f"{profile.name}_{stamp}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "logs").mkdir(exist_ok=True)
+    pdir = run_dir / "params"
+    pdir.mkdir(exist_ok=True)
+    sim = bool(args.sim_time)
+    common = {"use_sim_time": sim}
+    overrides = {
+        "engine_sim": {**common, "plant_params": plant_file, "initial_tps_pct": float(u0[0]),
+                       "initial_fuel_kg_s": float(u0[1]), "lockstep": sim,
+                       "seed": int(args.seed)},
+        "fan_sim": {**common, "plant_params": plant_file, "seed": int(args.seed) + 1000,
+                    "profile": args.profile},
+        "reference_profile": {**common, "profile": args.profile, "autostart": sim},
+        "ampc_controller": {**common, "controller": args.controller, "lockstep": sim,
+                            "initial_tps_pct": float(u0[0]),
+                            "initial_fuel_kg_s": float(u0[1])},
+    }
+    env = _env(args)
+    children: list[Child] = []
+    rclpy.init(args=None, domain_id=int(env["ROS_DOMAIN_ID"]))
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    data = RunData()
+    monitor = make_monitor(data)
+    executor = SingleThreadedExecutor()
+    executor.add_node(monitor)
+    try:
+        if not args.no_record:
+            if importlib.util.find_spec("dfls_ros.bag.recorder") is None:
+                print("dfls-bench: recorder not available; running without a bag",
+                      file=sys.stderr)
+                args.no_record = True
+            else:
+                rec = _write_params(pdir / "mcap_recorder.yaml", "mcap_recorder", {
+                    **common, "output": str(run_dir / "bag"),
+                    "custom_data": [f"profile={profile.name}", f"controller={args.controller}",
+                                    f"seed={args.seed}",
+                                    f"plant_params={plant_file or 'nominal'}",
+                                    f"mode={'sim_time' if sim else 'real_time'}",
+                                    f"package_version={_version()}"]})
+                children.append(start_child("mcap_recorder",
+                                            node_argv("dfls_ros.bag.recorder", [rec]), env,
+                                            run_dir / "logs"))
+        for name in GRAPH_NODES:
+            files = [config_dir() / f"{name}.yaml",
+                     _write_params(pdir / f"{name}.yaml", name, overrides[name])]
+            children.append(start_child(name, node_argv(f"dfls_ros.nodes.{name}", files), env,
+                                        run_dir / "logs"))
+        if args.live:
+            children.append(start_child("foxglove_bridge", [sys.executable, "-m",
+                                                            "dfls_ros.live"], env,
+                                        run_dir / "logs"))
+        _wait_for_graph(monitor, executor, children, args.startup_timeout, sim)
+        if sim:
+            clock = _write_params(pdir / "sim_clock.yaml", "sim_clock", {
+                "speed": 0.0 if args.max_speed else float(args.speed),
+                "duration_s": duration})
+            children.append(start_child("sim_clock", node_argv(
+                "dfls_ros.nodes.sim_clock", [config_dir() / "sim_clock.yaml", clock]), env,
+                run_dir / "logs"))
+        else:
+            _call_start(monitor, executor, children)
+        wall0 = time.monotonic()
+        _run_until(monitor, executor, children, data, duration, sim, args, wall0)
+    finally:
+        # stop the clock and the graph first, the recorder last (it sees the final messages)
+        for child in sorted(children, key=lambda c: c.name == "mcap_recorder"):
+            stop_child(child)
+        executor.shutdown()
+        monitor.destroy_node()
+        rclpy.try_shutdown()
+    failed = [c for c in children if c.proc.returncode not in (0, -2, None)]
+    for c in failed:
+        print(f"dfls-bench: {c.name} exited with {c.proc.returncode}; log {c.log}",
+              file=sys.stderr)
+    metrics = summarise(data)
+    metrics.update(profile=profile.name, controller=args.controller, seed=args.seed,
+                   duration_s=duration, mode="sim_time" if sim else "real_time",
+                   wall_s=time.monotonic() - wall0, run_dir=str(run_dir))
+    if not args.no_record:
+        metrics["bag"] = str(run_dir / "bag")
+    (run_dir / "summary.json").write_text(json.dumps(metrics, indent=2, default=float))
+    return metrics
+
+
+def _version() -> str:
+    from dfls_ros import __version__
+
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=5, cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        rev = ""
+    return f"{__version__}+{rev}" if rev else __version__
+
+
+def _check_children(children: list[Child]) -> None:
+    for c in children:
+        if c.proc.poll() is not None:
+            raise LaunchError(f"{c.name} exited with code {c.proc.returncode} during the run:\n"
+                              f"{c.tail()}")
+
+
+def _wait_for_graph(monitor, executor, children, timeout: float, sim: bool) -> None:
+    """Until every contract topic has its publisher and the controller listens (bounded)."""
+    from dfls_ros.interface import load_interface
+
+    bi = load_interface()
+    need = [t.name for t in bi.topics.values() if t.direction != "controller_to_observer"]
+    deadline = time.monotonic() + timeout
+    while True:
+        _check_children(children)
+        missing = [t for t in need if monitor.count_publishers(t) == 0]
+        if not missing and monitor.count_subscribers("/dfls/fan/thrust") >= 2:
+            if not sim or monitor.count_subscribers("/clock") >= len(GRAPH_NODES):
+                return
+        if time.monotonic() > deadline:
+            raise LaunchError(f"graph not up after {timeout:.0f} s; no publisher on {missing}")
+        executor.spin_once(timeout_sec=0.1)
+
+
+def _call_start(monitor, executor, children) -> None:
+    from std_srvs.srv import Trigger
+
+    client = monitor.create_client(Trigger, "/reference_profile/start")
+    deadline = time.monotonic() + 20.0
+    while not client.wait_for_service(timeout_sec=0.2):
+        _check_children(children)
+        if time.monotonic() > deadline:
+            raise LaunchError("reference_profile/start service did not appear")
+    future = client.call_async(Trigger.Request())
+    executor.spin_until_future_complete(future, timeout_sec=10.0)
+    if not future.done() or not future.result().success:
+        raise LaunchError("could not start the profile")
+
+
+def _run_until(monitor, executor, children, data: RunData, duration: float, sim: bool,
+               args: argparse.Namespace, wall0: float) -> None:
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        mode = "sim" if sim else "real"
+        bar = tqdm(total=round(duration, 1), unit="s", desc=f"{args.profile} ({mode})",
+                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
+    limit = wall0 + duration * (1.0 if not sim or args.max_speed else 1.0 / args.speed) * 4 + 60
+    try:
+        while True:
+            executor.spin_once(timeout_sec=0.05)
+            _check_children(children)
+            if data.profile_start_ns is None:
+                elapsed = 0.0
+            elif sim:
+                elapsed = (data.clock_ns - data.profile_start_ns) * 1e-9
+            else:
+                elapsed = time.monotonic() - wall0
+            if bar is not None:
+                bar.n = round(min(max(elapsed, 0.0), duration), 1)
+                bar.refresh()
+            if elapsed >= duration:
+                break
+            if time.monotonic() > limit:
+                raise LaunchError("the run took far longer than its duration; stopping")
+        # let the last messages arrive
+        t_end = time.monotonic() + 0.3
+        while time.monotonic() < t_end:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.speed is not None and not args.speed > 0:
+        print("dfls-bench: --speed must be > 0", file=sys.stderr)
+        return 2
+    try:
+        metrics = run(args)
+    except KeyboardInterrupt:
+        print("\ndfls-bench: interrupted; nodes stopped, the bag is finalised", file=sys.stderr)
+        return 130
+    except (LaunchError, ValueError, OSError) as exc:
+        print(f"dfls-bench: {exc}", file=sys.stderr)
+        return 1
+    print_summary(metrics, args, Path(metrics["run_dir"]))
+    if args.json:
+        text = json.dumps(metrics, indent=2, default=float)
+        if args.json == "-":
+            print(text)
+        else:
+            Path(args.json).write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+

@@ -1,0 +1,304 @@
+"""``ampc_controller``: the RBF-LPV adaptive MPC (or a baseline) at 10 Hz on the bench contract.
+
+Reads only bench-interface topics (shaft, lambda, force meter, reference preview), publishes
+``/dfls/cmd/actuators``, ``/dfls/controller/prediction`` and ``/diagnostics``.
+
+Timing: control instants are the 0.1 s grid of the node clock. A period runs as soon as every
+sensor has a sample stamped at or after the instant (lowest sensor-to-command latency), or
+``max_wait_s`` after the instant with the latest samples (a slow sensor cannot stall control).
+With ``lockstep`` (sim time) it waits for the full set, so runs are repeatable.
+
+Safety: a sensor older than ``stale_periods`` periods, non-finite or outside the plausible
+range, or a missing/stale reference, puts the command at the safe state (idle throttle, minimum
+fuel) with diagnostics ERROR; the controller restarts from idle by itself when valid data
+returns. Whatever it receives, it never publishes a NaN or out-of-limit command.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
+
+from dfls_ros.interface import InterfaceError, load_interface, stamp_to_ns
+from dfls_ros.nodes.common import (
+    DIAG_ERROR,
+    DIAG_OK,
+    DIAG_WARN,
+    ParameterError,
+    declare,
+    diag_array,
+    diag_status,
+    reject_unknown,
+    require,
+    require_positive,
+    run_node,
+)
+from dfls_ros.paths import config_file
+
+SENSORS = ("/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/fan/thrust")
+REFERENCE = "/dfls/reference"
+COMMAND = "/dfls/cmd/actuators"
+PREDICTION = "/dfls/controller/prediction"
+
+PARAMS = {
+    "controller": ("ampc", "ampc | ampc-paper | ampc-speed | linear-mpc | linear-mpc-paper | "
+                           "sl-mpc | pi-lut"),
+    "ampc_config": ("ampc.yaml", "AMPC settings file (relative to config/ or absolute)"),
+    "period_s": (0.1, "control period [s] (the RBF network's sampling interval)"),
+    "stale_periods": (3.0, "a sensor older than this many periods is stale"),
+    "max_wait_s": (0.02, "run a period this long after the instant even if a sensor is late"),
+    "reference_timeout_s": (1.0, "reference preview older than this -> safe state [s]"),
+    "lockstep": (False, "sim-time lockstep: wait for every sensor stamped at the instant"),
+    "initial_tps_pct": (5.0, "input held before the first solve; linear MPC operating point"),
+    "initial_fuel_kg_s": (0.0011, "input held before the first solve [kg/s]"),
+    # the tuning knobs of eq. (16), defaults from ampc_config (ROS values override)
+    "mpc.epsilon": (float("nan"), "weight on output tracking, eq. (16) (nan = from file)"),
+    "mpc.xi": (float("nan"), "weight on input increments, eq. (16) (nan = from file)"),
+    "mpc.n2": (0, "prediction horizon N2 (0 = from file)"),
+    "mpc.nc": (0, "control horizon Nc (0 = from file)"),
+    "estimator.enabled": ("", "'true'/'false' offset-free estimator ('' = from file)"),
+}
+
+
+class AmpcController(Node):
+    def __init__(self) -> None:
+        super().__init__("ampc_controller")
+        self.p = p = declare(self, PARAMS)
+        reject_unknown(self)
+        require_positive(p, "period_s", "stale_periods", "reference_timeout_s")
+        require(p["max_wait_s"] >= 0.0, "max_wait_s must be >= 0")
+        self.cfg = self._load_config()
+        self.idle = np.array(self.cfg.mpc.u_min, dtype=float)
+        self.u_min = np.array(self.cfg.mpc.u_min, dtype=float)
+        self.u_max = np.array(self.cfg.mpc.u_max, dtype=float)
+        u0 = np.array([p["initial_tps_pct"], p["initial_fuel_kg_s"]], dtype=float)
+        require(bool(np.all(np.isfinite(u0))), "initial input must be finite")
+        self.u0 = np.clip(u0, self.u_min, self.u_max)
+        self.n2 = int(self.cfg.mpc.n2)
+        self.period_ns = int(round(p["period_s"] * 1e9))
+        self.ctl: Any = None
+        if p["controller"] not in ("linear-mpc", "linear-mpc-paper"):
+            self.ctl = self._make_controller(None)  # fail fast on a bad model/config
+        self.bi = load_interface()
+        self.latest: dict[str, tuple[int, dict[str, float], int]] = {}
+        for topic in SENSORS:
+            self.create_subscription(self.bi.msg_type(topic), topic,
+                                     lambda msg, t=topic: self.sensor_callback(t, msg),
+                                     self.bi.qos(topic))
+        self.ref: tuple[int, np.ndarray, np.ndarray] | None = None
+        self.create_subscription(self.bi.msg_type(REFERENCE), REFERENCE,
+                                 self.reference_callback, self.bi.qos(REFERENCE))
+        self.cmd_pub = self.create_publisher(self.bi.msg_type(COMMAND), COMMAND,
+                                             self.bi.qos(COMMAND))
+        self.pred_pub = self.create_publisher(self.bi.msg_type(PREDICTION), PREDICTION,
+                                              self.bi.qos(PREDICTION))
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.next_tick_ns: int | None = None
+        self.last_done_ns = -1
+        self.mode = "starting"
+        self.counts = {"periods": 0, "safe_periods": 0, "stale_inputs": 0, "invalid_inputs": 0,
+                       "late_periods": 0}
+        self.last = {"solve_ms": float("nan"), "latency_ms": float("nan"), "qp_status": "",
+                     "reason": ""}
+        if not p["lockstep"]:
+            self.create_timer(p["period_s"] / 5.0, self.timer_callback)
+        self.get_logger().info(f"ampc_controller up: controller={p['controller']}, "
+                               f"N2={self.n2}, Nc={self.cfg.mpc.nc}, "
+                               f"estimator={'on' if self.cfg.estimator.enabled else 'off'}")
+
+    # -- configuration -------------------------------------------------------------------
+    def _load_config(self):
+        from dfls_ros.control.ampc import AMPCConfig
+
+        path = config_file(self.p["ampc_config"]) if not self.p["ampc_config"].startswith(
+            "/") else self.p["ampc_config"]
+        try:
+            data = yaml.safe_load(open(path, encoding="utf-8")) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ParameterError(f"ampc_config {path}: {exc}") from None
+        flat: dict[str, Any] = {}
+        for key in ("mpc.epsilon", "mpc.xi"):
+            if math.isfinite(self.p[key]):
+                require(self.p[key] >= 0.0, f"{key} must be >= 0")
+                flat[key] = float(self.p[key])
+        for key in ("mpc.n2", "mpc.nc"):
+            if self.p[key]:
+                require(self.p[key] > 0, f"{key} must be > 0")
+                flat[key] = int(self.p[key])
+        est = str(self.p["estimator.enabled"]).lower()
+        require(est in ("", "true", "false"), "estimator.enabled must be '', 'true' or 'false'")
+        if est:
+            flat["estimator.enabled"] = est == "true"
+        try:
+            data = {**data, **flat}
+            return AMPCConfig.from_dict(data)
+        except (ValueError, TypeError) as exc:
+            raise ParameterError(f"ampc_config {path}: {exc}") from None
+
+    def _make_controller(self, x0: np.ndarray | None):
+        from dfls_ros.control.baselines import CONTROLLERS, make_controller
+
+        name = self.p["controller"]
+        require(name in CONTROLLERS and name != "nmpc",
+                f"controller '{name}' unknown; choose from {sorted(set(CONTROLLERS) - {'nmpc'})}")
+        try:
+            ctl = make_controller(name, self.cfg, x0=x0, u0=self.u0)
+        except (OSError, ValueError) as exc:
+            raise ParameterError(f"controller '{name}': {exc}") from None
+        ctl.reset(self.u0)
+        return ctl
+
+    # -- inputs --------------------------------------------------------------------------
+    def sensor_callback(self, topic: str, msg: Any) -> None:
+        try:
+            values = self.bi.decode(topic, msg)
+        except InterfaceError:
+            values = {s.name: float("nan") for s in self.bi.topic(topic).signals}
+        stamp = stamp_to_ns(msg.header.stamp) if hasattr(msg, "header") else \
+            self.get_clock().now().nanoseconds
+        self.latest[topic] = (stamp, values, self.get_clock().now().nanoseconds)
+        if self.p["lockstep"]:
+            stamps = {self.latest[t][0] for t in SENSORS if t in self.latest}
+            if len(self.latest) == len(SENSORS) and len(stamps) == 1:
+                t = stamps.pop()
+                if t % self.period_ns == 0 and t > self.last_done_ns:
+                    self.run_period(t)
+        else:
+            self._maybe_run(late=False)
+
+    def reference_callback(self, msg: Any) -> None:
+        try:
+            self.ref = self.bi.decode_trajectory(REFERENCE, msg)
+        except InterfaceError as exc:
+            self.get_logger().warn(f"bad reference: {exc}", throttle_duration_sec=2.0)
+
+    def timer_callback(self) -> None:
+        self._maybe_run(late=True)
+
+    def _maybe_run(self, late: bool) -> None:
+        now = self.get_clock().now().nanoseconds
+        if self.next_tick_ns is None:
+            self.next_tick_ns = (now // self.period_ns + 1) * self.period_ns
+            return
+        tick = self.next_tick_ns
+        if now < tick:
+            return
+        complete = len(self.latest) == len(SENSORS) and all(
+            self.latest[t][0] >= tick for t in SENSORS)
+        if complete or (late and now >= tick + int(self.p["max_wait_s"] * 1e9)):
+            if not complete:
+                self.counts["late_periods"] += 1
+            self.next_tick_ns = (now // self.period_ns + 1) * self.period_ns
+            self.run_period(tick)
+
+    def _measurement(self, now_ns: int) -> tuple[dict[str, float] | None, str]:
+        stale_ns = self.p["stale_periods"] * self.period_ns
+        vals: dict[str, float] = {}
+        for t in SENSORS:
+            if t not in self.latest:
+                return None, f"no data on {t}"
+            stamp, v, _ = self.latest[t]
+            age = now_ns - stamp
+            if age > stale_ns:
+                self.counts["stale_inputs"] += 1
+                return None, f"{t} is stale ({age * 1e-9:.2f} s old)"
+            vals.update(v)
+        m = {"engine_torque": vals["engine_torque"], "engine_speed": vals["engine_speed"],
+             "lambda_": vals["lambda"], "thrust": vals["thrust"]}
+        for k, v in m.items():
+            lo, hi = self.cfg.measurement_limits[k]
+            if not (math.isfinite(v) and lo <= v <= hi):
+                self.counts["invalid_inputs"] += 1
+                return None, f"measurement {k}={v!r} invalid (plausible {lo}..{hi})"
+        return m, ""
+
+    def _preview(self, t_ns: int) -> tuple[np.ndarray | None, str]:
+        if self.ref is None:
+            return None, "no reference"
+        stamp, times, values = self.ref
+        if t_ns - stamp > self.p["reference_timeout_s"] * 1e9:
+            return None, f"reference is stale ({(t_ns - stamp) * 1e-9:.2f} s old)"
+        if len(times) == 0 or not np.all(np.isfinite(values)):
+            return None, "reference preview is empty or not finite"
+        want = t_ns + self.period_ns * np.arange(1, self.n2 + 1)
+        xp = times.astype(np.float64)
+        prev = np.column_stack([np.interp(want.astype(np.float64), xp, values[:, j])
+                                for j in range(values.shape[1])])
+        return prev, ""
+
+    # -- one control period --------------------------------------------------------------
+    def run_period(self, t_ns: int) -> None:
+        t0 = time.perf_counter()
+        self.last_done_ns = t_ns
+        self.counts["periods"] += 1
+        now = self.get_clock().now().nanoseconds
+        meas, why = self._measurement(now)
+        preview, why_ref = self._preview(t_ns) if meas is not None else (None, "")
+        cmd_u, level, pred = self.idle, DIAG_ERROR, None
+        if meas is None or preview is None:
+            reason = why or why_ref
+            if self.mode != "safe":
+                self.get_logger().error(f"safe state: {reason}")
+            self.mode = "safe"
+            self.counts["safe_periods"] += 1
+        else:
+            if self.mode != "tracking":
+                self.get_logger().info("valid inputs: tracking")
+                x0 = np.array([meas["engine_torque"], meas["engine_speed"], meas["lambda_"]])
+                if self.ctl is None:
+                    self.ctl = self._make_controller(x0)
+                self.ctl.reset(self.u0 if self.mode == "starting" else self.idle)
+            self.mode = "tracking"
+            cmd = self.ctl.step(meas, preview)
+            cmd_u = np.array([cmd.tps, cmd.fuel])
+            reason = cmd.reason
+            level = DIAG_WARN if cmd.fallback else DIAG_OK
+            pred = cmd.y_pred
+            res = getattr(self.ctl, "last_result", None)
+            self.last["qp_status"] = str(getattr(res, "status", ""))
+        if not np.all(np.isfinite(cmd_u)):  # never publish NaN, whatever happened above
+            cmd_u, level, reason = self.idle, DIAG_ERROR, "non-finite command replaced by idle"
+        cmd_u = np.clip(cmd_u, self.u_min, self.u_max)
+        self.cmd_pub.publish(self.bi.encode(COMMAND, {"throttle_cmd": cmd_u[0] / 100.0,
+                                                      "fuel_flow_cmd": cmd_u[1]}))
+        if pred is not None and np.all(np.isfinite(pred)):
+            offs = [self.period_ns * (j + 1) for j in range(pred.shape[0])]
+            self.pred_pub.publish(self.bi.encode_trajectory(PREDICTION, t_ns, offs, pred))
+        newest = max((v[0] for v in self.latest.values()), default=t_ns)
+        self.last.update(solve_ms=(time.perf_counter() - t0) * 1e3,
+                         latency_ms=(self.get_clock().now().nanoseconds - newest) * 1e-6,
+                         reason=reason)
+        self.publish_diagnostics(level, t_ns, cmd_u)
+
+    def publish_diagnostics(self, level: int, t_ns: int, u: np.ndarray) -> None:
+        stats = dict(getattr(self.ctl, "stats", {}) or {})
+        est = getattr(self.ctl, "estimator", None)
+        values: dict[str, Any] = {
+            "mode": self.mode, "controller": self.p["controller"],
+            "solve_ms": self.last["solve_ms"], "latency_ms": self.last["latency_ms"],
+            "qp_status": self.last["qp_status"], "reason": self.last["reason"],
+            "fallbacks": stats.get("fallbacks", 0), "tps_pct": u[0], "fuel_kg_s": u[1],
+            "control_time_ns": t_ns, **self.counts,
+        }
+        for name in ("d_x", "d_y"):
+            arr = getattr(est, name, None)
+            if arr is not None:
+                values[f"estimator_{name}"] = np.array2string(np.asarray(arr), precision=4)
+        msg = {DIAG_OK: "tracking", DIAG_WARN: "fallback command",
+               DIAG_ERROR: "safe state"}[level]
+        self.diag_pub.publish(diag_array(self, [diag_status("ampc_controller", level, msg,
+                                                            values)]))
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(AmpcController, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,234 @@
+"""``engine_sim``: the simulated bench's engine side (ECU + torque/speed measuring unit).
+
+It owns the one coupled plant ODE (:class:`dfls_ros.plant.DFLSPlant`: engine, belt and fan
+shaft) and publishes what the engine instruments report: shaft speed and torque, lambda,
+manifold pressure, actual throttle and fuel flow (topics of ``config/bench_interface.yaml``).
+It also publishes the fan shaft speed on the internal topic ``/dfls/sim/fan_shaft``, from which
+``fan_sim`` (the force meter) derives thrust: the physics stays one ODE whatever the process
+scheduling, the fan node only adds its sensor.
+
+Actuator commands (``/dfls/cmd/actuators``) are clamped to the actuator limits; invalid ones
+(NaN, wrong length) are rejected and counted; with no valid command for ``command_timeout_s``
+the bench falls back to idle (TPS 5 %, minimum fuel).
+
+Lockstep (``lockstep: true`` with ``use_sim_time``; driven by ``sim_clock``): the plant steps on
+every ``/clock`` tick, and at control instants the node acknowledges the tick on
+``/dfls/sim/ready`` only after the controller's command for that instant has arrived (bounded
+wait in ``sim_clock``), so runs are bit-for-bit repeatable.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, Header
+
+from dfls_ros.interface import load_interface, stamp_to_ns
+from dfls_ros.nodes.common import (
+    DIAG_OK,
+    DIAG_WARN,
+    ParameterError,
+    declare,
+    diag_array,
+    diag_status,
+    reject_unknown,
+    require,
+    require_nonneg,
+    require_positive,
+    run_node,
+)
+from dfls_ros.plant import DFLSPlant, load_plant_params
+
+FAN_SHAFT_TOPIC = "/dfls/sim/fan_shaft"
+READY_TOPIC = "/dfls/sim/ready"
+TRUTH_TOPIC = "/dfls/sim/truth"
+#: names of /dfls/sim/truth (sensor_msgs/JointState, values in ``position``, SI): the true
+#: plant outputs without sensor noise, for analysing emulated runs (not part of the contract)
+TRUTH_NAMES = ("engine_speed", "engine_torque", "lambda", "thrust_fan_map", "throttle_pct",
+               "fuel_kg_s", "manifold_pressure")
+CONTROL_PERIOD_NS = 100_000_000
+
+PARAMS = {
+    "plant_params": ("", "YAML file overriding config/plant.yaml values ('' = nominal)"),
+    "publish_rate_hz": (20.0, "sensor publication and plant step rate [Hz]"),
+    "initial_tps_pct": (5.0, "throttle of the initial equilibrium [%]"),
+    "initial_fuel_kg_s": (0.0011, "fuel flow of the initial equilibrium [kg/s]"),
+    "command_timeout_s": (0.5, "no valid command for this long -> idle [s]"),
+    "lockstep": (False, "step on /clock ticks and acknowledge them (sim-time mode)"),
+    "seed": (0, "sensor noise seed"),
+    "noise_speed_rad_s": (0.5, "1-sigma speed sensor noise [rad/s]"),
+    "noise_torque_nm": (0.2, "1-sigma torque sensor noise [N.m]"),
+    "noise_lambda": (0.00145, "1-sigma lambda noise (paper: 0.005 on the [-1,1] scale)"),
+    "noise_pressure_pa": (100.0, "1-sigma manifold pressure noise [Pa]"),
+}
+
+
+class EngineSim(Node):
+    def __init__(self) -> None:
+        super().__init__("engine_sim")
+        self.p = p = declare(self, PARAMS)
+        reject_unknown(self)
+        require_positive(p, "publish_rate_hz", "command_timeout_s")
+        require_nonneg(p, "noise_speed_rad_s", "noise_torque_nm", "noise_lambda",
+                       "noise_pressure_pa")
+        try:
+            params = load_plant_params(overrides=p["plant_params"] or None)
+        except ValueError as exc:
+            raise ParameterError(f"plant_params: {exc}") from None
+        self.plant = DFLSPlant(params)
+        u0 = (p["initial_tps_pct"], p["initial_fuel_kg_s"])
+        require(all(isinstance(v, float) and math.isfinite(v) for v in u0),
+                f"initial_tps_pct/initial_fuel_kg_s must be finite numbers, got {u0}")
+        self.idle = self.plant.u_min
+        self.plant.reset(u0)
+        self.u = self.plant.clamp(u0)[0]
+        self.rng = np.random.default_rng(int(p["seed"]))
+        self.bi = load_interface()
+        self.pubs = {t.name: self.create_publisher(self.bi.msg_type(t.name), t.name,
+                                                   self.bi.qos(t.name))
+                     for t in self.bi.by_direction("bench_to_controller")
+                     if t.name != "/dfls/fan/thrust"}
+        internal = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.fan_pub = self.create_publisher(JointState, FAN_SHAFT_TOPIC, internal)
+        self.truth_pub = self.create_publisher(JointState, TRUTH_TOPIC, internal)
+        cmd = "/dfls/cmd/actuators"
+        self.create_subscription(Float64MultiArray, cmd, self.command_callback,
+                                 self.bi.qos(cmd))
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.counts = {"commands": 0, "rejected_commands": 0, "clamped_commands": 0,
+                       "watchdog_trips": 0, "lockstep_missed_commands": 0}
+        self.watchdog_tripped = True  # idle until the first valid command
+        self.last_cmd_ns: int | None = None
+        self.t_ns = self.get_clock().now().nanoseconds
+        self.dt_ns = int(round(1e9 / p["publish_rate_hz"]))
+        self.awaiting_command = False
+        self.ticks = 0
+        if p["lockstep"]:
+            self.ready_pub = self.create_publisher(Header, READY_TOPIC, internal)
+            self.create_subscription(Clock, "/clock", self.clock_callback, internal)
+        else:
+            self.create_timer(1.0 / p["publish_rate_hz"], self.timer_callback)
+            self.publish(self.t_ns)
+        self.create_timer(1.0, self.diagnostics_callback)
+        self.get_logger().info(
+            f"engine_sim up: {params.source}, start u={self.u}, "
+            f"{'lockstep' if p['lockstep'] else 'free-running'} at {p['publish_rate_hz']} Hz")
+
+    # -- commands ------------------------------------------------------------------------
+    def command_callback(self, msg: Float64MultiArray) -> None:
+        data = list(msg.data)
+        if len(data) != 2 or not all(math.isfinite(v) for v in data):
+            self.counts["rejected_commands"] += 1
+            self.get_logger().warn(f"rejected actuator command {data!r}",
+                                   throttle_duration_sec=2.0)
+            return
+        (tps, fuel), clamped = self.plant.clamp((100.0 * data[0], data[1]))
+        self.counts["commands"] += 1
+        self.counts["clamped_commands"] += int(clamped)
+        self.u = (tps, fuel)
+        self.last_cmd_ns = self.t_ns
+        self.watchdog_tripped = False
+        if self.awaiting_command:
+            self.awaiting_command = False
+            self.ready(self.t_ns)
+
+    def applied_input(self) -> tuple[float, float]:
+        """The command in force, or idle if the command watchdog has tripped."""
+        timeout_ns = int(self.p["command_timeout_s"] * 1e9)
+        if (not self.watchdog_tripped and self.last_cmd_ns is not None
+                and self.t_ns - self.last_cmd_ns > timeout_ns):
+            self.watchdog_tripped = True
+            self.counts["watchdog_trips"] += 1
+            self.get_logger().warn("no valid actuator command for "
+                                   f"{self.p['command_timeout_s']} s: idle")
+        return self.idle if self.watchdog_tripped else self.u
+
+    # -- stepping --------------------------------------------------------------------------
+    def advance_to(self, t_ns: int) -> None:
+        if t_ns > self.t_ns:
+            u = self.applied_input()
+            self.plant.step(u, (t_ns - self.t_ns) * 1e-9)
+            self.t_ns = t_ns
+        else:
+            self.applied_input()
+
+    def timer_callback(self) -> None:
+        self.advance_to(self.get_clock().now().nanoseconds)
+        self.publish(self.t_ns)
+
+    def clock_callback(self, msg: Clock) -> None:
+        """Lockstep tick: step to the new time, publish, acknowledge (after the command if
+        this is a control instant). A tick that comes while a command is still awaited means
+        sim_clock gave up waiting: the missing command is counted, the old one stays."""
+        t_ns = stamp_to_ns(msg.clock)
+        if t_ns < self.t_ns or (t_ns == self.t_ns and self.ticks > 0):
+            return
+        if self.awaiting_command:
+            self.counts["lockstep_missed_commands"] += 1
+            self.awaiting_command = False
+        self.ticks += 1
+        self.advance_to(t_ns)
+        self.publish(t_ns)
+        if t_ns % CONTROL_PERIOD_NS == 0:
+            self.awaiting_command = True
+        else:
+            self.ready(t_ns)
+
+    def ready(self, t_ns: int) -> None:
+        h = Header()
+        h.stamp.sec, h.stamp.nanosec = divmod(t_ns, 1_000_000_000)
+        h.frame_id = "engine_sim"
+        self.ready_pub.publish(h)
+
+    def publish(self, t_ns: int) -> None:
+        out = self.plant.output()
+        n = self.rng.standard_normal(4) * (self.p["noise_speed_rad_s"], self.p["noise_torque_nm"],
+                                           self.p["noise_lambda"], self.p["noise_pressure_pa"])
+        values = {
+            "/dfls/engine/shaft": {"engine_speed": out.engine_speed + n[0],
+                                   "engine_torque": out.engine_torque + n[1]},
+            "/dfls/engine/lambda": {"lambda": out.lambda_ + n[2]},
+            "/dfls/engine/manifold_pressure": {"manifold_pressure": out.manifold_pressure + n[3]},
+            "/dfls/engine/actuators": {"throttle_actual": out.throttle / 100.0,
+                                       "fuel_flow_actual": out.fuel_flow},
+        }
+        for topic, vals in values.items():
+            self.pubs[topic].publish(self.bi.encode(topic, vals, t_ns))
+        fan = JointState()
+        fan.header.stamp.sec, fan.header.stamp.nanosec = divmod(t_ns, 1_000_000_000)
+        fan.header.frame_id = "fan_shaft"
+        fan.name = ["fan"]
+        fan.velocity = [out.fan_speed]
+        self.fan_pub.publish(fan)
+        truth = JointState()
+        truth.header = fan.header
+        truth.name = list(TRUTH_NAMES)
+        truth.position = [out.engine_speed, out.engine_torque, out.lambda_, out.thrust,
+                          out.throttle, out.fuel_flow, out.manifold_pressure]
+        self.truth_pub.publish(truth)
+
+    def diagnostics_callback(self) -> None:
+        level, msg = DIAG_OK, "running"
+        if self.watchdog_tripped:
+            level, msg = DIAG_WARN, "idle: no valid actuator command"
+        if self.counts["rejected_commands"]:
+            level = max(level, DIAG_WARN)
+        out = self.plant.output()
+        values = dict(self.counts)
+        values.update(tps_pct=out.throttle, fuel_kg_s=out.fuel_flow, thrust_n=out.thrust,
+                      plant_time_s=out.t)
+        self.diag_pub.publish(diag_array(self, [diag_status("engine_sim", level, msg, values)]))
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(EngineSim, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

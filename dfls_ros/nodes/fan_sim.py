@@ -1,0 +1,113 @@
+"""``fan_sim``: the simulated bench's force meter under the ducted fan.
+
+The fan's physics lives in the one plant ODE that ``engine_sim`` integrates (engine, belt and
+fan are one shaft). This node is the force meter's view of it: from the fan shaft speed on
+``/dfls/sim/fan_shaft`` it evaluates the ducted-fan thrust (eqs. 4, 7, same fan library and
+parameters), adds the force meter's own sensor model (optional first-order lag, Gaussian noise,
+calibration offset), any ``thrust_output`` disturbance of the running profile, and publishes
+``/dfls/fan/thrust`` (geometry_msgs/WrenchStamped, force.z in N) with the shaft sample's stamp.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
+
+from dfls_ros.interface import load_interface, stamp_to_ns
+from dfls_ros.nodes.common import (
+    ParameterError,
+    declare,
+    reject_unknown,
+    require_nonneg,
+    run_node,
+)
+from dfls_ros.nodes.engine_sim import FAN_SHAFT_TOPIC
+from dfls_ros.nodes.reference_profile import PROFILE_START_TOPIC
+from dfls_ros.plant import DuctedFan, load_plant_params
+from dfls_ros.profiles import ProfileError, load_profile
+
+THRUST_TOPIC = "/dfls/fan/thrust"
+#: true thrust (with disturbances, without the force meter's noise, lag and offset), N in
+#: wrench.force.z; internal to the simulated bench, for analysing emulated runs
+THRUST_TRUTH_TOPIC = "/dfls/sim/thrust_truth"
+
+PARAMS = {
+    "plant_params": ("", "YAML file overriding config/plant.yaml values ('' = nominal)"),
+    "seed": (1, "sensor noise seed"),
+    "noise_thrust_n": (3.678, "1-sigma force meter noise [N] (paper: 0.005 on [-1,1] of 150 kgf)"),
+    "lag_s": (0.0, "force meter first-order time constant [s] (0 = none)"),
+    "offset_n": (0.0, "force meter calibration offset [N]"),
+    "profile": ("", "profile whose thrust_output disturbances are applied ('' = none)"),
+}
+
+
+class FanSim(Node):
+    def __init__(self) -> None:
+        super().__init__("fan_sim")
+        self.p = p = declare(self, PARAMS)
+        reject_unknown(self)
+        require_nonneg(p, "noise_thrust_n", "lag_s")
+        try:
+            self.fan = DuctedFan(load_plant_params(overrides=p["plant_params"] or None))
+        except ValueError as exc:
+            raise ParameterError(f"plant_params: {exc}") from None
+        self.profile = None
+        if p["profile"]:
+            try:
+                self.profile = load_profile(p["profile"])
+            except (ProfileError, ValueError, OSError) as exc:
+                raise ParameterError(f"profile: {exc}") from None
+        self.rng = np.random.default_rng(int(p["seed"]))
+        self.bi = load_interface()
+        self.pub = self.create_publisher(self.bi.msg_type(THRUST_TOPIC), THRUST_TOPIC,
+                                         self.bi.qos(THRUST_TOPIC))
+        internal = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.truth_pub = self.create_publisher(self.bi.msg_type(THRUST_TOPIC), THRUST_TRUTH_TOPIC,
+                                               internal)
+        self.create_subscription(JointState, FAN_SHAFT_TOPIC, self.shaft_callback, internal)
+        self.create_subscription(Header, PROFILE_START_TOPIC, self.start_callback,
+                                 QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self.profile_start_ns: int | None = None
+        self.filtered: float | None = None
+        self.last_ns: int | None = None
+        self.get_logger().info("fan_sim up (force meter on the fan shaft)")
+
+    def start_callback(self, msg: Header) -> None:
+        self.profile_start_ns = stamp_to_ns(msg.stamp)
+
+    def shaft_callback(self, msg: JointState) -> None:
+        if not msg.velocity or not math.isfinite(msg.velocity[0]):
+            return
+        t_ns = stamp_to_ns(msg.header.stamp)
+        thrust = self.fan.thrust_at_speed(float(msg.velocity[0]))
+        if self.profile is not None and self.profile_start_ns is not None:
+            d = self.profile.disturbance_value("thrust_output",
+                                               (t_ns - self.profile_start_ns) * 1e-9)
+            thrust += d or 0.0
+        truth = self.bi.encode(THRUST_TOPIC, {"thrust": thrust}, t_ns)
+        truth.header.frame_id = "fan_truth"
+        self.truth_pub.publish(truth)
+        lag = self.p["lag_s"]
+        if lag > 0.0 and self.filtered is not None and self.last_ns is not None:
+            a = 1.0 - math.exp(-max(t_ns - self.last_ns, 0) * 1e-9 / lag)
+            self.filtered += a * (thrust - self.filtered)
+        else:
+            self.filtered = thrust
+        self.last_ns = t_ns
+        measured = self.filtered + self.p["offset_n"] + self.p["noise_thrust_n"] * float(
+            self.rng.standard_normal())
+        self.pub.publish(self.bi.encode(THRUST_TOPIC, {"thrust": measured}, t_ns))
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(FanSim, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
