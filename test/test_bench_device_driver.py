@@ -624,10 +624,13 @@ def test_link_loss_puts_device_in_safe_state_within_watchdog(ros_env, probe, sup
     proxy = Proxy(local)
     dev, dport = start_device(ros_env, proxy.b.getsockname()[1], sup_config)
     proxy.device = ("127.0.0.1", dport)
-    drv = start_driver(ros_env, proxy.a.getsockname()[1], local)
+    # use_sim_time with nobody publishing /clock: ROS time stands still at 0, so the driver's
+    # telemetry watchdog and diagnostics only work because they run on the steady clock
+    drv = start_driver(ros_env, proxy.a.getsockname()[1], local, "use_sim_time:=true")
     try:
         probe.until(lambda: len(probe.actuators) >= 3, 30.0,
                     lambda: f"telemetry through the proxy: {output(drv)}")
+        assert probe.actuators[-1][1].header.stamp.sec == 0  # sim time, no /clock
         # garbage on the driver's side of the wire: counted, nothing else happens
         rng = random.Random(5)
         good = p.encode_frame(FrameType.TELEMETRY, 1, 1, p.Telemetry(*([0.0] * 7), 0))
