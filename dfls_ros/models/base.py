@@ -154,6 +154,9 @@ class EngineModel:
         os.close(fd)
         try:
             np.savez(tmp, **payload)
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)      # mkstemp creates 0600
             os.replace(tmp, path)
         finally:
             if os.path.exists(tmp):

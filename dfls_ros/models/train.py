@@ -51,7 +51,7 @@ OUTPUT_LABELS = ("torque", "speed", "afr")
 
 #: Default trainers (these produce the committed model files).
 RBF_SETTINGS: dict[str, Any] = dict(
-    n_centres=25, r_neighbours=2, width_scale=1.0, output_terms="linear", prior="persistence",
+    n_centres=25, r_neighbours=3, width_scale=1.0, output_terms="linear", prior="persistence",
     ridge="gcv", refine=True, max_iter=60, val_fraction=0.15,
 )
 MLP_SETTINGS: dict[str, Any] = dict(n_hidden=26, method="lm", max_epochs=200, val_fraction=0.15)
@@ -100,9 +100,17 @@ def _predict_sets(model: EngineModel, ds: EngineDataset) -> tuple[np.ndarray, np
 def evaluate(model: EngineModel, ds: EngineDataset) -> dict[str, Any]:
     """MAPE [%] (torque, speed, AFR) on validation and test, plus the predictions."""
     pv, pt = _predict_sets(model, ds)
+    span = ds.out_scaler.hi - ds.out_scaler.lo
+
+    def nmae(p: np.ndarray, q: np.ndarray) -> dict[str, float]:
+        v = 100.0 * np.mean(np.abs(q - p), axis=0) / span
+        return dict(zip(OUTPUT_LABELS, v.tolist(), strict=True))
+
     return {
         "validation": dict(zip(OUTPUT_LABELS, mape(ds.p_val, pv).tolist(), strict=True)),
         "test": dict(zip(OUTPUT_LABELS, mape(ds.p_test_eval, pt).tolist(), strict=True)),
+        "nmae_validation": nmae(ds.p_val, pv),
+        "nmae_test": nmae(ds.p_test_eval, pt),
         "pred_val": pv,
         "pred_test": pt,
     }
@@ -111,10 +119,13 @@ def evaluate(model: EngineModel, ds: EngineDataset) -> dict[str, Any]:
 def persistence(ds: EngineDataset) -> dict[str, Any]:
     """'No change' baseline n(t+1) = n(t), lambda(t+1) = lambda(t) (no torque prediction)."""
     out = {}
+    span = ds.out_scaler.hi - ds.out_scaler.lo
     for name, h, p in (("validation", ds.h_val, ds.p_val), ("test", ds.h_test_eval,
                                                              ds.p_test_eval)):
         e = mape(p[:, 1:], h[:, 2:])
         out[name] = {"torque": None, "speed": float(e[0]), "afr": float(e[1])}
+        n = 100.0 * np.mean(np.abs(p[:, 1:] - h[:, 2:]), axis=0) / span[1:]
+        out[f"nmae_{name}"] = {"torque": None, "speed": float(n[0]), "afr": float(n[1])}
     return out
 
 
@@ -205,13 +216,21 @@ def _write_report(path: Path, ds: EngineDataset, results: dict, timings: dict,
     L.append(f"- Plant: `dfls_ros.plant.DFLSPlant` (default `config/plant.yaml`), sampled every "
              f"{cfg.dt:g} s. h = [TPS(t) %, m_fi(t) kg/s, n(t) rad/s, lambda(t)], "
              "p = [Q_eng(t+1) N.m, n(t+1) rad/s, lambda(t+1)].")
-    L.append(f"- Excitation (`{cfg.mode}`): random levels held {cfg.hold_s[0]:g}-{cfg.hold_s[1]:g}"
-             f" s; TPS uniform in {cfg.tps_limits[0]:g}-{cfg.tps_limits[1]:g} %; fuel either the "
-             f"steady-state fuel for a target lambda uniform in {cfg.lambda_band[0]:g}-"
-             f"{cfg.lambda_band[1]:g} or (probability {cfg.p_free:g}) uniform in "
-             f"{cfg.fuel_limits[0]:g}-{cfg.fuel_limits[1]:g} kg/s; level pairs whose steady "
-             f"state is stalled (n < {cfg.speed_min:g} rad/s) or has lambda outside "
-             f"{cfg.lambda_accept[0]:g}-{cfg.lambda_accept[1]:g} are re-drawn.")
+    L.append(f"- Excitation (`{cfg.mode}`, see `dfls_ros/models/data.py::excite`): random "
+             f"levels held {cfg.hold_s[0]:g}-{cfg.hold_s[1]:g} s. TPS moves in steps of 30-100 % "
+             f"of {cfg.max_step[0] if cfg.max_step else 'inf'} % towards goals drawn alternately "
+             f"in the lowest and highest 30 % of {cfg.tps_limits[0]:g}-{cfg.tps_limits[1]:g} % "
+             "(staircase sweeps over the range); fuel is the steady-state fuel for a target "
+             f"lambda in {cfg.lambda_band[0]:g}-{cfg.lambda_band[1]:g} (random walk, steps <= "
+             f"{cfg.max_step[1] if cfg.max_step else 'inf'}) or, with probability "
+             f"{cfg.p_free:g}, uniform in {cfg.fuel_limits[0]:g}-{cfg.fuel_limits[1]:g} kg/s. "
+             "Envelope guard as on a real bench: a level whose steady state or whose simulated "
+             f"transient leaves the running envelope (n < {cfg.speed_min:g} rad/s, brake torque "
+             f"< {cfg.torque_min:g} N.m, lambda outside {cfg.lambda_accept[0]:g}-"
+             f"{cfg.lambda_accept[1]:g}) is re-drawn or approached in half steps. Unguarded "
+             "full-range jumps make the MVEM stall, reach lambda 0.26 and negative brake torque "
+             "(the fan motoring the engine after a throttle chop), where a percentage error is "
+             "meaningless.")
     L.append(f"- {cfg.n_samples} samples from one trajectory (seed {cfg.seed}): the first "
              f"{cfg.n_train} train, the last {cfg.n_samples - cfg.n_train} (contiguous, "
              "noise-free) validate, as in the paper. Independent test set: "
@@ -232,9 +251,9 @@ def _write_report(path: Path, ds: EngineDataset, results: dict, timings: dict,
              "P_k / 10^(SNR/10)) iid per sample; validation and test targets are noise-free."
              + (f" Resulting noise std (normalised units) for torque/speed/lambda: "
                 f"{sig[0]:.3f} / {sig[1]:.3f} / {sig[2]:.3f}, i.e. "
-                + " / ".join(f"{100 * a * b / 2:.1f}" for a, b in zip(
-                    sig, np.array(s['p_max']) - np.array(s['p_min']), strict=True))
-                + " N.m / rad/s / (x0.01) lambda in physical units." if sig else ""))
+                + " / ".join(f"{a * b / 2:.3g}" for a, b in zip(
+                    sig, ds.out_scaler.hi - ds.out_scaler.lo, strict=True))
+                + " N.m / rad/s / - in physical units." if sig else ""))
     L.append("")
     L.append("## MAPE [%] on the 50 validation samples (the paper's Table 2 basis)")
     L.append("")
@@ -251,6 +270,18 @@ def _write_report(path: Path, ds: EngineDataset, results: dict, timings: dict,
     L += _table([(n, results[k]["test"], p) for (n, _, p), k in zip(
         rows, ("mlp", "rbf", "elman", "rbf_eq15", "mlp_paper_gd", "elman_paper_gd",
                "persistence"), strict=True)])
+    L.append("")
+    L.append("Normalised mean absolute error, 100 mean|p - p_hat| / (max - min of p over the "
+             "1000 samples) [%], which unlike MAPE does not blow up where the brake torque is "
+             "near zero (idle, decelerations):")
+    L.append("")
+    names = ("mlp", "rbf", "elman", "rbf_eq15", "mlp_paper_gd", "elman_paper_gd", "persistence")
+    L.append("| network | validation torque / speed / AFR | test torque / speed / AFR |")
+    L.append("|---|---|---|")
+    for (n, _, _), k in zip(rows, names, strict=True):
+        v, t = results[k]["nmae_validation"], results[k]["nmae_test"]
+        L.append(f"| {n} | {_fmt(v['torque'])} / {_fmt(v['speed'])} / {_fmt(v['afr'])} | "
+                 f"{_fmt(t['torque'])} / {_fmt(t['speed'])} / {_fmt(t['afr'])} |")
     L.append("")
     L.append("## Targets")
     L.append("")
@@ -427,6 +458,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                          for k, v in PAPER_TABLE2.items()},
         "validation": {k: r["validation"] for k, r in results.items()},
         "test": {k: r["test"] for k, r in results.items()},
+        "nmae_validation": {k: r["nmae_validation"] for k, r in results.items()},
+        "nmae_test": {k: r["nmae_test"] for k, r in results.items()},
         "train_time_s": {k: round(v, 3) for k, v in timings.items()},
         "sensitivity_rbf": sensitivity,
         "files": {k: str(v) for k, v in files.items()},
