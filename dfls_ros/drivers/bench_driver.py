@@ -10,7 +10,8 @@ supervisor (the authority on who may move the engine):
   device's ACK, bounded by ``request_timeout`` x (1 + ``request_retries``));
 * ``/dfls/estop`` (std_msgs/Bool, reliable + transient_local, i.e. latched): ``True`` from
   anyone e-stops the bench; ``False`` does nothing (clearing takes the ``~/clear_estop``
-  service, then ``~/arm``);
+  service, then ``~/arm``). A latched ``True`` also e-stops a driver configured later
+  (fail-safe): the e-stop's owner publishes ``False`` to release it before clearing;
 * ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, every ``diagnostics_period``): link status
   (CRC errors, sequence gaps, lost frames, telemetry timeouts, rejected commands...) and the
   device's supervisor state and counters from its DIAG frames.
