@@ -1,0 +1,339 @@
+"""dfls-analyze: bag -> signals -> the dfls-sim metrics, figures, report; errors on bad bags.
+
+Bags are written with :class:`dfls_ros.bag.writer.BagWriter` from a closed-loop run (the offline
+``dfls_ros.sim.run_closed_loop`` with the cheap PI controller, a few seconds, or a synthetic run),
+every message built by :meth:`BenchInterface.encode` and serialised by rclpy, as a recorder
+would store them.
+
+Timing of a control period k in these bags (as on the graph): sensors at t_k, the reference
+preview stamped t_k with points at t_k + j dt (j = 1 .. N2, as ``Profile.preview``), the command
+and the controller's diagnostics 2 ms later. So the analysis grid starts at t_1 (first instant
+with a command in force), the command in force at t_k is the one computed at t_{k-1}, and the
+reference at t_k is the profile's value at t_k (the previous preview's first point).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dfls_ros.analysis import AnalysisError, analyze, extract_bag
+from dfls_ros.analysis.cli import main as analyze_main
+from dfls_ros.analysis.extract import (
+    Preview,
+    parse_controller_status,
+    reference_at,
+    total_fallbacks,
+)
+from dfls_ros.bag.writer import BagWriter
+from dfls_ros.interface import load_interface
+from dfls_ros.metrics import tracking_metrics
+from dfls_ros.units import KGF
+
+T0_NS = 1_700_000_000 * 1_000_000_000
+DT = 0.1
+N2 = 10
+ITF = load_interface()
+
+
+def _ns(t: float) -> int:
+    return T0_NS + int(round(t * 1e9))
+
+
+def _diag_msg(solve_ms: float, fallbacks: int, name: str = "ampc_controller"):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    st = DiagnosticStatus(name=name, hardware_id="dfls", message="ok")
+    st.values = [KeyValue(key="solve_ms", value=repr(float(solve_ms))),
+                 KeyValue(key="fallbacks", value=str(int(fallbacks))),
+                 KeyValue(key="qp_status", value="solved"),
+                 KeyValue(key="level", value="0")]
+    return DiagnosticArray(status=[st])
+
+
+def write_run_bag(path: Path, run: dict, topics: set[str] | None = None,
+                  diagnostics: bool = True, run_metadata: dict | None = None) -> Path:
+    """A bag of one run. ``run``: t (N,), reference(t) callable -> (n, 2), measured (N, 2)
+    [N, -], inputs (N, 2) [TPS %, kg/s], engine (N, 2) [rad/s, N.m], step_s (N,), fallback (N,)."""
+    want = set(ITF.topics) if topics is None else topics
+    w = BagWriter(path, run_metadata=run_metadata or {"profile": "takeoff_preparation",
+                                                      "controller": "pi-lut", "seed": "0"})
+    for name, topic in ITF.topics.items():
+        if name in want:
+            w.add_topic(name, topic.type)
+    if diagnostics:
+        w.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")
+    offsets = [int(round(j * DT * 1e9)) for j in range(1, N2 + 1)]
+    cum = 0
+    for k, tk in enumerate(run["t"]):
+        ns = _ns(tk)
+        y, u, e = run["measured"][k], run["inputs"][k], run["engine"][k]
+        sensors = {
+            "/dfls/engine/shaft": {"engine_speed": e[0], "engine_torque": e[1]},
+            "/dfls/engine/lambda": {"lambda": y[1]},
+            "/dfls/engine/manifold_pressure": {"manifold_pressure": 60e3},
+            "/dfls/fan/thrust": {"thrust": y[0]},
+        }
+        if k > 0:  # the actuators follow the previous period's command
+            up = run["inputs"][k - 1]
+            sensors["/dfls/engine/actuators"] = {"throttle_actual": up[0] / 100.0,
+                                                 "fuel_flow_actual": up[1]}
+        for name, values in sensors.items():
+            if name in want:
+                w.write_message(name, ITF.encode(name, values, stamp_ns=ns), ns)
+        if "/dfls/reference" in want:
+            vals = run["reference"](tk + DT * np.arange(1, N2 + 1))
+            w.write_message("/dfls/reference",
+                            ITF.encode_trajectory("/dfls/reference", ns, offsets, vals), ns)
+        cmd_ns = ns + 2_000_000
+        if "/dfls/cmd/actuators" in want:
+            w.write_message("/dfls/cmd/actuators", ITF.encode(
+                "/dfls/cmd/actuators", {"throttle_cmd": u[0] / 100.0, "fuel_flow_cmd": u[1]}),
+                cmd_ns)
+        if diagnostics:
+            cum += int(run["fallback"][k])
+            w.write_message("/diagnostics", _diag_msg(run["step_s"][k] * 1e3, cum), cmd_ns)
+    w.close()
+    return path
+
+
+def synthetic_run(duration: float = 6.0, seed: int = 1, thrust_gain: float = 1.0) -> dict:
+    """A plausible closed loop without the plant: first-order tracking of the paper's profile
+    plus noise (thrust_gain != 1 biases the thrust, for a worse 'controller')."""
+    from dfls_ros.profiles import load_profile
+
+    prof = load_profile("takeoff_preparation")
+    t = np.arange(int(round(duration / DT))) * DT
+    ref = prof.values(t)
+    rng = np.random.default_rng(seed)
+    y = np.empty_like(ref)
+    y[0] = ref[0]
+    for k in range(1, t.size):
+        y[k] = y[k - 1] + 0.6 * (ref[k] - y[k - 1])
+    y[:, 0] *= thrust_gain
+    y += rng.normal(0.0, [0.375 * KGF, 0.00145], size=y.shape)
+    tps = 8.0 + 60.0 * (ref[:, 0] / (80 * KGF))
+    fuel = 0.0012 + 0.002 * (ref[:, 0] / (80 * KGF)) / ref[:, 1]
+    speed = 300.0 + 400.0 * ref[:, 0] / (80 * KGF)
+    torque = 2.0 + 10.0 * ref[:, 0] / (80 * KGF)
+    fb = np.zeros(t.size, dtype=bool)
+    fb[[t.size // 3, 2 * t.size // 3]] = True
+    return {"t": t, "reference": prof.values, "ref": ref, "measured": y,
+            "inputs": np.column_stack([tps, fuel]), "engine": np.column_stack([speed, torque]),
+            "step_s": 1e-3 * (1.0 + 0.1 * rng.random(t.size)), "fallback": fb}
+
+
+def expected_reference(run: dict) -> np.ndarray:
+    """Reference at t_1 .. t_N-1: the first point (t_k-1 + dt) of the previous preview."""
+    return run["reference"](run["t"][:-1] + DT)
+
+
+def expected_metrics(run: dict, t_skip: float = 2.0) -> dict:
+    """tracking_metrics on the arrays the analysis must reconstruct (see the module doc)."""
+    return tracking_metrics(run["t"][1:], expected_reference(run), run["measured"][1:],
+                            run["inputs"][:-1], step_s=run["step_s"],
+                            fallbacks=int(np.sum(run["fallback"])), t_skip=t_skip)
+
+
+def _assert_metrics_equal(got: dict, want: dict) -> None:
+    for key, w in want.items():
+        g = got[key]
+        if isinstance(w, dict):
+            assert set(g) == set(w), key
+            for sub in w:
+                assert g[sub] == pytest.approx(w[sub], rel=1e-12, abs=1e-12, nan_ok=True), \
+                    (key, sub)
+        elif isinstance(w, float):
+            assert g == pytest.approx(w, rel=1e-12, abs=1e-12, nan_ok=True), key
+        else:
+            assert g == w, key
+
+
+@pytest.fixture(scope="module")
+def synth_bag(tmp_path_factory) -> tuple[Path, dict]:
+    run = synthetic_run()
+    return write_run_bag(tmp_path_factory.mktemp("bags") / "synth", run), run
+
+
+@pytest.fixture(scope="module")
+def sim_run():
+    """A 5 s closed loop of dfls-sim (PI + LUT: no trained model needed)."""
+    try:
+        from dfls_ros.sim import run_closed_loop
+
+        return run_closed_loop("takeoff_preparation", "pi-lut", seed=3, duration=5.0)
+    except Exception as exc:  # noqa: BLE001 - the offline simulator is someone else's module
+        pytest.skip(f"dfls_ros.sim.run_closed_loop unavailable: {type(exc).__name__}: {exc}")
+
+
+# ------------------------------------------------------------------------ pieces
+def test_reference_at_first_point_at_stamp_plus_dt_gives_profile_value_now():
+    s = [Preview(int(k * 1e8), np.array([int((k + j) * 1e8) for j in (1, 2, 3)]),
+                 np.array([[k + j, 0.0] for j in (1, 2, 3)], dtype=float)) for k in range(5)]
+    t = np.array([-1, 0, 1e8, 1.5e8, 2e8, 4e8, 9e8], dtype=np.int64)
+    r = reference_at(s, t)[:, 0]
+    # before any preview: NaN; at 0 only preview 0 (first point at 1e8): its first point;
+    # then the value at t itself (held between points); beyond the last preview: held
+    assert math.isnan(r[0])
+    assert list(r[1:]) == [1.0, 1.0, 1.0, 2.0, 4.0, 7.0]
+    # previews whose first point is at the stamp (offset 0): the latest preview's first point
+    s0 = [Preview(int(k * 1e8), np.array([int((k + j) * 1e8) for j in (0, 1)]),
+                  np.array([[10.0 * k, 0.0], [10.0 * k + 5, 0.0]])) for k in range(3)]
+    assert list(reference_at(s0, np.array([0, 5e7, 1e8, 2.5e8], dtype=np.int64))[:, 0]) == \
+        [0.0, 0.0, 10.0, 20.0]
+
+
+def test_parse_controller_status_is_defensive():
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    other = DiagnosticStatus(name="bench_driver: link", values=[KeyValue(key="x", value="1")])
+    for name in ("ampc_controller", "ampc_controller: AMPC", "/dfls/ampc_controller"):
+        st = DiagnosticStatus(name=name, level=DiagnosticStatus.WARN,
+                              values=[KeyValue(key="solve_ms", value="2.5")])
+        cs = parse_controller_status(DiagnosticArray(status=[other, st]))
+        assert cs is not None and cs.solve_ms == 2.5, name
+        assert cs.fallbacks == -1 and cs.qp_status == "" and cs.level == 1
+    bad = DiagnosticStatus(name="ampc_controller",
+                           values=[KeyValue(key="solve_ms", value="n/a"),
+                                   KeyValue(key="fallbacks", value="7"),
+                                   KeyValue(key="level", value="2")])
+    cs = parse_controller_status(DiagnosticArray(status=[bad]))
+    assert math.isnan(cs.solve_ms) and cs.fallbacks == 7 and cs.level == 2
+    assert parse_controller_status(DiagnosticArray(status=[other])) is None
+    # unnamed but recognisable by its keys
+    anon = DiagnosticStatus(name="mpc", values=[KeyValue(key="solve_ms", value="1")])
+    assert parse_controller_status(DiagnosticArray(status=[other, anon])).solve_ms == 1.0
+    assert total_fallbacks([0, 0, 1, 3, 3]) == 3
+    assert total_fallbacks([2, 4, 1, 2]) == 4 + 1 + 1   # restart after 4
+    assert total_fallbacks([-1, -1]) == 0 and total_fallbacks([]) == 0
+
+
+# ------------------------------------------------------------------------ metrics
+def test_synthetic_bag_signals_and_metrics(synth_bag):
+    path, run = synth_bag
+    sig = extract_bag(path)
+    np.testing.assert_allclose(sig.t, run["t"][1:], atol=1e-9)
+    np.testing.assert_array_equal(sig.reference, expected_reference(run))
+    np.testing.assert_allclose(sig.reference, run["ref"][1:], rtol=1e-12)
+    np.testing.assert_array_equal(sig.output, run["measured"][1:])
+    np.testing.assert_allclose(sig.inputs, run["inputs"][:-1], rtol=1e-12)
+    np.testing.assert_allclose(sig.get("throttle_actual") * 100, run["inputs"][:-1, 0])
+    np.testing.assert_array_equal(sig.get("engine_speed"), run["engine"][1:, 0])
+    np.testing.assert_array_equal(sig.get("engine_torque"), run["engine"][1:, 1])
+    assert sig.fallbacks == 2 and sig.controller_diag["qp_status"] == {"solved": run["t"].size}
+    assert sig.recovery == "" and sig.inputs_source == "command"
+    an = analyze(path)
+    _assert_metrics_equal(an.metrics, expected_metrics(run))
+    assert an.metrics["profile"] == "takeoff_preparation" and an.metrics["seed"] == 0
+
+
+def test_sim_run_bag_metrics_match_tracking_metrics_and_dfls_sim_keys(sim_run, tmp_path):
+    r = sim_run
+    run = {"t": r.t, "reference": __import__("dfls_ros.profiles", fromlist=["x"])
+           .load_profile(r.profile).values, "ref": r.reference, "measured": r.measured,
+           "inputs": r.inputs, "engine": r.engine, "step_s": r.step_s, "fallback": r.fallback}
+    bag = write_run_bag(tmp_path / "sim", run,
+                        run_metadata={"profile": r.profile, "controller": r.controller,
+                                      "seed": str(r.seed)})
+    an = analyze(bag)
+    _assert_metrics_equal(an.metrics, expected_metrics(run))
+    # same keys as `dfls-sim --json` (which dumps SimResult.metrics), nested ones included
+    assert set(an.metrics) == set(r.metrics)
+    for k, v in r.metrics.items():
+        if isinstance(v, dict) and k != "controller_stats":
+            assert set(an.metrics[k]) == set(v), k
+    assert {"steps", "fallbacks"} <= set(an.metrics["controller_stats"])
+    # the bag's (measured) errors vs the simulator's (true output) errors: same loop, so close
+    assert an.metrics["thrust_rmse_kgf"] == pytest.approx(r.metrics["thrust_rmse_kgf"], abs=0.6)
+    out = tmp_path / "m.json"
+    assert analyze_main([str(bag), "--json", str(out), "--out", str(tmp_path / "rep")]) == 0
+    assert set(json.loads(out.read_text())) == set(r.metrics)
+
+
+# ------------------------------------------------------------------------ CLI / report
+def test_cli_two_bags_side_by_side(synth_bag, tmp_path, capsys):
+    path, run = synth_bag
+    worse = synthetic_run(seed=2, thrust_gain=1.03)
+    bag2 = write_run_bag(tmp_path / "linear", worse,
+                         run_metadata={"profile": "takeoff_preparation",
+                                       "controller": "linear-mpc", "seed": "2"})
+    out = tmp_path / "report"
+    rc = analyze_main([str(path), str(bag2), "--json", "-", "--out", str(out), "--t-skip", "3"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    data = json.loads(cap.out)
+    assert isinstance(data, list) and len(data) == 2
+    assert [d["controller"] for d in data] == ["pi-lut", "linear-mpc"]
+    _assert_metrics_equal(data[0], expected_metrics(run, t_skip=3.0))
+    _assert_metrics_equal(data[1], expected_metrics(worse, t_skip=3.0))
+    assert data[1]["thrust_rel_err_pct"]["max"] > data[0]["thrust_rel_err_pct"]["max"]
+    assert (out / "tracking.png").stat().st_size > 10_000
+    assert (out / "timing.png").is_file()
+    md = (out / "report.md").read_text()
+    assert "pi-lut (synth)" in md and "linear-mpc (linear)" in md
+    assert "measured" in md and "![tracking](tracking.png)" in md
+    assert "| thrust RMSE [kgf] |" in md and "(t >= 3 s)" in md
+
+
+def test_bag_without_diagnostics_or_commands(tmp_path):
+    run = synthetic_run(duration=4.0)
+    topics = set(ITF.topics) - {"/dfls/cmd/actuators"}
+    bag = write_run_bag(tmp_path / "nodiag", run, topics=topics, diagnostics=False)
+    an = analyze(bag)
+    assert an.signals.inputs_source == "actuators"
+    assert math.isnan(an.metrics["step_ms"]["p99"]) and an.metrics["fallbacks"] == 0
+    assert any("/diagnostics" in w for w in an.signals.warnings)
+    assert any("/dfls/cmd/actuators absent" in w for w in an.signals.warnings)
+    np.testing.assert_allclose(an.signals.inputs, run["inputs"][:-1], rtol=1e-12)
+
+
+# ------------------------------------------------------------------------ errors
+def test_missing_bag_is_a_clear_error(tmp_path, capsys):
+    assert analyze_main([str(tmp_path / "nope"), "--json", "-"]) == 2
+    err = capsys.readouterr().err
+    assert "error" in err and "nope" in err and "does not exist" in err
+
+
+def test_garbage_bag_is_a_clear_error(tmp_path, capsys):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"this is not an mcap file" * 100)
+    assert analyze_main([str(bad), "--json", "-"]) == 2
+    err = capsys.readouterr().err
+    assert "bad.mcap" in err and "readable" in err
+
+
+def test_bag_lacking_contract_topics(tmp_path, capsys):
+    from std_msgs.msg import String
+
+    w = BagWriter(tmp_path / "other")
+    w.write_message("/chatter", String(data="hi"), T0_NS)
+    w.close()
+    assert analyze_main([str(tmp_path / "other"), "--json", "-"]) == 2
+    err = capsys.readouterr().err
+    assert "none of the bench interface topics" in err and "/chatter" in err
+    run = synthetic_run(duration=3.0)
+    bag = write_run_bag(tmp_path / "nolambda", run, topics=set(ITF.topics) - {
+        "/dfls/engine/lambda"})
+    with pytest.raises(AnalysisError, match="lacks the contract topic.*/dfls/engine/lambda"):
+        extract_bag(bag)
+
+
+def test_truncated_bag_is_analysed_with_recovery_message(tmp_path, capsys):
+    run = synthetic_run(duration=8.0)
+    bag = write_run_bag(tmp_path / "cut", run)
+    mcap = next(bag.glob("*.mcap"))
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: int(len(data) * 0.6)])       # as if the recorder was killed
+    (bag / "metadata.yaml").unlink()
+    rc = analyze_main([str(bag), "--json", str(tmp_path / "m.json"),
+                       "--out", str(tmp_path / "rep")])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert "damaged" in cap.err and "recovered" in cap.err
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert 0 < m["duration_s"] < 8.0
+    assert "DAMAGED" in (tmp_path / "rep" / "report.md").read_text()
