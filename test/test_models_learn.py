@@ -1,0 +1,155 @@
+"""Each network learns a synthetic nonlinear dynamic system (no plant needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dfls_ros.models import ElmanModel, MLPModel, RBFModel, mape
+from dfls_ros.models.data import DataConfig, SyntheticEngine, generate_dataset
+
+
+@pytest.fixture(scope="module")
+def clean():
+    return generate_dataset(SyntheticEngine, DataConfig(seed=3, snr_db=float("inf")))
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    return generate_dataset(SyntheticEngine, DataConfig(seed=3, snr_db=5.0))
+
+
+def persistence_mape(ds) -> np.ndarray:
+    """MAPE of 'nothing changes' (n(t+1) = n(t), lambda(t+1) = lambda(t)) on the test set."""
+    h, p = ds.h_test_eval, ds.p_test_eval
+    return mape(p[:, 1:], h[:, 2:])
+
+
+def elman_test_pred(m: ElmanModel, ds) -> np.ndarray:
+    w = ds.config.test_warmup
+    return np.vstack([m.predict(h)[w:] for h in ds.h_test])
+
+
+def test_rbf_learns_clean(clean) -> None:
+    m = RBFModel.fit(clean.z_train, clean.y_train, clean.in_scaler, clean.out_scaler)
+    e = mape(clean.p_test_eval, m.predict(clean.h_test_eval))
+    assert e[0] < 3.0 and e[1] < 0.2 and e[2] < 1.0, e
+    assert np.all(e[1:] < 0.8 * persistence_mape(clean))
+
+
+def test_rbf_pure_eq15_learns_clean(clean) -> None:
+    m = RBFModel.fit(clean.z_train, clean.y_train, clean.in_scaler, clean.out_scaler,
+                     output_terms="none")
+    e = mape(clean.p_test_eval, m.predict(clean.h_test_eval))
+    assert e[0] < 3.0 and e[1] < 0.5 and e[2] < 1.5, e
+    assert np.all(m.bias == 0) and np.all(m.linear == 0)
+
+
+def test_mlp_learns_clean(clean) -> None:
+    m = MLPModel.fit(clean.z_train, clean.y_train, clean.in_scaler, clean.out_scaler)
+    e = mape(clean.p_test_eval, m.predict(clean.h_test_eval))
+    assert e[0] < 3.0 and e[1] < 0.2 and e[2] < 1.0, e
+
+
+def test_mlp_paper_gd_reduces_error(clean) -> None:
+    m0 = MLPModel.fit(clean.z_train, clean.y_train, clean.in_scaler, clean.out_scaler,
+                      method="gd", max_epochs=1)
+    m = MLPModel.fit(clean.z_train, clean.y_train, clean.in_scaler, clean.out_scaler,
+                     method="gd", lr=0.1, max_epochs=1000)
+    e0 = mape(clean.p_test_eval, m0.predict(clean.h_test_eval))
+    e = mape(clean.p_test_eval, m.predict(clean.h_test_eval))
+    assert np.all(e < e0) and e[1] < 3.0, (e0, e)
+
+
+def test_elman_learns_clean(clean) -> None:
+    m = ElmanModel.fit(clean.z_train, clean.y_train, clean.in_scaler, clean.out_scaler)
+    e = mape(clean.p_test_eval, elman_test_pred(m, clean))
+    assert e[0] < 8.0 and e[1] < 1.0 and e[2] < 2.0, e
+
+
+def test_elman_full_bptt_gradient_matches_fd() -> None:
+    """One chunk = exact BPTT: the analytic gradient matches finite differences of the loss."""
+    rng = np.random.default_rng(0)
+    z = rng.uniform(-1, 1, (30, 4))
+    y = np.tanh(z[:, :3] + 0.3 * np.roll(z[:, :3], 1, axis=0))
+    from dfls_ros.models import elman as el
+
+    grads = {}
+    orig = el.Adam
+
+    class Spy(orig):
+        def step(self, theta, grad):
+            grads.setdefault("theta", theta.copy())
+            grads.setdefault("grad", grad.copy())
+            return super().step(theta, grad)
+
+    el.Adam = Spy
+    try:
+        s4 = el.MinMaxScaler(-np.ones(4), np.ones(4))
+        s3 = el.MinMaxScaler(-np.ones(3), np.ones(3))
+        el.ElmanModel.fit(z, y, s4, s3, n_hidden=5, max_epochs=1, n_chunks=1, val_fraction=0.0)
+    finally:
+        el.Adam = orig
+    theta, grad = grads["theta"], grads["grad"]
+    H = 5
+    sizes = np.cumsum([H * 4, H * H, H, 3 * H, 3])[:-1]
+
+    def loss(th):
+        iw, lw1, b1, lw2, b2 = np.split(th, sizes)
+        m = el.ElmanModel(s4, s3, iw.reshape(H, 4), lw1.reshape(H, H), b1, lw2.reshape(3, H), b2)
+        e = m._run(z, np.zeros(H))[1] - y
+        return np.mean(e * e)
+
+    fd = np.array([(loss(theta + d) - loss(theta - d)) / 2e-6
+                   for d in np.eye(theta.size) * 1e-6])
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9)
+
+
+def test_elman_sequence_state_is_carried(clean) -> None:
+    m = ElmanModel.fit(clean.z_train[:200], clean.y_train[:200], clean.in_scaler,
+                       clean.out_scaler, max_epochs=20)
+    h = clean.h_test[0][:40]
+    full = m.predict(h)
+    first, ctx = m.predict(h[:25], return_context=True)
+    second = m.predict(h[25:], context=ctx)
+    np.testing.assert_allclose(np.vstack([first, second]), full, rtol=1e-12)
+    m.reset_state()
+    stepped = np.array([m.step(x) for x in h])
+    np.testing.assert_allclose(stepped, full, rtol=1e-10)
+    assert not np.allclose(m.predict(h[25:]), full[25:])     # zero context differs
+
+
+@pytest.fixture(scope="module")
+def noisy20():
+    return generate_dataset(SyntheticEngine, DataConfig(seed=3, snr_db=20.0))
+
+
+def test_networks_track_at_20db(noisy20) -> None:
+    """With 20 dB noise on the targets the nets stay close to the truth (torque within 5 % of
+    its range on average, speed within 1.5x of the strong 'no change' baseline)."""
+    ds = noisy20
+    base = persistence_mape(ds)
+    span = ds.out_scaler.hi - ds.out_scaler.lo
+    r = RBFModel.fit(ds.z_train, ds.y_train, ds.in_scaler, ds.out_scaler)
+    m = MLPModel.fit(ds.z_train, ds.y_train, ds.in_scaler, ds.out_scaler)
+    for pred in (r.predict(ds.h_test_eval), m.predict(ds.h_test_eval)):
+        err = mape(ds.p_test_eval, pred)
+        nmae = np.mean(np.abs(pred - ds.p_test_eval), axis=0) / span
+        assert err[1] < 1.5 * base[0] and nmae[0] < 0.05, (err, nmae, base)
+
+
+def test_rbf_prior_helps_at_5db(noisy) -> None:
+    """At the paper's 5 dB the persistence prior + GCV ridge beats the pure eq. (15) net."""
+    r = RBFModel.fit(noisy.z_train, noisy.y_train, noisy.in_scaler, noisy.out_scaler)
+    r0 = RBFModel.fit(noisy.z_train, noisy.y_train, noisy.in_scaler, noisy.out_scaler,
+                      output_terms="none")
+    e = mape(noisy.p_test_eval, r.predict(noisy.h_test_eval))
+    e0 = mape(noisy.p_test_eval, r0.predict(noisy.h_test_eval))
+    assert e[1] < e0[1] and e[1] < 2.0 * persistence_mape(noisy)[0], (e, e0)
+
+
+def test_training_is_deterministic(clean) -> None:
+    a = RBFModel.fit(clean.z_train, clean.y_train, clean.in_scaler, clean.out_scaler, seed=5)
+    b = RBFModel.fit(clean.z_train, clean.y_train, clean.in_scaler, clean.out_scaler, seed=5)
+    for k, v in a.arrays().items():
+        np.testing.assert_array_equal(b.arrays()[k], v)
