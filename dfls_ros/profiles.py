@@ -21,6 +21,12 @@ from that instant on)::
     disturbances:          # optional, applied by the simulator to the plant (dfls_ros.sim)
       - {kind: thrust_output, t_s: 12.0, value_n: -39.2}
 
+Optional ``smooth_s`` (a number, or ``{thrust: s, lambda: s}``) replaces each signal by its
+centred moving average over that window, computed exactly (the antiderivative of the
+piecewise-linear function is piecewise quadratic): every kink becomes a parabolic blend of that
+duration centred on the breakpoint and every step a linear ramp of that duration, so the
+reference is C1 (a jerk-limited schedule, as a real take-off sequence would be).
+
 ``thrust_kgf`` is accepted for readability and converted to newtons on load
 (1 kgf = :data:`dfls_ros.units.KGF` N); everything a :class:`Profile` returns is SI.
 
@@ -132,6 +138,31 @@ def _interp(times: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.where(idx >= len(times), values[-1], out)
 
 
+def _antiderivative(times: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """F(t) = integral from times[0] to t of the held-at-both-ends PWL function (exact)."""
+    t = np.asarray(t, dtype=float)
+    dt = np.diff(times)
+    cum = np.concatenate(([0.0], np.cumsum(0.5 * (values[1:] + values[:-1]) * dt)))
+    k = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 1)
+    slope = np.zeros(len(times))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slope[:-1] = np.where(dt > 0, np.diff(values) / np.where(dt > 0, dt, 1.0), 0.0)
+    tau = t - times[k]
+    inside = cum[k] + values[k] * tau + 0.5 * slope[k] * tau**2
+    last = cum[-1] + values[-1] * (t - times[-1])
+    out = np.where(t >= times[-1], last, inside)
+    return np.where(t < times[0], values[0] * (t - times[0]), out)
+
+
+def _evaluate(times: np.ndarray, values: np.ndarray, t: np.ndarray, smooth: float) -> np.ndarray:
+    """The signal at t: PWL, or its centred moving average over ``smooth`` seconds."""
+    if smooth <= 0.0:
+        return _interp(times, values, t)
+    t = np.asarray(t, dtype=float)
+    h = 0.5 * smooth
+    return (_antiderivative(times, values, t + h) - _antiderivative(times, values, t - h)) / smooth
+
+
 @dataclass(frozen=True)
 class Profile:
     """Thrust [N] and lambda [-] references as piecewise-linear functions of time [s]."""
@@ -145,20 +176,21 @@ class Profile:
     lambda_v: np.ndarray
     disturbances: tuple[Disturbance, ...] = field(default_factory=tuple)
     source: str = ""
+    smooth_s: tuple[float, float] = (0.0, 0.0)
+    """Moving-average window [s] applied to (thrust, lambda); 0 = plain piecewise-linear."""
 
     def value(self, t: float) -> tuple[float, float]:
         """(thrust_ref N, lambda_ref -) at time ``t`` [s]."""
-        return (
-            float(_interp(self.thrust_t, self.thrust_n, t)),
-            float(_interp(self.lambda_t, self.lambda_v, t)),
-        )
+        v = self.values(np.array([t]))[0]
+        return float(v[0]), float(v[1])
 
     def values(self, ts: np.ndarray) -> np.ndarray:
         """References at the times ``ts`` [s]: array (len(ts), 2) of [thrust N, lambda]."""
         ts = np.asarray(ts, dtype=float).reshape(-1)
-        return np.column_stack(
-            (_interp(self.thrust_t, self.thrust_n, ts), _interp(self.lambda_t, self.lambda_v, ts))
-        )
+        return np.column_stack((
+            _evaluate(self.thrust_t, self.thrust_n, ts, self.smooth_s[0]),
+            _evaluate(self.lambda_t, self.lambda_v, ts, self.smooth_s[1]),
+        ))
 
     def preview(self, t: float, n_steps: int, dt: float) -> np.ndarray:
         """Reference over a prediction horizon: rows at ``t + j dt`` for j = 1 .. n_steps.
@@ -241,7 +273,7 @@ def profile_from_dict(data: Any, source: str = "<dict>") -> Profile:
     if not isinstance(data, dict):
         raise ProfileError(f"{src}: a profile must be a YAML mapping, got {type(data).__name__}")
     allowed = {"name", "description", "duration_s", "thrust_n", "thrust_kgf", "lambda",
-               "disturbances"}
+               "disturbances", "smooth_s"}
     unknown = set(data) - allowed
     if unknown:
         raise ProfileError(f"{src}: unknown keys {sorted(unknown)} (allowed: {sorted(allowed)})")
@@ -266,6 +298,21 @@ def profile_from_dict(data: Any, source: str = "<dict>") -> Profile:
         raise ProfileError(f"{src}: 'duration_s' must be a number [s]") from exc
     if not (np.isfinite(duration) and duration > 0.0):
         raise ProfileError(f"{src}: 'duration_s' must be positive and finite, got {duration}")
+    sm = data.get("smooth_s", 0.0)
+    try:
+        if isinstance(sm, dict):
+            unknown_sm = set(sm) - {"thrust", "lambda"}
+            if unknown_sm:
+                raise ProfileError(f"{src}: smooth_s keys must be thrust/lambda, got "
+                                   f"{sorted(unknown_sm)}")
+            smooth = (float(sm.get("thrust", 0.0)), float(sm.get("lambda", 0.0)))
+        else:
+            smooth = (float(sm), float(sm))
+    except (TypeError, ValueError) as exc:
+        raise ProfileError(f"{src}: 'smooth_s' must be a number [s] or "
+                           "{thrust: s, lambda: s}") from exc
+    if not all(np.isfinite(x) and 0.0 <= x <= 10.0 for x in smooth):
+        raise ProfileError(f"{src}: 'smooth_s' must lie in [0, 10] s, got {smooth}")
     name = data.get("name", Path(source).stem)
     if not isinstance(name, str) or not name:
         raise ProfileError(f"{src}: 'name' must be a non-empty string")
@@ -279,6 +326,7 @@ def profile_from_dict(data: Any, source: str = "<dict>") -> Profile:
         lambda_v=lv,
         disturbances=_disturbances(src, data.get("disturbances")),
         source=source,
+        smooth_s=smooth,
     )
 
 

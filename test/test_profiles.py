@@ -22,7 +22,9 @@ def test_takeoff_profile_matches_paper_shape():
     p = load_profile("takeoff_preparation")
     assert p.value(0.0)[0] == pytest.approx(10 * KGF)
     assert p.value(10.0)[0] == pytest.approx(80 * KGF)  # hover by step 100 at 0.1 s
-    assert p.value(6.0)[0] == pytest.approx(45 * KGF)  # linear ramp
+    assert p.value(6.0)[0] == pytest.approx(45 * KGF)  # linear part of the ramp
+    assert p.value(2.0)[0] == pytest.approx(10 * KGF)  # blended corner starts at 2 s
+    assert 10 * KGF < p.value(2.2)[0] < 10.3 * KGF
     assert p.value(12.0)[1] == pytest.approx(0.82)
     assert p.value(20.0) == pytest.approx((80 * KGF, 1.0))
     assert p.value(1e6) == pytest.approx((80 * KGF, 1.0))  # held after the last breakpoint
@@ -85,3 +87,18 @@ def test_new_profile_is_one_file(tmp_path):
     assert p.disturbance_value("thrust_output", 3.0) == pytest.approx(-KGF)
     with pytest.raises(FileNotFoundError, match="takeoff_preparation"):
         load_profile("no_such_profile")
+
+
+def test_smoothing_is_the_exact_moving_average():
+    raw = {"thrust_n": [[0, 100], [2, 100], [5, 400], [5, 300]], "lambda": [[0, 1.0]],
+           "duration_s": 8}
+    sharp = profile_from_dict(raw)
+    smooth = profile_from_dict({**raw, "smooth_s": {"thrust": 1.0}})
+    for t in (0.3, 1.6, 2.0, 2.4, 4.7, 5.0, 5.3, 7.0):
+        s = np.linspace(t - 0.5, t + 0.5, 20001)
+        expect = np.trapezoid(sharp.values(s)[:, 0], s)  # numerical moving average
+        assert smooth.value(t)[0] == pytest.approx(expect, abs=0.02)
+    assert smooth.value(7.0) == pytest.approx(sharp.value(7.0))  # far from corners: unchanged
+    assert smooth.smooth_s == (1.0, 0.0)
+    with pytest.raises(ProfileError, match="smooth_s"):
+        profile_from_dict({**raw, "smooth_s": -1})

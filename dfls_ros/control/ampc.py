@@ -289,9 +289,12 @@ class AMPC:
         d_x = d_y = None
         if self.estimator.enabled:
             prev = self._last
-            x_pred = None if prev is None else prev.x1 + prev.B @ (u_prev - prev.u0)
             y_model = lin.y1 + lin.C @ (x - lin.x1)  # g(x_meas) to first order
-            d_x, d_y = self.estimator.update(x, x_pred, y, y_model)
+            if prev is None:  # first step: assume rest, initialise at the model's bias
+                d_x, d_y = self.estimator.initialise(x - lin.x1, y - y_model)
+            else:
+                x_pred = prev.x1 + prev.B @ (u_prev - prev.u0)
+                d_x, d_y = self.estimator.update(x, x_pred, y, y_model)
         self._last = lin
         c = lin.x1 - x
         y1 = lin.y1

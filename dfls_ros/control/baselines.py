@@ -68,6 +68,11 @@ def steady_state_inputs(
     """
     lo = np.array(plant.u_min, dtype=float)
     hi = np.array(plant.u_max, dtype=float)
+    if hasattr(plant, "operating_point"):  # the plant's exact inverse, when it has one
+        try:
+            return np.clip(np.asarray(plant.operating_point(thrust, lam), dtype=float), lo, hi)
+        except ValueError:
+            pass  # outside the actuator box: the nearest reachable point by Newton below
     span = hi - lo
     z = (np.clip(np.asarray(u_guess, float), lo, hi) - lo) / span
     target = np.array([thrust, lam])
@@ -181,21 +186,30 @@ class SuccessiveLinearisationMPC(AMPC):
 
 
 # ------------------------------------------------------------------------------ PI + LUT
+#: LUT breakpoints: thrust [kgf] and lambda [-] (the take-off and hover envelope).
+LUT_THRUST_KGF = np.array([2.0, 5, 8, 10, 12, 15, 20, 25, 30, 40, 50, 60, 70, 80, 90, 100, 110,
+                           120, 130, 140])
+LUT_LAMBDA = np.array([0.68, 0.75, 0.82, 0.9, 1.0, 1.1, 1.18, 1.26])
+
+
 @functools.lru_cache(maxsize=4)
-def _steady_state_grid(params_key: str, n_tps: int, n_fuel: int):
+def _inverse_lut(params_key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(thrust N, lambda, U (nT, nL, 2)): equilibrium inputs on the LUT grid (the calibration).
+
+    Points outside the actuator box hold the clipped trim (the nearest reachable inputs).
+    """
     from dfls_ros.plant import DFLSPlant, load_plant_params
 
     plant = DFLSPlant(load_plant_params(overrides=_unkey(params_key)))
-    tps = np.linspace(plant.u_min[0], plant.u_max[0], n_tps)
-    fuel = np.linspace(plant.u_min[1], plant.u_max[1], n_fuel)
-    U, Y = [], []
-    for a in tps:
-        for f in fuel:
-            o = plant.steady_state((float(a), float(f)))
-            if o.engine_speed > 1.05 * plant.params.crankshaft.omega_min:
-                U.append((a, f))
-                Y.append((o.thrust, o.lambda_))
-    return np.array(U), np.array(Y)
+    thrust = LUT_THRUST_KGF * 9.80665
+    U = np.empty((thrust.size, LUT_LAMBDA.size, 2))
+    guess = (10.0, 0.0012)
+    for i, T in enumerate(thrust):
+        for j, lam in enumerate(LUT_LAMBDA):
+            U[i, j] = steady_state_inputs(plant, float(T), float(lam), u_guess=guess,
+                                          max_iter=8)
+        guess = tuple(U[i, 0])
+    return thrust, LUT_LAMBDA.copy(), U
 
 
 def _key(overrides: Mapping[str, Any] | None) -> str:
@@ -214,12 +228,13 @@ def _unkey(key: str) -> dict[str, Any] | None:
 class PILookupController:
     r"""Feedforward inverse steady-state LUT + PI feedback (thrust -> TPS, lambda -> fuel).
 
-    The LUT is calibrated once on the *nominal* plant (a grid of equilibria, inverted by
-    piecewise-linear interpolation over (T, lambda)); the PI loops correct model mismatch:
+    The LUT is calibrated once on the *nominal* plant: equilibrium inputs on a grid of
+    (thrust, lambda) (:data:`LUT_THRUST_KGF` x :data:`LUT_LAMBDA`), interpolated bilinearly;
+    the PI loops correct the transients and model mismatch (TPS in %, e_T scaled by T_scale):
 
     .. math::
 
-        TPS = TPS_{ff} + K_{pT} e_T + K_{iT} \sum e_T\,dt, \qquad
+        TPS = TPS_{ff} + 100 (K_{pT} e_T + K_{iT} \sum e_T\,dt), \qquad
         \dot m_{fi} = \dot m_{fi,ff} (1 - K_{p\lambda} e_\lambda
                                         - K_{i\lambda} \sum e_\lambda dt)
 
@@ -232,29 +247,25 @@ class PILookupController:
         config: AMPCConfig | None = None,
         plant_overrides: Mapping[str, Any] | None = None,
         gains: Mapping[str, float] | None = None,
-        grid: tuple[int, int] = (14, 14),
     ) -> None:
-        from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+        from scipy.interpolate import RegularGridInterpolator
 
         self.config = config or AMPCConfig()
-        g = {"kp_t": 8.0, "ki_t": 12.0, "kp_l": 0.6, "ki_l": 2.5, "t_scale": 80 * 9.80665}
+        g = {"kp_t": 0.8, "ki_t": 1.2, "kp_l": 0.6, "ki_l": 2.5, "t_scale": 80 * 9.80665}
         g.update(gains or {})
         self.g = g
-        U, Y = _steady_state_grid(_key(plant_overrides), *grid)
-        ys = Y / np.array([g["t_scale"], 1.0])
-        self._lin = LinearNDInterpolator(ys, U)
-        self._near = NearestNDInterpolator(ys, U)
+        thrust, lam, U = _inverse_lut(_key(plant_overrides))
+        self._lut = RegularGridInterpolator((thrust, lam), U, bounds_error=False,
+                                            fill_value=None)
         self._umin = np.asarray(self.config.mpc.u_min, dtype=float)
         self._umax = np.asarray(self.config.mpc.u_max, dtype=float)
         self.dt = self.config.mpc.dt
         self.reset(self.config.u_init)
 
     def feedforward(self, thrust: float, lam: float) -> np.ndarray:
-        q = np.array([[thrust / self.g["t_scale"], lam]])
-        u = self._lin(q)[0]
-        if not np.all(np.isfinite(u)):
-            u = self._near(q)[0]
-        return np.asarray(u, dtype=float)
+        """LUT inputs [TPS %, fuel kg/s] for a thrust [N] and lambda (bilinear, clipped)."""
+        u = self._lut(np.array([[thrust, lam]]))[0]
+        return np.clip(u, self._umin, self._umax)
 
     def reset(self, u0: Any = None) -> None:
         self.u_prev = np.asarray(u0 if u0 is not None else self.config.u_init, dtype=float)
@@ -285,7 +296,7 @@ class PILookupController:
         ff = self.feedforward(r[0], r[1])
         i_t = self.i_t + e_t * self.dt
         i_l = self.i_l + e_l * self.dt
-        tps = ff[0] + 100.0 * (g["kp_t"] * e_t + g["ki_t"] * i_t) / 10.0
+        tps = ff[0] + 100.0 * (g["kp_t"] * e_t + g["ki_t"] * i_t)
         fuel = ff[1] * (1.0 - g["kp_l"] * e_l - g["ki_l"] * i_l)
         u = np.array([tps, fuel])
         uc = np.clip(u, self._umin, self._umax)

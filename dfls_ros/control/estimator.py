@@ -99,6 +99,15 @@ class DisturbanceEstimator:
         self.d_x = np.zeros(self.nx)
         self.d_y = np.zeros(2)
 
+    def initialise(self, d_x: np.ndarray, d_y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Start from given estimates (e.g. the model's bias at a rest point: the plant starts
+        at equilibrium, so ``x - f(x, u)`` is the one-step bias there), clipped."""
+        if not self.s.enabled:
+            return self.d_x, self.d_y
+        self.d_x = np.clip(np.asarray(d_x, dtype=float) * (self._lx > 0), -self._cx, self._cx)
+        self.d_y = np.clip(np.asarray(d_y, dtype=float) * (self._ly > 0), -self._cy, self._cy)
+        return self.d_x, self.d_y
+
     def update(
         self,
         x_meas: np.ndarray,
