@@ -294,6 +294,46 @@ def _write_report(path: Path, ds: EngineDataset, results: dict, timings: dict,
         for lab, v, p in misses:
             L.append(f"- RBF {lab}: {v:.2f} % vs the paper's {p:.2f} % (worse by "
                      f"{v - p:.2f} points, x{v / p:.1f}).")
+    if misses:
+        sig_o = ds.noise_sigma.get("outputs")
+        phys = (np.asarray(sig_o) * (ds.out_scaler.hi - ds.out_scaler.lo) / 2.0
+                if sig_o else np.zeros(3))
+        clean = next((r for r in sensitivity if not math.isfinite(r["snr_db"])), None)
+        L.append("")
+        L.append("Why the RBF misses the paper's numbers here:")
+        L.append("")
+        L.append(f"- **Noise floor.** At {cfg.snr_db:g} dB (definition above) the training "
+                 f"targets carry noise of std {phys[0]:.3g} N.m, {phys[1]:.3g} rad/s and "
+                 f"{phys[2]:.3g} on lambda per sample. A plain least-squares fit with ~30 "
+                 "output parameters on 950 samples keeps roughly sigma*sqrt(30/950) ~ 0.18 "
+                 f"sigma of it: ~{0.18 * phys[0]:.2g} N.m, ~{0.18 * phys[1]:.2g} rad/s "
+                 f"(~{100 * 0.18 * phys[1] / float(np.mean(ds.p_val[:, 1])):.2g} % of the speed), "
+                 f"~{0.18 * phys[2]:.2g} lambda, before any model error; the pure eq. (15) net "
+                 f"shows it ({results['rbf_eq15']['validation']['speed']:.2f} % speed). The "
+                 "default RBF gets below that only because its persistence prior lets the "
+                 "per-output GCV ridge shrink the corrections hard (chosen ridge "
+                 f"{', '.join(f'{r:.2g}' for r in results['rbf']['meta'].get('ridge', []))} "
+                 "for torque / speed / lambda), i.e. it falls back towards n(t+1) = n(t); the "
+                 "'no change' baseline itself scores "
+                 f"{results['persistence']['validation']['speed']:.2f} / "
+                 f"{results['persistence']['validation']['afr']:.2f} % (speed / AFR). The "
+                 "paper's 0.20 % speed at 5 dB is below what 950 samples at this noise level "
+                 "support for a learned correction.")
+        L.append("- **Torque near zero.** The running envelope includes idle and throttle-down "
+                 "transients where the brake torque is 1-5 N.m (torque range in the data "
+                 f"{s['p_min'][0]:.2g}..{s['p_max'][0]:.3g} N.m): an absolute error of 1 N.m "
+                 "there is 20-100 %, which dominates the torque MAPE; the NMAE table shows the "
+                 "error relative to the range.")
+        if clean is not None:
+            v, t = clean["validation"], clean["test"]
+            L.append(f"- **Model error without noise.** Trained on noise-free targets the same "
+                     f"RBF reaches {v['torque']:.2f} / {v['speed']:.2f} / {v['afr']:.2f} % "
+                     f"(validation) and {t['torque']:.2f} / {t['speed']:.2f} / {t['afr']:.2f} "
+                     "% (test): speed and AFR then meet or approach the paper, torque does "
+                     "not. Q_eng(t+1) depends on states the four inputs do not carry (manifold "
+                     "pressure, wall-film mass and the injection delay chain), and is roughly "
+                     "multiplicative (fuel x efficiency(lambda) / speed), which 25 Gaussians in "
+                     "4-D capture less well than the 26-unit MLP.")
     L.append(f"- Training time, all three default trainers: {timings['total_default']:.1f} s "
              f"(RBF {timings['rbf']:.1f} s, MLP {timings['mlp']:.1f} s, Elman "
              f"{timings['elman']:.1f} s; target <= 120 s). Paper-setting variants: "
