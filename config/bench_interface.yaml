@@ -22,12 +22,13 @@ topics:
       - {name: engine_torque, field: "effort[0]", unit: N.m,
          meaning: "engine brake torque Q_eng, eq. (2)"}
   - name: /dfls/engine/lambda
-    type: std_msgs/msg/Float64
+    type: sensor_msgs/msg/JointState   # a stamped scalar: common_interfaces has no other
     direction: bench_to_controller
     rate_hz: 20.0
     qos: sensor
+    frame_id: lambda_sensor
     signals:
-      - {name: lambda, field: data, unit: "1",
+      - {name: lambda, field: "position[0]", unit: "1",
          meaning: "normalised air-fuel ratio, eq. (3) (wide-band lambda sensor)"}
   - name: /dfls/engine/manifold_pressure
     type: sensor_msgs/msg/FluidPressure

@@ -6,3 +6,4 @@ reference_profile:
     preview_horizon_s: 2.0         # >= N2 * dt of the controller (0.8 s)
     preview_dt_s: 0.1
     autostart: true                # the launcher sets false in real time and calls ~/start
+    lockstep: false                # true in sim-time runs (a sim_clock participant)

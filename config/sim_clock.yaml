@@ -6,4 +6,5 @@ sim_clock:
     duration_s: 0.0
     participants: [engine_sim]
     ack_timeout_s: 2.0
+    retry_s: 0.25               # repeat an unacknowledged tick (identical messages)
     start_timeout_s: 30.0

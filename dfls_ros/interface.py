@@ -137,14 +137,20 @@ class BenchInterface:
     def by_direction(self, direction: str) -> list[Topic]:
         return [t for t in self.topics.values() if t.direction == direction]
 
-    def qos(self, name: str) -> Any:
-        """rclpy QoSProfile for a topic (sensor: best effort; command; latched)."""
+    def qos(self, name: str, lockstep: bool = False) -> Any:
+        """rclpy QoSProfile for a topic (sensor: best effort; command; latched).
+
+        ``lockstep``: sim-time runs make the sensor streams reliable (depth 10) on both ends,
+        so no sample of a repeatable run can be dropped. A reliable publisher still serves
+        best-effort subscribers, so a recorder or viewer with the contract's QoS keeps working.
+        """
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
         kind = self.topic(name).qos
         if kind == "sensor":
-            return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
-                              reliability=ReliabilityPolicy.BEST_EFFORT,
+            return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10 if lockstep else 5,
+                              reliability=ReliabilityPolicy.RELIABLE if lockstep
+                              else ReliabilityPolicy.BEST_EFFORT,
                               durability=DurabilityPolicy.VOLATILE)
         if kind == "command":
             return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,

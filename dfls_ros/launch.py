@@ -84,10 +84,12 @@ def stop_child(child: Child, timeout: float = 8.0) -> int | None:
     return child.proc.poll()
 
 
-def node_argv(module: str, param_files: list[Path]) -> list[str]:
+def node_argv(module: str, param_files: list[Path], log_level: str = "") -> list[str]:
     argv = [sys.executable, "-m", module, "--ros-args"]
     for f in param_files:
         argv += ["--params-file", str(f)]
+    if log_level:
+        argv += ["--log-level", log_level]
     return argv
 
 
@@ -128,7 +130,7 @@ def make_monitor(data: RunData):
 
     bi = load_interface()
     node = Node("dfls_bench_monitor")
-    reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+    reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 
     def truth_cb(msg: JointState) -> None:
         p = list(msg.position)
@@ -142,7 +144,8 @@ def make_monitor(data: RunData):
                                                                     msg)["thrust"]
 
     def lambda_cb(msg: Any) -> None:
-        data.lambda_meas[node.get_clock().now().nanoseconds] = float(msg.data)
+        data.lambda_meas[stamp_to_ns(msg.header.stamp)] = bi.decode("/dfls/engine/lambda",
+                                                                    msg)["lambda"]
 
     def ref_cb(msg: Any) -> None:
         _, times, values = bi.decode_trajectory("/dfls/reference", msg)
@@ -187,7 +190,7 @@ def make_monitor(data: RunData):
     node.create_subscription(bi.msg_type("/dfls/reference"), "/dfls/reference", ref_cb,
                              bi.qos("/dfls/reference"))
     node.create_subscription(bi.msg_type("/dfls/cmd/actuators"), "/dfls/cmd/actuators",
-                             cmd_cb, bi.qos("/dfls/cmd/actuators"))
+                             cmd_cb, reliable)
     node.create_subscription(DiagnosticArray, "/diagnostics", diag_cb, 50)
     node.create_subscription(Header, PROFILE_START_TOPIC, start_cb,
                              QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -287,6 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--startup-timeout", type=float, default=60.0,
                     help="wall-clock bound on the graph coming up [s]")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--log-level", default="", help="ROS log level of the nodes (e.g. debug)")
     return ap
 
 
@@ -334,7 +338,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                        "seed": int(args.seed)},
         "fan_sim": {**common, "plant_params": plant_file, "seed": int(args.seed) + 1000,
                     "profile": args.profile},
-        "reference_profile": {**common, "profile": args.profile, "autostart": sim},
+        "reference_profile": {**common, "profile": args.profile, "autostart": sim,
+                              "lockstep": sim},
         "ampc_controller": {**common, "controller": args.controller, "lockstep": sim,
                             "initial_tps_pct": float(u0[0]),
                             "initial_fuel_kg_s": float(u0[1])},
@@ -367,7 +372,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         for name in GRAPH_NODES:
             files = [config_dir() / f"{name}.yaml",
                      _write_params(pdir / f"{name}.yaml", name, overrides[name])]
-            children.append(start_child(name, node_argv(f"dfls_ros.nodes.{name}", files), env,
+            children.append(start_child(name, node_argv(f"dfls_ros.nodes.{name}", files,
+                                                        args.log_level), env,
                                         run_dir / "logs"))
         if args.live:
             children.append(start_child("foxglove_bridge", [sys.executable, "-m",
@@ -377,7 +383,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if sim:
             clock = _write_params(pdir / "sim_clock.yaml", "sim_clock", {
                 "speed": 0.0 if args.max_speed else float(args.speed),
-                "duration_s": duration})
+                "duration_s": duration, "participants": ["engine_sim", "reference_profile"]})
             children.append(start_child("sim_clock", node_argv(
                 "dfls_ros.nodes.sim_clock", [config_dir() / "sim_clock.yaml", clock]), env,
                 run_dir / "logs"))
@@ -403,6 +409,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if not args.no_record:
         metrics["bag"] = str(run_dir / "bag")
     (run_dir / "summary.json").write_text(json.dumps(metrics, indent=2, default=float))
+    np.savez(run_dir / "signals.npz", truth=np.array(data.truth, dtype=float),
+             commands=np.array([c[1:] for c in data.commands], dtype=float),
+             thrust_meas=np.array(sorted(data.thrust_meas.items()), dtype=float))
     return metrics
 
 

@@ -90,7 +90,7 @@ class AmpcController(Node):
         for topic in SENSORS:
             self.create_subscription(self.bi.msg_type(topic), topic,
                                      lambda msg, t=topic: self.sensor_callback(t, msg),
-                                     self.bi.qos(topic))
+                                     self.bi.qos(topic, p["lockstep"]))
         self.ref: tuple[int, np.ndarray, np.ndarray] | None = None
         self.create_subscription(self.bi.msg_type(REFERENCE), REFERENCE,
                                  self.reference_callback, self.bi.qos(REFERENCE))
@@ -101,6 +101,7 @@ class AmpcController(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.next_tick_ns: int | None = None
         self.last_done_ns = -1
+        self.last_cmd_msg: Any = None
         self.mode = "starting"
         self.counts = {"periods": 0, "safe_periods": 0, "stale_inputs": 0, "invalid_inputs": 0,
                        "late_periods": 0}
@@ -163,12 +164,15 @@ class AmpcController(Node):
         stamp = stamp_to_ns(msg.header.stamp) if hasattr(msg, "header") else \
             self.get_clock().now().nanoseconds
         self.latest[topic] = (stamp, values, self.get_clock().now().nanoseconds)
+        self.get_logger().debug(f"{topic} @ {stamp}")
         if self.p["lockstep"]:
             stamps = {self.latest[t][0] for t in SENSORS if t in self.latest}
             if len(self.latest) == len(SENSORS) and len(stamps) == 1:
                 t = stamps.pop()
                 if t % self.period_ns == 0 and t > self.last_done_ns:
                     self.run_period(t)
+                elif t == self.last_done_ns and self.last_cmd_msg is not None:
+                    self.cmd_pub.publish(self.last_cmd_msg)  # a repeated tick: same command
         else:
             self._maybe_run(late=False)
 
@@ -222,11 +226,14 @@ class AmpcController(Node):
         if self.ref is None:
             return None, "no reference"
         stamp, times, values = self.ref
-        if t_ns - stamp > self.p["reference_timeout_s"] * 1e9:
-            return None, f"reference is stale ({(t_ns - stamp) * 1e-9:.2f} s old)"
         if len(times) == 0 or not np.all(np.isfinite(values)):
             return None, "reference preview is empty or not finite"
         want = t_ns + self.period_ns * np.arange(1, self.n2 + 1)
+        if self.p["lockstep"]:
+            if times[0] > t_ns or times[-1] < want[-1]:
+                return None, "reference preview does not cover the horizon"
+        elif t_ns - stamp > self.p["reference_timeout_s"] * 1e9:
+            return None, f"reference is stale ({(t_ns - stamp) * 1e-9:.2f} s old)"
         xp = times.astype(np.float64)
         prev = np.column_stack([np.interp(want.astype(np.float64), xp, values[:, j])
                                 for j in range(values.shape[1])])
@@ -235,6 +242,7 @@ class AmpcController(Node):
     # -- one control period --------------------------------------------------------------
     def run_period(self, t_ns: int) -> None:
         t0 = time.perf_counter()
+        self.get_logger().debug(f"period {t_ns}")
         self.last_done_ns = t_ns
         self.counts["periods"] += 1
         now = self.get_clock().now().nanoseconds
@@ -265,8 +273,9 @@ class AmpcController(Node):
         if not np.all(np.isfinite(cmd_u)):  # never publish NaN, whatever happened above
             cmd_u, level, reason = self.idle, DIAG_ERROR, "non-finite command replaced by idle"
         cmd_u = np.clip(cmd_u, self.u_min, self.u_max)
-        self.cmd_pub.publish(self.bi.encode(COMMAND, {"throttle_cmd": cmd_u[0] / 100.0,
-                                                      "fuel_flow_cmd": cmd_u[1]}))
+        self.last_cmd_msg = self.bi.encode(COMMAND, {"throttle_cmd": cmd_u[0] / 100.0,
+                                                     "fuel_flow_cmd": cmd_u[1]})
+        self.cmd_pub.publish(self.last_cmd_msg)
         if pred is not None and np.all(np.isfinite(pred)):
             offs = [self.period_ns * (j + 1) for j in range(pred.shape[0])]
             self.pred_pub.publish(self.bi.encode_trajectory(PREDICTION, t_ns, offs, pred))

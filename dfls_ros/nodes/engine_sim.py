@@ -91,7 +91,7 @@ class EngineSim(Node):
         self.rng = np.random.default_rng(int(p["seed"]))
         self.bi = load_interface()
         self.pubs = {t.name: self.create_publisher(self.bi.msg_type(t.name), t.name,
-                                                   self.bi.qos(t.name))
+                                                   self.bi.qos(t.name, p["lockstep"]))
                      for t in self.bi.by_direction("bench_to_controller")
                      if t.name != "/dfls/fan/thrust"}
         internal = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -109,6 +109,7 @@ class EngineSim(Node):
         self.dt_ns = int(round(1e9 / p["publish_rate_hz"]))
         self.awaiting_command = False
         self.ticks = 0
+        self.sent: list = []
         if p["lockstep"]:
             self.ready_pub = self.create_publisher(Header, READY_TOPIC, internal)
             self.create_subscription(Clock, "/clock", self.clock_callback, internal)
@@ -123,6 +124,7 @@ class EngineSim(Node):
     # -- commands ------------------------------------------------------------------------
     def command_callback(self, msg: Float64MultiArray) -> None:
         data = list(msg.data)
+        self.get_logger().debug(f"command {data} at {self.t_ns}")
         if len(data) != 2 or not all(math.isfinite(v) for v in data):
             self.counts["rejected_commands"] += 1
             self.get_logger().warn(f"rejected actuator command {data!r}",
@@ -167,7 +169,15 @@ class EngineSim(Node):
         this is a control instant). A tick that comes while a command is still awaited means
         sim_clock gave up waiting: the missing command is counted, the old one stays."""
         t_ns = stamp_to_ns(msg.clock)
-        if t_ns < self.t_ns or (t_ns == self.t_ns and self.ticks > 0):
+        if t_ns < self.t_ns:
+            return
+        if t_ns == self.t_ns and self.ticks > 0:
+            # sim_clock repeats a tick it has no acknowledgement for (a sample or the command
+            # was not matched yet): send the identical messages again, or the ack
+            if self.awaiting_command:
+                self.republish()
+            else:
+                self.ready(t_ns)
             return
         if self.awaiting_command:
             self.counts["lockstep_missed_commands"] += 1
@@ -181,6 +191,7 @@ class EngineSim(Node):
             self.ready(t_ns)
 
     def ready(self, t_ns: int) -> None:
+        self.get_logger().debug(f"ready {t_ns}")
         h = Header()
         h.stamp.sec, h.stamp.nanosec = divmod(t_ns, 1_000_000_000)
         h.frame_id = "engine_sim"
@@ -198,20 +209,26 @@ class EngineSim(Node):
             "/dfls/engine/actuators": {"throttle_actual": out.throttle / 100.0,
                                        "fuel_flow_actual": out.fuel_flow},
         }
-        for topic, vals in values.items():
-            self.pubs[topic].publish(self.bi.encode(topic, vals, t_ns))
+        self.sent = [(self.pubs[topic], self.bi.encode(topic, vals, t_ns))
+                     for topic, vals in values.items()]
         fan = JointState()
         fan.header.stamp.sec, fan.header.stamp.nanosec = divmod(t_ns, 1_000_000_000)
         fan.header.frame_id = "fan_shaft"
         fan.name = ["fan"]
         fan.velocity = [out.fan_speed]
-        self.fan_pub.publish(fan)
+        self.sent.append((self.fan_pub, fan))
         truth = JointState()
         truth.header = fan.header
         truth.name = list(TRUTH_NAMES)
         truth.position = [out.engine_speed, out.engine_torque, out.lambda_, out.thrust,
                           out.throttle, out.fuel_flow, out.manifold_pressure]
-        self.truth_pub.publish(truth)
+        self.sent.append((self.truth_pub, truth))
+        self.republish()
+
+    def republish(self) -> None:
+        """(Re)send the messages of the current sample (identical on a repeated tick)."""
+        for pub, msg in self.sent:
+            pub.publish(msg)
 
     def diagnostics_callback(self) -> None:
         level, msg = DIAG_OK, "running"

@@ -65,7 +65,8 @@ class FanSim(Node):
         self.rng = np.random.default_rng(int(p["seed"]))
         self.bi = load_interface()
         self.pub = self.create_publisher(self.bi.msg_type(THRUST_TOPIC), THRUST_TOPIC,
-                                         self.bi.qos(THRUST_TOPIC))
+                                         self.bi.qos(THRUST_TOPIC, lockstep=True))
+        self.sent: tuple[int, object, object] | None = None
         internal = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.truth_pub = self.create_publisher(self.bi.msg_type(THRUST_TOPIC), THRUST_TRUTH_TOPIC,
                                                internal)
@@ -85,6 +86,10 @@ class FanSim(Node):
         if not msg.velocity or not math.isfinite(msg.velocity[0]):
             return
         t_ns = stamp_to_ns(msg.header.stamp)
+        if self.sent is not None and self.sent[0] == t_ns:  # repeated sample (lockstep retry)
+            self.pub.publish(self.sent[1])
+            self.truth_pub.publish(self.sent[2])
+            return
         thrust = self.fan.thrust_at_speed(float(msg.velocity[0]))
         if self.profile is not None and self.profile_start_ns is not None:
             d = self.profile.disturbance_value("thrust_output",
@@ -92,7 +97,6 @@ class FanSim(Node):
             thrust += d or 0.0
         truth = self.bi.encode(THRUST_TOPIC, {"thrust": thrust}, t_ns)
         truth.header.frame_id = "fan_truth"
-        self.truth_pub.publish(truth)
         lag = self.p["lag_s"]
         if lag > 0.0 and self.filtered is not None and self.last_ns is not None:
             a = 1.0 - math.exp(-max(t_ns - self.last_ns, 0) * 1e-9 / lag)
@@ -102,7 +106,10 @@ class FanSim(Node):
         self.last_ns = t_ns
         measured = self.filtered + self.p["offset_n"] + self.p["noise_thrust_n"] * float(
             self.rng.standard_normal())
-        self.pub.publish(self.bi.encode(THRUST_TOPIC, {"thrust": measured}, t_ns))
+        meas = self.bi.encode(THRUST_TOPIC, {"thrust": measured}, t_ns)
+        self.sent = (t_ns, meas, truth)
+        self.pub.publish(meas)
+        self.truth_pub.publish(truth)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -4,9 +4,11 @@
 latched) every ``1/rate_hz`` s: point k holds the reference at ``header.stamp +
 k * preview_dt_s`` for k = 0 .. ``preview_horizon_s / preview_dt_s``, so the controller has the
 whole horizon when the profile is known. Before the start the profile's initial value is held;
-after its end the last value. Start: at launch (``autostart``, the sim-time default) or by the
-``~/start`` service (std_srvs/Trigger), which the launcher calls once the graph is up. The
+after its end the last value. Start: at launch (``autostart``, the sim-time default) or by
+the ``~/start`` service (std_srvs/Trigger), which the launcher calls once the graph is up. The
 start time is latched on ``/dfls/sim/profile_start`` for the simulated bench's disturbances.
+With ``lockstep`` (sim time) it publishes on every ``/clock`` tick and acknowledges the tick
+to ``sim_clock``.
 """
 
 from __future__ import annotations
@@ -14,10 +16,11 @@ from __future__ import annotations
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
-from dfls_ros.interface import load_interface
+from dfls_ros.interface import load_interface, stamp_to_ns
 from dfls_ros.nodes.common import (
     ParameterError,
     declare,
@@ -30,6 +33,7 @@ from dfls_ros.profiles import ProfileError, load_profile
 
 REFERENCE_TOPIC = "/dfls/reference"
 PROFILE_START_TOPIC = "/dfls/sim/profile_start"
+READY_TOPIC = "/dfls/sim/ready"  # the lockstep acknowledgement topic of sim_clock
 
 PARAMS = {
     "profile": ("takeoff_preparation", "profile name in config/profiles/ or a YAML file path"),
@@ -37,6 +41,7 @@ PARAMS = {
     "preview_horizon_s": (2.0, "preview length [s] (>= the controller's N2 * dt)"),
     "preview_dt_s": (0.1, "preview point spacing [s]"),
     "autostart": (True, "start the profile at launch (else on ~/start)"),
+    "lockstep": (False, "sim-time lockstep: publish on every /clock tick and acknowledge it"),
 }
 
 
@@ -53,7 +58,7 @@ class ReferenceProfile(Node):
         n = int(round(p["preview_horizon_s"] / p["preview_dt_s"]))
         require(n >= 1, "preview_horizon_s must cover at least one preview_dt_s")
         step_ns = int(round(p["preview_dt_s"] * 1e9))
-        self.offsets_ns = [k * step_ns for k in range(n + 1)]
+        self.offsets_ns = [k * step_ns for k in range(n + 1)]  # n >= 1
         self.bi = load_interface()
         self.pub = self.create_publisher(self.bi.msg_type(REFERENCE_TOPIC), REFERENCE_TOPIC,
                                          self.bi.qos(REFERENCE_TOPIC))
@@ -62,7 +67,14 @@ class ReferenceProfile(Node):
         self.start_pub = self.create_publisher(Header, PROFILE_START_TOPIC, latched)
         self.start_ns: int | None = None
         self.create_service(Trigger, "~/start", self.start_callback)
-        self.create_timer(1.0 / p["rate_hz"], self.timer_callback)
+        if p["lockstep"]:
+            # a lockstep participant: the preview for a tick is out before the tick is acked,
+            # so the controller never runs on a preview that is more than one tick old
+            reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+            self.ready_pub = self.create_publisher(Header, READY_TOPIC, reliable)
+            self.create_subscription(Clock, "/clock", self.clock_callback, reliable)
+        else:
+            self.create_timer(1.0 / p["rate_hz"], self.timer_callback)
         if p["autostart"]:
             self.start(self.get_clock().now().nanoseconds)
         self.timer_callback()
@@ -85,8 +97,18 @@ class ReferenceProfile(Node):
             response.success, response.message = False, "profile already running"
         return response
 
-    def timer_callback(self) -> None:
-        now_ns = self.get_clock().now().nanoseconds
+    def clock_callback(self, msg: Clock) -> None:
+        t_ns = stamp_to_ns(msg.clock)
+        if t_ns % self.offsets_ns[1] == 0:  # previews only on their own grid: the points a
+            self.timer_callback(t_ns)        # controller reads are then exact, never blended
+        ready = Header()
+        ready.stamp = msg.clock
+        ready.frame_id = "reference_profile"
+        self.ready_pub.publish(ready)
+
+    def timer_callback(self, now_ns: int | None = None) -> None:
+        if now_ns is None:
+            now_ns = self.get_clock().now().nanoseconds
         # profile time of each point from integer nanoseconds: the same absolute time gives
         # bit-identical values whichever message the controller happens to use
         if self.start_ns is None:

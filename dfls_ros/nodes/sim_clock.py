@@ -37,6 +37,7 @@ PARAMS = {
     "duration_s": (0.0, "stop advancing after this much sim time (0 = run until stopped)"),
     "participants": (["engine_sim"], "nodes whose /dfls/sim/ready acknowledgements are awaited"),
     "ack_timeout_s": (2.0, "wall-clock bound on waiting for an acknowledgement [s]"),
+    "retry_s": (0.25, "repeat an unacknowledged tick after this long (wall) [s]"),
     "start_timeout_s": (30.0, "wall-clock bound on waiting for participants to appear [s]"),
 }
 
@@ -46,7 +47,7 @@ class SimClock(Node):
         super().__init__("sim_clock")
         self.p = p = declare(self, PARAMS)
         reject_unknown(self)
-        require_positive(p, "step_s", "ack_timeout_s", "start_timeout_s")
+        require_positive(p, "step_s", "ack_timeout_s", "start_timeout_s", "retry_s")
         require_nonneg(p, "speed", "duration_s")
         require(all(isinstance(x, str) and x for x in p["participants"]),
                 "participants must be a list of node names")
@@ -56,6 +57,7 @@ class SimClock(Node):
         self.acks: dict[str, int] = {}
         self.step_ns = int(round(p["step_s"] * 1e9))
         self.timeouts = 0
+        self.retries = 0
         self.t_ns = 0
 
     def ready_callback(self, msg: Header) -> None:
@@ -83,7 +85,12 @@ class SimClock(Node):
         while rclpy.ok():
             self.publish_clock()
             wait_until = time.monotonic() + self.p["ack_timeout_s"]
+            retry_at = time.monotonic() + self.p["retry_s"]
             while not self.acked():
+                if time.monotonic() > retry_at:  # a message was not matched yet: repeat
+                    self.retries += 1
+                    self.publish_clock()
+                    retry_at = time.monotonic() + self.p["retry_s"]
                 if time.monotonic() > wait_until:
                     self.timeouts += 1
                     self.get_logger().warn(f"no acknowledgement for t={self.t_ns * 1e-9:.2f} s "
