@@ -56,9 +56,14 @@ def _diag_msg(solve_ms: float, fallbacks: int, name: str = "ampc_controller"):
 
 
 def write_run_bag(path: Path, run: dict, topics: set[str] | None = None,
-                  diagnostics: bool = True, run_metadata: dict | None = None) -> Path:
+                  diagnostics: bool = True, run_metadata: dict | None = None,
+                  idle_periods: int = 0) -> Path:
     """A bag of one run. ``run``: t (N,), reference(t) callable -> (n, 2), measured (N, 2)
-    [N, -], inputs (N, 2) [TPS %, kg/s], engine (N, 2) [rad/s, N.m], step_s (N,), fallback (N,)."""
+    [N, -], inputs (N, 2) [TPS %, kg/s], engine (N, 2) [rad/s, N.m], step_s (N,), fallback (N,).
+
+    ``idle_periods`` > 0: the graph idles that many periods before the profile starts (sensors,
+    commands and previews holding the initial values, no diagnostics), and the start is latched
+    on ``/dfls/sim/profile_start`` as ``reference_profile`` does."""
     want = set(ITF.topics) if topics is None else topics
     w = BagWriter(path, run_metadata=run_metadata or {"profile": "takeoff_preparation",
                                                       "controller": "pi-lut", "seed": "0"})
@@ -68,6 +73,28 @@ def write_run_bag(path: Path, run: dict, topics: set[str] | None = None,
     if diagnostics:
         w.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")
     offsets = [int(round(j * DT * 1e9)) for j in range(1, N2 + 1)]
+    for i in range(idle_periods, 0, -1):
+        ns = T0_NS - int(round(i * DT * 1e9))
+        y, u, e = run["measured"][0], run["inputs"][0], run["engine"][0]
+        for name, values in {
+                "/dfls/engine/shaft": {"engine_speed": e[0], "engine_torque": e[1]},
+                "/dfls/engine/lambda": {"lambda": y[1]},
+                "/dfls/fan/thrust": {"thrust": y[0]},
+                "/dfls/engine/actuators": {"throttle_actual": u[0] / 100.0,
+                                           "fuel_flow_actual": u[1]}}.items():
+            w.write_message(name, ITF.encode(name, values, stamp_ns=ns), ns)
+        hold = np.repeat(run["reference"](np.array([0.0])), N2, axis=0)
+        w.write_message("/dfls/reference",
+                        ITF.encode_trajectory("/dfls/reference", ns, offsets, hold), ns)
+        w.write_message("/dfls/cmd/actuators", ITF.encode(
+            "/dfls/cmd/actuators", {"throttle_cmd": u[0] / 100.0, "fuel_flow_cmd": u[1]}),
+            ns + 2_000_000)
+    if idle_periods:
+        from std_msgs.msg import Header
+
+        start = Header(frame_id="takeoff_preparation")
+        start.stamp.sec, start.stamp.nanosec = divmod(T0_NS, 1_000_000_000)
+        w.write_message("/dfls/sim/profile_start", start, T0_NS)
     cum = 0
     for k, tk in enumerate(run["t"]):
         ns = _ns(tk)
@@ -337,3 +364,23 @@ def test_truncated_bag_is_analysed_with_recovery_message(tmp_path, capsys):
     m = json.loads((tmp_path / "m.json").read_text())
     assert 0 < m["duration_s"] < 8.0
     assert "DAMAGED" in (tmp_path / "rep" / "report.md").read_text()
+
+
+def test_profile_start_marker_sets_time_origin_after_idling(tmp_path):
+    from dfls_ros.analysis.extract import PROFILE_START_TOPIC
+    from dfls_ros.nodes.reference_profile import PROFILE_START_TOPIC as NODE_START_TOPIC
+
+    assert PROFILE_START_TOPIC == NODE_START_TOPIC
+    run = synthetic_run(duration=5.0)
+    an = analyze(write_run_bag(tmp_path / "idle", run, idle_periods=30))
+    # t = 0 at the marker, not at the first (idle) preview 3 s earlier; the idle command is in
+    # force at t_0, so the grid starts at t_0 here
+    sig = an.signals
+    np.testing.assert_allclose(sig.t, run["t"], atol=1e-9)
+    ref = np.vstack([run["reference"](np.array([0.0])), expected_reference(run)])
+    np.testing.assert_array_equal(sig.reference, ref)
+    inputs = np.vstack([run["inputs"][:1], run["inputs"][:-1]])
+    np.testing.assert_allclose(sig.inputs, inputs, rtol=1e-12)
+    want = tracking_metrics(run["t"], ref, run["measured"], inputs, step_s=run["step_s"],
+                            fallbacks=int(np.sum(run["fallback"])))
+    _assert_metrics_equal(an.metrics, want)

@@ -14,8 +14,10 @@ Time alignment
   runs on ``/clock``) for every sampled topic, since not every contract type has a header. The
   reference previews are placed by their own absolute point times (``header.stamp +
   time_from_start``), which are on the same clock as the publishers.
-* Time origin ``t = 0``: the stamp of the first reference preview (the profile's start), or the
-  bag's first message if there is no reference. ``t_skip`` of the metrics counts from there.
+* Time origin ``t = 0``: the profile's start, i.e. the stamp on ``/dfls/sim/profile_start``
+  (``std_msgs/Header``, latched by ``reference_profile``) when the bag has it, else the stamp of
+  the first reference preview. ``t_skip`` of the metrics counts from there; samples before it
+  (the graph idling before ``~/start``) are not analysed.
 * Grid: the log times of the thrust measurements (the controlled output), from the first instant
   at which thrust, lambda, the reference and the inputs are all known, to the last thrust sample.
 * Every other sampled signal is a zero-order hold: the latest sample received at or before the
@@ -38,13 +40,14 @@ from typing import Any
 
 import numpy as np
 
-from dfls_ros.interface import BenchInterface, load_interface
+from dfls_ros.interface import BenchInterface, load_interface, stamp_to_ns
 
 __all__ = [
     "AnalysisError",
     "BagSignals",
     "CONTROLLER_STATUS_NAME",
     "DIAGNOSTICS_TOPIC",
+    "PROFILE_START_TOPIC",
     "ControllerStatus",
     "Preview",
     "TopicStats",
@@ -59,6 +62,10 @@ _log = logging.getLogger(__name__)
 #: ROS-wide diagnostics topic (not part of the bench contract).
 DIAGNOSTICS_TOPIC = "/diagnostics"
 DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
+#: Latched profile start marker of ``reference_profile`` (not part of the bench contract: a bag
+#: without it falls back to the first preview's stamp).
+PROFILE_START_TOPIC = "/dfls/sim/profile_start"
+PROFILE_START_TYPE = "std_msgs/msg/Header"
 #: ``DiagnosticStatus.name`` of the controller's entry.
 CONTROLLER_STATUS_NAME = "ampc_controller"
 
@@ -331,7 +338,11 @@ def extract_bag(
                 f"tracking metrics; it has: {', '.join(sorted(present))}")
         has_diag = DIAGNOSTICS_TOPIC in present and present[DIAGNOSTICS_TOPIC].type in (
             DIAGNOSTICS_TYPE, "")
-        wanted = list(contract) + ([DIAGNOSTICS_TOPIC] if has_diag else [])
+        has_start = PROFILE_START_TOPIC in present and present[PROFILE_START_TOPIC].type in (
+            PROFILE_START_TYPE, "")
+        wanted = list(contract) + ([DIAGNOSTICS_TOPIC] if has_diag else []) + (
+            [PROFILE_START_TOPIC] if has_start else [])
+        starts_ns: list[int] = []
 
         classes: dict[str, Any] = {}
         samples: dict[str, list[tuple[int, dict[str, float]]]] = {n: [] for n in contract}
@@ -347,11 +358,14 @@ def extract_bag(
                 try:
                     cls = classes.get(m.topic)
                     if cls is None:
-                        tname = m.type or (DIAGNOSTICS_TYPE if m.topic == DIAGNOSTICS_TOPIC
-                                           else itf.topic(m.topic).type)
+                        tname = m.type or {DIAGNOSTICS_TOPIC: DIAGNOSTICS_TYPE,
+                                           PROFILE_START_TOPIC: PROFILE_START_TYPE}.get(
+                                               m.topic) or itf.topic(m.topic).type
                         cls = classes[m.topic] = get_message_class(tname, m.topic)
                     msg = deserialize_message(m.data, cls)
-                    if m.topic == DIAGNOSTICS_TOPIC:
+                    if m.topic == PROFILE_START_TOPIC:
+                        starts_ns.append(stamp_to_ns(msg.stamp))
+                    elif m.topic == DIAGNOSTICS_TOPIC:
                         cs = parse_controller_status(msg, controller_status)
                         if cs is not None:
                             diag.append((m.log_time_ns, cs))
@@ -394,7 +408,11 @@ def extract_bag(
         raise AnalysisError(f"bag {path}: topic {ref_topic.name} has no reference point"
                             + (f" ({first_error[ref_topic.name]})"
                                if ref_topic.name in first_error else ""))
-    t0 = next(p.stamp_ns for p in ref_previews if p.values.size)
+    starts_ns = [t for t in starts_ns if t > 0]
+    t0 = starts_ns[0] if starts_ns else next(p.stamp_ns for p in ref_previews if p.values.size)
+    if len(set(starts_ns)) > 1:
+        warnings.append(f"{PROFILE_START_TOPIC}: {len(set(starts_ns))} different starts; "
+                        "t = 0 at the first")
 
     # per-topic sample arrays (log time sorted: the reader yields log-time order)
     series: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
