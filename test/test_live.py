@@ -262,3 +262,39 @@ def test_port_in_use_is_a_clear_error(ros_env):
 
 def test_default_port():
     assert DEFAULT_PORT == 8765
+
+
+@pytest.mark.timeout(120)
+def test_all_topics_bridges_a_late_non_contract_topic(ros_env, ros_domain):
+    import rclpy
+    from std_msgs.msg import String
+
+    proc = start_process([sys.executable, "-m", "dfls_ros.live", "--port", "0", "--all-topics"],
+                         env=ros_env, cwd=ROOT)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=ros_domain)
+    node = rclpy.create_node("live_test_chatter", context=ctx)
+    ws = None
+    try:
+        port = wait_for(lambda: _port_of(proc) or (proc.poll() is not None and -1), 60,
+                        message=lambda: "bridge start: " + "\n".join(output(proc)))
+        assert port > 0, output(proc)
+        ws = WsClient(port)
+        pub = node.create_publisher(String, "/chatter_live_test", 10)
+        seen: dict[str, dict] = {}
+        deadline = time.monotonic() + 60
+        while "/chatter_live_test" not in seen and time.monotonic() < deadline:
+            pub.publish(String(data="hello"))
+            frame = ws.recv(0.2)
+            if frame and frame[0] == 1:
+                msg = json.loads(frame[1])
+                if msg["op"] == "advertise":
+                    seen.update({c["topic"]: c for c in msg["channels"]})
+        assert "/chatter_live_test" in seen, (sorted(seen), output(proc))
+        assert seen["/chatter_live_test"]["schemaName"] == "std_msgs/msg/String"
+    finally:
+        if ws is not None:
+            ws.close()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+        stop_process(proc)
