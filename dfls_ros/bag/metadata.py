@@ -18,7 +18,11 @@ from typing import Any
 import yaml
 
 __all__ = [
+    'DURABILITY_NAMES',
+    'HISTORY_NAMES',
+    'LIVELINESS_NAMES',
     'METADATA_FILENAME',
+    'RELIABILITY_NAMES',
     'BagMetadata',
     'FileInfo',
     'MetadataError',
@@ -34,12 +38,12 @@ VERSION = 9
 INFINITE_NS = 2**63 - 1
 
 # rmw enum values (rmw/types.h) -> the v9 strings.
-_HISTORY = {0: 'system_default', 1: 'keep_last', 2: 'keep_all', 3: 'unknown'}
-_RELIABILITY = {0: 'system_default', 1: 'reliable', 2: 'best_effort', 3: 'unknown',
+HISTORY_NAMES = {0: 'system_default', 1: 'keep_last', 2: 'keep_all', 3: 'unknown'}
+RELIABILITY_NAMES = {0: 'system_default', 1: 'reliable', 2: 'best_effort', 3: 'unknown',
                 4: 'best_available'}
-_DURABILITY = {0: 'system_default', 1: 'transient_local', 2: 'volatile', 3: 'unknown',
+DURABILITY_NAMES = {0: 'system_default', 1: 'transient_local', 2: 'volatile', 3: 'unknown',
                4: 'best_available'}
-_LIVELINESS = {0: 'system_default', 1: 'automatic', 2: 'manual_by_node', 3: 'manual_by_topic',
+LIVELINESS_NAMES = {0: 'system_default', 1: 'automatic', 2: 'manual_by_node', 3: 'manual_by_topic',
                4: 'unknown', 5: 'best_available'}
 
 
@@ -114,13 +118,13 @@ def normalize_qos_profiles(value: Any) -> list[dict[str, Any]]:
         if not isinstance(item, dict):
             raise MetadataError(f'offered_qos_profiles entry is not a map: {item!r}')
         out.append({
-            'history': _enum(item.get('history', 3), _HISTORY),
+            'history': _enum(item.get('history', 3), HISTORY_NAMES),
             'depth': int(item.get('depth', 0)),
-            'reliability': _enum(item.get('reliability', 3), _RELIABILITY),
-            'durability': _enum(item.get('durability', 3), _DURABILITY),
+            'reliability': _enum(item.get('reliability', 3), RELIABILITY_NAMES),
+            'durability': _enum(item.get('durability', 3), DURABILITY_NAMES),
             'deadline': _dur(item.get('deadline')),
             'lifespan': _dur(item.get('lifespan')),
-            'liveliness': _enum(item.get('liveliness', 4), _LIVELINESS),
+            'liveliness': _enum(item.get('liveliness', 4), LIVELINESS_NAMES),
             'liveliness_lease_duration': _dur(item.get('liveliness_lease_duration')),
             'avoid_ros_namespace_conventions': bool(
                 item.get('avoid_ros_namespace_conventions', False)),
