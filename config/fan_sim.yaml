@@ -7,3 +7,4 @@ fan_sim:
     lag_s: 0.0                  # force meter first-order lag [s]
     offset_n: 0.0               # calibration offset [N]
     profile: ""                 # apply this profile's thrust_output disturbances
+    lockstep: false             # true in sim-time runs (reliable sensor stream)

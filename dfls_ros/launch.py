@@ -337,7 +337,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                        "initial_fuel_kg_s": float(u0[1]), "lockstep": sim,
                        "seed": int(args.seed)},
         "fan_sim": {**common, "plant_params": plant_file, "seed": int(args.seed) + 1000,
-                    "profile": args.profile},
+                    "profile": args.profile, "lockstep": sim},
         "reference_profile": {**common, "profile": args.profile, "autostart": sim,
                               "lockstep": sim},
         "ampc_controller": {**common, "controller": args.controller, "lockstep": sim,

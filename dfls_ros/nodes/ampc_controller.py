@@ -103,8 +103,8 @@ class AmpcController(Node):
         self.last_done_ns = -1
         self.last_cmd_msg: Any = None
         self.mode = "starting"
-        self.counts = {"periods": 0, "safe_periods": 0, "stale_inputs": 0, "invalid_inputs": 0,
-                       "late_periods": 0}
+        self.counts = {"periods": 0, "waiting_periods": 0, "safe_periods": 0,
+                       "stale_inputs": 0, "invalid_inputs": 0, "late_periods": 0}
         self.last = {"solve_ms": float("nan"), "latency_ms": float("nan"), "qp_status": "",
                      "reason": ""}
         if not p["lockstep"]:
@@ -251,10 +251,13 @@ class AmpcController(Node):
         cmd_u, level, pred = self.idle, DIAG_ERROR, None
         if meas is None or preview is None:
             reason = why or why_ref
-            if self.mode != "safe":
-                self.get_logger().error(f"safe state: {reason}")
-            self.mode = "safe"
-            self.counts["safe_periods"] += 1
+            if self.mode == "starting":  # no valid data yet: the bench idles meanwhile
+                self.counts["waiting_periods"] += 1
+            else:
+                if self.mode != "safe":
+                    self.get_logger().error(f"safe state: {reason}")
+                self.mode = "safe"
+                self.counts["safe_periods"] += 1
         else:
             if self.mode != "tracking":
                 self.get_logger().info("valid inputs: tracking")
@@ -300,7 +303,8 @@ class AmpcController(Node):
             if arr is not None:
                 values[f"estimator_{name}"] = np.array2string(np.asarray(arr), precision=4)
         msg = {DIAG_OK: "tracking", DIAG_WARN: "fallback command",
-               DIAG_ERROR: "safe state"}[level]
+               DIAG_ERROR: "safe state" if self.mode != "starting" else
+               "waiting for valid data (safe state)"}[level]
         self.diag_pub.publish(diag_array(self, [diag_status("ampc_controller", level, msg,
                                                             values)]))
 

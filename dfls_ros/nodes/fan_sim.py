@@ -43,6 +43,7 @@ PARAMS = {
     "lag_s": (0.0, "force meter first-order time constant [s] (0 = none)"),
     "offset_n": (0.0, "force meter calibration offset [N]"),
     "profile": ("", "profile whose thrust_output disturbances are applied ('' = none)"),
+    "lockstep": (False, "sim-time lockstep: reliable sensor stream (repeatable runs)"),
 }
 
 
@@ -65,7 +66,7 @@ class FanSim(Node):
         self.rng = np.random.default_rng(int(p["seed"]))
         self.bi = load_interface()
         self.pub = self.create_publisher(self.bi.msg_type(THRUST_TOPIC), THRUST_TOPIC,
-                                         self.bi.qos(THRUST_TOPIC, lockstep=True))
+                                         self.bi.qos(THRUST_TOPIC, p["lockstep"]))
         self.sent: tuple[int, object, object] | None = None
         internal = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.truth_pub = self.create_publisher(self.bi.msg_type(THRUST_TOPIC), THRUST_TRUTH_TOPIC,

@@ -1,0 +1,238 @@
+"""The live node graph (issue 7): real processes, real DDS, one isolated domain per test."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from graph_helpers import Probe, start_node
+from proc_utils import output, stop_process, wait_for
+
+from dfls_ros.interface import load_interface
+
+pytestmark = pytest.mark.timeout(400)
+
+IDLE = (0.05, 0.0011)  # throttle fraction, fuel kg/s on the wire
+#: issue 4 / 7 targets for the AMPC on the paper profile (true output vs reference, after 2 s)
+THRUST_BOUND_PCT = 2.0
+AFR_BOUND_PCT = 1.5
+
+
+def _bench(args: list[str], env: dict[str, str], timeout: float = 300.0) -> dict:
+    proc = subprocess.run([sys.executable, "-m", "dfls_ros.launch", "--no-progress", *args],
+                          env=env, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, f"dfls-bench failed:\n{proc.stdout}\n{proc.stderr}"
+    return proc
+
+
+def _commands_ok(probe: Probe) -> list:
+    cmds = [list(m.data) for _, m in probe.get("/dfls/cmd/actuators")]
+    for c in cmds:
+        assert len(c) == 2 and all(math.isfinite(v) for v in c), c
+        assert 0.05 <= c[0] <= 0.90 and 0.0011 <= c[1] <= 0.0055, c
+    return cmds
+
+
+def test_sim_time_paper_profile_is_repeatable_and_tracks(ros_env, tmp_path: Path) -> None:
+    """Two lockstep runs, same seed: identical trajectories and commands; AMPC tracks."""
+    runs = []
+    for i in range(2):
+        out = tmp_path / f"run{i}"
+        _bench(["--sim-time", "--max-speed", "--out", str(out), "--json",
+                str(tmp_path / f"m{i}.json"), "--no-record"], ros_env)
+        runs.append((json.loads((tmp_path / f"m{i}.json").read_text()),
+                     np.load(out / "signals.npz")))
+    (m0, s0), (_, s1) = runs
+    assert s0["truth"].shape[0] >= 500  # 25 s at 20 Hz
+    assert np.array_equal(s0["truth"], s1["truth"])
+    assert np.array_equal(s0["commands"], s1["commands"])
+    assert m0["safe_periods"] == 0 and not m0["diverged"]
+    assert abs(m0["thrust_rel_err_pct"]["min"]) <= THRUST_BOUND_PCT
+    assert abs(m0["thrust_rel_err_pct"]["max"]) <= THRUST_BOUND_PCT
+    assert abs(m0["afr_rel_err_pct"]["min"]) <= AFR_BOUND_PCT
+    assert abs(m0["afr_rel_err_pct"]["max"]) <= AFR_BOUND_PCT
+
+
+def test_real_time_run_and_contract_matches_live_graph(ros_env, ros_domain, tmp_path) -> None:
+    """A real-time bench run of a short profile; meanwhile the live graph is checked against
+    config/bench_interface.yaml (every topic, its type, its publisher's QoS)."""
+    from proc_utils import start_process
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    bench = start_process([sys.executable, "-m", "dfls_ros.launch", "--no-progress",
+                           "--profile", "takeoff_preparation", "--duration", "12",
+                           "--no-record", "--out", str(tmp_path / "rt"), "--json",
+                           str(tmp_path / "rt.json")], env=ros_env)
+    probe = Probe(ros_domain)
+    try:
+        bi = load_interface()
+        node = probe.node
+
+        def graph_complete() -> bool:
+            names = dict(node.get_topic_names_and_types())
+            return all(t in names for t in bi.topics)
+
+        wait_for(graph_complete, 90.0, 0.2, lambda: f"contract topics missing; bench output:\n"
+                 f"{output(bench)}")
+        names = dict(node.get_topic_names_and_types())
+        for topic in bi.topics.values():
+            assert names[topic.name] == [topic.type], topic.name
+            infos = node.get_publishers_info_by_topic(topic.name)
+            assert infos, f"no publisher on {topic.name}"
+            for info in infos:
+                if info.node_name == "dfls_bench_monitor":
+                    continue
+                qos = info.qos_profile
+                want_rel = (ReliabilityPolicy.BEST_EFFORT if topic.qos == "sensor"
+                            else ReliabilityPolicy.RELIABLE)
+                want_dur = (DurabilityPolicy.TRANSIENT_LOCAL if topic.qos == "latched"
+                            else DurabilityPolicy.VOLATILE)
+                assert qos.reliability == want_rel, (topic.name, info.node_name, qos)
+                assert qos.durability == want_dur, (topic.name, info.node_name, qos)
+        # no /dfls topic outside the contract except the simulated bench's internals
+        extra = [t for t in names if t.startswith("/dfls/") and t not in bi.topics
+                 and not t.startswith("/dfls/sim/")]
+        assert not extra, f"topics not in the contract: {extra}"
+        assert bench.wait(timeout=120) == 0, output(bench)
+    finally:
+        probe.close()
+        stop_process(bench)
+    m = json.loads((tmp_path / "rt.json").read_text())
+    assert m["mode"] == "real_time" and not m["diverged"] and m["commands_nonfinite"] == 0
+    assert m["safe_periods"] == 0  # (periods before the first valid data count as waiting)
+
+
+def test_controller_killed_bench_idles_then_restart_resumes(ros_env, ros_domain, tmp_path):
+    """SIGKILL the controller: the bench is at idle within the 0.5 s command watchdog (plus one
+    sensor period); a restarted controller takes over and the bench leaves idle again."""
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import JointState
+
+    procs = [start_node("engine_sim", ros_env, tmp_path, initial_tps_pct=20.0,
+                        initial_fuel_kg_s=0.002),
+             start_node("fan_sim", ros_env, tmp_path),
+             start_node("reference_profile", ros_env, tmp_path, profile="hover_hold")]
+    ctl = start_node("ampc_controller", ros_env, tmp_path, initial_tps_pct=20.0,
+                     initial_fuel_kg_s=0.002)
+    probe = Probe(ros_domain)
+    try:
+        probe.subscribe("/dfls/engine/actuators", JointState, qos_profile_sensor_data)
+
+        def applied() -> list[tuple[float, float, float]]:
+            return [(t, m.position[0], m.velocity[1]) for t, m in
+                    probe.get("/dfls/engine/actuators")]
+
+        def is_idle(s) -> bool:
+            return abs(s[1] - IDLE[0]) < 1e-9 and abs(s[2] - IDLE[1]) < 1e-12
+
+        wait_for(lambda: len(applied()) > 0 and not is_idle(applied()[-1])
+                 and any(abs(s[1] - 0.20) > 1e-6 for s in applied()), 90.0, 0.1,
+                 lambda: f"controller never moved the throttle:\n{output(ctl)}")
+        wait_for(lambda: sum(1 for s in applied() if abs(s[1] - 0.20) > 1e-6) > 10, 30.0)
+        t_kill = time.monotonic()
+        ctl.kill()
+        ctl.wait(timeout=10)
+        first_idle = wait_for(lambda: next((s for s in applied() if s[0] > t_kill
+                                            and is_idle(s)), None), 10.0, 0.02)
+        assert first_idle[0] - t_kill <= 0.5 + 0.05 + 0.1  # watchdog + sensor period + slack
+        ctl = start_node("ampc_controller", ros_env, tmp_path)
+        t_restart = time.monotonic()
+        wait_for(lambda: any(s[0] > t_restart and not is_idle(s) for s in applied()), 90.0,
+                 0.1, lambda: f"restarted controller did not take over:\n{output(ctl)}")
+    finally:
+        probe.close()
+        for p in [ctl, *procs]:
+            stop_process(p)
+
+
+def test_garbage_on_every_sensor_never_gives_a_bad_command(ros_env, ros_domain, tmp_path):
+    """The controller alone, fed NaN/inf/absurd values and stale stamps on every sensor topic:
+    every command is finite and inside the actuator limits, and it is the safe state."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from std_msgs.msg import Float64MultiArray
+
+    bi = load_interface()
+    ref = start_node("reference_profile", ros_env, tmp_path, profile="hover_hold")
+    ctl = start_node("ampc_controller", ros_env, tmp_path)
+    probe = Probe(ros_domain)
+    try:
+        probe.subscribe("/dfls/cmd/actuators", Float64MultiArray, bi.qos("/dfls/cmd/actuators"))
+        probe.subscribe("/diagnostics", DiagnosticArray, 50)
+        pubs = {t: probe.publisher(t, bi.msg_type(t), bi.qos(t)) for t in
+                ("/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/fan/thrust")}
+        good = {"engine_speed": 480.0, "engine_torque": 37.0, "lambda": 0.85, "thrust": 785.0}
+        bad_values = [math.nan, math.inf, -math.inf, 1e12, -1e12, 0.0]
+        rng = np.random.default_rng(0)
+        signals = {"/dfls/engine/shaft": ("engine_speed", "engine_torque"),
+                   "/dfls/engine/lambda": ("lambda",), "/dfls/fan/thrust": ("thrust",)}
+        wait_for(lambda: all(p.get_subscription_count() > 0 for p in pubs.values()), 60.0, 0.1,
+                 lambda: f"controller did not subscribe:\n{output(ctl)}")
+        t_end = time.monotonic() + 6.0
+        while time.monotonic() < t_end:
+            now = probe.node.get_clock().now().nanoseconds
+            for topic, names in signals.items():
+                vals = {n: good[n] for n in names}
+                victim = names[int(rng.integers(len(names)))]
+                vals[victim] = bad_values[int(rng.integers(len(bad_values)))]
+                stamp = now - int(rng.choice([0, 0, 5e9]))  # sometimes 5 s stale
+                pubs[topic].publish(bi.encode(topic, vals, stamp))
+            time.sleep(0.01)  # paces the injector (20 sets per 0.2 s); not a synchronisation
+        cmds = wait_for(lambda: _commands_ok(probe) if len(probe.get(
+            "/dfls/cmd/actuators")) >= 20 else None, 30.0)
+        assert all(abs(c[0] - IDLE[0]) < 1e-12 and abs(c[1] - IDLE[1]) < 1e-12 for c in cmds)
+        levels = [st.level for _, m in probe.get("/diagnostics") for st in m.status
+                  if st.name == "ampc_controller"]
+        assert levels and all(lv == b"\x02" for lv in levels)
+    finally:
+        probe.close()
+        for p in (ctl, ref):
+            stop_process(p)
+
+
+def test_garbage_commands_are_rejected_by_the_bench(ros_env, ros_domain, tmp_path) -> None:
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    bi = load_interface()
+    eng = start_node("engine_sim", ros_env, tmp_path)
+    probe = Probe(ros_domain)
+    try:
+        probe.subscribe("/dfls/engine/actuators", JointState, qos_profile_sensor_data)
+        pub = probe.publisher("/dfls/cmd/actuators", Float64MultiArray,
+                              bi.qos("/dfls/cmd/actuators"))
+        wait_for(lambda: pub.get_subscription_count() > 0, 60.0, 0.1,
+                 lambda: output(eng))
+        for data in ([math.nan, 0.002], [0.3, math.inf], [0.3], [0.3, 0.002, 1.0], [5.0, -1.0]):
+            pub.publish(Float64MultiArray(data=data))
+        wait_for(lambda: len(probe.get("/dfls/engine/actuators")) > 20, 30.0)
+        for _, m in probe.get("/dfls/engine/actuators"):
+            thr, fuel = m.position[0], m.velocity[1]
+            assert math.isfinite(thr) and math.isfinite(fuel)
+            assert 0.05 <= thr <= 0.90 and 0.0011 <= fuel <= 0.0055
+    finally:
+        probe.close()
+        stop_process(eng)
+
+
+@pytest.mark.parametrize("node, bad, needle", [
+    ("engine_sim", {"publish_rate_hz": -5.0}, "publish_rate_hz"),
+    ("fan_sim", {"nois_thrust_n": 1.0}, "nois_thrust_n"),
+    ("reference_profile", {"profile": "no_such_profile"}, "profile"),
+    ("ampc_controller", {"controller": "telepathy"}, "telepathy"),
+])
+def test_bad_parameters_exit_with_a_clear_error(ros_env, tmp_path, node, bad, needle) -> None:
+    proc = start_node(node, ros_env, tmp_path, **bad)
+    try:
+        code = proc.wait(timeout=60)
+    finally:
+        stop_process(proc)
+    out, err = output(proc)
+    assert code == 2, (out, err)
+    assert needle in err
