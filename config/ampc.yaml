@@ -6,7 +6,10 @@
 
 model_file: models/rbf_engine.npz    # trained RBF engine network: A, B, one-step prediction
 plant_file: plant.yaml               # the controller's (nominal) fan model for C
-output_map: power                    # C of eq. (24): power (paper) | speed (fan-speed based)
+output_map: speed                    # C of eq. (24): power (paper) | speed (fan-speed based)
+speed_row: shaft                     # speed row of A, B: network (paper) | shaft (eq. 1 driven by
+                                     # the network's torque); measured choice, see
+                                     # docs/control_report.md
 u_init: [10.0, 0.0015]               # [TPS %, fuel kg/s] held until the first solve
 
 measurement_limits:                  # outside (or non-finite) -> rejected, fallback command
@@ -23,6 +26,13 @@ mpc:
   epsilon: 0.8                       # weight on scaled output tracking errors, eq. (16)
   xi: 0.5                            # weight on scaled input increments, eq. (16)
   output_weights: [1.0, 1.0]         # [thrust, lambda] inside epsilon (paper: equal)
+  input_weights: [1.0, 4.0]          # [TPS, fuel] inside xi (paper: equal); 4 on fuel moves
+                                     # keeps the lambda loop stable where the network's fuel
+                                     # gain is 2-4x too low (idle, 30 kgf): see the report
+  thrust_error: relative             # absolute (paper) | relative: thrust errors weighted by
+                                     # (75 kgf / max(T_ref, 5 kgf))^2, the relative error the
+                                     # targets bound; equal to absolute at 75 kgf
+  thrust_floor: 49.03325             # N (5 kgf), floor of that weighting
   u_min: [5.0, 0.0011]               # hard: TPS %, fuel kg/s
   u_max: [90.0, 0.0055]
   y_min: [0.0, 0.68]                 # soft: thrust N, lambda
@@ -42,7 +52,10 @@ mpc:
 
 estimator:
   enabled: true                      # false = the paper's exact setting (no offset removal)
-  state_gain: [0.3, 0.3, 0.3]        # per step, [Q_eng, n, lambda] one-step prediction error
-  output_gain: [0.1, 0.0]            # per step, [thrust (force meter vs fan map), lambda]
+  state_gain: [0.5, 0.5, 0.3]        # per step, [Q_eng, n, lambda] one-step prediction error
+                                     # (lambda 0.5 is at the stability edge at idle, where the
+                                     # network underestimates d lambda / d fuel 2-4x)
+  output_gain: [0.05, 0.0]           # per step, [thrust (force meter vs fan map), lambda];
+                                     # 0.05: force-meter noise leaves ~0.06 kgf jitter
   max_state: [20.0, 50.0, 0.1]       # clip |d_x| [N.m, rad/s, -]
   max_output: [200.0, 0.1]           # clip |d_y| [N, -]

@@ -100,6 +100,9 @@ class AMPCConfig:
     """Plant parameters whose fan model gives C (the controller's nominal fan)."""
     output_map: str = "power"
     """C matrix: 'power' (paper, quasi-static power-matched map) or 'speed' (fan speed)."""
+    speed_row: str = "network"
+    """Speed row of A, B: 'network' (the paper: the RBF's own speed output) or 'shaft' (the
+    crankshaft equation, eq. (1), driven by the network's torque; see lpv.ShaftRow)."""
     u_init: tuple[float, float] = (10.0, 0.0015)
     """Input held until the first successful solve, and the initial 'last safe input'."""
     measurement_limits: dict[str, tuple[float, float]] = field(
@@ -146,6 +149,8 @@ class AMPCConfig:
         cfg = cls(**kw)
         if cfg.output_map not in ("power", "speed"):
             raise ValueError(f"output_map must be 'power' or 'speed', got {cfg.output_map!r}")
+        if cfg.speed_row not in ("network", "shaft"):
+            raise ValueError(f"speed_row must be 'network' or 'shaft', got {cfg.speed_row!r}")
         return cfg
 
 
@@ -356,7 +361,7 @@ def build_ampc(
     fan : optional, a ``DuctedFan`` (else built from ``config.plant_file``)
     frozen_at : optional (x, u): freeze the LPV model there (the linear MPC baseline)
     """
-    from dfls_ros.control.lpv import EngineLPV, FrozenLPV, make_output_map
+    from dfls_ros.control.lpv import EngineLPV, FrozenLPV, ShaftRow, make_output_map
     from dfls_ros.paths import config_dir
 
     if config is None:
@@ -372,15 +377,18 @@ def build_ampc(
         from dfls_ros.models.rbf import RBFModel
 
         engine_model = RBFModel.load(_path(config.model_file))
-    ratio = None
-    if fan is None or config.output_map == "speed":
-        from dfls_ros.plant import DuctedFan, load_plant_params
+    from dfls_ros.plant import DuctedFan, load_plant_params
 
-        params = load_plant_params(_path(config.plant_file))
-        if fan is None:
-            fan = DuctedFan(params)
-        ratio = 1.0 / float(params.transmission.gear_ratio)  # fan speed per engine speed
-    lpv: LPVSource = EngineLPV(engine_model, make_output_map(config.output_map, fan, ratio))
+    params = load_plant_params(_path(config.plant_file))
+    if fan is None:
+        fan = DuctedFan(params)
+    gear = float(params.transmission.gear_ratio)  # engine speed / fan speed
+    shaft = None
+    if config.speed_row == "shaft":
+        inertia = float(params.crankshaft.I_engine) + float(params.fan.I_fan) / gear**2
+        shaft = ShaftRow(fan, gear, inertia, config.mpc.dt)
+    lpv: LPVSource = EngineLPV(engine_model, make_output_map(config.output_map, fan, 1.0 / gear),
+                               shaft)
     if frozen_at is not None:
         x, u = frozen_at
         lpv = FrozenLPV(lpv.linearise(np.asarray(x, float), np.asarray(u, float)))

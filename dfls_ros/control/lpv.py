@@ -151,12 +151,15 @@ class EngineLPV:
         Model with ``lpv_matrices(h) -> (A 3x3, B 3x2, p)`` for h = [TPS, m_fi, n, lambda]
         (:class:`dfls_ros.models.rbf.RBFModel`).
     output : OutputMap
+    shaft : ShaftRow, optional
+        If given, the speed row of A, B and x1 comes from the shaft equation driven by the
+        network's torque (:class:`ShaftRow`) instead of the network's own speed output.
     """
 
     nx = 3
 
-    def __init__(self, engine, output: OutputMap) -> None:
-        self.engine, self.output = engine, output
+    def __init__(self, engine, output: OutputMap, shaft: ShaftRow | None = None) -> None:
+        self.engine, self.output, self.shaft = engine, output, shaft
         self._h = np.empty(4)
 
     def linearise(self, x: np.ndarray, u: np.ndarray) -> Linearisation:
@@ -164,9 +167,54 @@ class EngineLPV:
         h = self._h
         h[0], h[1], h[2], h[3] = u[0], u[1], x[1], x[2]
         A, B, x1 = self.engine.lpv_matrices(h)
+        if self.shaft is not None:
+            self.shaft.replace_speed_row(A, B, x1, float(x[1]))
         y1, C = self.output.output_and_grad(x1)
         return Linearisation(A, B, C, np.asarray(x, dtype=float), np.asarray(u, dtype=float),
                              x1, y1)
+
+
+class ShaftRow:
+    r"""Speed row from the crankshaft equation, eq. (1), driven by the network's torque.
+
+    .. math::
+
+        n(t+1) = n(t) + \frac{\Delta t}{I}\left(Q_{eng}(t+1) - \frac{P_{fan}(n(t)/g)}{n(t)}
+        \right), \qquad I = I_{engine} + I_{fan}/g^2,
+
+    with :math:`Q_{eng}(t+1)` the network's torque prediction (its first output) and the fan's
+    absorbed power :math:`P_{fan}` (eqs. 5-6) at the fan speed n/g. Its derivatives follow by
+    the chain rule from the torque row of the network Jacobian:
+    :math:`\partial n^+/\partial (u, \lambda) = (\Delta t / I)\,\partial Q^+/\partial (u,
+    \lambda)`, :math:`\partial n^+/\partial n = 1 + (\Delta t / I)(\partial Q^+/\partial n -
+    dQ_{load}/dn)`.
+
+    Why: a network trained on noisy one-step data learns the speed output as almost pure
+    persistence (n(t+1) ~ n(t): the one-step change is ~1 % of n, far below the 5 dB noise),
+    so its speed row has no inertia and ~zero input gain; the torque row carries the engine's
+    input response, and the shaft dynamics are known physics (the same fan model that gives C).
+    """
+
+    def __init__(self, fan, gear_ratio: float, inertia: float, dt: float) -> None:
+        if not (gear_ratio > 0 and inertia > 0 and dt > 0):
+            raise ValueError("ShaftRow needs gear_ratio, inertia and dt > 0")
+        self.fan, self.g, self.inertia, self.dt = fan, float(gear_ratio), float(inertia), dt
+        self._k = dt / inertia
+
+    def load_torque(self, n: float) -> float:
+        """Fan load reflected to the crankshaft [N.m] at engine speed n [rad/s]."""
+        return self.fan.power_at_speed(n / self.g) / max(n, 1.0)
+
+    def replace_speed_row(self, A: np.ndarray, B: np.ndarray, x1: np.ndarray, n: float) -> None:
+        """Overwrite row 1 (speed) of A, B and x1 in place."""
+        k = self._k
+        hstep = max(abs(n), 1.0) * 1e-4
+        dload = (self.load_torque(n + hstep) - self.load_torque(n - hstep)) / (2.0 * hstep)
+        x1[1] = n + k * (x1[0] - self.load_torque(n))
+        A[1, 0] = 0.0
+        A[1, 1] = 1.0 + k * (A[0, 1] - dload)
+        A[1, 2] = k * A[0, 2]
+        B[1, :] = k * B[0, :]
 
 
 class FunctionLPV:

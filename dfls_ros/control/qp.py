@@ -90,6 +90,16 @@ class MPCSettings:
     """Weight of the scaled input increments, eq. (16)."""
     output_weights: tuple[float, float] = (1.0, 1.0)
     """Relative weights [thrust, lambda] inside the epsilon term (paper: equal)."""
+    input_weights: tuple[float, float] = (1.0, 1.0)
+    """Relative weights [TPS, fuel] inside the xi term (paper: equal)."""
+    thrust_error: str = "absolute"
+    """'absolute' (the paper: thrust error scaled by the fixed range ``scale_y``) or
+    'relative': each predicted thrust error is additionally weighted by
+    ``(T_norm / max(T_ref_j, T_floor))^2`` with ``T_norm`` half the thrust scaling range, i.e.
+    the cost penalises the *relative* error (what the paper reports and the targets bound)
+    and equals the absolute one at T_ref = T_norm (75 kgf)."""
+    thrust_floor: float = 5.0 * KGF
+    """T_floor [N] of the relative thrust error weighting (no blow-up near zero thrust)."""
     u_min: tuple[float, float] = (5.0, 0.0011)
     """Hard lower input limits [TPS %, fuel kg/s]."""
     u_max: tuple[float, float] = (90.0, 0.0055)
@@ -151,7 +161,7 @@ class MPCSettings:
             raise ValueError(f"need 1 <= nc <= n2, got nc={self.nc}")
         if self.epsilon <= 0 or self.xi <= 0:
             raise ValueError("epsilon and xi must be > 0")
-        for name in ("u_min", "u_max", "y_min", "y_max", "output_weights"):
+        for name in ("u_min", "u_max", "y_min", "y_max", "output_weights", "input_weights"):
             if len(getattr(self, name)) != 2:
                 raise ValueError(f"{name} must have 2 entries")
         if np.any(np.asarray(self.u_min) >= np.asarray(self.u_max)):
@@ -269,6 +279,12 @@ class CondensedQP:
         w = np.tile(np.asarray(s.output_weights, dtype=float), (n2, 1))
         w[: s.n1 - 1] = 0.0
         self._w = s.epsilon * w.reshape(-1)
+        self._wk = self._w  # this step's weights (relative thrust error: scaled per step)
+        if s.thrust_error not in ("absolute", "relative"):
+            raise ValueError(f"thrust_error must be 'absolute' or 'relative', got "
+                             f"{s.thrust_error!r}")
+        self._relative = s.thrust_error == "relative"
+        self._t_norm = 0.5 * (sy[0, 1] - sy[0, 0])
         # index map G block (j, m) -> CSB row j - m - 1 (or the zero row n2 when m >= j)
         j = np.arange(1, n2 + 1)[:, None]
         m = np.arange(nc)[None, :]
@@ -297,7 +313,7 @@ class CondensedQP:
         self._l = np.full(m_rows, -np.inf)
         self._u = np.full(m_rows, np.inf)
         self._l[nuc + self.nr :] = 0.0
-        self._xi_eye = 2.0 * s.xi * np.eye(nuc)
+        self._xi_eye = 2.0 * s.xi * np.diag(np.tile(np.asarray(s.input_weights, float), nc))
         # a neutral problem to set up with (its values are replaced before every solve)
         self._Pd[:nuc, :nuc] = self._xi_eye
         P0 = sp.csc_matrix(
@@ -380,6 +396,11 @@ class CondensedQP:
         free = CS @ model.c - model.C @ model.c
         yf = ((free + model.y1) * self._ky + self._oy).reshape(-1)  # scaled free response
         rs = (np.asarray(reference, dtype=float) * self._ky + self._oy).reshape(-1)
+        if self._relative:
+            tref = np.maximum(np.asarray(reference, dtype=float)[:, 0], self.s.thrust_floor)
+            self._wk = self._w.copy()
+            self._wk[0::2] *= (self._t_norm / tref) ** 2
+            same = False  # the weights, hence P, change with the reference
         res = self._solve_scaled(G, yf, rs, np.asarray(model.u_prev, dtype=float),
                                  update_matrices=not same)
         if not same:
@@ -395,7 +416,7 @@ class CondensedQP:
         s = self.s
         nc, nu, ny, nr = s.nc, self.nu, self.ny, self.nr
         nuc = nc * nu
-        wG = G * self._w[:, None]
+        wG = G * self._wk[:, None]
         if update_matrices:
             H = G.T @ wG
             H *= 2.0
