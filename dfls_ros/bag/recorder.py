@@ -57,6 +57,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
@@ -332,8 +333,11 @@ class McapRecorder(Node):
         self.get_logger().info(
             f'recording to {self.output} ({"all topics" if self._records_all else "selected"})')
         self.discover()
+        # graph discovery on the steady clock: under use_sim_time the ROS clock stands still
+        # until /clock runs, and the clock is only started once the recorder has subscribed
         self._timer = self.create_timer(float(p('discovery_period').value),
-                                        self.discovery_callback)
+                                        self.discovery_callback,
+                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     # -- selection
     def _full(self, name: str) -> str:
