@@ -9,14 +9,12 @@ Controllers (all share ``reset(u0)``, ``step(measurement, reference_preview) -> 
 ``stats`` dict):
 
 ``ampc``
-    The paper's RBF-LPV AMPC with the disturbance estimator (``config/ampc.yaml``).
-``ampc-paper``
-    The same with the estimator off: the paper's exact setting.
-``ampc-speed``
-    The AMPC with the speed-based C matrix (``output_map: speed``).
+    The RBF-LPV AMPC as configured in ``config/ampc.yaml``; ``ampc-paper`` is the paper's
+    exact setting (:data:`PAPER_SETTING`); ``ampc-power``, ``ampc-speed-network``,
+    ``ampc-noest``, ``ampc-absolute`` change one design choice each (:data:`VARIANTS`).
 ``linear-mpc``
     The same QP with the LPV model frozen at the initial operating point (the paper's
-    comparison). ``linear-mpc-paper``: estimator off, as in the paper.
+    comparison). ``linear-mpc-paper``: frozen, in the paper's exact setting.
 ``sl-mpc``
     Successive linearisation: A, B, C of the *true plant equations* (a nominal copy of the
     plant, full 6-state model) by finite differences every step; it is given the plant's full
@@ -310,11 +308,35 @@ class PILookupController:
 
 
 # ------------------------------------------------------------------------------ registry
-def _ampc(cfg: AMPCConfig, **changes: Any) -> AMPCConfig:
+#: The paper's exact AMPC setting (section 4): power-matched C, the network's own speed row,
+#: absolute thrust error, equal input weights, no disturbance estimator.
+PAPER_SETTING: dict[str, Any] = {
+    "output_map": "power",
+    "speed_row": "network",
+    "mpc": {"thrust_error": "absolute", "input_weights": (1.0, 1.0)},
+    "estimator": {"enabled": False},
+}
+
+#: Controller variants: overrides of the AMPC config (``config/ampc.yaml``).
+VARIANTS: dict[str, dict[str, Any]] = {
+    "ampc": {},
+    "ampc-paper": PAPER_SETTING,
+    "ampc-power": {"output_map": "power", "speed_row": "network"},
+    "ampc-speed": {"output_map": "speed"},
+    "ampc-speed-network": {"output_map": "speed", "speed_row": "network"},
+    "ampc-noest": {"estimator": {"enabled": False}},
+    "ampc-absolute": {"mpc": {"thrust_error": "absolute", "input_weights": (1.0, 1.0)}},
+}
+
+
+def variant_config(cfg: AMPCConfig, overrides: Mapping[str, Any]) -> AMPCConfig:
+    """``cfg`` with nested overrides applied (``{"mpc": {...}, "estimator": {...}, ...}``)."""
     import dataclasses
 
+    changes = dict(overrides)
+    mpc = dataclasses.replace(cfg.mpc, **changes.pop("mpc", {}))
     est = dataclasses.replace(cfg.estimator, **changes.pop("estimator", {}))
-    return dataclasses.replace(cfg, estimator=est, **changes)
+    return dataclasses.replace(cfg, mpc=mpc, estimator=est, **changes)
 
 
 def make_controller(
@@ -339,16 +361,12 @@ def make_controller(
     from dfls_ros.control.ampc import load_ampc_config
 
     cfg = config if config is not None else load_ampc_config()
-    if name == "ampc":
-        return build_ampc(cfg, engine_model=engine_model)
-    if name == "ampc-paper":
-        return build_ampc(_ampc(cfg, estimator={"enabled": False}), engine_model=engine_model)
-    if name == "ampc-speed":
-        return build_ampc(_ampc(cfg, output_map="speed"), engine_model=engine_model)
+    if name in VARIANTS:
+        return build_ampc(variant_config(cfg, VARIANTS[name]), engine_model=engine_model)
     if name in ("linear-mpc", "linear-mpc-paper"):
         if x0 is None or u0 is None:
             raise ValueError("linear-mpc needs the operating point x0, u0")
-        c = cfg if name == "linear-mpc" else _ampc(cfg, estimator={"enabled": False})
+        c = cfg if name == "linear-mpc" else variant_config(cfg, PAPER_SETTING)
         return build_ampc(c, engine_model=engine_model, frozen_at=(x0, u0))
     if name == "sl-mpc":
         from dfls_ros.plant import DFLSPlant, load_plant_params
@@ -365,14 +383,19 @@ def make_controller(
 
 
 CONTROLLERS: dict[str, str] = {
-    "ampc": "RBF-LPV AMPC + disturbance estimator",
-    "ampc-paper": "RBF-LPV AMPC, estimator off (the paper's setting)",
-    "ampc-speed": "RBF-LPV AMPC with the speed-based C",
-    "linear-mpc": "linear MPC frozen at the initial operating point (+ estimator)",
-    "linear-mpc-paper": "linear MPC frozen at the initial operating point, estimator off",
+    "ampc": "RBF-LPV AMPC as configured (config/ampc.yaml)",
+    "ampc-paper": "RBF-LPV AMPC in the paper's exact setting (power C, network speed row, "
+                  "absolute cost, no estimator)",
+    "ampc-power": "ampc with the paper's power-matched C and the network's speed row",
+    "ampc-speed": "ampc with the speed-based C (the configured default; kept as a name)",
+    "ampc-speed-network": "ampc with the speed-based C and the network's speed row",
+    "ampc-noest": "ampc without the disturbance estimator",
+    "ampc-absolute": "ampc with the paper's absolute thrust error and equal input weights",
+    "linear-mpc": "ampc's QP with the LPV model frozen at the initial operating point",
+    "linear-mpc-paper": "linear MPC in the paper's exact setting (the paper's comparison)",
     "sl-mpc": "successive-linearisation MPC on the plant equations (finite differences)",
     "pi-lut": "PI + inverse steady-state look-up table",
-    "nmpc": "CasADi/IPOPT NMPC on the RBF network (benchmark only)",
+    "nmpc": "CasADi/IPOPT NMPC on the same nonlinear model, cost and limits (benchmark only)",
 }
 
 ControllerFactory = Callable[..., Any]

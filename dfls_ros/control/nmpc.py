@@ -63,16 +63,27 @@ def _thrust_casadi(ca, fan, output_map: str, ratio: float | None):
     return ca.Function("thrust", [q, w], [spl(P)])
 
 
+def _load_casadi(ca, fan, ratio: float):
+    """CasADi Function omega -> fan load torque at the crankshaft P_fan(omega r) / omega."""
+    w = ca.SX.sym("w")
+    speeds = np.linspace(20.0, float(fan.speed_grid[-1]), 120)
+    load = np.array([fan.power_at_speed(float(s)) / (s / ratio) for s in speeds])
+    spl = ca.interpolant("Qload", "bspline", [speeds / ratio], load)
+    return ca.Function("qload", [w], [spl(w)])
+
+
 class NMPC:
     """Nonlinear MPC with IPOPT, warm-started from the shifted previous solution."""
 
     def __init__(self, config: AMPCConfig, engine_model: Any, fan: Any,
-                 ratio: float | None = None, ipopt_options: Mapping[str, Any] | None = None):
+                 ratio: float | None = None, ipopt_options: Mapping[str, Any] | None = None,
+                 inertia: float | None = None):
         import casadi as ca
 
         self.config = cfg = config
         s = cfg.mpc
         self.model = engine_model
+        self._fan = fan
         self.estimator = DisturbanceEstimator(cfg.estimator, nx=3)
         n2, nc = s.n2, s.nc
         su = np.asarray(s.scale_u, dtype=float)
@@ -82,6 +93,15 @@ class NMPC:
         oy = -1.0 - sy[:, 0] * ky
         f = _rbf_casadi(ca, engine_model)
         g = _thrust_casadi(ca, fan, cfg.output_map, ratio)
+        self._g = g
+        shaft = cfg.speed_row == "shaft"
+        if shaft:
+            if inertia is None or ratio is None:
+                raise ValueError("speed_row 'shaft' needs the inertia and the speed ratio")
+            qload = _load_casadi(ca, fan, ratio)
+            k_shaft = s.dt / inertia
+        t_norm = 0.5 * (sy[0, 1] - sy[0, 0])
+        iw = np.tile(np.asarray(s.input_weights, float), nc)
         dz = ca.SX.sym("dz", nc * 2)
         sl = ca.SX.sym("s", 2)
         P = ca.SX.sym("par", 3 + 2 + 2 * n2 + 3 + 2)  # x0, u_prev, ref, d_x, d_y
@@ -99,15 +119,22 @@ class NMPC:
             if j < nc:
                 u = u + dz[2 * j : 2 * j + 2] / ca.DM(ku)
                 g_u.append(u)
-            x = f(ca.vertcat(u, x[1], x[2])) + d_x
+            p = f(ca.vertcat(u, x[1], x[2]))
+            if shaft:  # speed from the crankshaft equation driven by the network torque
+                p = ca.vertcat(p[0], x[1] + k_shaft * (p[0] - qload(x[1])), p[2])
+            x = p + d_x
             y = ca.vertcat(g(x[0], x[1]), x[2]) + d_y
             ys = y * ca.DM(ky) + ca.DM(oy)
             rs = ref[:, j] * ca.DM(ky) + ca.DM(oy)
             e = ys - rs
-            cost += s.epsilon * (w[j, 0] * e[0] ** 2 + w[j, 1] * e[1] ** 2)
+            wt = w[j, 0]
+            if s.thrust_error == "relative":
+                wt = wt * (t_norm / ca.fmax(ref[0, j], s.thrust_floor)) ** 2
+            cost += s.epsilon * (wt * e[0] ** 2 + w[j, 1] * e[1] ** 2)
             g_y.append(ys)
-        cost += s.xi * ca.sumsqr(dz) + s.slack_quadratic * ca.sumsqr(sl) + \
+        cost += s.xi * ca.sum1(ca.DM(iw) * dz**2) + s.slack_quadratic * ca.sumsqr(sl) + \
             s.slack_linear * ca.sum1(sl)
+        self._shaft = (k_shaft, ratio) if shaft else None
         ymax_s = np.asarray(s.y_max) * ky + oy
         ymin_s = np.asarray(s.y_min) * ky + oy
         cons = [ca.vertcat(*g_u)]
@@ -195,21 +222,29 @@ class NMPC:
         self._lam = np.asarray(sol["lam_g"]).reshape(-1)
         u = np.clip(self.u_prev + z[:2] / self._ku, self._umin, self._umax)
         # the model's one-step prediction of the next state (for the estimator's innovation)
-        self._x_prev = self.model.predict(np.array([*u, x[1], x[2]]))
+        self._x_prev = self._predict(u, x)
         self.u_prev = u
         self.u_safe = u.copy()
         return Command(float(u[0]), float(u[1]), False, "", nan, time.perf_counter() - t0,
                        time.thread_time() - c0)
 
+    def _predict(self, u: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Bare one-step prediction f(x, u) of the same model as the NLP (numpy)."""
+        p = self.model.predict(np.array([u[0], u[1], x[1], x[2]]))
+        if self._shaft is not None:
+            k, ratio = self._shaft
+            w = float(x[1])
+            load = self._fan.power_at_speed(w * ratio) / max(w, 1.0)
+            p[1] = w + k * (p[0] - load)
+        return p
+
     def _thrust(self, x: np.ndarray) -> float:
-        return float(self._g(x[0], x[1])) if hasattr(self, "_g") else 0.0
+        return float(self._g(x[0], x[1]))
 
 
 def build_nmpc(config: AMPCConfig | Mapping[str, Any] | None = None,
                engine_model: Any = None) -> NMPC:
     """The NMPC peer from the AMPC's config (same model file, fan and settings)."""
-    import casadi as ca
-
     from dfls_ros.control.ampc import load_ampc_config
     from dfls_ros.paths import config_dir
     from dfls_ros.plant import DuctedFan, load_plant_params
@@ -229,7 +264,6 @@ def build_nmpc(config: AMPCConfig | Mapping[str, Any] | None = None,
         engine_model = RBFModel.load(_path(cfg.model_file))
     params = load_plant_params(_path(cfg.plant_file))
     fan = DuctedFan(params)
-    ratio = 1.0 / float(params.transmission.gear_ratio)
-    n = NMPC(cfg, engine_model, fan, ratio)
-    n._g = _thrust_casadi(ca, fan, cfg.output_map, ratio)
-    return n
+    gear = float(params.transmission.gear_ratio)
+    inertia = float(params.crankshaft.I_engine) + float(params.fan.I_fan) / gear**2
+    return NMPC(cfg, engine_model, fan, 1.0 / gear, inertia=inertia)

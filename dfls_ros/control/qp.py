@@ -424,10 +424,8 @@ class CondensedQP:
             self._Pd[:nuc, :nuc] = H
             self._Ad[nuc : nuc + nr, :nuc] = G
         self._q[:nuc] = 2.0 * (yf - rs) @ wG
-        lo = (self._umin - u_prev) * self._ku
-        hi = (self._umax - u_prev) * self._ku
-        self._l[:nuc] = np.tile(lo, nc)
-        self._u[:nuc] = np.tile(hi, nc)
+        self._l[:nuc].reshape(nc, nu)[:] = (self._umin - u_prev) * self._ku
+        self._u[:nuc].reshape(nc, nu)[:] = (self._umax - u_prev) * self._ku
         self._u[nuc : nuc + nr] = self._ymax_s - yf
         self._l[nuc : nuc + nr] = self._ymin_s - yf
         Px = self._Pd[self._p_rows, self._p_cols] if update_matrices else None
