@@ -106,6 +106,7 @@ class FileReport:
     size: int = 0
     intact: bool = True
     problem: str = ''
+    note: str = ''
     readable_bytes: int = 0
     messages: int = 0
     first_log_ns: int | None = None
@@ -124,7 +125,8 @@ class FileReport:
             span = (f', log time {self.first_log_ns / 1e9:.3f} .. {self.last_log_ns / 1e9:.3f} s'
                     f' ({(self.last_log_ns - self.first_log_ns) / 1e9:.3f} s)')
         if not self.damaged:
-            return f'{self.path.name}: intact, {self.messages} messages{span}'
+            note = f' ({self.note})' if self.note else ''
+            return f'{self.path.name}: intact, {self.messages} messages{span}{note}'
         parts = [f'{self.path.name}: DAMAGED']
         if self.problem:
             parts.append(self.problem)
@@ -498,6 +500,9 @@ class _McapFile:
         rep.messages = sum(counts.values())
         rep.first_log_ns, rep.last_log_ns = first, last
         if clean_end:
+            if rep.problem:
+                rep.note = (f'summary unusable: {rep.problem}; index rebuilt by scanning, '
+                            'no message lost')
             rep.problem = ''
         self.channel_counts = counts
 

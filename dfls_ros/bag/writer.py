@@ -41,7 +41,7 @@ from dfls_ros.bag.metadata import (
 from dfls_ros.bag.schema import SchemaError, message_definition
 from dfls_ros.bag.schema import type_description_hash as _lookup_type_hash
 
-__all__ = ['BagError', 'BagWriter', 'trim_cdr']
+__all__ = ['BagError', 'BagWriter', 'cdr_length', 'trim_cdr']
 
 LIBRARY = 'dfls_ros.bag'
 #: Default chunk size bound (uncompressed bytes).
@@ -57,26 +57,78 @@ class BagError(RuntimeError):
     """A bag cannot be written or read (bad path, unknown topic, nothing recoverable...)."""
 
 
-def trim_cdr(data: bytes, msg_type: Any, max_trim: int = 8) -> bytes:
-    """Drop stale bytes that ``rclpy.serialization.serialize_message`` may leave at the end.
+_CDR_PRIMITIVE_SIZES = {
+    'boolean': 1, 'octet': 1, 'char': 1, 'uint8': 1, 'int8': 1, 'uint16': 2, 'int16': 2,
+    'uint32': 4, 'int32': 4, 'uint64': 8, 'int64': 8, 'float': 4, 'double': 8,
+    'long double': 8, 'wchar': 2,
+}
 
-    rclpy (Fast CDR) can return up to 8 bytes past the end of the CDR content; strict readers
-    (``rosbags``) reject more than 3.  Returns the shortest prefix (at most ``max_trim`` bytes
-    shorter) that still deserialises to ``msg_type``.
+
+def _align(off: int, n: int) -> int:
+    return off + (-off % n)
+
+
+def _cdr_field(slot: Any, value: Any, off: int) -> int:
+    from rosidl_parser.definition import (
+        AbstractSequence,
+        AbstractString,
+        AbstractWString,
+        Array,
+        BasicType,
+        NamespacedType,
+    )
+    if isinstance(slot, BasicType):
+        n = _CDR_PRIMITIVE_SIZES[slot.typename]
+        return _align(off, n) + n
+    if isinstance(slot, AbstractWString):
+        raise NotImplementedError('wstring')
+    if isinstance(slot, AbstractString):
+        return _align(off, 4) + 4 + len(value.encode('utf-8')) + 1
+    if isinstance(slot, NamespacedType):
+        return _cdr_struct(value, off)
+    if isinstance(slot, (Array, AbstractSequence)):
+        if isinstance(slot, AbstractSequence):
+            off = _align(off, 4) + 4
+        elem = slot.value_type
+        if isinstance(elem, BasicType):
+            n = _CDR_PRIMITIVE_SIZES[elem.typename]
+            return (_align(off, n) + n * len(value)) if len(value) else off
+        for v in value:
+            off = _cdr_field(elem, v, off)
+        return off
+    raise NotImplementedError(type(slot).__name__)
+
+
+def _cdr_struct(msg: Any, off: int) -> int:
+    slots = type(msg).SLOT_TYPES
+    if not slots:
+        return off + 1  # rosidl's structure_needs_at_least_one_member
+    for name, slot in zip(msg.get_fields_and_field_types(), slots, strict=True):
+        off = _cdr_field(slot, getattr(msg, name), off)
+    return off
+
+
+def cdr_length(msg: Any) -> int:
+    """Exact XCDR1 length (bytes, with the 4-byte encapsulation header) of an rclpy message.
+
+    Raises ``NotImplementedError`` for types this walker does not size (``wstring``).
     """
-    from rclpy.serialization import deserialize_message
+    return 4 + _cdr_struct(msg, 0)
 
-    best = len(data)
-    for cut in range(1, max_trim + 1):
-        n = len(data) - cut
-        if n < 4:
-            break
-        try:
-            deserialize_message(data[:n], msg_type)
-        except Exception:  # noqa: BLE001 - Fast CDR raises various errors on short buffers
-            break
-        best = n
-    return data[:best]
+
+def trim_cdr(data: bytes, msg: Any) -> bytes:
+    """Drop stale bytes that ``rclpy.serialization.serialize_message`` leaves after the CDR.
+
+    rclpy (Fast CDR) returns its whole buffer, which can hold tens of bytes past the end of the
+    content; strict readers (``rosbags``) reject more than 3 such bytes.  The true length comes
+    from walking ``msg`` (:func:`cdr_length`); ``data`` is returned unchanged if it cannot be
+    sized.
+    """
+    try:
+        n = cdr_length(msg)
+    except (NotImplementedError, KeyError, AttributeError, ValueError, ImportError):
+        return data
+    return data[:n] if n <= len(data) else data
 
 
 @dataclass
@@ -380,7 +432,7 @@ class BagWriter:
             cls = type(msg)
             mod = cls.__module__.split('.')
             self.add_topic(topic, f'{mod[0]}/{mod[1]}/{cls.__name__}')
-        data = trim_cdr(serialize_message(msg), type(msg))
+        data = trim_cdr(serialize_message(msg), msg)
         self.write(topic, data, log_time_ns, publish_time_ns)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
