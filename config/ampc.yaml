@@ -43,9 +43,9 @@ mpc:
   scale_y: [[0.0, 1470.9975], [0.68, 1.26]]
   slack_quadratic: 1000.0            # rho_2 on scaled slacks
   slack_linear: 100.0                # rho_1 on scaled slacks (exact penalty)
-  eps_abs: 1.0e-4                    # OSQP tolerances on the scaled QP, with polishing
-  eps_rel: 1.0e-4
-  polishing: true
+  eps_abs: 1.0e-4                    # OSQP tolerances on the scaled QP (3e-5 in lambda,
+  eps_rel: 1.0e-4                    # 0.0075 kgf in thrust)
+  polishing: false                   # measured: same tracking, +12 us/step (see qp.py)
   max_iter: 400
   rho: 0.1
   adaptive_rho: true

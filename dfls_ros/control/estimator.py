@@ -89,6 +89,8 @@ class DisturbanceEstimator:
             self._cx = np.zeros(nx)
         self._ly = np.asarray(self.s.output_gain, dtype=float)
         self._cy = np.asarray(self.s.max_output, dtype=float)
+        self._ncx = -self._cx
+        self._ncy = -self._cy
         self.reset()
 
     @property
@@ -131,9 +133,11 @@ class DisturbanceEstimator:
         if not self.s.enabled:
             return self.d_x, self.d_y
         if x_pred is not None:
-            self.d_x += self._lx * (x_meas - x_pred - self.d_x)
-            np.clip(self.d_x, -self._cx, self._cx, out=self.d_x)
+            d = self.d_x
+            d += self._lx * (x_meas - x_pred - d)
+            np.minimum(np.maximum(d, self._ncx, out=d), self._cx, out=d)
         if y_model is not None:
-            self.d_y += self._ly * (y_meas - y_model - self.d_y)
-            np.clip(self.d_y, -self._cy, self._cy, out=self.d_y)
+            d = self.d_y
+            d += self._ly * (y_meas - y_model - d)
+            np.minimum(np.maximum(d, self._ncy, out=d), self._cy, out=d)
         return self.d_x, self.d_y

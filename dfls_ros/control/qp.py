@@ -118,14 +118,16 @@ class MPCSettings:
     """rho_1: linear (exact) penalty on the scaled output-limit slacks."""
     eps_abs: float = 1.0e-4
     """OSQP absolute tolerance, scaled units (1e-4 of half the lambda range = 3e-5 in lambda,
-    0.0075 kgf in thrust); polishing then makes the active set exact."""
+    0.0075 kgf in thrust)."""
     eps_rel: float = 1.0e-4
     """OSQP relative tolerance."""
     max_iter: int = 400
     """OSQP iteration limit; hitting it counts as a solver failure (fallback)."""
-    polishing: bool = True
-    """OSQP solution polishing: pays when input limits are active (ADMM alone then needs
-    hundreds of iterations to reach 1e-6; polished 1e-4 solves are exact and faster)."""
+    polishing: bool = False
+    """OSQP solution polishing (exact active set after ADMM). Measured on the take-off loop:
+    identical tracking (to 0.02 %) and +12 us/step (8 %), so off; at eps 1e-4 ADMM converges
+    in 25-75 iterations even with active input limits. It pays at tight tolerances (1e-6 needs
+    hundreds of iterations on active limits without it)."""
     rho: float = 0.1
     """OSQP initial ADMM step size."""
     adaptive_rho: bool = True
@@ -199,14 +201,23 @@ class AffineModel:
 
 
 def _cs_blocks(A: np.ndarray, C: np.ndarray, n2: int) -> np.ndarray:
-    """``C S_k`` for k = 1 .. n2, ``S_k = I + A + ... + A^{k-1}``: (n2, ny, nx)."""
+    """``C S_k`` for k = 1 .. n2, ``S_k = I + A + ... + A^{k-1}``: (n2, ny, nx).
+
+    The powers A^0 .. A^(n2-1) by doubling (batched matmuls: [A^0..A^(m-1)] @ A^m gives
+    [A^m..A^(2m-1)]), then one cumulative sum: log2(n2) numpy calls instead of n2.
+    """
     nx = A.shape[0]
-    S = np.empty((n2, nx, nx))
-    S[0] = np.eye(nx)
-    for k in range(1, n2):
-        np.matmul(A, S[k - 1], out=S[k])
-        S[k].flat[:: nx + 1] += 1.0
-    return C @ S
+    P = np.empty((n2, nx, nx))
+    P[0] = np.eye(nx)
+    m = 1
+    Am = A
+    while m < n2:
+        k = min(m, n2 - m)
+        np.matmul(P[:k], Am, out=P[m : m + k])
+        m += k
+        if m < n2:  # only after a full doubling (k == old m): Am = A^m
+            Am = Am @ Am
+    return C @ P.cumsum(axis=0)
 
 
 def prediction_matrices(
@@ -451,7 +462,7 @@ class CondensedQP:
                             status, int(info.iter), float(info.run_time))
         self._z_prev = z
         du = (z[:nuc] / self._ku_rep).reshape(nc, nu)
-        u_plan = u_prev + np.cumsum(du, axis=0)
+        u_plan = u_prev + du.cumsum(axis=0)
         y_s = (yf + G @ z[:nuc]).reshape(s.n2, ny)
         y_pred = (y_s - self._oy) / self._ky
         slack = z[nuc : nuc + ny] + z[nuc + ny :]
