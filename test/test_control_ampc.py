@@ -140,3 +140,15 @@ def test_short_preview_is_held_and_frozen_model_runs():
     ctl = AMPC(AMPCConfig(), frozen)
     cmd = ctl.step(_meas(o), np.array([60 * KGF, 0.95]))
     assert not cmd.fallback and cmd.y_pred.shape == (8, 2)
+
+
+def test_commands_respect_hard_limits_exactly():
+    ctl = _controller()
+    plant = SyntheticPlant()
+    o = plant.reset(U0)
+    for ref_kgf in (400.0, 0.0):  # unreachable up, then down: inputs saturate
+        ref = np.tile([ref_kgf * KGF, 1.0], (8, 1))
+        for _ in range(30):
+            cmd = ctl.step(_meas(o), ref)
+            assert 5.0 <= cmd.tps <= 90.0 and 0.0011 <= cmd.fuel <= 0.0055
+            o = plant.step(cmd.u)

@@ -77,8 +77,12 @@ def test_hard_input_limits_hold():
     ref = np.tile([140 * KGF, 1.0], (8, 1))  # asks for far more than the inputs allow
     res = qp.solve(m, ref)
     assert res.ok
-    assert np.all(res.u_plan >= np.array([5.0, 0.0011]) - 1e-6 * np.array([85, 0.0044]))
-    assert np.all(res.u_plan <= np.array([90.0, 0.0055]) + 1e-6 * np.array([85, 0.0044]))
+    tol = 1e-4 * np.array([85, 0.0044])  # eps_abs 1e-4 on the scaled QP (no polishing)
+    assert np.all(res.u_plan >= np.array([5.0, 0.0011]) - tol)
+    assert np.all(res.u_plan <= np.array([90.0, 0.0055]) + tol)
+    assert res.u_plan[-1, 0] > 89.9  # the limit is active
+    exact = CondensedQP(MPCSettings(polishing=True)).solve(m, ref)  # polished: exact active set
+    assert np.all(exact.u_plan <= np.array([90.0, 0.0055]) + 1e-9)
     ref = np.tile([0.0, 1.0], (8, 1))
     res = qp.solve(m, ref)
     assert res.ok and np.all(res.u_plan >= np.array([5.0, 0.0011]) - 1e-5)
