@@ -167,6 +167,8 @@ class DFLSPlant:
             # plain-float rows: 4x4 numpy products cost more than the arithmetic here
             cached = tuple(tuple(map(tuple, a.tolist())) if a.ndim == 2 else tuple(a.tolist())
                            for a in mats)
+            if len(self._fuel_cache) >= 64:  # bounded: callers with jittery dt rotate keys
+                self._fuel_cache.clear()
             self._fuel_cache[h] = cached
         return cached
 
