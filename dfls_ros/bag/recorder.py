@@ -424,7 +424,6 @@ class McapRecorder(Node):
         if not set(new) - set(st.offered):
             return
         st.offered.update(new)
-        self._writer.update_topic_qos(st.name, list(st.offered.values()))
         profiles = [i.qos_profile for i in infos]
         if is_compatible(st.qos, profiles):
             return

@@ -317,7 +317,9 @@ class BagWriter:
         name, type_name
             Topic name (``/a/b``) and type (``pkg/msg/Type``).
         offered_qos_profiles
-            The publishers' QoS as v9 maps (:func:`dfls_ros.bag.metadata.qos_dict`).
+            The publishers' QoS as v9 maps (:func:`dfls_ros.bag.metadata.qos_dict`).  Fixed at
+            declaration (as rosbag2 does): readers such as ``rosbags`` match each file's channel
+            metadata against ``metadata.yaml``, so the two must stay identical.
         type_description_hash
             ``RIHS01_...``; looked up from the installed ``.json`` when ``None``.
         definition
@@ -336,9 +338,6 @@ class BagWriter:
                 if existing.meta.type != type_name:
                     raise BagError(f'topic {name} already declared with type '
                                    f'{existing.meta.type}, not {type_name}')
-                if offered_qos_profiles is not None:
-                    existing.meta.offered_qos_profiles = normalize_qos_profiles(
-                        offered_qos_profiles)
                 return
             encoding = 'ros2msg'
             if definition is None:
@@ -356,12 +355,6 @@ class BagWriter:
                 definition=definition, schema_encoding=encoding)
             self._topics[name] = topic
             self._register_channel(topic)
-
-    def update_topic_qos(self, name: str, offered_qos_profiles: list[dict[str, Any]]) -> None:
-        """Replace the offered QoS of ``name`` (metadata.yaml; next split file's channel)."""
-        with self._lock:
-            self._topics[name].meta.offered_qos_profiles = normalize_qos_profiles(
-                offered_qos_profiles)
 
     @property
     def topics(self) -> dict[str, TopicMetadata]:
