@@ -6,7 +6,7 @@ ampc_controller:
     ampc_config: ampc.yaml
     period_s: 0.1
     stale_periods: 3.0          # sensor older than 3 periods -> safe state
-    max_wait_s: 0.02
+    max_wait_s: 0.08            # > one sensor period: the first fresh sample triggers the period
     reference_timeout_s: 1.0
     lockstep: false
     initial_tps_pct: 5.0

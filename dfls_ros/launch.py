@@ -107,7 +107,7 @@ class RunData:
     commands: list[tuple[int, float, float]] = field(default_factory=list)  # recv ns, u
     solve_ms: list[float] = field(default_factory=list)
     latency_ms: list[float] = field(default_factory=list)
-    control_ns: list[int] = field(default_factory=list)
+    control_ns: list[int] = field(default_factory=list)  # controller's period start times
     fallbacks: int = 0
     safe_periods: int = 0
     profile_start_ns: int | None = None
@@ -168,7 +168,7 @@ def make_monitor(data: RunData):
                 except (KeyError, ValueError):
                     pass
             try:
-                data.control_ns.append(int(kv["control_time_ns"]))
+                data.control_ns.append(int(kv["period_start_ns"]))
                 data.fallbacks = int(kv.get("fallbacks", data.fallbacks))
                 data.safe_periods = int(kv.get("safe_periods", data.safe_periods))
             except (KeyError, ValueError):
@@ -203,8 +203,18 @@ def summarise(data: RunData, t_skip: float = 2.0) -> dict[str, Any]:
     """Tracking metrics of the run (dfls_ros.metrics, the same keys as dfls-sim --json)."""
     from dfls_ros.metrics import percentiles_ms, tracking_metrics
 
-    if not data.truth or data.profile_start_ns is None or not data.reference:
+    if data.profile_start_ns is None or not data.reference:
         raise LaunchError("the run produced no data to summarise (see the node logs)")
+    measured = not data.truth
+    if measured:  # a bench without the simulator's truth topics: what the sensors say
+        if not data.thrust_meas or not data.lambda_meas:
+            raise LaunchError("no thrust/lambda data to summarise (see the node logs)")
+        ts = np.array(sorted(data.thrust_meas), dtype=np.int64)
+        lt = np.array(sorted(data.lambda_meas), dtype=np.int64)
+        lam = np.interp(ts, lt, [data.lambda_meas[t] for t in lt.tolist()])
+        nan = np.full(len(ts), np.nan)
+        data.truth = [(int(t), n, n, la, data.thrust_meas[int(t)], n, n)
+                      for t, la, n in zip(ts, lam, nan, strict=True)]
     rows = np.array(data.truth, dtype=float)
     t_ns = rows[:, 0].astype(np.int64)
     keep = t_ns >= data.profile_start_ns
@@ -216,17 +226,16 @@ def summarise(data: RunData, t_skip: float = 2.0) -> dict[str, Any]:
                                                                          strict=True)])
     out = np.column_stack([thrust, rows[:, 3]])
     t = (t_ns - data.profile_start_ns) * 1e-9
-    m = tracking_metrics(t, ref, out, inputs=rows[:, 5:7],
+    inputs = rows[:, 5:7] if not measured else None
+    m = tracking_metrics(t, ref, out, inputs=inputs,
                          step_s=np.asarray(data.solve_ms) * 1e-3, fallbacks=data.fallbacks,
                          t_skip=t_skip)
     m["safe_periods"] = data.safe_periods
+    m["outputs"] = "measured (sensor noise included)" if measured else "true plant output"
     m["sensor_to_command_ms"] = percentiles_ms(np.asarray(data.latency_ms) * 1e-3)
-    if len(data.commands) > 2:
-        gaps = np.diff([c[0] for c in data.commands]) * 1e-9
-        m["command_period_wall_ms"] = percentiles_ms(gaps)
-    if len(data.control_ns) > 2:
-        periods = np.diff(np.array(data.control_ns, dtype=np.int64)) * 1e-9
-        m["control_period_jitter_ms"] = percentiles_ms(np.abs(periods - 0.1))
+    if len(data.control_ns) > 2:  # the controller's own period start times (node clock)
+        gaps = np.diff(np.array(sorted(set(data.control_ns)), dtype=np.int64)) * 1e-9
+        m["control_period_jitter_ms"] = percentiles_ms(np.abs(gaps - 0.1))
     m["commands_nonfinite"] = int(sum(not (math.isfinite(c[1]) and math.isfinite(c[2]))
                                       for c in data.commands))
     return m
@@ -253,11 +262,18 @@ def print_summary(m: dict[str, Any], args: argparse.Namespace, run_dir: Path | N
         f"sensor->command  p50 {m['sensor_to_command_ms']['p50']:.2f} ms  "
         f"p99 {m['sensor_to_command_ms']['p99']:.2f} ms",
     ]
-    if "control_period_jitter_ms" in m:
+    if "control_period_jitter_ms" in m and not args.sim_time:
         j = m["control_period_jitter_ms"]
         lines.append(f"control period jitter  p50 {j['p50']:.2f} ms  p99 {j['p99']:.2f} ms")
+    lines.append(f"errors computed on the {m.get('outputs', 'true plant output')}")
     if run_dir is not None:
         lines.append(f"run directory: {run_dir}")
+    if "bag" in m:
+        lines.append(f"bag: {m['bag']}  (dfls-analyze {m['bag']})")
+    if "analysis" in m:
+        lines.append(f"plots and report: {m['analysis']}")
+    if "analysis_error" in m:
+        lines.append(f"analysis of the bag failed: {m['analysis_error']}")
     print("\n".join(lines), flush=True)
 
 
@@ -287,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--domain-id", type=int,
                     help=f"ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or {DEFAULT_DOMAIN_ID})")
     ap.add_argument("--live", action="store_true", help="also start the Foxglove bridge")
+    ap.add_argument("--bench", choices=("sim", "device"), default="sim",
+                    help="sim: engine_sim + fan_sim nodes; device: the emulated bench "
+                         "electronics (bench_device, UDP wire protocol) behind bench_driver")
     ap.add_argument("--startup-timeout", type=float, default=60.0,
                     help="wall-clock bound on the graph coming up [s]")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -369,7 +388,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 children.append(start_child("mcap_recorder",
                                             node_argv("dfls_ros.bag.recorder", [rec]), env,
                                             run_dir / "logs"))
-        for name in GRAPH_NODES:
+        if args.bench == "device":
+            children.extend(_start_device(args, env, run_dir, plant_file, pdir, u0))
+        for name in (GRAPH_NODES if args.bench == "sim" else GRAPH_NODES[2:]):
             files = [config_dir() / f"{name}.yaml",
                      _write_params(pdir / f"{name}.yaml", name, overrides[name])]
             children.append(start_child(name, node_argv(f"dfls_ros.nodes.{name}", files,
@@ -379,7 +400,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             children.append(start_child("foxglove_bridge", [sys.executable, "-m",
                                                             "dfls_ros.live"], env,
                                         run_dir / "logs"))
-        _wait_for_graph(monitor, executor, children, args.startup_timeout, sim)
+        _wait_for_graph(monitor, executor, children, args.startup_timeout, sim,
+                        recording=not args.no_record)
         if sim:
             clock = _write_params(pdir / "sim_clock.yaml", "sim_clock", {
                 "speed": 0.0 if args.max_speed else float(args.speed),
@@ -388,7 +410,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "dfls_ros.nodes.sim_clock", [config_dir() / "sim_clock.yaml", clock]), env,
                 run_dir / "logs"))
         else:
-            _call_start(monitor, executor, children)
+            if args.bench == "device":
+                _call_trigger(monitor, executor, children, "/bench_driver/arm")
+            _call_trigger(monitor, executor, children, "/reference_profile/start")
         wall0 = time.monotonic()
         _run_until(monitor, executor, children, data, duration, sim, args, wall0)
     finally:
@@ -408,11 +432,25 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                    wall_s=time.monotonic() - wall0, run_dir=str(run_dir))
     if not args.no_record:
         metrics["bag"] = str(run_dir / "bag")
+        metrics.update(_analyse_bag(run_dir))
     (run_dir / "summary.json").write_text(json.dumps(metrics, indent=2, default=float))
     np.savez(run_dir / "signals.npz", truth=np.array(data.truth, dtype=float),
              commands=np.array([c[1:] for c in data.commands], dtype=float),
              thrust_meas=np.array(sorted(data.thrust_meas.items()), dtype=float))
     return metrics
+
+
+def _analyse_bag(run_dir: Path) -> dict[str, Any]:
+    """Figures and a report from the recorded bag (dfls-analyze); problems are reported."""
+    try:
+        from dfls_ros.analysis.report import analyze, write_report
+
+        analysis = analyze(run_dir / "bag")
+        written = write_report([analysis], run_dir / "analysis")
+        return {"analysis": str(run_dir / "analysis"),
+                "figures": {k: str(v) for k, v in written.items()}}
+    except Exception as exc:  # the run's own summary must not be lost to a plotting problem
+        return {"analysis_error": f"{type(exc).__name__}: {exc}"}
 
 
 def _version() -> str:
@@ -433,16 +471,25 @@ def _check_children(children: list[Child]) -> None:
                               f"{c.tail()}")
 
 
-def _wait_for_graph(monitor, executor, children, timeout: float, sim: bool) -> None:
-    """Until every contract topic has its publisher and the controller listens (bounded)."""
+def _wait_for_graph(monitor, executor, children, timeout: float, sim: bool,
+                    recording: bool) -> None:
+    """Until every contract topic has its publisher, the controller listens and (when
+    recording) the recorder has subscribed to every contract topic (bounded)."""
     from dfls_ros.interface import load_interface
 
     bi = load_interface()
     need = [t.name for t in bi.topics.values() if t.direction != "controller_to_observer"]
     deadline = time.monotonic() + timeout
+
+    def recorded(topic: str) -> bool:
+        return any(i.node_name == "mcap_recorder"
+                   for i in monitor.get_subscriptions_info_by_topic(topic))
+
     while True:
         _check_children(children)
         missing = [t for t in need if monitor.count_publishers(t) == 0]
+        if recording:
+            missing += [f"{t} (recorder)" for t in need if not recorded(t)]
         if not missing and monitor.count_subscribers("/dfls/fan/thrust") >= 2:
             if not sim or monitor.count_subscribers("/clock") >= len(GRAPH_NODES):
                 return
@@ -451,19 +498,36 @@ def _wait_for_graph(monitor, executor, children, timeout: float, sim: bool) -> N
         executor.spin_once(timeout_sec=0.1)
 
 
-def _call_start(monitor, executor, children) -> None:
+def _call_trigger(monitor, executor, children, service: str) -> None:
     from std_srvs.srv import Trigger
 
-    client = monitor.create_client(Trigger, "/reference_profile/start")
+    client = monitor.create_client(Trigger, service)
     deadline = time.monotonic() + 20.0
     while not client.wait_for_service(timeout_sec=0.2):
         _check_children(children)
         if time.monotonic() > deadline:
-            raise LaunchError("reference_profile/start service did not appear")
+            raise LaunchError(f"service {service} did not appear")
     future = client.call_async(Trigger.Request())
     executor.spin_until_future_complete(future, timeout_sec=10.0)
     if not future.done() or not future.result().success:
-        raise LaunchError("could not start the profile")
+        why = future.result().message if future.done() else "no answer"
+        raise LaunchError(f"{service} failed: {why}")
+
+
+def _start_device(args, env, run_dir: Path, plant_file: str, pdir: Path, u0) -> list[Child]:
+    """The emulated bench electronics (a plain process on UDP) and its ROS driver."""
+    if args.sim_time:
+        raise LaunchError("--bench device runs on the wall clock (a real transport); "
+                          "it cannot be combined with --sim-time")
+    device = [sys.executable, "-m", "dfls_ros.drivers.bench_device", "--seed", str(args.seed),
+              "--noise-thrust", "3.678", "--noise-lambda", "0.00145", "--noise-speed", "0.5",
+              "--noise-torque", "0.2", "--noise-pressure", "100"]
+    if plant_file:
+        device += ["--plant-params", plant_file]
+    driver = node_argv("dfls_ros.drivers.bench_driver", [config_dir() / "bench_driver.yaml"],
+                       args.log_level)
+    return [start_child("bench_device", device, env, run_dir / "logs"),
+            start_child("bench_driver", driver, env, run_dir / "logs")]
 
 
 def _run_until(monitor, executor, children, data: RunData, duration: float, sim: bool,

@@ -52,7 +52,8 @@ PARAMS = {
     "ampc_config": ("ampc.yaml", "AMPC settings file (relative to config/ or absolute)"),
     "period_s": (0.1, "control period [s] (the RBF network's sampling interval)"),
     "stale_periods": (3.0, "a sensor older than this many periods is stale"),
-    "max_wait_s": (0.02, "run a period this long after the instant even if a sensor is late"),
+    "max_wait_s": (0.08, "run a period this long after the instant even if a sensor is late "
+                         "(> one sensor period, so the fresh sample normally triggers it)"),
     "reference_timeout_s": (1.0, "reference preview older than this -> safe state [s]"),
     "lockstep": (False, "sim-time lockstep: wait for every sensor stamped at the instant"),
     "initial_tps_pct": (5.0, "input held before the first solve; linear MPC operating point"),
@@ -102,6 +103,7 @@ class AmpcController(Node):
         self.next_tick_ns: int | None = None
         self.last_done_ns = -1
         self.last_cmd_msg: Any = None
+        self.period_start_ns = 0
         self.mode = "starting"
         self.counts = {"periods": 0, "waiting_periods": 0, "safe_periods": 0,
                        "stale_inputs": 0, "invalid_inputs": 0, "late_periods": 0}
@@ -246,6 +248,7 @@ class AmpcController(Node):
         self.last_done_ns = t_ns
         self.counts["periods"] += 1
         now = self.get_clock().now().nanoseconds
+        self.period_start_ns = now
         meas, why = self._measurement(now)
         preview, why_ref = self._preview(t_ns) if meas is not None else (None, "")
         cmd_u, level, pred = self.idle, DIAG_ERROR, None
@@ -283,8 +286,9 @@ class AmpcController(Node):
             offs = [self.period_ns * (j + 1) for j in range(pred.shape[0])]
             self.pred_pub.publish(self.bi.encode_trajectory(PREDICTION, t_ns, offs, pred))
         newest = max((v[0] for v in self.latest.values()), default=t_ns)
-        self.last.update(solve_ms=(time.perf_counter() - t0) * 1e3,
-                         latency_ms=(self.get_clock().now().nanoseconds - newest) * 1e-6,
+        latency = float("nan") if self.p["lockstep"] or self.mode != "tracking" else (
+            self.get_clock().now().nanoseconds - newest) * 1e-6  # sensor stamp -> command
+        self.last.update(solve_ms=(time.perf_counter() - t0) * 1e3, latency_ms=latency,
                          reason=reason)
         self.publish_diagnostics(level, t_ns, cmd_u)
 
@@ -296,7 +300,7 @@ class AmpcController(Node):
             "solve_ms": self.last["solve_ms"], "latency_ms": self.last["latency_ms"],
             "qp_status": self.last["qp_status"], "reason": self.last["reason"],
             "fallbacks": stats.get("fallbacks", 0), "tps_pct": u[0], "fuel_kg_s": u[1],
-            "control_time_ns": t_ns, **self.counts,
+            "control_time_ns": t_ns, "period_start_ns": self.period_start_ns, **self.counts,
         }
         for name in ("d_x", "d_y"):
             arr = getattr(est, name, None)

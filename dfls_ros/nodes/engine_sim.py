@@ -53,6 +53,7 @@ TRUTH_TOPIC = "/dfls/sim/truth"
 TRUTH_NAMES = ("engine_speed", "engine_torque", "lambda", "thrust_fan_map", "throttle_pct",
                "fuel_kg_s", "manifold_pressure")
 CONTROL_PERIOD_NS = 100_000_000
+STEP_QUANTUM_NS = 1_000_000  # plant steps are whole milliseconds (see advance_to)
 
 PARAMS = {
     "plant_params": ("", "YAML file overriding config/plant.yaml values ('' = nominal)"),
@@ -114,7 +115,10 @@ class EngineSim(Node):
             self.ready_pub = self.create_publisher(Header, READY_TOPIC, internal)
             self.create_subscription(Clock, "/clock", self.clock_callback, internal)
         else:
-            self.create_timer(1.0 / p["publish_rate_hz"], self.timer_callback)
+            # phase-lock the sample instants to the period grid of the clock (k / rate), so a
+            # controller on the 0.1 s grid gets a fresh sample right after each of its instants
+            now = self.get_clock().now().nanoseconds
+            self._align = self.create_timer(((-now) % self.dt_ns) * 1e-9, self._start_sampling)
             self.publish(self.t_ns)
         self.create_timer(1.0, self.diagnostics_callback)
         self.get_logger().info(
@@ -153,12 +157,20 @@ class EngineSim(Node):
 
     # -- stepping --------------------------------------------------------------------------
     def advance_to(self, t_ns: int) -> None:
-        if t_ns > self.t_ns:
-            u = self.applied_input()
-            self.plant.step(u, (t_ns - self.t_ns) * 1e-9)
-            self.t_ns = t_ns
-        else:
-            self.applied_input()
+        """Integrate up to t_ns in whole multiples of STEP_QUANTUM_NS (the remainder is carried
+        to the next call, so plant time never drifts from the clock): the plant's exact
+        fuel-path propagators are cached per step length, and timer jitter would otherwise
+        make every step length new."""
+        u = self.applied_input()
+        step_ns = (t_ns - self.t_ns) // STEP_QUANTUM_NS * STEP_QUANTUM_NS
+        if step_ns > 0:
+            self.plant.step(u, step_ns * 1e-9)
+            self.t_ns += step_ns
+
+    def _start_sampling(self) -> None:
+        self.destroy_timer(self._align)
+        self.create_timer(self.dt_ns * 1e-9, self.timer_callback)
+        self.timer_callback()
 
     def timer_callback(self) -> None:
         self.advance_to(self.get_clock().now().nanoseconds)

@@ -83,6 +83,9 @@ class SimClock(Node):
         self.get_logger().info(f"lockstep clock starts: step {self.p['step_s']} s, "
                                f"speed {self.p['speed'] or 'max'}")
         while rclpy.ok():
+            if end_ns is not None and self.t_ns > end_ns:  # done: hold the last time
+                executor.spin_once(timeout_sec=0.1)
+                continue
             self.publish_clock()
             wait_until = time.monotonic() + self.p["ack_timeout_s"]
             retry_at = time.monotonic() + self.p["retry_s"]
@@ -98,9 +101,6 @@ class SimClock(Node):
                                            throttle_duration_sec=2.0)
                     break
                 executor.spin_once(timeout_sec=0.01)
-            if end_ns is not None and self.t_ns >= end_ns:
-                executor.spin_once(timeout_sec=0.05)
-                continue
             if self.p["speed"] > 0:
                 target = wall0 + (self.t_ns + self.step_ns) * 1e-9 / self.p["speed"]
                 while time.monotonic() < target:
