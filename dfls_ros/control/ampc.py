@@ -295,8 +295,9 @@ class AMPC:
         if self.estimator.enabled:
             prev = self._last
             y_model = lin.y1 + lin.C @ (x - lin.x1)  # g(x_meas) to first order
-            if prev is None:  # first step: assume rest, initialise at the model's bias
-                d_x, d_y = self.estimator.initialise(x - lin.x1, y - y_model)
+            if prev is None:  # first step: assume rest, start d_x at the model's bias there;
+                # d_y starts at 0 (one force-meter sample carries 0.375 kgf of noise)
+                d_x, d_y = self.estimator.initialise(x - lin.x1, np.zeros(2))
             else:
                 x_pred = prev.x1 + prev.B @ (u_prev - prev.u0)
                 d_x, d_y = self.estimator.update(x, x_pred, y, y_model)

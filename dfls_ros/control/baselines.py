@@ -11,7 +11,8 @@ Controllers (all share ``reset(u0)``, ``step(measurement, reference_preview) -> 
 ``ampc``
     The RBF-LPV AMPC as configured in ``config/ampc.yaml``; ``ampc-paper`` is the paper's
     exact setting (:data:`PAPER_SETTING`); ``ampc-power``, ``ampc-speed-network``,
-    ``ampc-noest``, ``ampc-absolute`` change one design choice each (:data:`VARIANTS`).
+    ``ampc-noest``, ``ampc-absolute``, ``ampc-equal-inputs`` change one design choice each
+    (:data:`VARIANTS`).
 ``linear-mpc``
     The same QP with the LPV model frozen at the initial operating point (the paper's
     comparison). ``linear-mpc-paper``: frozen, in the paper's exact setting.
@@ -325,7 +326,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "ampc-speed": {"output_map": "speed"},
     "ampc-speed-network": {"output_map": "speed", "speed_row": "network"},
     "ampc-noest": {"estimator": {"enabled": False}},
-    "ampc-absolute": {"mpc": {"thrust_error": "absolute", "input_weights": (1.0, 1.0)}},
+    "ampc-absolute": {"mpc": {"thrust_error": "absolute"}},
+    "ampc-equal-inputs": {"mpc": {"input_weights": (1.0, 1.0)}},
 }
 
 
@@ -390,7 +392,8 @@ CONTROLLERS: dict[str, str] = {
     "ampc-speed": "ampc with the speed-based C (the configured default; kept as a name)",
     "ampc-speed-network": "ampc with the speed-based C and the network's speed row",
     "ampc-noest": "ampc without the disturbance estimator",
-    "ampc-absolute": "ampc with the paper's absolute thrust error and equal input weights",
+    "ampc-absolute": "ampc with the paper's absolute thrust error",
+    "ampc-equal-inputs": "ampc with the paper's equal input-move weights",
     "linear-mpc": "ampc's QP with the LPV model frozen at the initial operating point",
     "linear-mpc-paper": "linear MPC in the paper's exact setting (the paper's comparison)",
     "sl-mpc": "successive-linearisation MPC on the plant equations (finite differences)",

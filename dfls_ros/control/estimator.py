@@ -43,9 +43,9 @@ class EstimatorSettings:
 
     enabled: bool = True
     """False: no disturbance terms at all (the paper's setting)."""
-    state_gain: tuple[float, float, float] = (0.5, 0.5, 0.15)
+    state_gain: tuple[float, float, float] = (1.0, 1.0, 0.3)
     """L_x per state [Q_eng, n, lambda]."""
-    output_gain: tuple[float, float] = (0.1, 0.0)
+    output_gain: tuple[float, float] = (0.05, 0.0)
     """L_y per output [thrust, lambda] (lambda is the measured state: keep 0)."""
     max_state: tuple[float, float, float] = (20.0, 50.0, 0.1)
     """Clip |d_x| [N.m, rad/s, -] so a bad stretch of data cannot run the model away."""
