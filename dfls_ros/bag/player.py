@@ -21,6 +21,7 @@ recoverable; a bag with nothing readable exits with status 1.
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -61,6 +62,14 @@ class PlaybackStats:
     loops: int = 0
     per_topic: dict[str, int] = field(default_factory=dict)
     timing_errors_ns: list[int] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-able summary: counts and timing error percentiles (ms)."""
+        return {
+            'published': self.published, 'loops': self.loops, 'per_topic': dict(self.per_topic),
+            'timing_error_ms': {'p50': self.percentile_ms(50), 'p90': self.percentile_ms(90),
+                                'p99': self.percentile_ms(99), 'max': self.percentile_ms(100)},
+        }
 
     def percentile_ms(self, q: float) -> float:
         """``q``-th percentile (0..100) of the timing error in ms (0 if nothing played)."""
@@ -289,6 +298,8 @@ def _parser() -> argparse.ArgumentParser:
                    help='publish recorded topic OLD as NEW')
     p.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
                    help='wait up to S seconds until every played topic has a subscriber')
+    p.add_argument('--stats', default=None, metavar='FILE',
+                   help='write playback statistics (counts, timing error percentiles) as JSON')
     return p
 
 
@@ -331,6 +342,9 @@ def main(args: list[str] | None = None) -> int:
         node.get_logger().info(
             f'played {stats.published} messages ({stats.loops} loop(s)); timing error p50 '
             f'{stats.percentile_ms(50):.3f} ms, p99 {stats.percentile_ms(99):.3f} ms')
+        if ns.stats:
+            with open(ns.stats, 'w', encoding='utf-8') as f:
+                json.dump(stats.summary(), f, indent=2)
         # let reliable subscribers fetch the last samples before the publishers go away
         time.sleep(0.2)
     except (BagError, ValueError) as exc:
