@@ -90,6 +90,10 @@ class MPCSettings:
     """Weight of the scaled input increments, eq. (16)."""
     output_weights: tuple[float, float] = (1.0, 1.0)
     """Relative weights [thrust, lambda] inside the epsilon term (paper: equal)."""
+    move_steps: tuple[int, ...] = ()
+    """Samples (0-based, increasing, < n2) at which the Nc free input moves act; empty = the
+    paper's 0 .. Nc-1 (then held). Move blocking spreads the same Nc degrees of freedom over the
+    horizon, e.g. (0, 2, 5)."""
     input_weights: tuple[float, float] = (1.0, 1.0)
     """Relative weights [TPS, fuel] inside the xi term (paper: equal)."""
     thrust_error: str = "absolute"
@@ -170,6 +174,12 @@ class MPCSettings:
             raise ValueError("u_min must be < u_max")
         if np.any(np.asarray(self.y_min) >= np.asarray(self.y_max)):
             raise ValueError("y_min must be < y_max")
+        if self.move_steps:
+            ms = list(self.move_steps)
+            increasing = all(b > a for a, b in zip(ms, ms[1:], strict=False))
+            if len(ms) != self.nc or ms[0] != 0 or not increasing or ms[-1] >= self.n2:
+                raise ValueError(f"move_steps must be Nc={self.nc} increasing samples starting "
+                                 f"at 0 and below n2={self.n2}, got {ms}")
         for name in ("scale_u", "scale_y"):
             r = np.asarray(getattr(self, name), dtype=float)
             if r.shape != (2, 2) or np.any(r[:, 1] <= r[:, 0]):
@@ -247,7 +257,8 @@ class QPResult:
     du: np.ndarray
     """Input moves (nc, nu) in physical units."""
     u_plan: np.ndarray
-    """Planned inputs (nc, nu) in physical units."""
+    """Planned inputs at samples 0 .. last move step (nc rows without move blocking),
+    physical units."""
     y_pred: np.ndarray
     """Predicted outputs (n2, ny) at j = 1 .. n2, physical units."""
     slack: np.ndarray
@@ -298,8 +309,11 @@ class CondensedQP:
         self._t_norm = 0.5 * (sy[0, 1] - sy[0, 0])
         # index map G block (j, m) -> CSB row j - m - 1 (or the zero row n2 when m >= j)
         j = np.arange(1, n2 + 1)[:, None]
-        m = np.arange(nc)[None, :]
+        m = np.asarray(s.move_steps if s.move_steps else range(nc), dtype=int)[None, :]
         self._gidx = np.where(m < j, j - m - 1, n2)
+        steps = m[0]
+        # per-sample inputs of a plan: u_j = u_{-1} + sum of the moves with step <= j
+        self._blk = (steps[None, :] <= np.arange(steps[-1] + 1)[:, None]).astype(float)
         # block scaling of G: scaled output per scaled input
         self._gscale = self._ky[:, None] / self._ku[None, :]  # (ny, nu)
         # --- constant parts of the constraint matrix
@@ -462,7 +476,7 @@ class CondensedQP:
                             status, int(info.iter), float(info.run_time))
         self._z_prev = z
         du = (z[:nuc] / self._ku_rep).reshape(nc, nu)
-        u_plan = u_prev + du.cumsum(axis=0)
+        u_plan = u_prev + self._blk @ du  # input at each sample 0 .. last move step
         y_s = (yf + G @ z[:nuc]).reshape(s.n2, ny)
         y_pred = (y_s - self._oy) / self._ky
         slack = z[nuc : nuc + ny] + z[nuc + ny :]
