@@ -47,6 +47,7 @@ mpc:
   eps_rel: 1.0e-4                    # 0.0075 kgf in thrust)
   polishing: false                   # measured: same tracking, +12 us/step (see qp.py)
   max_iter: 400
+  check_termination: 10              # OSQP convergence check interval (default 25)
   rho: 0.1
   adaptive_rho: true
 

@@ -152,3 +152,12 @@ def test_commands_respect_hard_limits_exactly():
             cmd = ctl.step(_meas(o), ref)
             assert 5.0 <= cmd.tps <= 90.0 and 0.0011 <= cmd.fuel <= 0.0055
             o = plant.step(cmd.u)
+
+
+def test_estimator_gain_schedule_on_speed():
+    s = EstimatorSettings(state_gain=(0.0, 0.0, 0.2), state_gain_high=(0.0, 0.0, 0.6),
+                          schedule_speed=(250.0, 350.0))
+    for n, gain in ((200.0, 0.2), (300.0, 0.4), (500.0, 0.6)):
+        est = DisturbanceEstimator(s)
+        dx, _ = est.update(np.array([0.0, n, 1.0]), np.array([0.0, n, 0.0]), np.zeros(2), None)
+        assert dx[2] == pytest.approx(gain)

@@ -47,6 +47,11 @@ class EstimatorSettings:
     """L_x per state [Q_eng, n, lambda]."""
     output_gain: tuple[float, float] = (0.05, 0.0)
     """L_y per output [thrust, lambda] (lambda is the measured state: keep 0)."""
+    state_gain_high: tuple[float, float, float] | None = None
+    """If set, L_x is scheduled on the measured engine speed: ``state_gain`` below
+    ``schedule_speed[0]``, ``state_gain_high`` above ``schedule_speed[1]``, linear between."""
+    schedule_speed: tuple[float, float] = (250.0, 350.0)
+    """Engine speed band [rad/s] of the gain schedule."""
     max_state: tuple[float, float, float] = (20.0, 50.0, 0.1)
     """Clip |d_x| [N.m, rad/s, -] so a bad stretch of data cannot run the model away."""
     max_output: tuple[float, float] = (200.0, 0.1)
@@ -59,12 +64,17 @@ class EstimatorSettings:
         if unknown:
             raise ValueError(f"unknown estimator settings {sorted(unknown)}")
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        if kw.get("schedule_speed") is not None and not (
+                len(kw["schedule_speed"]) == 2
+                and kw["schedule_speed"][0] < kw["schedule_speed"][1]):
+            raise ValueError("schedule_speed must be [lo, hi] with lo < hi [rad/s]")
         s = cls(**kw)
         s.validate()
         return s
 
     def validate(self) -> None:
-        for name in ("state_gain", "output_gain"):
+        for name in ("state_gain", "output_gain") + (
+                ("state_gain_high",) if self.state_gain_high is not None else ()):
             g = np.asarray(getattr(self, name), dtype=float)
             if np.any(g < 0) or np.any(g > 1) or not np.all(np.isfinite(g)):
                 raise ValueError(f"{name} must lie in [0, 1], got {g.tolist()}")
@@ -88,6 +98,9 @@ class DisturbanceEstimator:
             self._lx = np.zeros(nx)
             self._cx = np.zeros(nx)
         self._ly = np.asarray(self.s.output_gain, dtype=float)
+        self._lx_high = None
+        if self.s.state_gain_high is not None and nx == 3:
+            self._lx_high = np.asarray(self.s.state_gain_high, dtype=float)
         self._cy = np.asarray(self.s.max_output, dtype=float)
         self._ncx = -self._cx
         self._ncy = -self._cy
@@ -134,7 +147,12 @@ class DisturbanceEstimator:
             return self.d_x, self.d_y
         if x_pred is not None:
             d = self.d_x
-            d += self._lx * (x_meas - x_pred - d)
+            lx = self._lx
+            if self._lx_high is not None:
+                lo, hi = self.s.schedule_speed
+                w = min(max((float(x_meas[1]) - lo) / (hi - lo), 0.0), 1.0)
+                lx = self._lx + w * (self._lx_high - self._lx)
+            d += lx * (x_meas - x_pred - d)
             np.minimum(np.maximum(d, self._ncx, out=d), self._cx, out=d)
         if y_model is not None:
             d = self.d_y

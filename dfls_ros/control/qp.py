@@ -132,6 +132,9 @@ class MPCSettings:
     identical tracking (to 0.02 %) and +12 us/step (8 %), so off; at eps 1e-4 ADMM converges
     in 25-75 iterations even with active input limits. It pays at tight tolerances (1e-6 needs
     hundreds of iterations on active limits without it)."""
+    check_termination: int = 10
+    """OSQP checks convergence every this many iterations (its default 25 makes 25 the
+    minimum; measured: 10 saves ~7 % of the step time, same solutions)."""
     rho: float = 0.1
     """OSQP initial ADMM step size."""
     adaptive_rho: bool = True
@@ -301,7 +304,7 @@ class CondensedQP:
         w = np.tile(np.asarray(s.output_weights, dtype=float), (n2, 1))
         w[: s.n1 - 1] = 0.0
         self._w = s.epsilon * w.reshape(-1)
-        self._wk = self._w  # this step's weights (relative thrust error: scaled per step)
+        self._wk = self._w.copy()  # this step's weights (relative thrust error: per step)
         if s.thrust_error not in ("absolute", "relative"):
             raise ValueError(f"thrust_error must be 'absolute' or 'relative', got "
                              f"{s.thrust_error!r}")
@@ -360,6 +363,7 @@ class CondensedQP:
             warm_starting=True,
             rho=s.rho,
             adaptive_rho=s.adaptive_rho,
+            check_termination=s.check_termination,
             verbose=False,
         )
         if s.time_limit > 0:
@@ -420,11 +424,11 @@ class CondensedQP:
             G = csb[self._gidx].transpose(0, 2, 1, 3).reshape(self.nr, nuc)
         free = CS @ model.c - model.C @ model.c
         yf = ((free + model.y1) * self._ky + self._oy).reshape(-1)  # scaled free response
-        rs = (np.asarray(reference, dtype=float) * self._ky + self._oy).reshape(-1)
+        reference = np.asarray(reference, dtype=float)
+        rs = (reference * self._ky + self._oy).reshape(-1)
         if self._relative:
-            tref = np.maximum(np.asarray(reference, dtype=float)[:, 0], self.s.thrust_floor)
-            self._wk = self._w.copy()
-            self._wk[0::2] *= (self._t_norm / tref) ** 2
+            f = self._t_norm / np.maximum(reference[:, 0], self.s.thrust_floor)
+            np.multiply(self._w[0::2], f * f, out=self._wk[0::2])
             same = False  # the weights, hence P, change with the reference
         res = self._solve_scaled(G, yf, rs, np.asarray(model.u_prev, dtype=float),
                                  update_matrices=not same)
