@@ -159,5 +159,6 @@ def test_estimator_gain_schedule_on_speed():
                           schedule_speed=(250.0, 350.0))
     for n, gain in ((200.0, 0.2), (300.0, 0.4), (500.0, 0.6)):
         est = DisturbanceEstimator(s)
-        dx, _ = est.update(np.array([0.0, n, 1.0]), np.array([0.0, n, 0.0]), np.zeros(2), None)
-        assert dx[2] == pytest.approx(gain)
+        dx, _ = est.update(np.array([0.0, n, 1.0]), np.array([0.0, n, 0.95]), np.zeros(2),
+                           None)
+        assert dx[2] == pytest.approx(gain * 0.05)
