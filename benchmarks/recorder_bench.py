@@ -33,6 +33,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / 'test'))
 
 PY = sys.executable
+#: Publisher history and recorder queue depth for the sustained-rate test: at 15 k msg/s a
+#: depth of 1000 buffers only 66 ms, less than a scheduling stall on a loaded 2-core machine.
+FAST_DEPTH = 10_000
 
 
 # ---------------------------------------------------------------------- worker processes
@@ -44,7 +47,7 @@ def worker_fast(topic: str, rate: float, seconds: float) -> None:
     rclpy.init()
     node = rclpy.create_node('bench_fast')
     pub = node.create_publisher(Float64, topic, QoSProfile(
-        depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+        depth=FAST_DEPTH, reliability=ReliabilityPolicy.RELIABLE))
     _wait_subs(pub)
     n = int(rate * seconds)
     head = b'\x00\x01\x00\x00'
@@ -226,7 +229,7 @@ def bench_sustained(procs: Procs, tmp: Path, quick: bool) -> dict:
     for rate in (5_000, 10_000, 15_000, 20_000, 30_000):
         out = tmp / f'sustained_{rate}'
         info, _ = run_publisher(procs, ['fast', '/bench/fast', str(rate), str(seconds)], out,
-                                {'regex': '^/bench/'})
+                                {'regex': '^/bench/', 'queue_depth': FAST_DEPTH})
         values = [struct.unpack_from('<d', m.data, 4)[0]
                   for m in BagReader(out).messages(topics=['/bench/fast'])]
         recorded = len(values)
@@ -243,7 +246,7 @@ def bench_sustained(procs: Procs, tmp: Path, quick: bool) -> dict:
         if achieved < 0.9 * rate:   # the publisher itself cannot go faster
             break
     return {'target_msg_s': 10_000, 'max_lossless_msg_s': best, 'seconds_per_trial': seconds,
-            'trials': trials}
+            'queue_depth': FAST_DEPTH, 'trials': trials}
 
 
 def bench_khz(procs: Procs, tmp: Path, quick: bool) -> dict:

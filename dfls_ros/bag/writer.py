@@ -28,9 +28,8 @@ from pathlib import Path
 from typing import IO, Any
 
 import yaml
-from mcap.writer import CompressionType, IndexType
-from mcap.writer import Writer as _McapWriter
 
+from dfls_ros.bag.mcap_io import McapFileWriter
 from dfls_ros.bag.metadata import (
     METADATA_FILENAME,
     BagMetadata,
@@ -137,7 +136,7 @@ class _Topic:
     definition: str
     schema_encoding: str
     channel_id: int = -1          # in the current file
-    file_count: int = 0           # messages in the current file
+    count: int = 0                # messages written
 
 
 def _qos_yaml(profiles: list[dict[str, Any]]) -> str:
@@ -201,14 +200,11 @@ class BagWriter:
         if chunk_interval <= 0:
             raise ValueError(f'chunk_interval must be > 0 s, got {chunk_interval}')
         comp = (compression or '').lower()
-        if comp in ('', 'none'):
-            self._compression = CompressionType.NONE
-        elif comp == 'zstd':
-            self._compression = CompressionType.ZSTD
-        elif comp == 'lz4':
-            self._compression = CompressionType.LZ4
-        else:
+        if comp == 'none':
+            comp = ''
+        if comp not in ('', 'zstd', 'lz4'):
             raise ValueError(f"compression must be 'zstd', 'lz4' or '', got {compression!r}")
+        self._compression = comp
 
         self.path = Path(path)
         self._prepare_dir(overwrite)
@@ -219,20 +215,16 @@ class BagWriter:
         self._fsync = fsync
         self.custom_data = {str(k): str(v) for k, v in (custom_data or {}).items()}
         self.run_metadata = {str(k): str(v) for k, v in (run_metadata or {}).items()}
-        self._lock = threading.RLock()
+        self._lock = threading.Lock()  # never taken re-entrantly
         self._topics: dict[str, _Topic] = {}
         self._files: list[FileInfo] = []
         self._file_index = -1
         self._stream: IO[bytes] | None = None
-        self._mcap: _McapWriter | None = None
+        self._mcap: McapFileWriter | None = None
         self._schemas: dict[str, int] = {}     # type -> schema id, current file
         self._closed = False
-        self._start_ns: int | None = None
-        self._end_ns = 0
         self._count = 0
         self._file_start_ns: int | None = None
-        self._file_end_ns = 0
-        self._file_count = 0
         # current chunk
         self._chunk_bytes = 0
         self._chunk_msgs = 0
@@ -266,23 +258,14 @@ class BagWriter:
         self._file_index += 1
         name = f'{self.path.name}_{self._file_index}.mcap'
         self._stream = open(self.path / name, 'wb')  # noqa: SIM115 - closed in _close_file
-        self._mcap = _McapWriter(
-            self._stream,
-            chunk_size=2**62,  # chunking decided here, see _maybe_finish_chunk
-            compression=self._compression,
-            index_types=IndexType.ALL,
-            enable_crcs=True,
-        )
+        self._mcap = McapFileWriter(self._stream, compression=self._compression)
         self._mcap.start(profile='ros2', library=LIBRARY)
         self._files.append(FileInfo(path=name))
         self._schemas = {}
         self._file_start_ns = None
-        self._file_end_ns = 0
-        self._file_count = 0
         if self.custom_data or self.run_metadata:
             self._mcap.add_metadata(RUN_METADATA_NAME, {**self.run_metadata, **self.custom_data})
         for topic in self._topics.values():
-            topic.file_count = 0
             self._register_channel(topic)
         self._mcap.flush()
 
@@ -359,7 +342,8 @@ class BagWriter:
     @property
     def topics(self) -> dict[str, TopicMetadata]:
         """Declared topics with their running message counts."""
-        return {k: v.meta for k, v in self._topics.items()}
+        with self._lock:
+            return {t.name: t for t in self._current_metadata().topics}
 
     @property
     def message_count(self) -> int:
@@ -382,38 +366,32 @@ class BagWriter:
         """
         with self._lock:
             t = self._topics.get(topic)
-            if t is None:
+            mcap = self._mcap
+            if t is None or mcap is None:
                 self._check_open()
                 raise BagError(f'topic {topic!r} was not declared with add_topic()')
-            if self._mcap is None:
-                self._check_open()
-            if (self._max_bag_duration_ns and self._file_start_ns is not None
+            if self._file_start_ns is None:
+                self._file_start_ns = log_time_ns
+            elif (self._max_bag_duration_ns
                     and log_time_ns - self._file_start_ns >= self._max_bag_duration_ns):
                 self._split()
-            if self._chunk_msgs == 0:
+                self._file_start_ns = log_time_ns
+                mcap = self._mcap
+            n = self._chunk_msgs
+            if n == 0:
                 self._chunk_first_log = log_time_ns
                 self._chunk_open_mono = time.monotonic_ns()
-            self._mcap.add_message(
-                channel_id=t.channel_id, log_time=log_time_ns, data=data,
-                publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
-                sequence=sequence & 0xFFFFFFFF)
-            self._chunk_msgs += 1
+            mcap.add_message(t.channel_id, log_time_ns, data,
+                             log_time_ns if publish_time_ns is None else publish_time_ns,
+                             sequence & 0xFFFFFFFF)
+            self._chunk_msgs = n + 1
             self._chunk_bytes += len(data) + _MESSAGE_RECORD_OVERHEAD
-            t.meta.message_count += 1
-            t.file_count += 1
+            t.count += 1
             self._count += 1
-            self._file_count += 1
-            if self._start_ns is None or log_time_ns < self._start_ns:
-                self._start_ns = log_time_ns
-            if log_time_ns > self._end_ns:
-                self._end_ns = log_time_ns
-            if self._file_start_ns is None or log_time_ns < self._file_start_ns:
-                self._file_start_ns = log_time_ns
-            if log_time_ns > self._file_end_ns:
-                self._file_end_ns = log_time_ns
             if (self._chunk_bytes >= self._chunk_size
                     or log_time_ns - self._chunk_first_log >= self._chunk_interval_ns
-                    or time.monotonic_ns() - self._chunk_open_mono >= self._chunk_interval_ns):
+                    or (not n & 63 and time.monotonic_ns() - self._chunk_open_mono
+                        >= self._chunk_interval_ns)):
                 self._finish_chunk()
 
     def write_message(self, topic: str, msg: Any, log_time_ns: int,
@@ -467,13 +445,28 @@ class BagWriter:
         self._open_file()
 
     # ------------------------------------------------------------------ closing
+    def _update_file_info(self) -> None:
+        if self._mcap is None:
+            return
+        info = self._files[-1]
+        info.message_count = self._mcap.message_count
+        rng = self._mcap.time_range()
+        info.starting_time_ns, info.duration_ns = (rng[0], rng[1] - rng[0]) if rng else (0, 0)
+
     def _current_metadata(self) -> BagMetadata:
-        topics = [TopicMetadata(**vars(t.meta)) for t in self._topics.values()]
+        self._update_file_info()
+        topics = []
+        for t in self._topics.values():
+            meta = TopicMetadata(**vars(t.meta))
+            meta.message_count = t.count
+            topics.append(meta)
         files = [FileInfo(**vars(f)) for f in self._files]
-        start = self._start_ns or 0
+        used = [f for f in files if f.message_count]
+        start = min((f.starting_time_ns for f in used), default=0)
+        end = max((f.starting_time_ns + f.duration_ns for f in used), default=0)
         return BagMetadata(
             starting_time_ns=start,
-            duration_ns=(self._end_ns - start) if self._count else 0,
+            duration_ns=end - start,
             message_count=self._count,
             topics=topics,
             relative_file_paths=[f.path for f in files],
@@ -489,10 +482,7 @@ class BagWriter:
 
     def _close_file(self) -> None:
         assert self._mcap is not None and self._stream is not None
-        info = self._files[-1]
-        info.message_count = self._file_count
-        info.starting_time_ns = self._file_start_ns or 0
-        info.duration_ns = (self._file_end_ns - info.starting_time_ns) if self._file_count else 0
+        self._update_file_info()
         self._mcap.flush()
         self._mcap.add_metadata('rosbag2', {
             'serialized_metadata': self._current_metadata().to_yaml()})
