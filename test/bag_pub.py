@@ -26,6 +26,8 @@ QOS = {
     'reliable': QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.VOLATILE),
 }
+#: Simulated time of /clock message 0 (s); message i is SIM_T0_S + i * 10 ms.
+SIM_T0_S = 1000
 
 
 def make_message(type_name: str, i: int, stamp_ns: int):
@@ -64,11 +66,16 @@ def make_message(type_name: str, i: int, stamp_ns: int):
             for k in range(3)])
         m.header.stamp = stamp
         return m
+    if type_name == 'rosgraph_msgs/msg/Clock':
+        from rosgraph_msgs.msg import Clock
+        return Clock(clock=Time(sec=SIM_T0_S + i // 100, nanosec=(i % 100) * 10_000_000))
     raise SystemExit(f'bag_pub: unsupported type {type_name}')
 
 
 def first_value(msg) -> float:
     """The number ``i`` carried by a message from :func:`make_message` (rclpy or rosbags)."""
+    if hasattr(msg, 'clock'):
+        return (msg.clock.sec - SIM_T0_S) * 100 + msg.clock.nanosec // 10_000_000
     for path in ('data', 'position', 'fluid_pressure', 'wrench', 'points'):
         if hasattr(msg, path):
             v = getattr(msg, path)

@@ -21,12 +21,13 @@ from bag_helpers import (  # noqa: E402
     wait_exit,
     wait_output,
 )
-from bag_pub import first_value, make_message  # noqa: E402
+from bag_pub import SIM_T0_S, first_value, make_message  # noqa: E402
 from domain_lock import acquire_domain  # noqa: E402
 from proc_utils import output, stop_process, wait_for  # noqa: E402
 
 from dfls_ros.bag import BagError, BagReader, BagWriter  # noqa: E402
 from dfls_ros.bag.metadata import BagMetadata, qos_dict  # noqa: E402
+from dfls_ros.bag.reader import recover_bag  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -179,6 +180,11 @@ def test_sigkill_loses_at_most_the_chunk_bound(ros_env, tmp_path):
     assert values == [float(i) for i in range(len(values))]   # a clean prefix, no gap
     lost_s = (t_kill - msgs[-1].log_time_ns) / 1e9
     assert lost_s < 1.0, f'lost {lost_s:.3f} s of data:\n{r.report.describe()}'
+    # the recovered part can be rewritten as a complete bag that rosbags opens
+    meta = recover_bag(out, tmp_path / 'recovered')
+    decoded, counts, _ = rosbags_decode(tmp_path / 'recovered')
+    assert counts['/bagtest/fast'] == len(values) == meta.topic('/bagtest/fast').message_count
+    assert [first_value(m) for m in decoded['/bagtest/fast']] == values
 
 
 def test_player_on_damaged_bags(ros_env, tmp_path):
@@ -208,3 +214,25 @@ def test_player_on_damaged_bags(ros_env, tmp_path):
     assert f'played {recovered} messages' in err
     _out, err = output(bad)
     assert 'bag_player: error:' in err and 'not an MCAP file' in err
+
+
+def test_use_sim_time_logs_on_the_clock_topic(ros_env, tmp_path):
+    out = tmp_path / 'sim'
+    rec = start_recorder(ros_env, out, regex='^/clock$', use_sim_time='true')
+    clock = start_publisher(ros_env, '/clock', 'rosgraph_msgs/msg/Clock', 'reliable', rate=100,
+                            count=300, wait_subs=2)   # the recorder's take loop + TimeSource
+    try:
+        wait_output(clock, 'ACKED', 60)
+        assert stop_process(rec, timeout=15) == 0, output(rec)
+    finally:
+        _stop_all([clock, rec])
+    r = BagReader(out)
+    assert r.run_metadata['use_sim_time'] == 'true'
+    msgs = list(r.read_messages(topics=['/clock']))
+    assert len(msgs) == 300
+    sim = [m for m in msgs if SIM_T0_S * 10**9 <= m.log_time_ns <= (SIM_T0_S + 4) * 10**9]
+    assert len(sim) >= 0.9 * len(msgs)            # log time is the /clock time ...
+    assert all(m.log_time_ns < 10**17 for m in msgs)   # ... never the wall clock (~1.7e18)
+    # receive time on the sim clock lags the stamp it carries by at most a few ticks
+    lags = [m.log_time_ns - (m.msg.clock.sec * 10**9 + m.msg.clock.nanosec) for m in sim]
+    assert max(abs(x) for x in lags) <= 200_000_000

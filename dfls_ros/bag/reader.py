@@ -40,10 +40,10 @@ from dfls_ros.bag.metadata import (
     TopicMetadata,
     normalize_qos_profiles,
 )
-from dfls_ros.bag.writer import RUN_METADATA_NAME, BagError
+from dfls_ros.bag.writer import RUN_METADATA_NAME, BagError, BagWriter
 
 __all__ = ['BagError', 'BagMessage', 'BagReader', 'DeserializedMessage', 'FileReport',
-           'RecoveryReport', 'TopicInfo', 'get_message_class']
+           'RecoveryReport', 'TopicInfo', 'get_message_class', 'recover_bag']
 
 _log = logging.getLogger(__name__)
 
@@ -888,3 +888,27 @@ class BagReader:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+
+def recover_bag(src: str | Path, dst: str | Path) -> BagMetadata:
+    """Rewrite whatever is readable of bag ``src`` as a complete, indexed bag ``dst``.
+
+    For bags of a killed recorder (no summary, no ``metadata.yaml``), so that tools that need
+    both (``rosbags``, ``ros2 bag``) open them.  Topics keep their type, QoS, hash and
+    definition; run metadata is copied; a ``dfls_recovery`` Metadata record holds the report.
+    Raises :class:`BagError` if nothing is readable or ``dst`` exists.
+    """
+    with BagReader(src) as r:
+        w = BagWriter(dst, custom_data=r.custom_data, run_metadata=r.run_metadata)
+        try:
+            for t in r.topics.values():
+                w.add_topic(t.name, t.type, t.offered_qos_profiles,
+                            t.type_description_hash or None, r.schema_text(t.type) or None)
+            for m in r.messages():
+                w.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
+            for name, data in r.mcap_metadata:
+                if name not in ('rosbag2', RUN_METADATA_NAME):
+                    w.add_metadata(name, data)
+            w.add_metadata('dfls_recovery', {'source': str(src), 'report': r.report.describe()})
+        finally:
+            meta = w.close()
+    return meta
