@@ -140,7 +140,7 @@ class BenchInterface:
     def qos(self, name: str, lockstep: bool = False) -> Any:
         """rclpy QoSProfile for a topic (sensor: best effort; command; latched).
 
-        ``lockstep``: sim-time runs make the sensor streams reliable (depth 10) on both ends,
+        ``lockstep``: sim-time runs make the sensor streams reliable (depth 200) on both ends,
         so no sample of a repeatable run can be dropped. A reliable publisher still serves
         best-effort subscribers, so a recorder or viewer with the contract's QoS keeps working.
         """
@@ -148,7 +148,7 @@ class BenchInterface:
 
         kind = self.topic(name).qos
         if kind == "sensor":
-            return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10 if lockstep else 5,
+            return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200 if lockstep else 5,
                               reliability=ReliabilityPolicy.RELIABLE if lockstep
                               else ReliabilityPolicy.BEST_EFFORT,
                               durability=DurabilityPolicy.VOLATILE)

@@ -298,6 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="sim-time pacing: sim seconds per wall second (default 1)")
     speed.add_argument("--max-speed", action="store_true",
                        help="sim time as fast as the graph allows")
+    ap.add_argument("--compose", action="store_true",
+                    help="with --sim-time: run the simulated graph's nodes in one process "
+                         "(a component container; much faster lockstep on small machines)")
     ap.add_argument("--out", help="run directory (default bags/<profile>_<timestamp>)")
     ap.add_argument("--json", help="write the summary metrics JSON here ('-' = stdout)")
     ap.add_argument("--domain-id", type=int,
@@ -390,26 +393,43 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                             run_dir / "logs"))
         if args.bench == "device":
             children.extend(_start_device(args, env, run_dir, plant_file, pdir, u0))
+        composed = args.compose and sim and args.bench == "sim"
+        if args.compose and not composed:
+            raise LaunchError("--compose needs --sim-time and the simulated bench")
+        files_of = {}
         for name in (GRAPH_NODES if args.bench == "sim" else GRAPH_NODES[2:]):
-            files = [config_dir() / f"{name}.yaml",
-                     _write_params(pdir / f"{name}.yaml", name, overrides[name])]
-            children.append(start_child(name, node_argv(f"dfls_ros.nodes.{name}", files,
-                                                        args.log_level), env,
-                                        run_dir / "logs"))
+            files_of[name] = [config_dir() / f"{name}.yaml",
+                              _write_params(pdir / f"{name}.yaml", name, overrides[name])]
+            if not composed:
+                children.append(start_child(name, node_argv(f"dfls_ros.nodes.{name}",
+                                                            files_of[name], args.log_level),
+                                            env, run_dir / "logs"))
         if args.live:
             children.append(start_child("foxglove_bridge", [sys.executable, "-m",
                                                             "dfls_ros.live"], env,
                                         run_dir / "logs"))
+        if composed:
+            clock = _write_params(pdir / "sim_clock.yaml", "sim_clock", {
+                "speed": 0.0 if args.max_speed else float(args.speed), "duration_s": duration,
+                "participants": ["engine_sim", "reference_profile"],
+                "start_timeout_s": args.startup_timeout + 30.0, "autostart": False})
+            files = [f for name in GRAPH_NODES for f in files_of[name]]
+            files += [config_dir() / "sim_clock.yaml", clock]
+            children.append(start_child("container", node_argv(
+                "dfls_ros.nodes.container", files, args.log_level) + ["--sim-clock"], env,
+                run_dir / "logs"))
         _wait_for_graph(monitor, executor, children, args.startup_timeout, sim,
                         recording=not args.no_record)
-        if sim:
+        if sim and not composed:
             clock = _write_params(pdir / "sim_clock.yaml", "sim_clock", {
                 "speed": 0.0 if args.max_speed else float(args.speed),
                 "duration_s": duration, "participants": ["engine_sim", "reference_profile"]})
             children.append(start_child("sim_clock", node_argv(
                 "dfls_ros.nodes.sim_clock", [config_dir() / "sim_clock.yaml", clock]), env,
                 run_dir / "logs"))
-        else:
+        elif composed:  # the in-process clock waits for us: nothing is missed by the recorder
+            _call_trigger(monitor, executor, children, "/sim_clock/start")
+        elif not sim:
             if args.bench == "device":
                 _call_trigger(monitor, executor, children, "/bench_driver/arm")
             _call_trigger(monitor, executor, children, "/reference_profile/start")
@@ -557,9 +577,20 @@ def _run_until(monitor, executor, children, data: RunData, duration: float, sim:
                 break
             if time.monotonic() > limit:
                 raise LaunchError("the run took far longer than its duration; stopping")
-        # let the last messages arrive
-        t_end = time.monotonic() + 0.3
-        while time.monotonic() < t_end:
+        # let the last messages arrive: until the truth (or thrust) stream reaches the end of
+        # the run, bounded (a fast sim-time run may still be in the middleware's queues)
+        end_ns = (data.profile_start_ns or 0) + int((duration - 0.06) * 1e9)
+        t_end = time.monotonic() + 10.0
+
+        def last_stamp() -> int:
+            if data.truth:
+                return data.truth[-1][0]
+            return max(data.thrust_meas, default=0)
+
+        while time.monotonic() < t_end and last_stamp() < end_ns:
+            executor.spin_once(timeout_sec=0.05)
+        t_tail = time.monotonic() + 0.3
+        while time.monotonic() < t_tail:
             executor.spin_once(timeout_sec=0.05)
     finally:
         if bar is not None:

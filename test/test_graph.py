@@ -40,18 +40,20 @@ def _commands_ok(probe: Probe) -> list:
 
 
 def test_sim_time_paper_profile_is_repeatable_and_tracks(ros_env, tmp_path: Path) -> None:
-    """Two lockstep runs, same seed: identical trajectories and commands; AMPC tracks."""
+    """Two lockstep runs with the same seed, one composed in one process and one with a process
+    per node: identical plant trajectories and commands; and the AMPC tracks the profile."""
     runs = []
-    for i in range(2):
+    for i, extra in enumerate((["--compose"], [])):  # composed in one process, then one per node
         out = tmp_path / f"run{i}"
         _bench(["--sim-time", "--max-speed", "--out", str(out), "--json",
-                str(tmp_path / f"m{i}.json"), "--no-record"], ros_env)
+                str(tmp_path / f"m{i}.json"), "--no-record", *extra], ros_env)
         runs.append((json.loads((tmp_path / f"m{i}.json").read_text()),
                      np.load(out / "signals.npz")))
     (m0, s0), (_, s1) = runs
-    assert s0["truth"].shape[0] >= 500  # 25 s at 20 Hz
-    assert np.array_equal(s0["truth"], s1["truth"])
-    assert np.array_equal(s0["commands"], s1["commands"])
+    n = 501  # 25 s at 20 Hz (a run may hold one more sample taken while stopping)
+    assert s0["truth"].shape[0] >= n and s1["truth"].shape[0] >= n
+    assert np.array_equal(s0["truth"][:n], s1["truth"][:n])
+    assert np.array_equal(s0["commands"][:250], s1["commands"][:250])
     assert m0["safe_periods"] == 0 and not m0["diverged"]
     assert abs(m0["thrust_rel_err_pct"]["min"]) <= THRUST_BOUND_PCT
     assert abs(m0["thrust_rel_err_pct"]["max"]) <= THRUST_BOUND_PCT

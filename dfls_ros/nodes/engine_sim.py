@@ -95,7 +95,7 @@ class EngineSim(Node):
                                                    self.bi.qos(t.name, p["lockstep"]))
                      for t in self.bi.by_direction("bench_to_controller")
                      if t.name != "/dfls/fan/thrust"}
-        internal = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        internal = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)  # lossless
         self.fan_pub = self.create_publisher(JointState, FAN_SHAFT_TOPIC, internal)
         self.truth_pub = self.create_publisher(JointState, TRUTH_TOPIC, internal)
         cmd = "/dfls/cmd/actuators"
@@ -195,8 +195,15 @@ class EngineSim(Node):
             self.counts["lockstep_missed_commands"] += 1
             self.awaiting_command = False
         self.ticks += 1
-        self.advance_to(t_ns)
-        self.publish(t_ns)
+        # one tick may span several sensor periods: publish every sample in between (the
+        # sensor streams keep their rate; the clock only steps as often as it must)
+        first = self.t_ns + self.dt_ns if self.ticks > 1 else t_ns
+        for sample_ns in range(first, t_ns + 1, self.dt_ns):
+            self.advance_to(sample_ns)
+            self.publish(sample_ns)
+        if self.t_ns != t_ns:  # a tick off the sample grid
+            self.advance_to(t_ns)
+            self.publish(t_ns)
         if t_ns % CONTROL_PERIOD_NS == 0:
             self.awaiting_command = True
         else:

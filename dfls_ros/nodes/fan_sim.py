@@ -68,7 +68,7 @@ class FanSim(Node):
         self.pub = self.create_publisher(self.bi.msg_type(THRUST_TOPIC), THRUST_TOPIC,
                                          self.bi.qos(THRUST_TOPIC, p["lockstep"]))
         self.sent: tuple[int, object, object] | None = None
-        internal = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        internal = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)  # lossless
         self.truth_pub = self.create_publisher(self.bi.msg_type(THRUST_TOPIC), THRUST_TRUTH_TOPIC,
                                                internal)
         self.create_subscription(JointState, FAN_SHAFT_TOPIC, self.shaft_callback, internal)

@@ -19,6 +19,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Header
+from std_srvs.srv import Trigger
 
 from dfls_ros.interface import stamp_to_ns
 from dfls_ros.nodes.common import (
@@ -32,13 +33,14 @@ from dfls_ros.nodes.common import (
 from dfls_ros.nodes.engine_sim import READY_TOPIC
 
 PARAMS = {
-    "step_s": (0.05, "clock step [s] (the bench sensor period)"),
+    "step_s": (0.1, "clock step [s] (the control period; sensor samples in between are sent)"),
     "speed": (0.0, "wall-clock pacing: sim seconds per wall second (0 = as fast as possible)"),
     "duration_s": (0.0, "stop advancing after this much sim time (0 = run until stopped)"),
     "participants": (["engine_sim"], "nodes whose /dfls/sim/ready acknowledgements are awaited"),
     "ack_timeout_s": (2.0, "wall-clock bound on waiting for an acknowledgement [s]"),
     "retry_s": (0.25, "repeat an unacknowledged tick after this long (wall) [s]"),
     "start_timeout_s": (30.0, "wall-clock bound on waiting for participants to appear [s]"),
+    "autostart": (True, "start when the participants are up (else on the ~/start service)"),
 }
 
 
@@ -59,6 +61,14 @@ class SimClock(Node):
         self.timeouts = 0
         self.retries = 0
         self.t_ns = 0
+        self.started = bool(p["autostart"])
+        self.create_service(Trigger, "~/start", self.start_callback)
+
+    def start_callback(self, request: Trigger.Request, response: Trigger.Response):
+        response.success = not self.started
+        response.message = "clock started" if not self.started else "already running"
+        self.started = True
+        return response
 
     def ready_callback(self, msg: Header) -> None:
         self.acks[msg.frame_id] = max(self.acks.get(msg.frame_id, -1), stamp_to_ns(msg.stamp))
@@ -73,8 +83,9 @@ class SimClock(Node):
 
     def run(self, executor: SingleThreadedExecutor) -> None:
         deadline = time.monotonic() + self.p["start_timeout_s"]
-        while self.pub.get_subscription_count() < len(self.p["participants"]) or \
-                self.count_publishers(READY_TOPIC) < len(self.p["participants"]):
+        while not self.started or (
+                self.pub.get_subscription_count() < len(self.p["participants"])
+                or self.count_publishers(READY_TOPIC) < len(self.p["participants"])):
             if time.monotonic() > deadline:
                 raise ParameterError("participants did not appear within start_timeout_s")
             executor.spin_once(timeout_sec=0.05)

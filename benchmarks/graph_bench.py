@@ -1,0 +1,65 @@
+"""The whole node graph: real-time timing and sim-time speed (issue 7 targets). Prints JSON.
+
+* real time, paper profile: control period jitter p99 (target <= 2 ms), sensor-to-command
+  latency p99 (target <= 5 ms), from the controller's own diagnostics;
+* sim time (lockstep, as fast as possible): sim seconds per wall second of the run phase
+  (target >= 20x), and that the two modes agree (thrust/AFR error ranges side by side).
+
+Every node is its own process on this host (2 cores here, shared). Run on a quiet machine:
+these numbers measure the scheduler as much as the code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+
+def bench_run(extra: list[str], domain: int, duration: float) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "m.json"
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain),
+                   ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+        proc = subprocess.run([sys.executable, "-m", "dfls_ros.launch", "--no-progress",
+                               "--no-record", "--duration", str(duration), "--out",
+                               str(Path(tmp) / "run"), "--json", str(out), *extra],
+                              env=env, capture_output=True, text=True, timeout=900)
+        if proc.returncode != 0:
+            raise SystemExit(f"dfls-bench failed:\n{proc.stdout}\n{proc.stderr}")
+        return json.loads(out.read_text())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=25.0)
+    ap.add_argument("--domain", type=int, default=91)
+    a = ap.parse_args()
+    rt = bench_run([], a.domain, a.duration)
+    st = bench_run(["--sim-time", "--max-speed"], a.domain, a.duration)
+    keys = ("thrust_rel_err_pct", "afr_rel_err_pct", "thrust_rmse_kgf", "afr_rmse")
+    print(json.dumps({
+        "real_time": {
+            "control_period_jitter_ms": rt.get("control_period_jitter_ms"),
+            "sensor_to_command_ms": rt.get("sensor_to_command_ms"),
+            "controller_step_ms": rt["step_ms"],
+            "targets": {"jitter_p99_ms": 2.0, "latency_p99_ms": 5.0},
+            **{k: rt[k] for k in keys},
+        },
+        "sim_time": {
+            "sim_s": st["duration_s"], "wall_s": st["wall_s"],
+            "realtime_factor": st["duration_s"] / st["wall_s"],
+            "target_realtime_factor": 20.0,
+            **{k: st[k] for k in keys},
+        },
+        "cpu_count": os.cpu_count(),
+        "load_average_1min": os.getloadavg()[0],
+    }, indent=2, default=float))
+
+
+if __name__ == "__main__":
+    main()
