@@ -133,8 +133,10 @@ def make_monitor(data: RunData):
     reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 
     def truth_cb(msg: JointState) -> None:
-        p = list(msg.position)
-        data.truth.append((stamp_to_ns(msg.header.stamp), p[0], p[1], p[2], p[3], p[4], p[5]))
+        p, t = list(msg.position), stamp_to_ns(msg.header.stamp)
+        if data.truth and data.truth[-1][0] == t:
+            return  # a repeated lockstep tick resends the identical sample
+        data.truth.append((t, p[0], p[1], p[2], p[3], p[4], p[5]))
 
     def thrust_truth_cb(msg: Any) -> None:
         data.thrust_truth[stamp_to_ns(msg.header.stamp)] = float(msg.wrench.force.z)

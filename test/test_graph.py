@@ -53,7 +53,11 @@ def test_sim_time_paper_profile_is_repeatable_and_tracks(ros_env, tmp_path: Path
     n = 501  # 25 s at 20 Hz (a run may hold one more sample taken while stopping)
     assert s0["truth"].shape[0] >= n and s1["truth"].shape[0] >= n
     assert np.array_equal(s0["truth"][:n], s1["truth"][:n])
-    assert np.array_equal(s0["commands"][:250], s1["commands"][:250])
+    # commands carry no stamp; a repeated lockstep tick may resend one: compare them with
+    # consecutive repeats collapsed (the same rule for both runs)
+    c0, c1 = (c[np.r_[True, np.any(np.diff(c, axis=0) != 0, axis=1)]]
+              for c in (s0["commands"], s1["commands"]))
+    assert len(c0) > 200 and np.array_equal(c0[:200], c1[:200])
     assert m0["safe_periods"] == 0 and not m0["diverged"]
     assert abs(m0["thrust_rel_err_pct"]["min"]) <= THRUST_BOUND_PCT
     assert abs(m0["thrust_rel_err_pct"]["max"]) <= THRUST_BOUND_PCT
