@@ -236,3 +236,29 @@ def test_use_sim_time_logs_on_the_clock_topic(ros_env, tmp_path):
     # receive time on the sim clock lags the stamp it carries by at most a few ticks
     lags = [m.log_time_ns - (m.msg.clock.sec * 10**9 + m.msg.clock.nanosec) for m in sim]
     assert max(abs(x) for x in lags) <= 200_000_000
+
+
+def test_resubscribes_when_an_incompatible_publisher_joins(ros_env, tmp_path):
+    """A latched (reliable, transient-local) publisher first, then a best-effort one on the same
+    topic: the recorder must switch to a best-effort, volatile subscription to hear both."""
+    out = tmp_path / 'mixed'
+    topic = '/bagtest/mixed'
+    first = start_publisher(ros_env, topic, 'std_msgs/msg/Float64', 'latched', count=1,
+                            wait_subs=0, linger=60)
+    procs = [first]
+    try:
+        wait_output(first, 'PUBLISHED 1')
+        rec = start_recorder(ros_env, out, regex='^/bagtest/')
+        procs.append(rec)
+        wait_output(rec, f'recording {topic}')
+        second = start_publisher(ros_env, topic, 'std_msgs/msg/Float64', 'sensor', rate=50,
+                                 count=50)
+        procs.append(second)
+        wait_output(second, 'ACKED', 60)
+        wait_output(rec, 'resubscribing')
+        assert stop_process(rec, timeout=15) == 0, output(rec)
+    finally:
+        _stop_all(procs)
+    r = BagReader(out)
+    n = r.topics[topic].message_count
+    assert 1 + 45 <= n <= 51, n
