@@ -145,11 +145,11 @@ def run_closed_loop(
 
     t = np.arange(n_steps) * dt
     ref = prof.values(t)
-    y = np.empty((n_steps, 2))
-    ym = np.empty((n_steps, 2))
-    u = np.empty((n_steps, 2))
-    eng = np.empty((n_steps, 2))
-    step_s = np.empty(n_steps)
+    y = np.full((n_steps, 2), np.nan)
+    ym = np.full((n_steps, 2), np.nan)
+    u = np.full((n_steps, 2), np.nan)
+    eng = np.full((n_steps, 2), np.nan)
+    step_s = np.full(n_steps, np.nan)
     step_cpu = np.full(n_steps, np.nan)
     fb = np.zeros(n_steps, dtype=bool)
     for k in range(n_steps):
@@ -180,8 +180,7 @@ def run_closed_loop(
         try:
             out = plant.step((cmd.tps, cmd.fuel), dt)
         except ValueError:  # a non-finite command: cannot happen with our controllers
-            y[k + 1 :] = np.nan
-            break
+            break  # the rest stays NaN: the metrics report it as diverged
     stats = dict(getattr(ctl, "stats", {}))
     metrics = tracking_metrics(t, ref, y, u, step_s=step_s, fallbacks=int(fb.sum()))
     from dfls_ros.metrics import percentiles_ms
@@ -205,6 +204,8 @@ def plot_result(results: SimResult | list[SimResult], path: str | Path,
 
     rs = results if isinstance(results, list) else [results]
     fig, ax = plt.subplots(3, 2, figsize=(11, 9), sharex=True)
+    ax2 = ax[2, 0].twinx()
+    ax3 = ax[2, 1].twinx()
     r0 = rs[0]
     ax[0, 0].plot(r0.t, r0.reference[:, 0] / KGF, "k--", lw=1.2, label="reference")
     ax[1, 0].plot(r0.t, r0.reference[:, 1], "k--", lw=1.2, label="reference")
@@ -218,10 +219,8 @@ def plot_result(results: SimResult | list[SimResult], path: str | Path,
             ax[1, 1].plot(r.t, 100 * (r.output[:, 1] - r.reference[:, 1]) / r.reference[:, 1],
                           lw=0.8)
         ax[2, 0].plot(r.t, r.inputs[:, 0], lw=1, label=f"TPS {lab}")
-        ax2 = ax[2, 0].twinx() if r is r0 else ax2  # noqa: F821
         ax2.plot(r.t, r.inputs[:, 1] * 1e3, lw=1, ls=":")
         ax[2, 1].plot(r.t, r.engine[:, 0] * RPM_PER_RAD_S, lw=1)
-        ax3 = ax[2, 1].twinx() if r is r0 else ax3  # noqa: F821
         ax3.plot(r.t, r.engine[:, 1], lw=1, ls=":")
     for a in (ax[0, 1], ax[1, 1]):
         a.axhline(0, color="k", lw=0.5)
