@@ -63,7 +63,10 @@ def live_bag(tmp_path_factory):
                                   'latched', count=1, wait_subs=0, linger=90)
         procs.append(latched)
         wait_output(latched, 'PUBLISHED 1')
-        rec = start_recorder(env, out, custom_data=['profile=paper', 'seed=11'])
+        params = out.parent / 'ampc_controller.yaml'
+        params.write_text('ampc_controller:\n  ros__parameters:\n    horizon: 10\n')
+        rec = start_recorder(env, out, custom_data=['profile=paper', 'seed=11'],
+                             parameter_files=[str(params)])
         procs.append(rec)
         wait_output(rec, f'recording {LATCHED}')
         sensor = start_publisher(env, SENSOR, 'sensor_msgs/msg/JointState', 'sensor',
@@ -106,6 +109,9 @@ def test_recorded_live_graph_decodes_with_rosbags_and_matches_metadata(live_bag)
     r = BagReader(out)
     assert not r.report.damaged
     assert r.run_metadata['git_revision'] and r.run_metadata['profile'] == 'paper'
+    files = dict(r.mcap_metadata)['dfls_parameter_files']
+    assert [Path(k).name for k in files] == ['ampc_controller.yaml']
+    assert 'horizon: 10' in next(iter(files.values()))
     # publish_time is the sender's (middleware) timestamp: never after the receive time
     for m in r.messages(topics=[LATE]):
         assert 0 < m.publish_time_ns <= m.log_time_ns

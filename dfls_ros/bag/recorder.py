@@ -73,6 +73,8 @@ from dfls_ros.bag.writer import BagError, BagWriter
 __all__ = ['McapRecorder', 'main', 'parse_custom_data']
 
 PUBLISH_TIME_SOURCES = ('middleware', 'header', 'receive')
+#: MCAP Metadata record holding the text of the ``parameter_files`` ({path: text}).
+PARAMETER_FILES_RECORD = 'dfls_parameter_files'
 _DRAIN_BATCH = 2000          # messages taken from one subscription per round
 _WAIT_TIMEOUT_NS = 100_000_000
 _OVERLAP_S = 1.0             # old + new subscription overlap on a QoS change
@@ -266,6 +268,8 @@ class McapRecorder(Node):
     custom_data (str[]): ``KEY=VALUE`` run information (profile, controller, parameter files,
     seed ...) -> ``metadata.yaml`` ``custom_data`` and the ``dfls_run`` MCAP Metadata record
     (plus ``dfls_ros_version``, ``git_revision``, ``hostname`` added automatically).
+    parameter_files (str[]): files whose text is stored in the ``dfls_parameter_files`` MCAP
+    Metadata record ({path: text}) of every ``.mcap``.
     discovery_period (float, s): graph polling period.
     chunk_interval (float, s): chunk age bound (data at risk on SIGKILL).
     compression (str): ``zstd`` | ``lz4`` | ``none``.
@@ -287,6 +291,7 @@ class McapRecorder(Node):
         d('max_bag_size', 0, ParameterDescriptor(description='split size, bytes (0: off)'))
         d('max_bag_duration', 0.0, ParameterDescriptor(description='split span, s (0: off)'))
         d('custom_data', [''], sa)
+        d('parameter_files', [''], sa)
         d('discovery_period', 0.2, ParameterDescriptor(description='graph polling period, s'))
         d('chunk_interval', 0.5, ParameterDescriptor(description='max chunk age, s'))
         d('compression', 'zstd')
@@ -307,6 +312,14 @@ class McapRecorder(Node):
             raise ValueError(f'publish_time_source must be one of {PUBLISH_TIME_SOURCES}, '
                              f'got {self._pt_source!r}')
         custom = parse_custom_data(list(p('custom_data').value))
+        param_files: dict[str, str] = {}
+        for path in p('parameter_files').value:
+            if not path:
+                continue
+            try:
+                param_files[path] = Path(path).expanduser().read_text(encoding='utf-8')
+            except OSError as exc:
+                self.get_logger().warning(f'parameter file {path} not stored: {exc}')
         self._sim = bool(p('use_sim_time').value)
         run_info = {
             **_package_info(),
@@ -323,7 +336,8 @@ class McapRecorder(Node):
             chunk_interval=float(p('chunk_interval').value),
             compression=str(p('compression').value),
             custom_data=custom,
-            run_metadata=run_info)
+            run_metadata=run_info,
+            file_metadata={PARAMETER_FILES_RECORD: param_files} if param_files else None)
         self._topics: dict[str, _TopicState] = {}
         self._skipped: set[str] = set()
         self._state_lock = threading.Lock()

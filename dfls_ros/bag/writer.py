@@ -167,6 +167,9 @@ class BagWriter:
         Metadata record named ``dfls_run`` together with ``run_metadata``.
     run_metadata
         Extra run information (profile, controller, parameter files, git revision, seed...).
+    file_metadata
+        More MCAP Metadata records ``{name: {key: value}}`` written into every file (e.g. the
+        text of the parameter files of the run).
     overwrite
         Remove an existing bag at ``path`` (only its ``.mcap`` files and ``metadata.yaml``).
     fsync
@@ -188,6 +191,7 @@ class BagWriter:
         compression: str = 'zstd',
         custom_data: dict[str, str] | None = None,
         run_metadata: dict[str, str] | None = None,
+        file_metadata: dict[str, dict[str, str]] | None = None,
         overwrite: bool = False,
         fsync: bool = False,
     ) -> None:
@@ -215,6 +219,8 @@ class BagWriter:
         self._fsync = fsync
         self.custom_data = {str(k): str(v) for k, v in (custom_data or {}).items()}
         self.run_metadata = {str(k): str(v) for k, v in (run_metadata or {}).items()}
+        self.file_metadata = {str(n): {str(k): str(v) for k, v in d.items()}
+                              for n, d in (file_metadata or {}).items()}
         self._lock = threading.Lock()  # never taken re-entrantly
         self._topics: dict[str, _Topic] = {}
         self._files: list[FileInfo] = []
@@ -265,6 +271,8 @@ class BagWriter:
         self._file_start_ns = None
         if self.custom_data or self.run_metadata:
             self._mcap.add_metadata(RUN_METADATA_NAME, {**self.run_metadata, **self.custom_data})
+        for name, data in self.file_metadata.items():
+            self._mcap.add_metadata(name, data)
         for topic in self._topics.values():
             self._register_channel(topic)
         self._mcap.flush()
