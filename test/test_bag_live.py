@@ -4,6 +4,7 @@ isolated domain per test; the bags are checked with an independent reader (rosba
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import sys
 import time
@@ -201,6 +202,10 @@ def test_player_on_damaged_bags(ros_env, tmp_path):
         for i in range(200):
             w.write_message('/bagtest/a', make_message('std_msgs/msg/Float64', i, 0),
                             t0 + i * 5_000_000)
+    intact = tmp_path / 'intact'
+    shutil.copytree(bag, intact)
+    window = start_player(ros_env, intact, '--start-offset', '0.25', '--playback-duration',
+                          '0.25', '--rate', '4')
     f = bag / 'tocut_0.mcap'
     last_chunk = BagReader(bag)._files[0].chunks[-1]
     f.write_bytes(f.read_bytes()[:last_chunk.offset + 100])   # cut inside the last chunk
@@ -213,8 +218,11 @@ def test_player_on_damaged_bags(ros_env, tmp_path):
     try:
         assert wait_exit(player, 60) == 0, output(player)
         assert wait_exit(bad, 60) == 1, output(bad)
+        assert wait_exit(window, 60) == 0, output(window)
     finally:
-        _stop_all([player, bad])
+        _stop_all([player, bad, window])
+    # messages 50..100 (5 ms apart) lie in [start + 0.25 s, start + 0.5 s]
+    assert 'played 51 messages' in output(window)[1]
     _out, err = output(player)
     assert 'damaged' in err and 'truncated' in err and f'recovered {recovered} messages' in err
     assert f'played {recovered} messages' in err
