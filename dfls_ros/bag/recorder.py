@@ -27,7 +27,8 @@ Throughput
 ----------
 The rclpy executors take one message per wait-set round (~1.3 k msg/s measured here), so the
 subscriptions are *not* handed to the node's executor: a dedicated thread waits on them with an
-rcl wait set and drains every ready subscription (>= 20 k msg/s).  Only the discovery timer,
+rcl wait set and drains every ready subscription (~20 k msg/s without loss measured on
+2 busy cores, benchmarks/recorder_bench.py).  Only the discovery timer,
 parameters and ``/clock`` run on the executor.  The subscriptions use rclpy's implementation
 module directly (``rclpy.impl.implementation_singleton``), as rclpy itself does.
 
@@ -273,7 +274,8 @@ class McapRecorder(Node):
     discovery_period (float, s): graph polling period.
     chunk_interval (float, s): chunk age bound (data at risk on SIGKILL).
     compression (str): ``zstd`` | ``lz4`` | ``none``.
-    queue_depth (int): subscription keep-last depth.
+    queue_depth (int): subscription keep-last depth (1000 buffers 1 s of a 1 kHz topic; raise it
+    for topics of several kHz so a scheduling stall does not overflow it).
     publish_time_source (str): ``middleware`` | ``header`` | ``receive``.
     """
 
