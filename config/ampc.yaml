@@ -53,10 +53,12 @@ mpc:
 
 estimator:
   enabled: true                      # false = the paper's exact setting (no offset removal)
-  state_gain: [1.0, 1.0, 0.3]        # per step, [Q_eng, n, lambda] one-step prediction error;
-                                     # torque and speed are measured without noise: no filter;
-                                     # lambda: 0.5 is at the stability edge at idle, where the
-                                     # network underestimates d lambda / d fuel 2-4x
+  state_gain: [0.5, 0.5, 0.3]        # per step, [Q_eng, n, lambda] one-step prediction error;
+                                     # 1.0 on torque/speed is a little better with exact
+                                     # sensors but amplifies the ROS engine_sim's 0.5 rad/s,
+                                     # 0.2 N.m noise (AFR +/-5 %); lambda: 0.5 is at the
+                                     # stability edge at idle, where the network
+                                     # underestimates d lambda / d fuel 2-4x
   output_gain: [0.05, 0.0]           # per step, [thrust (force meter vs fan map), lambda];
                                      # 0.05: force-meter noise leaves ~0.06 kgf jitter
   max_state: [20.0, 50.0, 0.1]       # clip |d_x| [N.m, rad/s, -]

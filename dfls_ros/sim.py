@@ -99,6 +99,7 @@ def run_closed_loop(
     engine_model: Any = None,
     noise: bool = True,
     controller_obj: Any = None,
+    extra_noise: dict[str, float] | None = None,
 ) -> SimResult:
     """Run one closed loop and compute its metrics.
 
@@ -113,6 +114,8 @@ def run_closed_loop(
     engine_model : an already loaded RBF model (avoids reloading in loops)
     noise : False for noise-free runs
     controller_obj : an already built controller (its ``reset`` is called), overrides the name
+    extra_noise : optional sensor noise std on the channels the issue leaves exact,
+        ``{"engine_speed": rad/s, "engine_torque": N.m}`` (as the ROS engine_sim adds)
     """
     from dfls_ros.control.ampc import AMPCConfig, load_ampc_config
     from dfls_ros.control.baselines import make_controller, steady_state_inputs
@@ -139,6 +142,10 @@ def run_closed_loop(
     sy = np.asarray(cfg.mpc.scale_y, dtype=float)
     sigma = NOISE_SIGMA_NORMALISED * 0.5 * (sy[:, 1] - sy[:, 0]) if noise else np.zeros(2)
     rng = np.random.default_rng(seed)
+    nrng = np.random.default_rng([seed, 7])  # extra channels: own stream, same seed
+    if extra_noise and set(extra_noise) - {"engine_speed", "engine_torque"}:
+        raise ValueError(f"extra_noise channels must be engine_speed / engine_torque, got "
+                         f"{sorted(extra_noise)}")
     n2 = cfg.mpc.n2
     needs_state = getattr(ctl, "needs_plant_state", False)
     params_active: dict[str, float] = {}
@@ -168,6 +175,9 @@ def run_closed_loop(
         noisy = true_y + sigma * rng.standard_normal(2)
         meas = {"engine_torque": out.engine_torque, "engine_speed": out.engine_speed,
                 "lambda_": noisy[1], "thrust": noisy[0]}
+        if extra_noise:
+            for ch, sd in extra_noise.items():
+                meas[ch] += float(sd) * nrng.standard_normal()
         if needs_state:
             ctl.observe(plant.get_state())
         cmd = ctl.step(meas, prof.preview(tk, n2, dt))
@@ -269,13 +279,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ampc-config", default=None, help="AMPC settings (default config/ampc.yaml)")
     ap.add_argument("--plot", default=None, help="write a figure (PNG) here")
     ap.add_argument("--no-noise", action="store_true", help="noise-free measurements")
+    ap.add_argument("--noise-speed", type=float, default=0.0,
+                    help="extra sensor noise std on the engine speed [rad/s] (default 0)")
+    ap.add_argument("--noise-torque", type=float, default=0.0,
+                    help="extra sensor noise std on the engine torque [N.m] (default 0)")
     a = ap.parse_args(argv)
     from dfls_ros.control.ampc import load_ampc_config
 
     try:
         cfg = load_ampc_config(a.ampc_config)
+        extra = {k: v for k, v in (("engine_speed", a.noise_speed),
+                                   ("engine_torque", a.noise_torque)) if v > 0}
         res = run_closed_loop(a.profile, a.controller, a.seed, a.duration, a.plant_params,
-                              cfg, noise=not a.no_noise)
+                              cfg, noise=not a.no_noise, extra_noise=extra or None)
     except (FileNotFoundError, ValueError) as exc:
         print(f"dfls-sim: error: {exc}", file=sys.stderr)
         return 2

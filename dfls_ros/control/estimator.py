@@ -43,7 +43,7 @@ class EstimatorSettings:
 
     enabled: bool = True
     """False: no disturbance terms at all (the paper's setting)."""
-    state_gain: tuple[float, float, float] = (1.0, 1.0, 0.3)
+    state_gain: tuple[float, float, float] = (0.5, 0.5, 0.3)
     """L_x per state [Q_eng, n, lambda]."""
     output_gain: tuple[float, float] = (0.05, 0.0)
     """L_y per output [thrust, lambda] (lambda is the measured state: keep 0)."""
