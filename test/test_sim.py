@@ -27,7 +27,7 @@ def rbf():
 @pytest.mark.parametrize("seed", [0, 1])
 def test_paper_profile_closed_loop(rbf, seed):
     """What the AMPC achieves now on the paper's take-off profile (docs/control_report.md):
-    thrust -2.2 .. +5.6 %, AFR -1.0 .. +3.8 % over 10 seeds; no divergence, fallback or limit
+    thrust -2.2 .. +5.6 %, AFR -0.9 .. +3.7 % over 10 seeds; no divergence, fallback or limit
     violation. Bounds with a small margin, to catch regressions."""
     r = run_closed_loop("takeoff_preparation", "ampc", seed, engine_model=rbf)
     m = r.metrics
