@@ -17,7 +17,9 @@ samples with ``t >= t_skip``, default 2 s, the paper's figs. 23b/24b start after
 * ``thrust_rmse_kgf``: RMS of :math:`T - T^{ref}` in kgf; ``afr_rmse``: RMS of
   :math:`\lambda - \lambda^{ref}` (dimensionless).
 * ``diverged``: any non-finite output or input, or :math:`|e_T|` > ``diverge_thrust_pct``
-  (default 20 %) or :math:`|e_\lambda|` > ``diverge_afr_pct`` (default 10 %) at any sample.
+  (default 20 %) or :math:`|e_\lambda|` > ``diverge_afr_pct`` (default 10 %) for at least
+  ``diverge_hold_s`` (default 2 s) without a break, or at the last sample (a reference step
+  briefly exceeds any relative bound; a controller that has lost the reference stays out).
 * ``step_ms``: ``{p50, p99, max}`` of the controller's compute time per step [ms].
 * ``fallbacks``: number of steps on which the controller used its fallback command.
 * ``constraint_violation_max``: the largest violation of any limit, as a fraction of that
@@ -73,6 +75,24 @@ def _violation(x: np.ndarray, lo: float, hi: float) -> float:
     return float(v / (hi - lo))
 
 
+def _persistent(t: np.ndarray, bad: np.ndarray, hold_s: float) -> bool:
+    """True if ``bad`` holds over an unbroken stretch of at least ``hold_s`` or at the end."""
+    if bad.size == 0:
+        return False
+    if bad[-1]:
+        return True
+    start = None
+    for k in range(bad.size):
+        if bad[k]:
+            if start is None:
+                start = t[k]
+            if t[k] - start >= hold_s:
+                return True
+        else:
+            start = None
+    return False
+
+
 def tracking_metrics(
     t: np.ndarray,
     reference: np.ndarray,
@@ -85,6 +105,7 @@ def tracking_metrics(
     thrust_ref_floor_n: float = 1.0 * KGF,
     diverge_thrust_pct: float = 20.0,
     diverge_afr_pct: float = 10.0,
+    diverge_hold_s: float = 2.0,
 ) -> dict[str, Any]:
     """Tracking metrics of one run (see the module docstring for the definitions).
 
@@ -135,12 +156,12 @@ def tracking_metrics(
     e_t = 100.0 * (y[thrust_ok, 0] - r[thrust_ok, 0]) / r[thrust_ok, 0]
     e_l = 100.0 * (y[:, 1] - r[:, 1]) / r[:, 1]
     finite = bool(np.all(np.isfinite(out)) and (u is None or np.all(np.isfinite(u))))
+    ts = t[sel]
     with np.errstate(invalid="ignore"):
-        big = bool(
-            np.any(~np.isfinite(e_t)) or np.any(~np.isfinite(e_l))
-            or np.any(np.abs(e_t) > diverge_thrust_pct)
-            or np.any(np.abs(e_l) > diverge_afr_pct)
-        )
+        out_t = np.zeros(ts.size, dtype=bool)
+        out_t[thrust_ok] = ~(np.abs(e_t) <= diverge_thrust_pct)
+        out_l = ~(np.abs(e_l) <= diverge_afr_pct)
+    big = _persistent(ts, out_t, diverge_hold_s) or _persistent(ts, out_l, diverge_hold_s)
     dT = (y[:, 0] - r[:, 0]) / KGF
     dl = y[:, 1] - r[:, 1]
     viol = [

@@ -46,8 +46,14 @@ def test_divergence_and_violations():
     out[70, 0] = 160 * KGF  # above 150 kgf: 10/150 of the range, and > 20 % error
     u[30, 0] = 95.0  # 5 / 85 of the TPS range
     m = tracking_metrics(t, ref, out, u)
-    assert m["diverged"]
+    assert not m["diverged"]  # one sample out (e.g. a reference step) is not divergence
     assert m["constraint_violation_max"] == pytest.approx(10 / 150)
+    out[40:61, 1] = 1.2  # AFR +20 % for 2.0 s without a break
+    assert tracking_metrics(t, ref, out, u)["diverged"]
+    out[40:61, 1] = 1.0
+    out[-1, 0] = 70 * KGF  # out of bounds at the end of the run
+    assert tracking_metrics(t, ref, out, u)["diverged"]
+    out[-1, 0] = 50 * KGF
     out[70, 0] = np.nan
     assert tracking_metrics(t, ref, out, u)["diverged"]
 
