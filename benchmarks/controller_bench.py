@@ -169,6 +169,15 @@ def report(fig_dir: Path, n_seeds: int, out_json: Path | None) -> dict:
     fig.tight_layout()
     fig.savefig(fig_dir / "control_hover_disturbance.png", dpi=110)
     plt.close(fig)
+    table["other_profiles"] = {}
+    for prof in ("steps_up_down", "hover_hold", "takeoff_preparation_sharp"):
+        for name in ("ampc", "nmpc", "sl-mpc", "pi-lut"):
+            if not _available(name):
+                continue
+            m = run_closed_loop(prof, name, 0, ampc_config=cfg, engine_model=model).metrics
+            table["other_profiles"][f"{prof}/{name}"] = {
+                k: m[k] for k in ("thrust_rel_err_pct", "afr_rel_err_pct", "thrust_rmse_kgf",
+                                  "afr_rmse", "diverged", "fallbacks")}
     sel = (hov[0].t > 14) & (hov[0].t < 20)
     table["hover_hold_steady_error_kgf"] = {
         r.controller: float(np.mean(r.output[sel, 0] - r.reference[sel, 0]) / KGF) for r in hov}
