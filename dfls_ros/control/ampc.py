@@ -58,7 +58,7 @@ class Measurement:
         """From a Measurement, a PlantOutput-like object or a mapping with the same names."""
         if isinstance(m, Measurement):
             return m
-        if isinstance(m, Mapping):
+        if type(m) is dict or isinstance(m, Mapping):
             lam = m["lambda_"] if "lambda_" in m else m["lambda"]
             return cls(float(m["engine_torque"]), float(m["engine_speed"]), float(lam),
                        float(m["thrust"]))
@@ -244,6 +244,8 @@ class AMPC:
             r = np.asarray(ref, dtype=float)
         except (TypeError, ValueError):
             return None
+        if r.shape == (n2, 2):  # the usual case: exactly the horizon
+            return r if math.isfinite(r.sum()) else None
         if r.ndim == 1:
             if r.shape != (2,):
                 return None

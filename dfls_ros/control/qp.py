@@ -55,6 +55,7 @@ from the shifted previous plan.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -304,7 +305,8 @@ class CondensedQP:
         w = np.tile(np.asarray(s.output_weights, dtype=float), (n2, 1))
         w[: s.n1 - 1] = 0.0
         self._w = s.epsilon * w.reshape(-1)
-        self._wk = self._w.copy()  # this step's weights (relative thrust error: per step)
+        self._w2 = 2.0 * self._w  # OSQP: 1/2 z'Pz, so P and q carry the factor 2
+        self._w2k = self._w2.copy()  # this step's (relative thrust error: per step)
         if s.thrust_error not in ("absolute", "relative"):
             raise ValueError(f"thrust_error must be 'absolute' or 'relative', got "
                              f"{s.thrust_error!r}")
@@ -376,6 +378,16 @@ class CondensedQP:
         self._ext = self._probe_extension()
         self._z_prev: np.ndarray | None = None
         self._last_abc: tuple = (None, None, None)
+        # views written in place every step
+        self._nuc = nuc
+        self._Pd_H = self._Pd[:nuc, :nuc]
+        self._Ad_G = self._Ad[nuc : nuc + self.nr, :nuc]
+        self._q_u = self._q[:nuc]
+        self._l_in = self._l[:nuc].reshape(nc, nu)
+        self._u_in = self._u[:nuc].reshape(nc, nu)
+        self._l_out = self._l[nuc : nuc + self.nr]
+        self._u_out = self._u[nuc : nuc + self.nr]
+        self._ulim = np.vstack((self._umin, self._umax))
         self._G = np.zeros((self.nr, nuc))
         self._free_cs = np.zeros((n2, ny, nx))
         self._csb = np.zeros((n2 + 1, ny, nu))  # last row stays zero (structural zeros of G)
@@ -409,54 +421,52 @@ class CondensedQP:
         model), G, P and A are reused and only q, l, u are updated.
         """
         s = self.s
-        n2, nc, nu = s.n2, s.nc, self.nu
-        nuc = nc * nu
-        same = (model.A is self._last_abc[0] and model.B is self._last_abc[1]
-                and model.C is self._last_abc[2])
+        n2 = s.n2
+        A, B, C, c = model.A, model.B, model.C, model.c
+        last = self._last_abc
+        same = A is last[0] and B is last[1] and C is last[2]
         if same:
             CS = self._free_cs
             G = self._G
         else:
-            CS = _cs_blocks(model.A, model.C, n2)
+            CS = _cs_blocks(A, C, n2)
             csb = self._csb
-            np.matmul(CS, model.B, out=csb[:n2])
+            np.matmul(CS, B, out=csb[:n2])
             csb[:n2] *= self._gscale  # scaled outputs per scaled input moves
-            G = csb[self._gidx].transpose(0, 2, 1, 3).reshape(self.nr, nuc)
-        free = CS @ model.c - model.C @ model.c
-        yf = ((free + model.y1) * self._ky + self._oy).reshape(-1)  # scaled free response
+            G = csb[self._gidx].transpose(0, 2, 1, 3).reshape(self.nr, self._nuc)
+        # scaled free response: ky (y1 + C (S_j - I) c) + oy
+        yf = ((CS @ c + (model.y1 - C @ c)) * self._ky + self._oy).ravel()
         reference = np.asarray(reference, dtype=float)
-        rs = (reference * self._ky + self._oy).reshape(-1)
+        rs = (reference * self._ky + self._oy).ravel()
         if self._relative:
-            f = self._t_norm / np.maximum(reference[:, 0], self.s.thrust_floor)
-            np.multiply(self._w[0::2], f * f, out=self._wk[0::2])
+            f = self._t_norm / np.maximum(reference[:, 0], s.thrust_floor)
+            np.multiply(self._w2[0::2], f * f, out=self._w2k[0::2])
             same = False  # the weights, hence P, change with the reference
         res = self._solve_scaled(G, yf, rs, np.asarray(model.u_prev, dtype=float),
                                  update_matrices=not same)
         if not same:
             self._G = G
             self._free_cs = CS
-            self._last_abc = (model.A, model.B, model.C)
+            self._last_abc = (A, B, C)
         return res
 
     def _solve_scaled(
         self, G: np.ndarray, yf: np.ndarray, rs: np.ndarray, u_prev: np.ndarray,
         update_matrices: bool = True,
     ) -> QPResult:
-        s = self.s
-        nc, nu, ny, nr = s.nc, self.nu, self.ny, self.nr
-        nuc = nc * nu
-        wG = G * self._wk[:, None]
+        nuc, nu, ny = self._nuc, self.nu, self.ny
+        wG = G * self._w2k[:, None]  # 2 x the tracking weights: OSQP's cost is 1/2 z'Pz + q'z
         if update_matrices:
-            H = G.T @ wG
-            H *= 2.0
+            H = self._Pd_H
+            np.matmul(G.T, wG, out=H)
             H += self._xi_eye
-            self._Pd[:nuc, :nuc] = H
-            self._Ad[nuc : nuc + nr, :nuc] = G
-        self._q[:nuc] = 2.0 * (yf - rs) @ wG
-        self._l[:nuc].reshape(nc, nu)[:] = (self._umin - u_prev) * self._ku
-        self._u[:nuc].reshape(nc, nu)[:] = (self._umax - u_prev) * self._ku
-        self._u[nuc : nuc + nr] = self._ymax_s - yf
-        self._l[nuc : nuc + nr] = self._ymin_s - yf
+            self._Ad_G[:] = G
+        np.matmul(yf - rs, wG, out=self._q_u)
+        lu = (self._ulim - u_prev) * self._ku  # (2, nu): move bounds, scaled
+        self._l_in[:] = lu[0]
+        self._u_in[:] = lu[1]
+        np.subtract(self._ymax_s, yf, out=self._u_out)
+        np.subtract(self._ymin_s, yf, out=self._l_out)
         Px = self._Pd[self._p_rows, self._p_cols] if update_matrices else None
         Ax = self._Ad[self._a_rows, self._a_cols] if update_matrices else None
         z0 = None
@@ -464,25 +474,21 @@ class CondensedQP:
             z0 = np.zeros(self.nv)
             z0[: nuc - nu] = self._z_prev[nu:nuc]
         z, info = self._run_osqp(Px, Ax, z0)
-        status = str(info.status)
-        ok = (
-            info.status_val in _OK_STATUS
-            and z is not None
-            and bool(np.isfinite(z).all())
-        )
+        ok = info.status_val in _OK_STATUS and z is not None and math.isfinite(z.sum())
+        status = "injected failure" if self._fail_next > 0 else str(info.status)
         if self._fail_next > 0:
             self._fail_next -= 1
-            ok, status = False, "injected failure"
+            ok = False
         if not ok:
             self._z_prev = None
-            nan = np.full((nc, nu), np.nan)
-            return QPResult(False, nan, nan, np.full((s.n2, ny), np.nan), np.full(ny, np.nan),
-                            status, int(info.iter), float(info.run_time))
+            nan = np.full((self.s.nc, nu), np.nan)
+            return QPResult(False, nan, nan, np.full((self.s.n2, ny), np.nan),
+                            np.full(ny, np.nan), status, int(info.iter), float(info.run_time))
         self._z_prev = z
-        du = (z[:nuc] / self._ku_rep).reshape(nc, nu)
+        zu = z[:nuc]
+        du = (zu / self._ku_rep).reshape(self.s.nc, nu)
         u_plan = u_prev + self._blk @ du  # input at each sample 0 .. last move step
-        y_s = (yf + G @ z[:nuc]).reshape(s.n2, ny)
-        y_pred = (y_s - self._oy) / self._ky
+        y_pred = ((yf + G @ zu).reshape(self.s.n2, ny) - self._oy) / self._ky
         slack = z[nuc : nuc + ny] + z[nuc + ny :]
         return QPResult(True, du, u_plan, y_pred, slack, status, int(info.iter),
                         float(info.run_time))
