@@ -92,7 +92,7 @@ class AmpcController(Node):
             self.create_subscription(self.bi.msg_type(topic), topic,
                                      lambda msg, t=topic: self.sensor_callback(t, msg),
                                      self.bi.qos(topic, p["lockstep"]))
-        self.ref: tuple[int, np.ndarray, np.ndarray] | None = None
+        self.refs: list[tuple[int, np.ndarray, np.ndarray]] = []  # recent previews by stamp
         self.create_subscription(self.bi.msg_type(REFERENCE), REFERENCE,
                                  self.reference_callback, self.bi.qos(REFERENCE))
         self.cmd_pub = self.create_publisher(self.bi.msg_type(COMMAND), COMMAND,
@@ -104,9 +104,12 @@ class AmpcController(Node):
         self.last_done_ns = -1
         self.last_cmd_msg: Any = None
         self.period_start_ns = 0
+        self.pending: list[tuple[int, dict]] = []  # lockstep periods waiting for a preview
+        self.by_stamp: dict[str, dict[int, tuple[int, dict[str, float], int]]] = {}
         self.mode = "starting"
         self.counts = {"periods": 0, "waiting_periods": 0, "safe_periods": 0,
-                       "stale_inputs": 0, "invalid_inputs": 0, "late_periods": 0}
+                       "stale_inputs": 0, "invalid_inputs": 0, "late_periods": 0,
+                       "skipped_periods": 0}
         self.last = {"solve_ms": float("nan"), "latency_ms": float("nan"), "qp_status": "",
                      "reason": ""}
         if not p["lockstep"]:
@@ -168,21 +171,53 @@ class AmpcController(Node):
         self.latest[topic] = (stamp, values, self.get_clock().now().nanoseconds)
         self.get_logger().debug(f"{topic} @ {stamp}")
         if self.p["lockstep"]:
-            stamps = {self.latest[t][0] for t in SENSORS if t in self.latest}
-            if len(self.latest) == len(SENSORS) and len(stamps) == 1:
-                t = stamps.pop()
-                if t % self.period_ns == 0 and t > self.last_done_ns:
-                    self.run_period(t)
-                elif t == self.last_done_ns and self.last_cmd_msg is not None:
-                    self.cmd_pub.publish(self.last_cmd_msg)  # a repeated tick: same command
+            # samples of an instant may arrive interleaved with the next ones (separate
+            # writers): keep the last few per stamp and run when every sensor has this one
+            recent = self.by_stamp.setdefault(topic, {})
+            recent[stamp] = self.latest[topic]
+            while len(recent) > 8:
+                del recent[min(recent)]
+            if stamp % self.period_ns != 0:
+                return
+            if not all(stamp in self.by_stamp.get(t, {}) for t in SENSORS):
+                return
+            if stamp > self.last_done_ns and all(stamp != p[0] for p in self.pending):
+                # the period reads the samples of its own instant; lockstep waits for every
+                # input, the reference preview too, so periods may queue until it comes
+                self.pending.append((stamp, {t: self.by_stamp[t][stamp] for t in SENSORS}))
+                self._run_pending()
+            elif stamp == self.last_done_ns and self.last_cmd_msg is not None:
+                self.cmd_pub.publish(self.last_cmd_msg)  # a repeated tick: same command
         else:
             self._maybe_run(late=False)
 
     def reference_callback(self, msg: Any) -> None:
         try:
-            self.ref = self.bi.decode_trajectory(REFERENCE, msg)
+            ref = self.bi.decode_trajectory(REFERENCE, msg)
         except InterfaceError as exc:
             self.get_logger().warn(f"bad reference: {exc}", throttle_duration_sec=2.0)
+            return
+        self.refs = [r for r in self.refs if r[0] < ref[0]][-4:] + [ref]  # by stamp, last 5
+        self._run_pending()
+
+    def _run_pending(self) -> None:
+        """Lockstep: run the queued periods, in order, as far as the preview allows. A period
+        that no preview can serve any more (all previews start after its horizon's first
+        point; previews only get newer) is dropped and counted, so the queue cannot stall."""
+        while self.pending:
+            t = self.pending[0][0]
+            if self._preview(t)[0] is None:
+                first = t + self.period_ns
+                if not (self.refs and min(r[1][0] for r in self.refs if len(r[1])) > first):
+                    return
+                self.pending.pop(0)
+                self.counts["skipped_periods"] += 1
+                self.get_logger().warn(f"no reference preview for the period at {t} ns: "
+                                       "skipped", throttle_duration_sec=2.0)
+                continue
+            t, samples = self.pending.pop(0)
+            self.latest.update(samples)
+            self.run_period(t)
 
     def timer_callback(self) -> None:
         self._maybe_run(late=True)
@@ -210,7 +245,9 @@ class AmpcController(Node):
             if t not in self.latest:
                 return None, f"no data on {t}"
             stamp, v, _ = self.latest[t]
-            age = now_ns - stamp
+            # in lockstep the period is triggered by samples stamped at its instant, and the
+            # clock is driven from outside (sim_clock, or a bag player): age is meaningless
+            age = 0 if self.p["lockstep"] else now_ns - stamp
             if age > stale_ns:
                 self.counts["stale_inputs"] += 1
                 return None, f"{t} is stale ({age * 1e-9:.2f} s old)"
@@ -225,14 +262,19 @@ class AmpcController(Node):
         return m, ""
 
     def _preview(self, t_ns: int) -> tuple[np.ndarray | None, str]:
-        if self.ref is None:
+        """Reference over j = 1 .. N2 from the newest preview that starts by t + dt (a preview
+        published a little ahead of the sensors, e.g. in a replayed bag, must not win)."""
+        if not self.refs:
             return None, "no reference"
-        stamp, times, values = self.ref
-        if len(times) == 0 or not np.all(np.isfinite(values)):
-            return None, "reference preview is empty or not finite"
         want = t_ns + self.period_ns * np.arange(1, self.n2 + 1)
+        usable = [r for r in self.refs if len(r[1]) and r[1][0] <= want[0]]
+        if not usable:
+            return None, "reference preview starts after the horizon"
+        stamp, times, values = usable[-1]
+        if not np.all(np.isfinite(values)):
+            return None, "reference preview is not finite"
         if self.p["lockstep"]:
-            if times[0] > t_ns or times[-1] < want[-1]:
+            if times[-1] < want[-1]:
                 return None, "reference preview does not cover the horizon"
         elif t_ns - stamp > self.p["reference_timeout_s"] * 1e9:
             return None, f"reference is stale ({(t_ns - stamp) * 1e-9:.2f} s old)"
