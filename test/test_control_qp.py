@@ -113,3 +113,21 @@ def test_settings_validation():
         MPCSettings.from_dict({"horizon": 8})
     s = MPCSettings.from_dict({"n2": 10, "u_min": [6.0, 0.0012]})
     assert s.n2 == 10 and s.u_min == (6.0, 0.0012)
+
+
+@pytest.mark.parametrize("tail", ["ramp", ("ramp", "hold"), ("hold", "ramp")])
+def test_ramp_tail_prediction_matches_simulation(tail):
+    """tail 'ramp': after Nc the input keeps changing by the last move each sample."""
+    m = _model(4)
+    s = MPCSettings(tail=tail, eps_abs=1e-9, eps_rel=1e-9, max_iter=20000)
+    qp = CondensedQP(s)
+    free_y = _simulate(m, np.zeros((3, 2)), s.n2)
+    res = qp.solve(m, free_y + np.array([3.0 * KGF, 0.01]))
+    assert res.ok and res.u_plan.shape == (s.n2, 2)
+    du = res.du
+    tails = (tail, tail) if isinstance(tail, str) else tail
+    tail_moves = np.repeat(du[-1:], s.n2 - s.nc, axis=0)
+    tail_moves[:, [t == "hold" for t in tails]] = 0.0
+    moves = np.vstack((du, tail_moves))
+    np.testing.assert_allclose(res.y_pred, _simulate(m, moves, s.n2), rtol=1e-9)
+    np.testing.assert_allclose(res.u_plan, m.u_prev + np.cumsum(moves, axis=0), rtol=1e-12)

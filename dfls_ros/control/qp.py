@@ -95,6 +95,11 @@ class MPCSettings:
     """Samples (0-based, increasing, < n2) at which the Nc free input moves act; empty = the
     paper's 0 .. Nc-1 (then held). Move blocking spreads the same Nc degrees of freedom over the
     horizon, e.g. (0, 2, 5)."""
+    tail: str | tuple[str, str] = "hold"
+    """Input after the Nc moves: 'hold' (the paper, MATLAB: u constant) or 'ramp' (u keeps
+    changing by the last move each sample: the same Nc degrees of freedom, but a ramp
+    reference is reachable without front-loading; hard input limits then apply at every
+    predicted sample); one value for both inputs or a pair [TPS, fuel]."""
     input_weights: tuple[float, float] = (1.0, 1.0)
     """Relative weights [TPS, fuel] inside the xi term (paper: equal)."""
     thrust_error: str = "absolute"
@@ -178,6 +183,11 @@ class MPCSettings:
             raise ValueError("u_min must be < u_max")
         if np.any(np.asarray(self.y_min) >= np.asarray(self.y_max)):
             raise ValueError("y_min must be < y_max")
+        tails = (self.tail, self.tail) if isinstance(self.tail, str) else tuple(self.tail)
+        if len(tails) != 2 or any(t not in ("hold", "ramp") for t in tails):
+            raise ValueError(f"tail must be 'hold', 'ramp' or a pair of them, got {self.tail!r}")
+        if "ramp" in tails and self.move_steps:
+            raise ValueError("tail 'ramp' and move_steps cannot be combined")
         if self.move_steps:
             ms = list(self.move_steps)
             increasing = all(b > a for a, b in zip(ms, ms[1:], strict=False))
@@ -317,19 +327,43 @@ class CondensedQP:
         m = np.asarray(s.move_steps if s.move_steps else range(nc), dtype=int)[None, :]
         self._gidx = np.where(m < j, j - m - 1, n2)
         steps = m[0]
-        # per-sample inputs of a plan: u_j = u_{-1} + sum of the moves with step <= j
-        self._blk = (steps[None, :] <= np.arange(steps[-1] + 1)[:, None]).astype(float)
+        # per-sample inputs of a plan: u_j = u_{-1} + sum_m M[j, m] Delta u_m
+        tails = (s.tail, s.tail) if isinstance(s.tail, str) else tuple(s.tail)
+        self._ramp = "ramp" in tails
+        if self._ramp:
+            i = np.arange(n2)[:, None]
+            hold = (np.arange(nc)[None, :] <= i).astype(float)
+            ramp = hold.copy()
+            ramp[:, nc - 1] = np.maximum(0.0, i[:, 0] - nc + 2)  # the last move repeats
+            Mb = np.stack([ramp if t == "ramp" else hold for t in tails])  # (nu, n2, nc)
+            # G[j, :, m, b] = sum_k H_k[:, b] Mb[b, j-1-k, m], H_k = C A^k B (impulse resp.)
+            W = np.zeros((nu, n2, nc, n2))
+            for jj in range(1, n2 + 1):
+                for k in range(jj):
+                    W[:, jj - 1, :, k] = Mb[:, jj - 1 - k]
+            self._W = W
+            M = Mb  # per input: u_j[b] = u_{-1}[b] + sum_m Mb[b, j, m] Delta u_m[b]
+        else:
+            M = (steps[None, :] <= np.arange(steps[-1] + 1)[:, None]).astype(float)
+        self._blk = M
+        nui = n2 * nu if self._ramp else nc * nu  # input-limit rows
         # block scaling of G: scaled output per scaled input
         self._gscale = self._ky[:, None] / self._ku[None, :]  # (ny, nu)
         # --- constant parts of the constraint matrix
         nuc = nc * nu
-        m_rows = nuc + self.nr + 2 * ny
+        m_rows = nui + self.nr + 2 * ny
         self.m = m_rows
         Ad = np.zeros((m_rows, self.nv))
-        Ad[:nuc, :nuc] = np.kron(np.tril(np.ones((nc, nc))), np.eye(nu))  # scaled sums
-        Ad[nuc : nuc + self.nr, nuc : nuc + ny] = -np.tile(np.eye(ny), (n2, 1))  # s_hi
-        Ad[nuc : nuc + self.nr, nuc + ny :] = np.tile(np.eye(ny), (n2, 1))  # s_lo
-        Ad[nuc + self.nr :, nuc:] = np.eye(2 * ny)
+        if self._ramp:  # row (j, b), column (m, b): Mb[b, j, m]
+            blk = np.zeros((n2, nu, nc, nu))
+            for b in range(nu):
+                blk[:, b, :, b] = self._blk[b]
+            Ad[:nui, :nuc] = blk.reshape(nui, nuc)
+        else:
+            Ad[:nui, :nuc] = np.kron(np.tril(np.ones((nc, nc))), np.eye(nu))  # scaled sums
+        Ad[nui : nui + self.nr, nuc : nuc + ny] = -np.tile(np.eye(ny), (n2, 1))  # s_hi
+        Ad[nui : nui + self.nr, nuc + ny :] = np.tile(np.eye(ny), (n2, 1))  # s_lo
+        Ad[nui + self.nr :, nuc:] = np.eye(2 * ny)
         self._Ad = Ad
         # sparsity patterns: dense, structural zeros kept explicitly
         pat_a = sp.csc_matrix(np.ones_like(Ad))
@@ -342,7 +376,7 @@ class CondensedQP:
         self._q[nuc:] = s.slack_linear
         self._l = np.full(m_rows, -np.inf)
         self._u = np.full(m_rows, np.inf)
-        self._l[nuc + self.nr :] = 0.0
+        self._l[nui + self.nr :] = 0.0
         self._xi_eye = 2.0 * s.xi * np.diag(np.tile(np.asarray(s.input_weights, float), nc))
         # a neutral problem to set up with (its values are replaced before every solve)
         self._Pd[:nuc, :nuc] = self._xi_eye
@@ -354,8 +388,8 @@ class CondensedQP:
                            shape=pat_a.shape)
         l0 = self._l.copy()
         u0 = self._u.copy()
-        l0[:nuc] = -1.0
-        u0[:nuc] = 1.0
+        l0[:nui] = -1.0
+        u0[:nui] = 1.0
         self.solver = osqp.OSQP()
         opts = dict(
             eps_abs=s.eps_abs,
@@ -381,12 +415,12 @@ class CondensedQP:
         # views written in place every step
         self._nuc = nuc
         self._Pd_H = self._Pd[:nuc, :nuc]
-        self._Ad_G = self._Ad[nuc : nuc + self.nr, :nuc]
+        self._Ad_G = self._Ad[nui : nui + self.nr, :nuc]
         self._q_u = self._q[:nuc]
-        self._l_in = self._l[:nuc].reshape(nc, nu)
-        self._u_in = self._u[:nuc].reshape(nc, nu)
-        self._l_out = self._l[nuc : nuc + self.nr]
-        self._u_out = self._u[nuc : nuc + self.nr]
+        self._l_in = self._l[:nui].reshape(-1, nu)
+        self._u_in = self._u[:nui].reshape(-1, nu)
+        self._l_out = self._l[nui : nui + self.nr]
+        self._u_out = self._u[nui : nui + self.nr]
         self._ulim = np.vstack((self._umin, self._umax))
         self._G = np.zeros((self.nr, nuc))
         self._free_cs = np.zeros((n2, ny, nx))
@@ -433,7 +467,11 @@ class CondensedQP:
             csb = self._csb
             np.matmul(CS, B, out=csb[:n2])
             csb[:n2] *= self._gscale  # scaled outputs per scaled input moves
-            G = csb[self._gidx].transpose(0, 2, 1, 3).reshape(self.nr, self._nuc)
+            if self._ramp:  # impulse responses, then the move map
+                H = np.diff(csb[:n2], axis=0, prepend=0.0)
+                G = np.einsum("bjmk,kab->jamb", self._W, H).reshape(self.nr, self._nuc)
+            else:
+                G = csb[self._gidx].transpose(0, 2, 1, 3).reshape(self.nr, self._nuc)
         # scaled free response: ky (y1 + C (S_j - I) c) + oy
         yf = ((CS @ c + (model.y1 - C @ c)) * self._ky + self._oy).ravel()
         reference = np.asarray(reference, dtype=float)
@@ -487,7 +525,10 @@ class CondensedQP:
         self._z_prev = z
         zu = z[:nuc]
         du = (zu / self._ku_rep).reshape(self.s.nc, nu)
-        u_plan = u_prev + self._blk @ du  # input at each sample 0 .. last move step
+        if self._ramp:  # input at each sample 0 .. n2-1
+            u_plan = u_prev + np.einsum("bjm,mb->jb", self._blk, du)
+        else:  # input at each sample 0 .. last move step
+            u_plan = u_prev + self._blk @ du
         y_pred = ((yf + G @ zu).reshape(self.s.n2, ny) - self._oy) / self._ky
         slack = z[nuc : nuc + ny] + z[nuc + ny :]
         return QPResult(True, du, u_plan, y_pred, slack, status, int(info.iter),
