@@ -560,6 +560,7 @@ def _run_until(monitor, executor, children, data: RunData, duration: float, sim:
 
         mode = "sim" if sim else "real"
         bar = tqdm(total=round(duration, 1), unit="s", desc=f"{args.profile} ({mode})",
+                   mininterval=0.5 if sys.stderr.isatty() else 5.0,
                    bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
     limit = wall0 + duration * (1.0 if not sim or args.max_speed else 1.0 / args.speed) * 4 + 60
     try:
@@ -572,9 +573,10 @@ def _run_until(monitor, executor, children, data: RunData, duration: float, sim:
                 elapsed = (data.clock_ns - data.profile_start_ns) * 1e-9
             else:
                 elapsed = time.monotonic() - wall0
-            if bar is not None:
-                bar.n = round(min(max(elapsed, 0.0), duration), 1)
-                bar.refresh()
+            if bar is not None:  # update() honours tqdm's mininterval (no flood in logs)
+                shown = round(min(max(elapsed, 0.0), duration), 1)
+                if shown > bar.n:
+                    bar.update(shown - bar.n)
             if elapsed >= duration:
                 break
             if time.monotonic() > limit:
