@@ -227,6 +227,18 @@ def test_garbage_commands_are_rejected_by_the_bench(ros_env, ros_domain, tmp_pat
         stop_process(eng)
 
 
+def test_device_bench_runs_the_graph(ros_env, tmp_path: Path) -> None:
+    """The whole graph on the device transport: bench_device (UDP wire protocol, safety
+    supervisor) behind the bench_driver lifecycle node, armed by the launcher."""
+    _bench(["--bench", "device", "--profile", "takeoff_preparation", "--duration", "8",
+            "--no-record", "--out", str(tmp_path / "dev"), "--json", str(tmp_path / "d.json")],
+           ros_env)
+    m = json.loads((tmp_path / "d.json").read_text())
+    assert m["outputs"].startswith("measured") and m["commands_nonfinite"] == 0
+    assert not m["diverged"] and m["safe_periods"] == 0
+    assert m["thrust_rmse_kgf"] < 3.0  # measured thrust includes 0.375 kgf sensor noise
+
+
 @pytest.mark.parametrize("node, bad, needle", [
     ("engine_sim", {"publish_rate_hz": -5.0}, "publish_rate_hz"),
     ("fan_sim", {"nois_thrust_n": 1.0}, "nois_thrust_n"),
