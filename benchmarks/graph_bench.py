@@ -3,7 +3,8 @@
 * real time, paper profile: control period jitter p99 (target <= 2 ms), sensor-to-command
   latency p99 (target <= 5 ms), from the controller's own diagnostics;
 * sim time (lockstep, as fast as possible): sim seconds per wall second of the run phase
-  (target >= 20x), and that the two modes agree (thrust/AFR error ranges side by side).
+  (target >= 20x), with a process per node and composed in one process (--compose), and
+  that real and sim time agree (thrust/AFR error ranges side by side).
 
 Every node is its own process on this host (2 cores here, shared). Run on a quiet machine:
 these numbers measure the scheduler as much as the code.
@@ -41,6 +42,7 @@ def main() -> None:
     a = ap.parse_args()
     rt = bench_run([], a.domain, a.duration)
     st = bench_run(["--sim-time", "--max-speed"], a.domain, a.duration)
+    sc = bench_run(["--sim-time", "--max-speed", "--compose"], a.domain, a.duration)
     keys = ("thrust_rel_err_pct", "afr_rel_err_pct", "thrust_rmse_kgf", "afr_rmse")
     print(json.dumps({
         "real_time": {
@@ -50,11 +52,16 @@ def main() -> None:
             "targets": {"jitter_p99_ms": 2.0, "latency_p99_ms": 5.0},
             **{k: rt[k] for k in keys},
         },
-        "sim_time": {
+        "sim_time_process_per_node": {
             "sim_s": st["duration_s"], "wall_s": st["wall_s"],
             "realtime_factor": st["duration_s"] / st["wall_s"],
             "target_realtime_factor": 20.0,
             **{k: st[k] for k in keys},
+        },
+        "sim_time_composed": {
+            "sim_s": sc["duration_s"], "wall_s": sc["wall_s"],
+            "realtime_factor": sc["duration_s"] / sc["wall_s"],
+            **{k: sc[k] for k in keys},
         },
         "cpu_count": os.cpu_count(),
         "load_average_1min": os.getloadavg()[0],
