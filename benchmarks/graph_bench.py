@@ -1,7 +1,8 @@
 """The whole node graph: real-time timing and sim-time speed (issue 7 targets). Prints JSON.
 
 * real time, paper profile: control period jitter p99 (target <= 2 ms), sensor-to-command
-  latency p99 (target <= 5 ms), from the controller's own diagnostics;
+  latency p99 (target <= 5 ms), from the controller's own diagnostics; default scheduling and
+  with ``dfls-bench --realtime`` (SCHED_RR for the control path; root only);
 * sim time (lockstep, as fast as possible): sim seconds per wall second of the run phase
   (target >= 20x), with a process per node and composed in one process (--compose), and
   that real and sim time agree (thrust/AFR error ranges side by side).
@@ -41,6 +42,7 @@ def main() -> None:
     ap.add_argument("--domain", type=int, default=91)
     a = ap.parse_args()
     rt = bench_run([], a.domain, a.duration)
+    rr = bench_run(["--realtime"], a.domain, a.duration) if os.geteuid() == 0 else None
     st = bench_run(["--sim-time", "--max-speed"], a.domain, a.duration)
     sc = bench_run(["--sim-time", "--max-speed", "--compose"], a.domain, a.duration)
     keys = ("thrust_rel_err_pct", "afr_rel_err_pct", "thrust_rmse_kgf", "afr_rmse")
@@ -51,6 +53,12 @@ def main() -> None:
             "controller_step_ms": rt["step_ms"],
             "targets": {"jitter_p99_ms": 2.0, "latency_p99_ms": 5.0},
             **{k: rt[k] for k in keys},
+        },
+        "real_time_sched_rr": None if rr is None else {
+            "control_period_jitter_ms": rr.get("control_period_jitter_ms"),
+            "sensor_to_command_ms": rr.get("sensor_to_command_ms"),
+            "controller_step_ms": rr["step_ms"],
+            **{k: rr[k] for k in keys},
         },
         "sim_time_process_per_node": {
             "sim_s": st["duration_s"], "wall_s": st["wall_s"],

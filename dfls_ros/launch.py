@@ -315,6 +315,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="wall-clock bound on the graph coming up [s]")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--log-level", default="", help="ROS log level of the nodes (e.g. debug)")
+    ap.add_argument("--realtime", action="store_true",
+                    help="run the bench and controller processes under SCHED_RR (needs root "
+                         "or CAP_SYS_NICE): the control-period jitter a shared host adds")
     return ap
 
 
@@ -420,6 +423,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             children.append(start_child("container", node_argv(
                 "dfls_ros.nodes.container", files, args.log_level) + ["--sim-clock"], env,
                 run_dir / "logs"))
+        if args.realtime:
+            _make_realtime(children)
         _wait_for_graph(monitor, executor, children, args.startup_timeout, sim,
                         recording=not args.no_record)
         if sim and not composed:
@@ -484,6 +489,19 @@ def _version() -> str:
     except (OSError, subprocess.SubprocessError):
         rev = ""
     return f"{__version__}+{rev}" if rev else __version__
+
+
+def _make_realtime(children: list[Child], priority: int = 20) -> None:
+    """SCHED_RR for the processes on the control path (all threads of each process)."""
+    for c in children:
+        if c.name in ("mcap_recorder", "foxglove_bridge"):
+            continue
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{c.proc.pid}/task")]
+            for tid in tids:
+                os.sched_setscheduler(tid, os.SCHED_RR, os.sched_param(priority))
+        except (PermissionError, FileNotFoundError, OSError) as exc:
+            raise LaunchError(f"--realtime: cannot set SCHED_RR for {c.name}: {exc}") from None
 
 
 def _check_children(children: list[Child]) -> None:
