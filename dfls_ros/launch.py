@@ -112,6 +112,7 @@ class RunData:
     safe_periods: int = 0
     profile_start_ns: int | None = None
     clock_ns: int = 0
+    wall_run_s: float = float("nan")
 
 
 def make_monitor(data: RunData):
@@ -456,7 +457,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     metrics = summarise(data)
     metrics.update(profile=profile.name, controller=args.controller, seed=args.seed,
                    duration_s=duration, mode="sim_time" if sim else "real_time",
-                   wall_s=time.monotonic() - wall0, run_dir=str(run_dir))
+                   wall_s=data.wall_run_s, run_dir=str(run_dir))
     if not args.no_record:
         metrics["bag"] = str(run_dir / "bag")
         metrics.update(_analyse_bag(run_dir))
@@ -596,6 +597,7 @@ def _run_until(monitor, executor, children, data: RunData, duration: float, sim:
                 if shown > bar.n:
                     bar.update(shown - bar.n)
             if elapsed >= duration:
+                data.wall_run_s = time.monotonic() - wall0  # the run itself, not the drain
                 break
             if time.monotonic() > limit:
                 raise LaunchError("the run took far longer than its duration; stopping")

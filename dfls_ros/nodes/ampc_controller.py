@@ -23,13 +23,13 @@ from typing import Any
 import numpy as np
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.node import Node
 
 from dfls_ros.interface import InterfaceError, load_interface, stamp_to_ns
 from dfls_ros.nodes.common import (
     DIAG_ERROR,
     DIAG_OK,
     DIAG_WARN,
+    DflsNode,
     ParameterError,
     declare,
     diag_array,
@@ -67,7 +67,7 @@ PARAMS = {
 }
 
 
-class AmpcController(Node):
+class AmpcController(DflsNode):
     def __init__(self) -> None:
         super().__init__("ampc_controller")
         self.p = p = declare(self, PARAMS)

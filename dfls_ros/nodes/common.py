@@ -10,6 +10,7 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
@@ -17,6 +18,32 @@ from rclpy.node import Node
 DIAG_OK, DIAG_WARN, DIAG_ERROR = (int.from_bytes(DiagnosticStatus.OK, "little"),
                                   int.from_bytes(DiagnosticStatus.WARN, "little"),
                                   int.from_bytes(DiagnosticStatus.ERROR, "little"))
+
+
+class DflsNode(Node):
+    """Base of the dfls_ros nodes. With :attr:`lean` set (the composed sim-time container
+    does it), nodes start without parameter services and without the default QoS-event
+    handlers: rclpy's executor rebuilds its wait set over every entity on each spin, and those
+    entities halve the lockstep speed of a graph in one process (measured 15x -> 29x)."""
+
+    lean = False
+
+    def __init__(self, node_name: str, **kwargs: Any) -> None:
+        if DflsNode.lean:
+            kwargs.setdefault("start_parameter_services", False)
+        super().__init__(node_name, **kwargs)
+
+    def create_publisher(self, *args: Any, **kwargs: Any):
+        if DflsNode.lean:
+            kwargs.setdefault("event_callbacks",
+                              PublisherEventCallbacks(use_default_callbacks=False))
+        return super().create_publisher(*args, **kwargs)
+
+    def create_subscription(self, *args: Any, **kwargs: Any):
+        if DflsNode.lean:
+            kwargs.setdefault("event_callbacks",
+                              SubscriptionEventCallbacks(use_default_callbacks=False))
+        return super().create_subscription(*args, **kwargs)
 
 
 class ParameterError(ValueError):

@@ -4,7 +4,9 @@ The same node classes as the separate processes (engine_sim, fan_sim, reference_
 ampc_controller and, with ``--sim-clock``, sim_clock driving the shared executor), like a ROS 2
 component container: messages still go through the middleware, but no hop waits for another
 process to be scheduled, which is what bounds lockstep sim-time speed on a small machine.
-Parameters come from the usual ``--ros-args --params-file`` files (keyed by node name).
+Parameters come from the usual ``--ros-args --params-file`` files (keyed by node name). The
+nodes here start lean (no parameter services, no default QoS-event handlers; see
+:class:`~dfls_ros.nodes.common.DflsNode`).
 """
 
 from __future__ import annotations
@@ -22,6 +24,9 @@ def main(args: list[str] | None = None) -> int:
     with_clock = "--sim-clock" in argv
     argv = [a for a in argv if a != "--sim-clock"]
     rclpy.init(args=argv)
+    from dfls_ros.nodes.common import DflsNode
+
+    DflsNode.lean = True  # no parameter services / default QoS-event handlers in here
     from dfls_ros.nodes.ampc_controller import AmpcController
     from dfls_ros.nodes.engine_sim import EngineSim
     from dfls_ros.nodes.fan_sim import FanSim

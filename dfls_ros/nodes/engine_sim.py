@@ -23,7 +23,6 @@ import math
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -33,6 +32,7 @@ from dfls_ros.interface import load_interface, stamp_to_ns
 from dfls_ros.nodes.common import (
     DIAG_OK,
     DIAG_WARN,
+    DflsNode,
     ParameterError,
     declare,
     diag_array,
@@ -70,7 +70,7 @@ PARAMS = {
 }
 
 
-class EngineSim(Node):
+class EngineSim(DflsNode):
     def __init__(self) -> None:
         super().__init__("engine_sim")
         self.p = p = declare(self, PARAMS)

@@ -13,13 +13,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 
 from dfls_ros.interface import load_interface, stamp_to_ns
 from dfls_ros.nodes.common import (
+    DflsNode,
     ParameterError,
     declare,
     reject_unknown,
@@ -47,7 +47,7 @@ PARAMS = {
 }
 
 
-class FanSim(Node):
+class FanSim(DflsNode):
     def __init__(self) -> None:
         super().__init__("fan_sim")
         self.p = p = declare(self, PARAMS)

@@ -14,7 +14,6 @@ to ``sim_clock``.
 from __future__ import annotations
 
 import numpy as np
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Header
@@ -22,6 +21,7 @@ from std_srvs.srv import Trigger
 
 from dfls_ros.interface import load_interface, stamp_to_ns
 from dfls_ros.nodes.common import (
+    DflsNode,
     ParameterError,
     declare,
     reject_unknown,
@@ -45,7 +45,7 @@ PARAMS = {
 }
 
 
-class ReferenceProfile(Node):
+class ReferenceProfile(DflsNode):
     def __init__(self) -> None:
         super().__init__("reference_profile")
         self.p = p = declare(self, PARAMS)

@@ -15,7 +15,6 @@ import time
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Header
@@ -23,6 +22,7 @@ from std_srvs.srv import Trigger
 
 from dfls_ros.interface import stamp_to_ns
 from dfls_ros.nodes.common import (
+    DflsNode,
     ParameterError,
     declare,
     reject_unknown,
@@ -44,7 +44,7 @@ PARAMS = {
 }
 
 
-class SimClock(Node):
+class SimClock(DflsNode):
     def __init__(self) -> None:
         super().__init__("sim_clock")
         self.p = p = declare(self, PARAMS)
