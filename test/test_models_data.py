@@ -82,3 +82,56 @@ def test_dataset_split_scaling_and_seeds() -> None:
     assert not np.allclose(ds.h_test[0][:50], ds.h_train[:50])
     ds3 = generate_dataset(SyntheticEngine, DataConfig(seed=8, n_test_traj=1, test_len=10))
     assert not np.allclose(ds3.h_train, ds.h_train)
+
+
+def test_ramps_excitation_band_rate_and_seed() -> None:
+    """Mode 'ramps': equilibria in the TPS band, rate-limited ramps, deterministic per seed."""
+    cfg = DataConfig(mode="ramps", tps_band=(10.0, 40.0), lambda_band=(0.8, 1.1),
+                     ramp_rate=8.0, dither=(0.0, 0.0), p_dither=0.0)
+    u = excitation(np.random.default_rng(3), 1500, cfg, SyntheticEngine())
+    assert u.shape == (1500, 2)
+    assert u[:, 0].min() >= 10.0 - 1e-9 and u[:, 0].max() <= 40.0 + 1e-9
+    assert u[:, 0].min() < 12.0 and u[:, 0].max() > 38.0          # the band is swept
+    assert u[:, 1].min() >= 0.0011 and u[:, 1].max() <= 0.0055
+    assert np.abs(np.diff(u[:, 0])).max() <= 8.0 * cfg.dt + 1e-9   # no jumps: ramps
+    assert np.mean(np.diff(u[:, 0]) == 0.0) > 0.2                  # and holds
+    u2 = excitation(np.random.default_rng(3), 1500, cfg, SyntheticEngine())
+    np.testing.assert_array_equal(u, u2)
+    # with the dither: multiplicative, within its amplitude around the ramp
+    cfg_d = DataConfig(mode="ramps", tps_band=(10.0, 40.0), dither=(0.2, 0.1), p_dither=1.0)
+    ud = excitation(np.random.default_rng(3), 500, cfg_d, SyntheticEngine())
+    assert ud[:, 0].min() >= 8.0 - 1e-9 and ud[:, 0].max() <= 48.0 + 1e-9
+    assert np.abs(np.diff(ud[:, 0])).max() > 8.0 * cfg_d.dt        # the dither steps
+
+
+def test_measured_noise_is_one_reading_per_sample() -> None:
+    """noise_on='measured': commands exact; n, lambda of h(k+1) = those of p(k) (one sensor
+    reading), std noise_std on the normalised scale, torque noisy too."""
+    cfg = DataConfig(seed=2, mode="ramps", n_samples=3000, n_train=2900, noise_on="measured",
+                     noise_std=0.01, n_test_traj=1, test_len=10)
+    ds = generate_dataset(SyntheticEngine, cfg)
+    clean_z = ds.in_scaler.transform(ds.h_train)
+    clean_y = ds.out_scaler.transform(ds.p_train)
+    np.testing.assert_array_equal(ds.z_train[:, :2], clean_z[:, :2])      # TPS, fuel exact
+    h_noisy = ds.in_scaler.inverse(ds.z_train)
+    p_noisy = ds.out_scaler.inverse(ds.y_train)
+    np.testing.assert_allclose(h_noisy[1:, 2:], p_noisy[:-1, 1:], rtol=1e-12, atol=1e-9)
+    e = ds.y_train - clean_y
+    np.testing.assert_allclose(e.std(axis=0), 0.01, rtol=0.06)
+    assert abs(float(np.mean(e))) < 0.002
+    assert ds.noise_sigma == {"measured": [0.01, 0.01, 0.01]}
+    # same setting at a fixed std on the targets only: iid, the inputs clean
+    cfg2 = DataConfig(seed=2, n_test_traj=1, test_len=10, noise_on="outputs", noise_std=0.02)
+    ds2 = generate_dataset(SyntheticEngine, cfg2)
+    np.testing.assert_array_equal(ds2.z_train, ds2.in_scaler.transform(ds2.h_train))
+    assert ds2.noise_sigma == {"outputs": [0.02, 0.02, 0.02]}
+
+
+def test_paper_noise_unchanged_by_the_noise_refactoring() -> None:
+    """The Table-2 setting (5 dB SNR on the targets) draws exactly as before: rng([seed, 5])."""
+    from dfls_ros.models.data import add_noise
+
+    cfg = DataConfig(seed=4, n_test_traj=1, test_len=10)
+    ds = generate_dataset(SyntheticEngine, cfg)
+    y, _ = add_noise(ds.out_scaler.transform(ds.p_train), 5.0, np.random.default_rng([4, 5]))
+    np.testing.assert_array_equal(ds.y_train, y)

@@ -7,7 +7,16 @@
   one giving that lambda at steady state (from ``plant.steady_state``), so the data cover the
   engine's usable envelope instead of mostly far-lean / far-rich corners; a fraction ``p_free``
   of the fuel levels is still drawn uniformly over the full fuel range. Level pairs whose steady
-  state is a stalled engine are re-drawn (see :func:`excitation`).
+  state is a stalled engine are re-drawn (see :func:`excitation`). Mode ``'ramps'`` (the
+  controller's model, :func:`excite_ramps`): rate-limited ramps between random equilibria of a
+  TPS band and a lambda band, each then held, with a random multiplicative dither on both
+  inputs: the operating region of a control task (idle to hover) the way a closed loop moves
+  through it, accelerating and decelerating.
+* Noise: at a given SNR (the paper's definition, below) or, with ``noise_std``, a fixed standard
+  deviation on the normalised scale. ``noise_on='measured'``: sensor noise on the logged
+  engine signals (torque, speed, lambda) before the pairs are formed, so that n(t+1), lambda(t+1)
+  of one pair and n, lambda of the next carry the same reading, as in a bench log; TPS and fuel
+  are commands, known exactly.
 * Samples: h(t) = [TPS(t), m_fi(t), n(t), lambda(t)], p(t) = [Q_eng(t+1), n(t+1), lambda(t+1)],
   where TPS(t), m_fi(t) are the inputs applied (after clamping) over [t, t+0.1 s] and n, lambda,
   Q_eng the plant outputs at t and t+0.1 s.
@@ -17,12 +26,14 @@
   that only initialise the Elman context and are excluded from every metric.
 * Normalisation: all signals to [-1, 1] by min-max bounds of the noise-free 1000-sample data
   (inputs: the actuator limits for TPS and m_fi).
-* Noise: Gaussian white noise on the normalised training samples at a given SNR. Definition:
+* SNR noise: Gaussian white noise on the normalised training samples at a given SNR. Definition:
   for each noisy channel k, with z_k the 950 normalised noise-free training values,
   P_k = mean(z_k^2) (signal power of the normalised signal, as MATLAB ``awgn(x, snr,
   'measured')``) and the noise is N(0, sigma_k^2), sigma_k^2 = P_k / 10^(SNR_dB/10), iid per
   sample. ``noise_on`` = 'outputs' (default: the targets p; the inputs h stay clean),
-  'inputs' or 'both'. SNR = inf means no noise.
+  'inputs', 'both' or 'measured' (above). SNR = inf means no noise. With ``noise_std`` set,
+  sigma_k = noise_std on every noisy channel instead (physical: noise_std x half the channel's
+  scaling range).
 """
 
 from __future__ import annotations
@@ -87,6 +98,14 @@ class DataConfig:
     test_warmup: int = 20
     snr_db: float = 5.0
     noise_on: str = "outputs"
+    noise_std: float | None = None                # fixed normalised std instead of the SNR
+    # mode 'ramps' (see excite_ramps)
+    tps_band: tuple[float, float] | None = None   # %, equilibria drawn here (None: tps_limits)
+    tps_power: float = 1.0                        # TPS = lo + (hi - lo) U^tps_power
+    ramp_rate: float = 8.0                        # %TPS/s, fastest ramp (each: 25-100 % of it)
+    dither: tuple[float, float] = (0.2, 0.1)      # relative amplitude on TPS, fuel
+    dither_hold_s: tuple[float, float] = (0.1, 0.6)   # s, hold of each dither level
+    p_dither: float = 0.7                         # probability a dither level is nonzero
 
     def resolved_test_seed(self) -> int:
         return self.seed + 1000 if self.test_seed is None else int(self.test_seed)
@@ -201,6 +220,8 @@ def excite(
     halfway from the previous level) while the step is > 2 % TPS, so that the data still reach
     the low-speed region by staircases instead of only covering high throttle.
     """
+    if cfg.mode == "ramps":
+        return excite_ramps(rng, n, cfg, plant)
     if cfg.mode not in ("independent", "lambda_band"):
         raise ValueError(f"unknown excitation mode {cfg.mode!r}")
     hold = _hold_samples(cfg)
@@ -295,6 +316,69 @@ def excite(
     return u, sig
 
 
+def excite_ramps(
+    rng: np.random.Generator, n: int, cfg: DataConfig, plant: PlantLike
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Mode 'ramps': ramps between random equilibria of an operating region, plus a dither.
+
+    Each segment draws an equilibrium: TPS = lo + (hi - lo) U^``tps_power`` in ``tps_band``
+    (U uniform) and the fuel of a target lambda drawn uniformly in ``lambda_band``
+    (:func:`fuel_for_lambda`; clamped to the fuel limits, so near idle the mixture is as lean as
+    the minimum fuel allows). Both inputs ramp linearly to it from the previous equilibrium at a
+    random 25-100 % of ``ramp_rate`` (TPS %/s), then hold for a time drawn in ``hold_s``. On top,
+    a dither multiplies TPS and fuel by (1 + a) with a uniform in +/-``dither`` (probability
+    ``p_dither``, else 0), each level held for a time in ``dither_hold_s``: off-equilibrium
+    combinations of throttle, fuel and speed as a closed loop produces while it accelerates.
+    No envelope guard (the moves are bench-like: rate-limited, no throttle chops).
+    """
+    lo, hi = cfg.tps_band if cfg.tps_band is not None else cfg.tps_limits
+    lam_lo, lam_hi = cfg.lambda_band
+    hold = _hold_samples(cfg)
+    dh = (max(1, int(round(cfg.dither_hold_s[0] / cfg.dt))),
+          max(1, int(round(cfg.dither_hold_s[1] / cfg.dt))))
+    umin = np.array([cfg.tps_limits[0], cfg.fuel_limits[0]])
+    umax = np.array([cfg.tps_limits[1], cfg.fuel_limits[1]])
+    u = np.empty((n, 2))
+    sig = {k: np.empty(n + 1) for k in ("tps", "fuel", "speed", "lambda", "torque")}
+
+    def draw() -> np.ndarray:
+        tps = lo + (hi - lo) * float(rng.uniform()) ** cfg.tps_power
+        lam = float(rng.uniform(lam_lo, lam_hi))
+        return np.array([tps, fuel_for_lambda(plant, tps, lam, cfg)])
+
+    def record(i: int, out: Any) -> None:
+        sig["speed"][i], sig["lambda"][i], sig["torque"][i] = (
+            out.engine_speed, out.lambda_, out.engine_torque)
+
+    cur = draw()
+    record(0, plant.reset(u=(float(cur[0]), float(cur[1]))))
+    off = np.zeros(2)
+    left = 0
+    i = 0
+    while i < n:
+        new = draw()
+        rate = cfg.ramp_rate * cfg.dt * float(rng.uniform(0.25, 1.0))    # % per sample
+        k_ramp = max(1, int(math.ceil(abs(new[0] - cur[0]) / rate)))
+        k = min(k_ramp + int(rng.integers(hold[0], hold[1] + 1)), n - i)
+        base = cur
+        for j in range(k):
+            base = cur + min(1.0, (j + 1) / k_ramp) * (new - cur)
+            if left <= 0:
+                off = (rng.uniform(-1.0, 1.0, 2) * np.asarray(cfg.dither)
+                       if rng.uniform() < cfg.p_dither else np.zeros(2))
+                left = int(rng.integers(dh[0], dh[1] + 1))
+            left -= 1
+            ui = np.clip(base * (1.0 + off), umin, umax)
+            out = plant.step(u=(float(ui[0]), float(ui[1])), dt=cfg.dt)
+            u[i] = (out.throttle, out.fuel_flow)
+            record(i + 1, out)
+            i += 1
+        cur = base
+    sig["tps"][:n], sig["fuel"][:n] = u[:, 0], u[:, 1]
+    sig["tps"][n], sig["fuel"][n] = u[-1, 0], u[-1, 1]
+    return u, sig
+
+
 def excitation(rng: np.random.Generator, n: int, cfg: DataConfig, plant: PlantLike) -> np.ndarray:
     """The (n, 2) input sequence of :func:`excite` (the plant is left at its end state)."""
     return excite(rng, n, cfg, plant)[0]
@@ -324,14 +408,68 @@ def make_pairs(sig: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def add_noise(
-    y: np.ndarray, snr_db: float, rng: np.random.Generator
+    y: np.ndarray, snr_db: float, rng: np.random.Generator, std: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(y + noise, sigma per column) with sigma_k^2 = mean(y_k^2) / 10^(snr_db/10)."""
+    """(y + noise, sigma per column) with sigma_k^2 = mean(y_k^2) / 10^(snr_db/10).
+
+    With ``std``: sigma_k = std for every column (``snr_db`` ignored).
+    """
     y = np.asarray(y, dtype=float)
+    if std is not None:
+        sigma = np.full(y.shape[1], float(std))
+        return y + rng.standard_normal(y.shape) * sigma[None, :], sigma
     if not math.isfinite(snr_db):
         return y.copy(), np.zeros(y.shape[1])
     sigma = np.sqrt(np.mean(y * y, axis=0) / 10.0 ** (snr_db / 10.0))
     return y + rng.standard_normal(y.shape) * sigma[None, :], sigma
+
+
+NOISE_ON = ("outputs", "inputs", "both", "measured")
+N_SIGNALS = 3   # logged engine signals: Q_eng, n, lambda
+
+
+def training_noise(
+    h: np.ndarray, p: np.ndarray, in_scaler: MinMaxScaler, out_scaler: MinMaxScaler,
+    cfg: DataConfig,
+) -> tuple[np.ndarray, np.ndarray, dict[str, list[float]]]:
+    """Normalised noisy training samples (z, y) and the noise std per channel (normalised).
+
+    ``h``, ``p``: the clean training pairs of one contiguous trajectory (physical units).
+    'outputs' / 'inputs' / 'both': iid noise on the normalised targets / inputs (all four
+    input channels) at ``snr_db`` (or ``noise_std``). 'measured': noise on the logged engine
+    signals Q_eng, n, lambda: one reading per sample time, shared by p(t-1) and h(t) (n,
+    lambda), std ``noise_std`` (or the SNR of each normalised output channel) x half the
+    output scaling range; TPS and fuel stay exact. RNG: ``default_rng([seed, 5])``.
+    """
+    if cfg.noise_on not in NOISE_ON:
+        raise ValueError(f"noise_on must be one of {'|'.join(NOISE_ON)}, got {cfg.noise_on!r}")
+    nrng = np.random.default_rng([cfg.seed, 5])
+    sig: dict[str, list[float]] = {}
+    if cfg.noise_on == "measured":
+        y = out_scaler.transform(p)               # readings at k = 1 .. N
+        if cfg.noise_std is not None:
+            s = np.full(N_SIGNALS, float(cfg.noise_std))
+        elif math.isfinite(cfg.snr_db):
+            s = np.sqrt(np.mean(y * y, axis=0) / 10.0 ** (cfg.snr_db / 10.0))
+        else:
+            s = np.zeros(N_SIGNALS)
+        # the reading at k = 0 (n, lambda of h(0); its torque is not used)
+        first = out_scaler.transform(np.array([[p[0, 0], h[0, 2], h[0, 3]]]))
+        series = np.vstack([first, y])            # row k: p(k-1) and h(k) share it
+        series = series + nrng.standard_normal(series.shape) * s[None, :]
+        hn = np.array(h, dtype=float, copy=True)
+        hn[:, 2:] = out_scaler.inverse(series[:-1])[:, 1:]
+        sig["measured"] = s.tolist()
+        return in_scaler.transform(hn), series[1:], sig
+    z = in_scaler.transform(h)
+    y = out_scaler.transform(p)
+    if cfg.noise_on in ("outputs", "both"):
+        y, s = add_noise(y, cfg.snr_db, nrng, cfg.noise_std)
+        sig["outputs"] = s.tolist()
+    if cfg.noise_on in ("inputs", "both"):
+        z, s = add_noise(z, cfg.snr_db, nrng, cfg.noise_std)
+        sig["inputs"] = s.tolist()
+    return z, y, sig
 
 
 def plant_factory(seed: int = 0) -> PlantLike:
@@ -375,18 +513,7 @@ def generate_dataset(
     in_scaler = MinMaxScaler(lo_in, hi_in)
     out_scaler = MinMaxScaler.fit(p)
     ntr = cfg.n_train
-    z = in_scaler.transform(h[:ntr])
-    y = out_scaler.transform(p[:ntr])
-    nrng = np.random.default_rng([cfg.seed, 5])
-    sig: dict[str, list[float]] = {}
-    if cfg.noise_on in ("outputs", "both"):
-        y, s = add_noise(y, cfg.snr_db, nrng)
-        sig["outputs"] = s.tolist()
-    if cfg.noise_on in ("inputs", "both"):
-        z, s = add_noise(z, cfg.snr_db, nrng)
-        sig["inputs"] = s.tolist()
-    if cfg.noise_on not in ("outputs", "inputs", "both"):
-        raise ValueError(f"noise_on must be outputs|inputs|both, got {cfg.noise_on!r}")
+    z, y, sig = training_noise(h[:ntr], p[:ntr], in_scaler, out_scaler, cfg)
     return EngineDataset(
         config=cfg,
         h_train=h[:ntr], p_train=p[:ntr], h_val=h[ntr:], p_val=p[ntr:],

@@ -5,8 +5,21 @@ Paper section 3.4: 1000 samples (950 training, 50 validation) at 0.1 s, signals 
 (Table 2) and prediction / proportional-error plots (Figs. 13-15). Also an independent test set
 of fresh trajectories (different seed) that no training step sees.
 
-Writes ``config/models/{rbf,mlp,elman}_engine.npz`` (the default trainer of each network),
-``docs/models_report.md`` and ``docs/figures/models_*.png``. ``--json`` prints the MAPE tables.
+Two data sets, two roles:
+
+* **Table 2** (the paper's setting, :class:`DataConfig` defaults): 1000 samples of the whole
+  envelope, 5 dB SNR on the targets; RBF, MLP and Elman -> ``config/models/
+  rbf_paper_engine.npz``, ``mlp_engine.npz``, ``elman_engine.npz``;
+* **the controller's RBF** (:data:`CONTROLLER_DATA`): the same network and trainer on data of
+  the control task's operating region (idle to beyond hover, rate-limited ramps with a dither,
+  ``mode='ramps'``), 2000 samples, sensor noise N(0, 0.005) on the logged engine signals (the
+  noise ``dfls-sim`` puts on its measurements) -> ``config/models/rbf_engine.npz``, the file the
+  AMPC loads. Why: ``docs/models_report.md`` (measured).
+
+Writes the model files, ``docs/models_report.md`` and ``docs/figures/models_*.png``; the full
+run also compares the associated-network Jacobians with the plant along a closed loop
+(:mod:`dfls_ros.models.lpv_check`) and runs the AMPC with both RBF files over 10 noise seeds.
+``--json`` prints the tables.
 
 The trainers used for the committed files are :data:`RBF_SETTINGS`, :data:`MLP_SETTINGS` and
 :data:`ELMAN_SETTINGS`; :func:`train_network` is what the reproducibility test calls.
@@ -66,20 +79,39 @@ PAPER_VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "elman_paper_gd": ("elman", dict(n_hidden=12, method="gd", lr=0.01, goal=1e-4,
                                      max_epochs=1000, n_chunks=10)),
 }
+#: The controller's data set (DataConfig overrides; the seed is dfls-train's --seed).
+CONTROLLER_DATA: dict[str, Any] = dict(
+    mode="ramps", n_samples=2000, n_train=1900, hold_s=(0.5, 4.0), tps_band=(5.0, 45.0),
+    lambda_band=(0.72, 1.15), noise_on="measured", noise_std=0.005,
+)
+#: Model files: role -> (network kind, file name in config/models).
+MODEL_FILES: dict[str, tuple[str, str]] = {
+    "controller": ("rbf", "rbf_engine.npz"),
+    "rbf": ("rbf", "rbf_paper_engine.npz"),
+    "mlp": ("mlp", "mlp_engine.npz"),
+    "elman": ("elman", "elman_engine.npz"),
+}
 CLASSES: dict[str, type[EngineModel]] = {"rbf": RBFModel, "mlp": MLPModel, "elman": ElmanModel}
 DEFAULTS: dict[str, dict[str, Any]] = {
     "rbf": RBF_SETTINGS, "mlp": MLP_SETTINGS, "elman": ELMAN_SETTINGS,
 }
 
 
+def controller_data_config(seed: int = 0) -> DataConfig:
+    """The controller's data set, :data:`CONTROLLER_DATA`, with the given seed."""
+    return DataConfig(seed=seed, **CONTROLLER_DATA)
+
+
 def train_network(
     kind: str, ds: EngineDataset, seed: int, settings: dict[str, Any] | None = None,
-    progress: Any = None,
+    progress: Any = None, role: str | None = None,
 ) -> EngineModel:
     """Train one network of ``kind`` on the dataset's normalised noisy training samples."""
     cls = CLASSES[kind]
     kw = dict(DEFAULTS[kind] if settings is None else settings)
     meta = {"seed": seed, "data": ds.summary(), "training": {"settings": dict(kw)}}
+    if role is not None:
+        meta["role"] = role
     return cls.fit(ds.z_train, ds.y_train, ds.in_scaler, ds.out_scaler, seed=seed, meta=meta,
                    progress=progress, **kw)
 
@@ -185,6 +217,67 @@ def _figures(ds: EngineDataset, results: dict[str, dict], fig_dir: Path) -> list
     return paths
 
 
+def _controller_figures(cds: EngineDataset, results: dict[str, dict], lpv: dict | None,
+                        fig_dir: Path) -> list[Path]:
+    """The controller's RBF on its test set; associated-network Jacobian vs the plant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    labels = ("Q_eng(t+1) [N.m]", "n(t+1) [rad/s]", "lambda(t+1) [-]")
+    fig, axes = plt.subplots(3, 1, figsize=(11, 7), sharex=True)
+    pt = results["controller"]["pred_test"]
+    for k, label in enumerate(labels):
+        axes[k].plot(cds.p_test_eval[:, k], "k-", lw=1.2, label="plant")
+        axes[k].plot(pt[:, k], "r--", lw=0.8, label="controller RBF")
+        axes[k].set_ylabel(label)
+    axes[0].legend(fontsize=8)
+    axes[0].set_title("Controller's RBF on its independent test set (fresh 'ramps' trajectories)")
+    axes[-1].set_xlabel("test sample (0.1 s)")
+    fig.tight_layout()
+    path = fig_dir / "models_controller_test.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    paths.append(path)
+    if lpv is None:
+        return paths
+    t = np.asarray(lpv["t"])
+    entries = [((0, 0), "dQ(t+1)/dTPS [N.m/%]"), ((0, 1), "dQ(t+1)/dm_fi [N.m/(g/s)]"),
+               ((1, 0), "dn(t+1)/dTPS [(rad/s)/%]"), ((1, 1), "dn(t+1)/dm_fi [(rad/s)/(g/s)]"),
+               ((2, 0), "dlambda(t+1)/dTPS [1/%]"), ((2, 1), "dlambda(t+1)/dm_fi [1/(g/s)]"),
+               ((1, 2), "dn(t+1)/dn(t) [-]")]
+    fig, axes = plt.subplots(4, 2, figsize=(12, 11), sharex=True)
+    ax = axes.ravel()
+    for a, ((i, j), label) in zip(ax, entries, strict=False):
+        f = 1e-3 if j == 1 else 1.0        # per kg/s -> per g/s
+        a.plot(t, lpv["plant"]["J"][:, i, j] * f, "k-", lw=2, label="plant (finite diff.)")
+        a.plot(t, lpv["rbf"]["J"][:, i, j] * f, "b--", lw=1, label="Table-2 RBF (5 dB)")
+        a.plot(t, lpv["controller"]["J"][:, i, j] * f, "r-", lw=1, label="controller RBF")
+        a.set_ylabel(label, fontsize=8)
+    g = lpv["plant"]["G"][:, -1, 0, 0]
+    a = ax[-1]
+    a.plot(t, g / 9.80665, "k-", lw=2, label="plant")
+    for key, st, lab in (("rbf", "b--", "Table-2 RBF"), ("controller", "r-", "controller RBF")):
+        a.plot(t, lpv[key]["G8_speed"][:, 0, 0] / 9.80665, st, lw=1, label=f"{lab}, speed C")
+    a.plot(t, lpv["controller"]["G8_power"][:, 0, 0] / 9.80665, "m:", lw=1.2,
+           label="controller RBF, power C")
+    a.set_ylabel("d thrust(t+8)/dTPS [kgf/%]", fontsize=8)
+    a.legend(fontsize=7)
+    ax[0].legend(fontsize=7)
+    for a in axes[-1]:
+        a.set_xlabel("time in the take-off closed loop (sl-mpc, seed 0) [s]")
+    fig.suptitle("Associated-network Jacobian (eqs. 15.3-15.4) vs the plant along the closed loop")
+    fig.tight_layout()
+    path = fig_dir / "models_jacobian_closed_loop.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    paths.append(path)
+    return paths
+
+
 def _fmt(v: float | None) -> str:
     return "-" if v is None else f"{v:.2f}"
 
@@ -199,19 +292,123 @@ def _table(rows: list[tuple[str, dict, tuple | None]]) -> list[str]:
     return lines
 
 
-def _write_report(path: Path, ds: EngineDataset, results: dict, timings: dict,
-                  sensitivity: list[dict], figures: list[Path], args: argparse.Namespace,
-                  files: dict[str, Path]) -> None:
+def _rng(r: dict) -> str:
+    t, a = r["thrust_rel_err_pct"], r["afr_rel_err_pct"]
+    return (f"{t[0]:+.2f} .. {t[1]:+.2f} | {a[0]:+.2f} .. {a[1]:+.2f} | "
+            f"{r['diverged']}/{r['seeds']}")
+
+
+def _jac_table(lpv: dict) -> list[str]:
+    """Jacobian entries at four points of the closed loop: plant / Table-2 RBF / controller."""
+    t = np.asarray(lpv["t"])
+    picks = [(2.0, "idle 10 kgf, lambda 0.82"), (5.0, "ramp, 35 kgf"),
+             (12.0, "hover 80 kgf, lambda 0.82"), (20.0, "hover 80 kgf, lambda 1.0")]
+    entries = [((0, 0), "dQ/dTPS", 1.0, "N.m/%"), ((0, 1), "dQ/dm_fi", 1e-3, "N.m/(g/s)"),
+               ((1, 0), "dn/dTPS", 1.0, "(rad/s)/%"), ((1, 1), "dn/dm_fi", 1e-3,
+                                                        "(rad/s)/(g/s)"),
+               ((1, 2), "dn/dn", 1.0, "-"), ((2, 0), "dlambda/dTPS", 1.0, "1/%"),
+               ((2, 1), "dlambda/dm_fi", 1e-3, "1/(g/s)"), ((2, 3), "dlambda/dlambda *", 1.0,
+                                                           "-")]
+    head = "| entry [unit] | " + " | ".join(lab for _, lab in picks) + " |"
+    L = [head, "|---|" + "---|" * len(picks)]
+    idx = [int(np.argmin(np.abs(t - tp))) for tp, _ in picks]
+    for (i, j), name, f, unit in entries:
+        cells = []
+        for k in idx:
+            v = [lpv[key]["J"][k, i, j] * f for key in ("plant", "rbf", "controller")]
+            cells.append(" / ".join(f"{x:.3g}" for x in v))
+        L.append(f"| {name} [{unit}] | " + " | ".join(cells) + " |")
+    return L
+
+
+def _study_lines(study: dict) -> list[str]:
+    L = []
+    cfg = study.get("ampc_config", {})
+    L.append(f"Measured by `python -m dfls_ros.models.study` ({study.get('generated', '?')}; "
+             f"AMPC config then: C `{cfg.get('output_map')}`, speed row "
+             f"`{cfg.get('speed_row')}`, N2 = {cfg.get('n2')}, Nc = {cfg.get('nc')}, thrust error "
+             f"`{cfg.get('thrust_error')}`; `docs/figures/models_controller_study.json`). Same "
+             "network and trainer in every row; only the data differ. G error: step-response "
+             "error of the LPV model vs the plant along the take-off closed loop, median / max "
+             "over 46 points, speed C. Closed loop: `dfls-sim --profile takeoff_preparation "
+             "--controller ampc`, 10 noise seeds, envelope of the per-seed ranges.")
+    L.append("")
+    L.append("| training data | data seed | G error (speed C) | G error (power C) | AMPC thrust "
+             "err [%] | AMPC AFR err [%] | diverged | AMPC with the network's speed row: "
+             "thrust / AFR [%] |")
+    L.append("|---|---|---|---|---|---|---|---|")
+    for r in study["cases"]:
+        a = r["ampc"]
+        net = r.get("ampc_network_speed_row")
+        ntxt = (f"{net['thrust_rel_err_pct'][0]:+.1f} .. {net['thrust_rel_err_pct'][1]:+.1f} / "
+                f"{net['afr_rel_err_pct'][0]:+.1f} .. {net['afr_rel_err_pct'][1]:+.1f}"
+                if net else "")
+        L.append(f"| {r['case']} | {r['data_seed']} | {r['G_err_speed'][0]:.2f} / "
+                 f"{r['G_err_speed'][1]:.2f} | {r['G_err_power'][0]:.2f} / "
+                 f"{r['G_err_power'][1]:.2f} | {a['thrust_rel_err_pct'][0]:+.2f} .. "
+                 f"{a['thrust_rel_err_pct'][1]:+.2f} | {a['afr_rel_err_pct'][0]:+.2f} .. "
+                 f"{a['afr_rel_err_pct'][1]:+.2f} | {a['diverged']}/{a['seeds']} | {ntxt} |")
+    s = study.get("sl_mpc")
+    if s:
+        L.append(f"| *sl-mpc: the plant's own Jacobian, no network* | - | - | - | "
+                 f"{s['thrust_rel_err_pct'][0]:+.2f} .. {s['thrust_rel_err_pct'][1]:+.2f} | "
+                 f"{s['afr_rel_err_pct'][0]:+.2f} .. {s['afr_rel_err_pct'][1]:+.2f} | "
+                 f"{s['diverged']}/{s['seeds']} | |")
+    var = study.get("variants")
+    if var:
+        names = {"controller": "controller's RBF", "table2": "Table-2 RBF (5 dB)", "-": "-"}
+        L.append("")
+        L.append(f"Controller variants of `dfls-sim` (`dfls_ros/control/baselines.py`) with the "
+                 f"committed files, take-off profile, 10 noise seeds ({var.get('generated')}; "
+                 "`python -m dfls_ros.models.study --variants-only`):")
+        L.append("")
+        L.append("| controller | model | thrust rel. error [%] | AFR rel. error [%] | diverged |")
+        L.append("|---|---|---|---|---|")
+        for r in var["rows"]:
+            L.append(f"| `{r['controller']}` | {names.get(r['model'], r['model'])} | "
+                     f"{_rng(r)} |")
+    return L
+
+
+def _write_report(path: Path, ds: EngineDataset, cds: EngineDataset, results: dict,
+                  timings: dict, sensitivity: list[dict], figures: list[Path],
+                  args: argparse.Namespace, files: dict[str, Path], lpv: dict | None,
+                  closed: dict | None, study: dict | None) -> None:
     s = ds.summary()
     cfg = ds.config
+    ccfg = cds.config
     rel = path.parent
     L: list[str] = []
     L.append("# Engine network models: training report")
     L.append("")
     L.append(f"Generated by `dfls-train --seed {args.seed} --snr-db {args.snr_db:g}` "
-             "(dfls_ros/models/train.py). Paper: section 3.4, Table 2, Figs. 13-15.")
+             "(dfls_ros/models/train.py). Paper: section 3.4, Table 2, Figs. 13-15; section 4.2 "
+             "(the associated network).")
     L.append("")
-    L.append("## Data")
+    L.append("Two RBF files, the same network (25 Gaussian centres, eq. (15) with a bias and "
+             "linear term, analytic associated network eqs. (15.3)-(15.4)) and the same trainer, "
+             "two data sets:")
+    L.append("")
+    L.append(f"- `rbf_paper_engine.npz` (with `mlp_engine.npz`, `elman_engine.npz`): the paper's "
+             f"setting, {cfg.n_samples} samples of the whole envelope, {cfg.snr_db:g} dB SNR "
+             "on the targets: the Table-2 comparison;")
+    L.append(f"- **`rbf_engine.npz`, the file the AMPC loads** (`config/ampc.yaml`): "
+             f"{ccfg.n_samples} samples of the control task's operating region, sensor noise "
+             f"N(0, {ccfg.noise_std:g}) on the logged engine signals. Why these settings: "
+             "section 'The controller's model' (measured).")
+    if closed is not None:
+        c, sl = closed["controller"], closed["sl-mpc"]
+        L.append("")
+        L.append(f"Outcome (AMPC, take-off profile, 10 noise seeds): thrust "
+                 f"{c['thrust_rel_err_pct'][0]:+.2f} .. {c['thrust_rel_err_pct'][1]:+.2f} %, "
+                 f"AFR {c['afr_rel_err_pct'][0]:+.2f} .. {c['afr_rel_err_pct'][1]:+.2f} % "
+                 f"(targets +/-2.0 / +/-1.5 %); the MPC on the plant's own Jacobian: "
+                 f"{sl['thrust_rel_err_pct'][0]:+.2f} .. {sl['thrust_rel_err_pct'][1]:+.2f} / "
+                 f"{sl['afr_rel_err_pct'][0]:+.2f} .. {sl['afr_rel_err_pct'][1]:+.2f} %. The "
+                 "model now matches the plant's linearisation; the thrust miss is the cost's "
+                 "(section 'Closed loop').")
+    L.append("")
+    L.append("## Data (Table 2)")
     L.append("")
     L.append(f"- Plant: `dfls_ros.plant.DFLSPlant` (default `config/plant.yaml`), sampled every "
              f"{cfg.dt:g} s. h = [TPS(t) %, m_fi(t) kg/s, n(t) rad/s, lambda(t)], "
@@ -253,7 +450,8 @@ def _write_report(path: Path, ds: EngineDataset, results: dict, timings: dict,
                 f"{sig[0]:.3f} / {sig[1]:.3f} / {sig[2]:.3f}, i.e. "
                 + " / ".join(f"{a * b / 2:.3g}" for a, b in zip(
                     sig, ds.out_scaler.hi - ds.out_scaler.lo, strict=True))
-                + " N.m / rad/s / - in physical units." if sig else ""))
+                + " N.m / rad/s / - in physical units: 40-60 % of each signal's RMS (5 dB is "
+                "a power ratio of 3.2)." if sig else ""))
     L.append("")
     L.append("## MAPE [%] on the 50 validation samples (the paper's Table 2 basis)")
     L.append("")
@@ -262,20 +460,21 @@ def _write_report(path: Path, ds: EngineDataset, results: dict, timings: dict,
     rows += [("RBF, pure eq. (15) LW*phi", results["rbf_eq15"]["validation"], None),
              ("MLP, paper GD lr 0.1", results["mlp_paper_gd"]["validation"], None),
              ("Elman, paper GD lr 0.01", results["elman_paper_gd"]["validation"], None),
-             ("persistence n(t+1)=n(t)", results["persistence"]["validation"], None)]
+             ("persistence n(t+1)=n(t)", results["persistence"]["validation"], None),
+             ("controller's RBF (`rbf_engine.npz`, other data)",
+              results["controller_on_paper"]["validation"], None)]
     L += _table(rows)
     L.append("")
     L.append(f"## MAPE [%] on the independent test set ({ds.p_test_eval.shape[0]} samples)")
     L.append("")
-    L += _table([(n, results[k]["test"], p) for (n, _, p), k in zip(
-        rows, ("mlp", "rbf", "elman", "rbf_eq15", "mlp_paper_gd", "elman_paper_gd",
-               "persistence"), strict=True)])
+    names = ("mlp", "rbf", "elman", "rbf_eq15", "mlp_paper_gd", "elman_paper_gd",
+             "persistence", "controller_on_paper")
+    L += _table([(n, results[k]["test"], p) for (n, _, p), k in zip(rows, names, strict=True)])
     L.append("")
     L.append("Normalised mean absolute error, 100 mean|p - p_hat| / (max - min of p over the "
              "1000 samples) [%], which unlike MAPE does not blow up where the brake torque is "
              "near zero (idle, decelerations):")
     L.append("")
-    names = ("mlp", "rbf", "elman", "rbf_eq15", "mlp_paper_gd", "elman_paper_gd", "persistence")
     L.append("| network | validation torque / speed / AFR | test torque / speed / AFR |")
     L.append("|---|---|---|")
     for (n, _, _), k in zip(rows, names, strict=True):
@@ -283,7 +482,11 @@ def _write_report(path: Path, ds: EngineDataset, results: dict, timings: dict,
         L.append(f"| {n} | {_fmt(v['torque'])} / {_fmt(v['speed'])} / {_fmt(v['afr'])} | "
                  f"{_fmt(t['torque'])} / {_fmt(t['speed'])} / {_fmt(t['afr'])} |")
     L.append("")
-    L.append("## Targets")
+    L.append("The controller's RBF is trained on a different region (n >= 150 rad/s up to "
+             "~110 kgf, lambda 0.72-1.15): the paper's data reach 650 rad/s and lambda 1.45, "
+             "where it extrapolates; its row is for orientation, not a Table-2 entry.")
+    L.append("")
+    L.append("## Targets (Table 2)")
     L.append("")
     rv = results["rbf"]["validation"]
     misses = [(lab, rv[lab], p) for lab, p in zip(OUTPUT_LABELS, PAPER_TABLE2["rbf"], strict=True)
@@ -337,10 +540,12 @@ def _write_report(path: Path, ds: EngineDataset, results: dict, timings: dict,
     L.append(f"- Training time, all three default trainers: {timings['total_default']:.1f} s "
              f"(RBF {timings['rbf']:.1f} s, MLP {timings['mlp']:.1f} s, Elman "
              f"{timings['elman']:.1f} s; target <= 120 s). Paper-setting variants: "
-             f"{timings['variants']:.1f} s. Data generation: {timings['data']:.1f} s.")
+             f"{timings['variants']:.1f} s. Data generation: {timings['data']:.1f} s. "
+             f"Controller's RBF: data {timings['controller_data']:.1f} s, training "
+             f"{timings['controller']:.1f} s.")
     L.append("")
     if sensitivity:
-        L.append("## Noise sensitivity (RBF default trainer, same data, other SNR)")
+        L.append("## Noise sensitivity (Table-2 RBF trainer, same data, other SNR)")
         L.append("")
         L.append("| SNR [dB] | validation torque / speed / AFR | test torque / speed / AFR |")
         L.append("|---|---|---|")
@@ -349,13 +554,217 @@ def _write_report(path: Path, ds: EngineDataset, results: dict, timings: dict,
             L.append(f"| {row['snr_db']:g} | {v['torque']:.2f} / {v['speed']:.2f} / "
                      f"{v['afr']:.2f} | {t['torque']:.2f} / {t['speed']:.2f} / {t['afr']:.2f} |")
         L.append("")
+
+    # ------------------------------------------------------------ the controller's model
+    cs = cds.summary()
+    L.append("## The controller's model (`rbf_engine.npz`)")
+    L.append("")
+    L.append("The AMPC does not use the network's one-step prediction alone: A and B of eqs. "
+             "(22)-(23) come from its Jacobian, and the QP optimises on the step response "
+             "C S_j B they imply. A Table-2-style MAPE says little about that; what matters is "
+             "the Jacobian where the closed loop runs, and the closed loop itself. Both are "
+             "measured below.")
+    L.append("")
+    L.append("**Data** (`DataConfig` = `dfls_ros.models.train.CONTROLLER_DATA`, seed "
+             f"{ccfg.seed}): excitation `{ccfg.mode}` (`data.py::excite_ramps`): equilibria "
+             f"drawn with TPS uniform in {ccfg.tps_band[0]:g}-{ccfg.tps_band[1]:g} % (idle "
+             "7.9 kgf at 5 %, ~110 kgf at 45 %) and the fuel of a target lambda uniform in "
+             f"{ccfg.lambda_band[0]:g}-{ccfg.lambda_band[1]:g} (clamped to the fuel limits: "
+             "near idle only rich mixtures are reachable); both inputs ramp to each new "
+             f"equilibrium at 25-100 % of {ccfg.ramp_rate:g} %TPS/s, which then holds "
+             f"{ccfg.hold_s[0]:g}-{ccfg.hold_s[1]:g} s; a multiplicative dither of +/-"
+             f"{100 * ccfg.dither[0]:g} % on TPS and +/-{100 * ccfg.dither[1]:g} % on fuel "
+             f"(probability {ccfg.p_dither:g}, levels held {ccfg.dither_hold_s[0]:g}-"
+             f"{ccfg.dither_hold_s[1]:g} s) gives the off-equilibrium throttle/fuel/speed "
+             "combinations of an accelerating closed loop. "
+             f"{ccfg.n_samples} samples ({ccfg.n_samples * ccfg.dt / 60:.1f} min of bench time) "
+             f"in one trajectory, the first {ccfg.n_train} train, the last "
+             f"{ccfg.n_samples - ccfg.n_train} validate; test: {ccfg.n_test_traj} fresh "
+             f"trajectories of {ccfg.test_len} samples (seed {ccfg.resolved_test_seed()}).")
+    rng_c = ", ".join(f"{n} {lo:.4g}..{hi:.4g}" for n, lo, hi in zip(
+        ("TPS", "m_fi", "n", "lambda"), cs["h_min"], cs["h_max"], strict=True))
+    L.append(f"Ranges: {rng_c}; torque {cs['p_min'][0]:.3g}..{cs['p_max'][0]:.3g} N.m (the "
+             "negative values are decelerations: the fan's inertia drives the engine). The "
+             "take-off closed loop runs at n 173-490 rad/s, TPS 8-37 %, lambda 0.82-1.0; the "
+             f"Table-2 data start at n {s['h_min'][2]:.0f} rad/s and TPS {s['h_min'][0]:.0f} %: "
+             "the idle end of the take-off was outside them.")
+    L.append("")
+    cm = cds.noise_sigma.get("measured")
+    snr_eq = ""
+    if cm:
+        y = cds.out_scaler.transform(cds.p_train)
+        p_sig = np.mean(y * y, axis=0)
+        with np.errstate(divide="ignore"):
+            db = 10.0 * np.log10(p_sig / np.maximum(np.asarray(cm) ** 2, 1e-300))
+        snr_eq = (" (in the paper's SNR definition: " + " / ".join(f"{v:.0f}" for v in db)
+                  + " dB on torque / speed / lambda)")
+    L.append(f"**Noise**: `noise_on='{ccfg.noise_on}'`, std {ccfg.noise_std:g} on the "
+             f"normalised [-1, 1] scale{snr_eq}, added to the logged torque, speed and lambda "
+             "series before the pairs are formed, so n(t+1), lambda(t+1) of one pair and "
+             "n(t), lambda(t) of the next carry the same reading, as in a bench log; TPS and "
+             "fuel are the commands, known exactly. This is the noise `dfls-sim` puts on its "
+             "measurements (N(0, 0.005) on the normalised scale) applied to every measured "
+             "engine channel. Why not 5 dB: in the report's SNR definition 5 dB is a noise std "
+             "of ~56 % of each signal's RMS (79 rad/s on a one-step speed change of a few "
+             "rad/s), so the speed row of the Jacobian is learned as pure persistence "
+             "(dn(t+1)/dTPS ~ 0, table below) and the thrust, a function of speed, loses its "
+             "input authority in the LPV model. Why noise on the outputs and measured inputs "
+             "and not on all inputs at a set SNR: noise on the regressors biases least squares "
+             "towards zero gain (errors in variables); at 20 dB on the inputs the AMPC diverges "
+             "(study table).")
+    L.append("")
+    cv, ct = results["controller"]["nmae_validation"], results["controller"]["nmae_test"]
+    mv, mt = results["controller"]["validation"], results["controller"]["test"]
+    pv, pt_ = results["rbf_on_controller"]["nmae_validation"], results["rbf_on_controller"][
+        "nmae_test"]
+    L.append("| model | on the controller's data: validation NMAE torque / speed / AFR [%] | "
+             "test NMAE [%] | validation MAPE [%] | test MAPE [%] |")
+    L.append("|---|---|---|---|---|")
+    L.append(f"| controller's RBF | {cv['torque']:.2f} / {cv['speed']:.2f} / {cv['afr']:.2f} | "
+             f"{ct['torque']:.2f} / {ct['speed']:.2f} / {ct['afr']:.2f} | "
+             f"{mv['torque']:.2f} / {mv['speed']:.2f} / {mv['afr']:.2f} | "
+             f"{mt['torque']:.2f} / {mt['speed']:.2f} / {mt['afr']:.2f} |")
+    qv, qt = results["rbf_on_controller"]["validation"], results["rbf_on_controller"]["test"]
+    L.append(f"| Table-2 RBF (5 dB, paper data) | {pv['torque']:.2f} / {pv['speed']:.2f} / "
+             f"{pv['afr']:.2f} | {pt_['torque']:.2f} / {pt_['speed']:.2f} / {pt_['afr']:.2f} | "
+             f"{qv['torque']:.2f} / {qv['speed']:.2f} / {qv['afr']:.2f} | "
+             f"{qt['torque']:.2f} / {qt['speed']:.2f} / {qt['afr']:.2f} |")
+    L.append("")
+    L.append("(The torque MAPE on these data is dominated by the samples near zero torque of the "
+             "decelerations; NMAE is relative to the torque range.)")
+    L.append("")
+    if lpv is not None:
+        L.append("### Jacobian vs the plant along the take-off closed loop")
+        L.append("")
+        L.append("`dfls_ros/models/lpv_check.py`: the closed loop of the successive-"
+                 "linearisation MPC (`sl-mpc`, the plant's own Jacobian, seed 0) on the "
+                 f"take-off profile, {len(lpv['t'])} points every 0.5 s from t = 2 s; at each, "
+                 "central finite differences of the plant's one-step map h -> p (the plant's "
+                 "hidden states held) against the associated network at the AMPC's "
+                 "linearisation point h = [u(t-1), n(t), lambda(t)]. Entries plant / Table-2 "
+                 "RBF / controller's RBF:")
+        L.append("")
+        L += _jac_table(lpv)
+        L.append("")
+        L.append("\\* lambda(t) is not a plant state (air over fuel at the ports): its column "
+                 "is taken along the wall-film mass (the one slow fuel state, tau_f = 0.25 s) "
+                 "with the fast delay chain at its quasi-steady value. Along the fast fuel path "
+                 "alone the plant's dlambda(t+1)/dlambda(t) is ~0; a 3-state model consistent "
+                 "with held inputs needs a value in between, so this column has no unique "
+                 "'true' value; the step response below is the unambiguous test.")
+        L.append("")
+        rows_j = [("Table-2 RBF (5 dB)", lpv["rbf"]), ("controller's RBF", lpv["controller"])]
+        L.append("| model | one-step prediction MAE Q / n / lambda along the loop | median "
+                 "relative Jacobian error, B = d[Q, n, lambda]/d[TPS, m_fi] | step-response "
+                 "error, speed C (median / max) | step-response error, power C |")
+        L.append("|---|---|---|---|---|")
+        for name, r in rows_j:
+            b = r["jac_rel_err"][:, :2]
+            L.append(f"| {name} | {r['pred_mae'][0]:.2f} N.m / {r['pred_mae'][1]:.2f} rad/s / "
+                     f"{r['pred_mae'][2]:.4f} | "
+                     + ", ".join(f"{v:.2f}" for v in b.T.ravel())
+                     + f" | {r['G_err']['speed'][0]:.2f} / {r['G_err']['speed'][1]:.2f} | "
+                     f"{r['G_err']['power'][0]:.2f} / {r['G_err']['power'][1]:.2f} |")
+        L.append("")
+        pm = lpv["plant"]["power_map_err_pct"]
+        L.append("Step-response error: || G_model - G_plant || / || G_plant || (Frobenius, on "
+                 "the scaled signals of `config/ampc.yaml`) of d[thrust, lambda](t+j)/d[TPS, "
+                 "m_fi], j = 1..8, the blocks of the QP's G matrix, with the fan-speed C "
+                 "(`output_map: speed`, thrust = T_DF(n / gear), the plant's own relation) or the "
+                 "paper's power-matched C (`output_map: power`, thrust = T_DF(Q_eng omega)). "
+                 "The power map is wrong whenever the shaft accelerates: along this loop it "
+                 f"overstates the thrust by up to {pm.max():.0f} % (median "
+                 f"{np.median(np.abs(pm)):.1f} %), because the torque that accelerates the "
+                 "inertia is credited to the fan. So even a perfect engine network has a large "
+                 "step-response error with the power C, while with the speed C the controller's "
+                 "RBF matches the plant's step response to a few per cent. The B relative "
+                 "errors are listed column-wise (dQ/dTPS, dn/dTPS, dlambda/dTPS, dQ/dm_fi, "
+                 "dn/dm_fi, dlambda/dm_fi); entries whose plant value is near zero (dn/dm_fi "
+                 "at lambda 0.82, the power peak) have large relative errors of no "
+                 "consequence.")
+        L.append("")
+    if closed is not None:
+        L.append("### Closed loop (the quantity that matters)")
+        L.append("")
+        L.append("`dfls-sim --profile takeoff_preparation --controller ampc --seed N` (N = "
+                 "0..9), noise N(0, 0.005) on the normalised thrust and lambda measurements, "
+                 "current `config/ampc.yaml` ("
+                 + ", ".join(f"{k} `{v}`" for k, v in closed["config"].items())
+                 + "); envelope of the per-seed min/max after 2 s:")
+        L.append("")
+        L.append("| model in the AMPC | thrust rel. error [%] | AFR rel. error [%] | diverged |")
+        L.append("|---|---|---|---|")
+        L.append("| paper's AMPC (figs. 23-24) | -3.50 .. +1.00 | -2.10 .. +2.20 | - |")
+        L.append("| issue-4 target | -2.00 .. +2.00 | -1.50 .. +1.50 | - |")
+        for key, name in (("rbf", "Table-2 RBF (`rbf_paper_engine.npz`, 5 dB)"),
+                          ("controller", "**controller's RBF (`rbf_engine.npz`)**"),
+                          ("sl-mpc", "*sl-mpc: the plant's own Jacobian (no network)*")):
+            if key in closed:
+                L.append(f"| {name} | {_rng(closed[key])} |")
+        L.append("")
+        c, r, sl = closed["controller"], closed["rbf"], closed["sl-mpc"]
+        afr_ok = max(abs(v) for v in c["afr_rel_err_pct"]) <= 1.5
+        thr_ok = max(abs(v) for v in c["thrust_rel_err_pct"]) <= 2.0
+        L.append(f"With the controller's RBF the AFR error is {c['afr_rel_err_pct'][0]:+.2f} .. "
+                 f"{c['afr_rel_err_pct'][1]:+.2f} % (target +/-1.5 %: "
+                 f"{'met' if afr_ok else 'missed'}; {r['afr_rel_err_pct'][0]:+.2f} .. "
+                 f"{r['afr_rel_err_pct'][1]:+.2f} % with the Table-2 RBF in the same AMPC). "
+                 f"The thrust error, {c['thrust_rel_err_pct'][0]:+.2f} .. "
+                 f"{c['thrust_rel_err_pct'][1]:+.2f} %, "
+                 + ("meets the +/-2 % target." if thr_ok else
+                    "**misses the +/-2 % target**, by as much as the MPC on the plant's own "
+                    f"Jacobian (`sl-mpc`, {sl['thrust_rel_err_pct'][0]:+.2f} .. "
+                    f"{sl['thrust_rel_err_pct'][1]:+.2f} %): the peak at the ramp start "
+                    "(10-13 kgf, t = 2.3-2.8 s) and the dip when lambda starts to move "
+                    "(t = 15.2 s) are there with the exact Jacobian too, so they are not the "
+                    "model's; they come from the cost with the paper's Nc = 3 (input held "
+                    "after 3 moves while the reference accelerates; docs/control_report.md). "
+                    "The horizon departures in the variants table below narrow it for both "
+                    "alike."))
+        L.append("")
+    if study is not None:
+        L.append("### What made the difference (measured)")
+        L.append("")
+        L += _study_lines(study)
+        L.append("")
+        L.append("Reading:")
+        L.append("")
+        L.append("1. **Excitation first.** The Table-2 data (staircases over the whole envelope "
+                 "with an envelope guard) never reach the idle end of the take-off (n 173 "
+                 "rad/s, TPS 8 %; they start at 230 rad/s, 14 %): with sensor-level noise "
+                 "instead of 5 dB the same 1000 samples still give a poor model (AFR -25 %, it "
+                 "extrapolates at idle). The ramps excitation of the operating region is what "
+                 "makes the Jacobian right.")
+        L.append("2. **Noise second.** With the ramps data, 5 dB on the targets still leaves the "
+                 "speed row at persistence (the AMPC with the network's own speed row fails, "
+                 "last column; the shaft row of `config/ampc.yaml` masks it), 20 dB is "
+                 "usable, sensor-level noise (0.005 or 0.02) is as good as noise-free. Noise "
+                 "on the regressors at a set SNR (20 dB on the inputs) makes the AMPC diverge: "
+                 "errors in variables bias the least-squares gains.")
+        L.append("3. **Samples third.** With 1000 samples (the paper's number) one data seed "
+                 "of five misses the AFR bound (seed 1, -1.88 %) and two have step-response "
+                 "errors of 0.44 and 0.28 somewhere along the loop: not reliable. 2000 samples "
+                 "are consistent over all 5 data seeds (max error <= 0.09, AFR within "
+                 "+/-0.9 %), 3000 add nothing: the controller's file uses 2000 (3.3 min of "
+                 "bench time).")
+        L.append("4. With the controller's RBF the paper's own structure for the speed row works "
+                 "(`ampc-speed-network` = `ampc`), and the AMPC without the disturbance "
+                 "estimator has no model bias left to remove (`ampc-noest`). The paper's "
+                 "power-matched C diverges with either network (`ampc-power`, `ampc-paper`): "
+                 "that is the output map, not the engine model.")
+        L.append("")
     L.append("## Networks and trainers")
     L.append("")
-    L.append(f"- RBF (`rbf_engine.npz`): {json.dumps(RBF_SETTINGS)}; chosen ridge per output "
+    L.append(f"- RBF (`rbf_paper_engine.npz`, Table 2; the same trainer for `rbf_engine.npz`): "
+             f"{json.dumps(RBF_SETTINGS)}; chosen ridge per output "
              f"{results['rbf']['meta'].get('ridge')}, LM "
              f"{results['rbf']['meta'].get('lm_iterations')}"
              f" iterations (best {results['rbf']['meta'].get('lm_best_iteration')}, stop "
-             f"{results['rbf']['meta'].get('lm_stop')}).")
+             f"{results['rbf']['meta'].get('lm_stop')}). Controller's RBF: ridge "
+             f"{results['controller']['meta'].get('ridge')}, LM "
+             f"{results['controller']['meta'].get('lm_iterations')} iterations (best "
+             f"{results['controller']['meta'].get('lm_best_iteration')}, stop "
+             f"{results['controller']['meta'].get('lm_stop')}).")
     L.append(f"- MLP (`mlp_engine.npz`): {json.dumps(MLP_SETTINGS)}.")
     L.append(f"- Elman (`elman_engine.npz`): {json.dumps(ELMAN_SETTINGS)}; epochs run "
              f"{results['elman']['meta'].get('epochs')}.")
@@ -385,26 +794,66 @@ def _write_report(path: Path, ds: EngineDataset, results: dict, timings: dict,
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="dfls-train",
-        description="Generate plant data, train the RBF/MLP/Elman engine networks, write the "
-                    "model files, the report and figures (paper section 3).",
+        description="Generate plant data, train the RBF/MLP/Elman engine networks (Table 2) and "
+                    "the controller's RBF, write the model files, the report and figures "
+                    "(paper sections 3, 4.2).",
     )
     ap.add_argument("--seed", type=int, default=0, help="data, noise and training seed (0)")
     ap.add_argument("--snr-db", type=float, default=5.0,
-                    help="SNR of the training-sample noise in dB (paper 5; 'inf' = none)")
+                    help="SNR of the Table-2 training-sample noise in dB (paper 5; 'inf' = none)")
     ap.add_argument("--noise-on", choices=("outputs", "inputs", "both"), default="outputs",
-                    help="which normalised training signals get the noise (outputs)")
+                    help="which normalised Table-2 training signals get the noise (outputs)")
     ap.add_argument("--out-dir", type=Path, default=None,
                     help="model directory (default config/models; with --quick: not written)")
     ap.add_argument("--report", type=Path, default=None,
                     help="markdown report (default docs/models_report.md; --quick: none)")
     ap.add_argument("--figures-dir", type=Path, default=None,
                     help="figure directory (default: docs/figures next to the report)")
+    ap.add_argument("--study", type=Path, default=None,
+                    help="JSON of `python -m dfls_ros.models.study` to include in the report "
+                         "(default docs/figures/models_controller_study.json if present)")
+    ap.add_argument("--no-closed-loop", action="store_true",
+                    help="skip the Jacobian-vs-plant check and the 10-seed AMPC runs")
     ap.add_argument("--json", action="store_true", help="print the MAPE tables as JSON")
     ap.add_argument("--quick", action="store_true",
-                    help="smoke run: short test set, fewer epochs, no sensitivity sweep, no "
-                         "figures; writes models/report only where given explicitly")
+                    help="smoke run: short test sets, fewer epochs, no sensitivity sweep, no "
+                         "figures, no closed loop; writes models/report only where given "
+                         "explicitly")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
+
+
+def _closed_loop(models: dict[str, EngineModel]) -> dict[str, Any]:
+    """AMPC with each RBF, and sl-mpc, on the take-off profile over 10 noise seeds."""
+    from dfls_ros.control.ampc import load_ampc_config
+    from dfls_ros.models.study import closed_loop_10
+
+    cfg = load_ampc_config()
+    out: dict[str, Any] = {"config": {
+        "output_map": cfg.output_map, "speed_row": getattr(cfg, "speed_row", "network"),
+        "N2": cfg.mpc.n2, "Nc": cfg.mpc.nc,
+        "thrust_error": getattr(cfg.mpc, "thrust_error", "absolute")}}
+    for key, m in models.items():
+        out[key] = closed_loop_10(m, ampc_config=cfg)
+    out["sl-mpc"] = closed_loop_10(None, "sl-mpc", ampc_config=cfg)
+    return out
+
+
+def _lpv_check(models: dict[str, EngineModel]) -> dict[str, Any]:
+    """lpv_check.compare plus the 8-step step responses of each model (for the figure)."""
+    from dfls_ros.models.lpv_check import closed_loop_points, compare, model_step_response
+    from dfls_ros.plant import DFLSPlant, DuctedFan
+
+    pts = closed_loop_points()
+    res = compare(models, pts)
+    plant = DFLSPlant()
+    fan = DuctedFan(plant.params)
+    gear = float(plant.params.transmission.gear_ratio)
+    for key, m in models.items():
+        for cmap in ("speed", "power"):
+            res[key][f"G8_{cmap}"] = np.array([
+                model_step_response(m, pt.x, pt.u_prev, cmap, fan, gear)[-1] for pt in pts])
+    return res
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -421,17 +870,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         None if args.quick else root / "docs" / "models_report.md")
     fig_dir = args.figures_dir if args.figures_dir is not None else (
         report.parent / "figures" if report is not None else None)
+    study_path = args.study if args.study is not None else (
+        root / "docs" / "figures" / "models_controller_study.json")
+    study = (json.loads(study_path.read_text())
+             if report is not None and study_path.is_file() else None)
+    closed_loop = not (args.quick or args.no_closed_loop)
 
     cfg = DataConfig(seed=args.seed, snr_db=args.snr_db, noise_on=args.noise_on)
+    ccfg = controller_data_config(args.seed)
     if args.quick:
         cfg.n_test_traj, cfg.test_len = 1, 100
+        ccfg.n_test_traj, ccfg.test_len = 1, 100
     elman_set = dict(ELMAN_SETTINGS)
     variants = {k: (kind, dict(v)) for k, (kind, v) in PAPER_VARIANTS.items()}
     if args.quick:
         elman_set["max_epochs"] = 150
         variants["mlp_paper_gd"][1]["max_epochs"] = 200
         variants["elman_paper_gd"][1]["max_epochs"] = 100
-    steps = ["data", "rbf", "mlp", "elman", *variants] + ([] if args.quick else ["sensitivity"])
+    steps = (["data", "controller data", "rbf", "mlp", "elman", "controller", *variants]
+             + ([] if args.quick else ["sensitivity"])
+             + (["jacobian check", "closed loop"] if closed_loop else []))
     bar = tqdm(total=len(steps), desc="dfls-train", unit="step", disable=args.no_progress,
                file=sys.stderr)
     timings: dict[str, float] = {}
@@ -442,21 +900,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     ds = generate_dataset(plant_factory, cfg)
     timings["data"] = time.perf_counter() - t0
     bar.update()
+    bar.set_postfix_str("controller data")
+    t0 = time.perf_counter()
+    cds = generate_dataset(plant_factory, ccfg)
+    timings["controller_data"] = time.perf_counter() - t0
+    bar.update()
 
     models: dict[str, EngineModel] = {}
-    for kind in ("rbf", "mlp", "elman"):
-        bar.set_postfix_str(f"training {kind}")
+    for role in ("rbf", "mlp", "elman", "controller"):
+        kind = MODEL_FILES[role][0]
+        bar.set_postfix_str(f"training {role}")
         t0 = time.perf_counter()
         settings = elman_set if kind == "elman" else DEFAULTS[kind]
-        m = train_network(kind, ds, args.seed, settings)
-        timings[kind] = time.perf_counter() - t0
-        models[kind] = m
-        results[kind] = evaluate(m, ds)
-        results[kind]["meta"] = m.meta.get("training", {})
-        m.meta["mape_percent"] = {"validation": results[kind]["validation"],
-                                  "test": results[kind]["test"]}
+        data = cds if role == "controller" else ds
+        m = train_network(kind, data, args.seed, settings,
+                          role="controller" if role == "controller" else "table2")
+        timings[role] = time.perf_counter() - t0
+        models[role] = m
+        results[role] = evaluate(m, data)
+        results[role]["meta"] = m.meta.get("training", {})
+        m.meta["mape_percent"] = {"validation": results[role]["validation"],
+                                  "test": results[role]["test"]}
         bar.update()
     timings["total_default"] = timings["rbf"] + timings["mlp"] + timings["elman"]
+    results["controller_on_paper"] = evaluate(models["controller"], ds)
+    results["rbf_on_controller"] = evaluate(models["rbf"], cds)
     t_var = time.perf_counter()
     for name, (kind, settings) in variants.items():
         bar.set_postfix_str(f"training {name}")
@@ -478,22 +946,43 @@ def main(argv: Sequence[str] | None = None) -> int:
             r = evaluate(train_network("rbf", d2, args.seed), d2)
             sensitivity.append({"snr_db": snr, "validation": r["validation"], "test": r["test"]})
         bar.update()
+    lpv = closed = None
+    if closed_loop:
+        rbfs = {"rbf": models["rbf"], "controller": models["controller"]}
+        bar.set_postfix_str("jacobian vs plant")
+        t0 = time.perf_counter()
+        lpv = _lpv_check(rbfs)
+        timings["lpv_check"] = time.perf_counter() - t0
+        bar.update()
+        bar.set_postfix_str("closed loop, 10 seeds")
+        t0 = time.perf_counter()
+        closed = _closed_loop(rbfs)
+        timings["closed_loop"] = time.perf_counter() - t0
+        bar.update()
     bar.close()
 
     files: dict[str, Path] = {}
     if out_dir is not None:
-        for kind, m in models.items():
-            files[kind] = m.save(Path(out_dir) / f"{kind}_engine.npz")
+        for role, (_, fname) in MODEL_FILES.items():
+            files[role] = models[role].save(Path(out_dir) / fname)
     figures: list[Path] = []
     if fig_dir is not None and not args.quick:
         figures = _figures(ds, results, Path(fig_dir))
+        figures += _controller_figures(cds, results, lpv, Path(fig_dir))
     if report is not None:
-        _write_report(Path(report), ds, results, timings, sensitivity, figures, args, files)
+        _write_report(Path(report), ds, cds, results, timings, sensitivity, figures, args,
+                      files, lpv, closed, study)
+
+    def _lpv_json(r: dict) -> dict:
+        return {"pred_mae": np.asarray(r["pred_mae"]).tolist(),
+                "jac_rel_err": np.asarray(r["jac_rel_err"]).tolist(), "G_err": r["G_err"]}
 
     table = {
         "seed": args.seed,
         "snr_db": args.snr_db,
         "noise_on": args.noise_on,
+        "controller_data": {k: (list(v) if isinstance(v, tuple) else v)
+                            for k, v in CONTROLLER_DATA.items()},
         "paper_table2": {k: dict(zip(OUTPUT_LABELS, v, strict=True))
                          for k, v in PAPER_TABLE2.items()},
         "validation": {k: r["validation"] for k, r in results.items()},
@@ -502,6 +991,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "nmae_test": {k: r["nmae_test"] for k, r in results.items()},
         "train_time_s": {k: round(v, 3) for k, v in timings.items()},
         "sensitivity_rbf": sensitivity,
+        "jacobian_vs_plant": ({k: _lpv_json(lpv[k]) for k in ("rbf", "controller")}
+                              if lpv is not None else None),
+        "closed_loop": closed,
         "files": {k: str(v) for k, v in files.items()},
     }
     if args.json:
@@ -511,8 +1003,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"MAPE [%] on {split}: torque / speed / AFR")
             for k, r in results.items():
                 v = r[split]
-                print(f"  {k:16s} {_fmt(v['torque']):>6} {_fmt(v['speed']):>6} "
+                print(f"  {k:20s} {_fmt(v['torque']):>6} {_fmt(v['speed']):>6} "
                       f"{_fmt(v['afr']):>6}")
+        if closed is not None:
+            for k in ("rbf", "controller", "sl-mpc"):
+                print(f"closed loop {k:10s} thrust / AFR / diverged: {_rng(closed[k])}")
     return 0
 
 
@@ -520,15 +1015,9 @@ def _renoise(ds: EngineDataset, cfg: DataConfig) -> EngineDataset:
     """The same clean data with the training-sample noise redrawn at ``cfg.snr_db``."""
     from dataclasses import replace
 
-    from dfls_ros.models.data import add_noise
+    from dfls_ros.models.data import training_noise
 
-    z = ds.in_scaler.transform(ds.h_train)
-    y = ds.out_scaler.transform(ds.p_train)
-    nrng = np.random.default_rng([cfg.seed, 5])
-    if cfg.noise_on in ("outputs", "both"):
-        y, _ = add_noise(y, cfg.snr_db, nrng)
-    if cfg.noise_on in ("inputs", "both"):
-        z, _ = add_noise(z, cfg.snr_db, nrng)
+    z, y, _ = training_noise(ds.h_train, ds.p_train, ds.in_scaler, ds.out_scaler, cfg)
     return replace(ds, config=cfg, z_train=z, y_train=y)
 
 
