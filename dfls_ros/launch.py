@@ -441,6 +441,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             if args.bench == "device":
                 _call_trigger(monitor, executor, children, "/bench_driver/arm")
             _call_trigger(monitor, executor, children, "/reference_profile/start")
+        if data.profile_start_ns is None and (sim or composed):
+            data.profile_start_ns = 0  # lockstep profiles start at sim time 0 (autostart)
+        elif data.profile_start_ns is None:  # the latched start may still be on its way
+            data.profile_start_ns = monitor.get_clock().now().nanoseconds
         wall0 = time.monotonic()
         _run_until(monitor, executor, children, data, duration, sim, args, wall0)
     finally:
@@ -588,8 +592,10 @@ def _run_until(monitor, executor, children, data: RunData, duration: float, sim:
             _check_children(children)
             if data.profile_start_ns is None:
                 elapsed = 0.0
-            elif sim:
-                elapsed = (data.clock_ns - data.profile_start_ns) * 1e-9
+            elif sim:  # sim time as far as any stream has got (the clock or the samples)
+                newest = max(data.clock_ns, data.truth[-1][0] if data.truth else 0,
+                             max(data.thrust_meas, default=0))
+                elapsed = (newest - data.profile_start_ns) * 1e-9
             else:
                 elapsed = time.monotonic() - wall0
             if bar is not None:  # update() honours tqdm's mininterval (no flood in logs)
@@ -600,7 +606,10 @@ def _run_until(monitor, executor, children, data: RunData, duration: float, sim:
                 data.wall_run_s = time.monotonic() - wall0  # the run itself, not the drain
                 break
             if time.monotonic() > limit:
-                raise LaunchError("the run took far longer than its duration; stopping")
+                raise LaunchError(
+                    f"the run took far longer than its duration; stopping (clock at "
+                    f"{data.clock_ns * 1e-9:.2f} s, profile start {data.profile_start_ns}, "
+                    f"{len(data.truth)} samples)")
         # let the last messages arrive: until the truth (or thrust) stream reaches the end of
         # the run, bounded (a fast sim-time run may still be in the middleware's queues)
         end_ns = (data.profile_start_ns or 0) + int((duration - 0.06) * 1e9)
