@@ -22,9 +22,12 @@ mpc:
   dt: 0.1                            # s, control period = network sampling interval
   n1: 1
   n2: 8
-  nc: 3
+  nc: 8                              # paper: 3. Measured over 10 seeds (docs/control_report.md):
+                                     # Nc 3 / xi 0.5 give thrust -3.2 .. +5.2 %, the input held
+                                     # after 3 moves lags the accelerating reference; Nc 8 /
+                                     # xi 0.25 give -1.4 .. +1.7 % (AFR -0.5 .. +0.5 %)
   epsilon: 0.8                       # weight on scaled output tracking errors, eq. (16)
-  xi: 0.5                            # weight on scaled input increments, eq. (16)
+  xi: 0.25                           # weight on scaled input increments, eq. (16); paper: 0.5
   output_weights: [1.0, 1.0]         # [thrust, lambda] inside epsilon (paper: equal)
   input_weights: [1.0, 4.0]          # [TPS, fuel] inside xi (paper: equal); 4 on fuel moves
                                      # keeps the lambda loop stable where the network's fuel

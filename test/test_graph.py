@@ -23,8 +23,8 @@ IDLE = (0.05, 0.0011)  # throttle fraction, fuel kg/s on the wire
 #: issue 4 / 7 targets for the AMPC on the paper profile (true output vs reference, after 2 s)
 THRUST_BOUND_PCT = 2.0
 AFR_BOUND_PCT = 1.5
-#: what the graph must keep doing: the measured ranges (graph -2.6 .. +4.4 % and
-#: -1.5 .. +4.3 %; offline over 10 seeds -2.2 .. +5.6 % and -0.9 .. +3.7 %) with a margin
+#: looser bounds the graph must never leave (the paper's Nc = 3 setting measured -3.2 .. +5.2 %
+#: thrust offline; the shipped Nc = 8 setting -1.4 .. +1.7 %, through the graph -1.4 .. +0.6 %)
 REGRESSION_THRUST_PCT = (-4.0, 7.0)
 REGRESSION_AFR_PCT = (-3.0, 6.0)
 
@@ -86,8 +86,6 @@ def test_sim_time_runs_are_repeatable_and_track(sim_time_runs) -> None:
     assert lo <= m0["afr_rel_err_pct"]["min"] and m0["afr_rel_err_pct"]["max"] <= hi
 
 
-@pytest.mark.xfail(reason="issue 4/7 target not met yet (ramp start at idle, lambda ramp): "
-                          "see docs/control_report.md", strict=True)
 def test_sim_time_run_meets_the_issue_target(sim_time_runs) -> None:
     m0 = sim_time_runs[0][0]
     assert abs(m0["thrust_rel_err_pct"]["min"]) <= THRUST_BOUND_PCT

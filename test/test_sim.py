@@ -41,9 +41,6 @@ def test_paper_profile_closed_loop(rbf, seed):
 
 
 @needs_model
-@pytest.mark.xfail(reason="issue 4 target not met yet: the ramp start (idle, outside the "
-                          "network's training data) and the lambda 0.82->1.0 ramp exceed it; "
-                          "see docs/control_report.md", strict=True)
 def test_paper_profile_meets_issue_targets(rbf):
     m = run_closed_loop("takeoff_preparation", "ampc", 0, engine_model=rbf).metrics
     assert -2.0 <= m["thrust_rel_err_pct"]["min"] and m["thrust_rel_err_pct"]["max"] <= 2.0
