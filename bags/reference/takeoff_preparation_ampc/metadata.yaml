@@ -428,5 +428,5 @@ rosbag2_bagfile_information:
     seed: '0'
     plant_params: nominal
     mode: sim_time
-    package_version: 0.1.0+1bf480f
+    package_version: 0.1.0+1acb5f5
   ros_distro: jazzy
