@@ -41,8 +41,11 @@ def test_analysis_of_the_reference_bag() -> None:
     summary = json.loads((BAG.parent / (BAG.name + ".summary.json")).read_text())
     assert not m["diverged"] and m["fallbacks"] == 0
     assert m["n_samples"] > 400
-    # the bag's (measured) errors bracket the run's true-output errors plus sensor noise
-    assert m["thrust_rmse_kgf"] == pytest.approx(summary["thrust_rmse_kgf"], rel=0.5)
+    # the bag holds measured thrust: its RMSE is the run's true-output RMSE combined with the
+    # force meter's noise (sigma 3.678 N = 0.375 kgf), sqrt(true^2 + sigma^2)
+    sigma_kgf = 3.678 / 9.80665
+    assert m["thrust_rmse_kgf"] == pytest.approx(
+        math.hypot(summary["thrust_rmse_kgf"], sigma_kgf), rel=0.2)
     assert abs(m["afr_rel_err_pct"]["max"]) < 10.0 and abs(m["thrust_rel_err_pct"]["min"]) < 15.0
     assert math.isfinite(m["step_ms"]["p50"])
 
