@@ -564,9 +564,17 @@ def _start_device(args, env, run_dir: Path, plant_file: str, pdir: Path, u0) -> 
     if args.sim_time:
         raise LaunchError("--bench device runs on the wall clock (a real transport); "
                           "it cannot be combined with --sim-time")
+    def sensor_noise(node: str) -> dict[str, float]:  # the simulated bench's sensor models
+        return yaml.safe_load((config_dir() / f"{node}.yaml").read_text())[node][
+            "ros__parameters"]
+
+    eng, fan = sensor_noise("engine_sim"), sensor_noise("fan_sim")
     device = [sys.executable, "-m", "dfls_ros.drivers.bench_device", "--seed", str(args.seed),
-              "--noise-thrust", "3.678", "--noise-lambda", "0.00145", "--noise-speed", "0.5",
-              "--noise-torque", "0.2", "--noise-pressure", "100"]
+              "--noise-thrust", str(fan["noise_thrust_n"]),
+              "--noise-lambda", str(eng["noise_lambda"]),
+              "--noise-speed", str(eng["noise_speed_rad_s"]),
+              "--noise-torque", str(eng["noise_torque_nm"]),
+              "--noise-pressure", str(eng["noise_pressure_pa"])]
     if plant_file:
         device += ["--plant-params", plant_file]
     driver = node_argv("dfls_ros.drivers.bench_driver", [config_dir() / "bench_driver.yaml"],
