@@ -335,6 +335,15 @@ class _McapFile:
         return self._fh.read(n)
 
     # -- intact path
+    def _register(self, op: int, c: memoryview) -> None:
+        """A Schema or Channel record: add it (a later record with the same id replaces it)."""
+        if op == OP_SCHEMA:
+            s = _parse_schema(c)
+            self.schemas[s.id] = s
+        else:
+            ch = _parse_channel(c)
+            self.channels[ch.id] = ch
+
     def _load_summary(self) -> bool:
         size = self.size
         if size < 8 + 9 + _FOOTER_LEN + 8:
@@ -363,12 +372,8 @@ class _McapFile:
         stats_counts: dict[int, int] | None = None
         try:
             for op, c in _iter_records(summary):
-                if op == OP_SCHEMA:
-                    s = _parse_schema(c)
-                    self.schemas[s.id] = s
-                elif op == OP_CHANNEL:
-                    ch = _parse_channel(c)
-                    self.channels[ch.id] = ch
+                if op in (OP_SCHEMA, OP_CHANNEL):
+                    self._register(op, c)
                 elif op == OP_CHUNK_INDEX:
                     start, end, coff, clen = struct.unpack_from('<QQQQ', c, 0)
                     self.chunks.append(_ChunkRef(self.index, coff, clen, start, end))
@@ -463,21 +468,13 @@ class _McapFile:
                             ref.messages += 1
                             first = lt if first is None else min(first, lt)
                             last = lt if last is None else max(last, lt)
-                        elif iop == OP_SCHEMA:
-                            s = _parse_schema(c)
-                            self.schemas[s.id] = s
-                        elif iop == OP_CHANNEL:
-                            ch = _parse_channel(c)
-                            self.channels[ch.id] = ch
+                        elif iop in (OP_SCHEMA, OP_CHANNEL):
+                            self._register(iop, c)
                     self.chunks.append(ref)
                 elif op in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_METADATA, OP_HEADER):
                     c = memoryview(fh.read(length))
-                    if op == OP_SCHEMA:
-                        s = _parse_schema(c)
-                        self.schemas[s.id] = s
-                    elif op == OP_CHANNEL:
-                        ch = _parse_channel(c)
-                        self.channels[ch.id] = ch
+                    if op in (OP_SCHEMA, OP_CHANNEL):
+                        self._register(op, c)
                     elif op == OP_MESSAGE:
                         cid, seq, lt, pt = _MSG.unpack_from(c, 0)
                         if cid not in self.channels:
