@@ -206,7 +206,8 @@ class AmpcController(DflsNode):
         point; previews only get newer) is dropped and counted, so the queue cannot stall."""
         while self.pending:
             t = self.pending[0][0]
-            if self._preview(t)[0] is None:
+            preview = self._preview(t)
+            if preview[0] is None:
                 first = t + self.period_ns
                 if not (self.refs and min(r[1][0] for r in self.refs if len(r[1])) > first):
                     return
@@ -217,7 +218,7 @@ class AmpcController(DflsNode):
                 continue
             t, samples = self.pending.pop(0)
             self.latest.update(samples)
-            self.run_period(t)
+            self.run_period(t, preview)
 
     def timer_callback(self) -> None:
         self._maybe_run(late=True)
@@ -284,7 +285,10 @@ class AmpcController(DflsNode):
         return prev, ""
 
     # -- one control period --------------------------------------------------------------
-    def run_period(self, t_ns: int) -> None:
+    def run_period(self, t_ns: int,
+                   preview_why: tuple[np.ndarray | None, str] | None = None) -> None:
+        """One control period at instant t_ns (``preview_why``: ``_preview(t_ns)`` when the
+        caller has already computed it)."""
         t0 = time.perf_counter()
         self.get_logger().debug(f"period {t_ns}")
         self.last_done_ns = t_ns
@@ -292,7 +296,10 @@ class AmpcController(DflsNode):
         now = self.get_clock().now().nanoseconds
         self.period_start_ns = now
         meas, why = self._measurement(now)
-        preview, why_ref = self._preview(t_ns) if meas is not None else (None, "")
+        if meas is None:
+            preview, why_ref = None, ""
+        else:
+            preview, why_ref = preview_why if preview_why is not None else self._preview(t_ns)
         cmd_u, level, pred = self.idle, DIAG_ERROR, None
         if meas is None or preview is None:
             reason = why or why_ref
