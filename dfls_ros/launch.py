@@ -94,6 +94,11 @@ def node_argv(module: str, param_files: list[Path], log_level: str = "") -> list
 
 
 # ---------------------------------------------------------------------------- the monitor
+# counters the controller reports in /diagnostics, carried into the summary
+CONTROLLER_COUNTS = ("periods", "waiting_periods", "safe_periods", "stale_inputs",
+                     "invalid_inputs", "reference_faults", "late_periods", "skipped_periods")
+
+
 @dataclass
 class RunData:
     """What the launcher's monitor node saw (for the summary; the bag has everything)."""
@@ -110,6 +115,8 @@ class RunData:
     control_ns: list[int] = field(default_factory=list)  # controller's period start times
     fallbacks: int = 0
     safe_periods: int = 0
+    # the controller's own counters, from its /diagnostics (why a period was safe, late...)
+    controller_counts: dict[str, int] = field(default_factory=dict)
     profile_start_ns: int | None = None
     clock_ns: int = 0
     wall_run_s: float = float("nan")
@@ -174,6 +181,8 @@ def make_monitor(data: RunData):
                 data.control_ns.append(int(kv["period_start_ns"]))
                 data.fallbacks = int(kv.get("fallbacks", data.fallbacks))
                 data.safe_periods = int(kv.get("safe_periods", data.safe_periods))
+                data.controller_counts.update(
+                    {k: int(kv[k]) for k in CONTROLLER_COUNTS if k in kv})
             except (KeyError, ValueError):
                 pass
 
@@ -234,6 +243,7 @@ def summarise(data: RunData, t_skip: float = 2.0) -> dict[str, Any]:
                          step_s=np.asarray(data.solve_ms) * 1e-3, fallbacks=data.fallbacks,
                          t_skip=t_skip)
     m["safe_periods"] = data.safe_periods
+    m["controller_counts"] = {k: data.controller_counts.get(k, 0) for k in CONTROLLER_COUNTS}
     m["outputs"] = "measured (sensor noise included)" if measured else "true plant output"
     m["sensor_to_command_ms"] = percentiles_ms(np.asarray(data.latency_ms) * 1e-3)
     if len(data.control_ns) > 2:  # the controller's own period start times (node clock)
@@ -260,7 +270,10 @@ def print_summary(m: dict[str, Any], args: argparse.Namespace, run_dir: Path | N
         f"{p_a[1]:+.1f} %",
         f"thrust RMSE {m['thrust_rmse_kgf']:.3f} kgf, AFR RMSE {m['afr_rmse']:.4f}, "
         f"diverged: {m['diverged']}, fallbacks: {m['fallbacks']}, "
-        f"safe periods: {m['safe_periods']}",
+        f"safe periods: {m['safe_periods']}" + (
+            " (stale inputs {stale_inputs}, invalid inputs {invalid_inputs}, reference faults "
+            "{reference_faults})".format(**m["controller_counts"])
+            if m["safe_periods"] else ""),
         f"controller step  p50 {m['step_ms']['p50']:.2f} ms  p99 {m['step_ms']['p99']:.2f} ms",
         f"sensor->command  p50 {m['sensor_to_command_ms']['p50']:.2f} ms  "
         f"p99 {m['sensor_to_command_ms']['p99']:.2f} ms",
@@ -448,8 +461,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         wall0 = time.monotonic()
         _run_until(monitor, executor, children, data, duration, sim, args, wall0)
     finally:
-        # stop the clock and the graph first, the recorder last (it sees the final messages)
-        for child in sorted(children, key=lambda c: c.name == "mcap_recorder"):
+        # the clock first, then the controller (the bench idles on its command watchdog rather
+        # than the controller seeing its sensors go stale), the recorder last (it sees the
+        # final messages)
+        order = {"sim_clock": 0, "ampc_controller": 1, "mcap_recorder": 3}
+        for child in sorted(children, key=lambda c: order.get(c.name, 2)):
             stop_child(child)
         executor.shutdown()
         monitor.destroy_node()

@@ -108,8 +108,8 @@ class AmpcController(DflsNode):
         self.by_stamp: dict[str, dict[int, tuple[int, dict[str, float], int]]] = {}
         self.mode = "starting"
         self.counts = {"periods": 0, "waiting_periods": 0, "safe_periods": 0,
-                       "stale_inputs": 0, "invalid_inputs": 0, "late_periods": 0,
-                       "skipped_periods": 0}
+                       "stale_inputs": 0, "invalid_inputs": 0, "reference_faults": 0,
+                       "late_periods": 0, "skipped_periods": 0}
         self.last = {"solve_ms": float("nan"), "latency_ms": float("nan"), "qp_status": "",
                      "reason": ""}
         if not p["lockstep"]:
@@ -245,13 +245,14 @@ class AmpcController(DflsNode):
         for t in SENSORS:
             if t not in self.latest:
                 return None, f"no data on {t}"
-            stamp, v, _ = self.latest[t]
+            stamp, v, recv_ns = self.latest[t]
             # in lockstep the period is triggered by samples stamped at its instant, and the
             # clock is driven from outside (sim_clock, or a bag player): age is meaningless
             age = 0 if self.p["lockstep"] else now_ns - stamp
             if age > stale_ns:
                 self.counts["stale_inputs"] += 1
-                return None, f"{t} is stale ({age * 1e-9:.2f} s old)"
+                return None, (f"{t} is stale (newest sample {age * 1e-9:.2f} s old, received "
+                              f"{(now_ns - recv_ns) * 1e-9:.2f} s ago)")
             vals.update(v)
         m = {"engine_torque": vals["engine_torque"], "engine_speed": vals["engine_speed"],
              "lambda_": vals["lambda"], "thrust": vals["thrust"]}
@@ -300,6 +301,8 @@ class AmpcController(DflsNode):
             preview, why_ref = None, ""
         else:
             preview, why_ref = preview_why if preview_why is not None else self._preview(t_ns)
+            if preview is None:
+                self.counts["reference_faults"] += 1
         cmd_u, level, pred = self.idle, DIAG_ERROR, None
         if meas is None or preview is None:
             reason = why or why_ref
