@@ -110,7 +110,8 @@ class AmpcController(DflsNode):
         self.counts = {"periods": 0, "waiting_periods": 0, "safe_periods": 0,
                        "stale_inputs": 0, "invalid_inputs": 0, "reference_faults": 0,
                        "late_periods": 0, "skipped_periods": 0}
-        self.last = {"solve_ms": float("nan"), "latency_ms": float("nan"), "qp_status": "",
+        self.last = {"solve_ms": float("nan"), "latency_ms": float("nan"),
+                     "input_delay_ms": float("nan"), "qp_status": "",
                      "reason": ""}
         if not p["lockstep"]:
             self.create_timer(p["period_s"] / 5.0, self.timer_callback)
@@ -334,12 +335,15 @@ class AmpcController(DflsNode):
         self.last_cmd_msg = self.bi.encode(COMMAND, {"throttle_cmd": cmd_u[0] / 100.0,
                                                      "fuel_flow_cmd": cmd_u[1]})
         self.cmd_pub.publish(self.last_cmd_msg)
+        cmd_sent_ns = self.get_clock().now().nanoseconds
         if pred is not None and np.all(np.isfinite(pred)):
             offs = [self.period_ns * (j + 1) for j in range(pred.shape[0])]
             self.pred_pub.publish(self.bi.encode_trajectory(PREDICTION, t_ns, offs, pred))
         newest = max((v[0] for v in self.latest.values()), default=t_ns)
+        if not self.p["lockstep"] and self.latest:  # the slowest sensor's stamp -> arrival
+            self.last["input_delay_ms"] = max(v[2] - v[0] for v in self.latest.values()) * 1e-6
         latency = float("nan") if self.p["lockstep"] or self.mode != "tracking" else (
-            self.get_clock().now().nanoseconds - newest) * 1e-6  # sensor stamp -> command
+            cmd_sent_ns - newest) * 1e-6  # sensor stamp -> command published
         self.last.update(solve_ms=(time.perf_counter() - t0) * 1e3, latency_ms=latency,
                          reason=reason)
         self.publish_diagnostics(level, t_ns, cmd_u)
@@ -350,6 +354,7 @@ class AmpcController(DflsNode):
         values: dict[str, Any] = {
             "mode": self.mode, "controller": self.p["controller"],
             "solve_ms": self.last["solve_ms"], "latency_ms": self.last["latency_ms"],
+            "input_delay_ms": self.last["input_delay_ms"],
             "qp_status": self.last["qp_status"], "reason": self.last["reason"],
             "fallbacks": stats.get("fallbacks", 0), "tps_pct": u[0], "fuel_kg_s": u[1],
             "control_time_ns": t_ns, "period_start_ns": self.period_start_ns, **self.counts,

@@ -217,7 +217,16 @@ class EngineSim(DflsNode):
         self.ready_pub.publish(h)
 
     def publish(self, t_ns: int) -> None:
+        """Publish the sample at t_ns, the fan shaft first: the force meter (fan_sim) derives
+        the thrust from it, and that second hop is the longest path to the controller."""
         out = self.plant.output()
+        fan = JointState()
+        fan.header.stamp.sec, fan.header.stamp.nanosec = divmod(t_ns, 1_000_000_000)
+        fan.header.frame_id = "fan_shaft"
+        fan.name = ["fan"]
+        fan.velocity = [out.fan_speed]
+        self.fan_pub.publish(fan)
+        self.sent = [(self.fan_pub, fan)]
         n = self.rng.standard_normal(4) * (self.p["noise_speed_rad_s"], self.p["noise_torque_nm"],
                                            self.p["noise_lambda"], self.p["noise_pressure_pa"])
         values = {
@@ -228,21 +237,17 @@ class EngineSim(DflsNode):
             "/dfls/engine/actuators": {"throttle_actual": out.throttle / 100.0,
                                        "fuel_flow_actual": out.fuel_flow},
         }
-        self.sent = [(self.pubs[topic], self.bi.encode(topic, vals, t_ns))
-                     for topic, vals in values.items()]
-        fan = JointState()
-        fan.header.stamp.sec, fan.header.stamp.nanosec = divmod(t_ns, 1_000_000_000)
-        fan.header.frame_id = "fan_shaft"
-        fan.name = ["fan"]
-        fan.velocity = [out.fan_speed]
-        self.sent.append((self.fan_pub, fan))
+        for topic, vals in values.items():
+            msg = self.bi.encode(topic, vals, t_ns)
+            self.pubs[topic].publish(msg)
+            self.sent.append((self.pubs[topic], msg))
         truth = JointState()
         truth.header = fan.header
         truth.name = list(TRUTH_NAMES)
         truth.position = [out.engine_speed, out.engine_torque, out.lambda_, out.thrust,
                           out.throttle, out.fuel_flow, out.manifold_pressure]
+        self.truth_pub.publish(truth)
         self.sent.append((self.truth_pub, truth))
-        self.republish()
 
     def republish(self) -> None:
         """(Re)send the messages of the current sample (identical on a repeated tick)."""

@@ -96,8 +96,6 @@ class FanSim(DflsNode):
             d = self.profile.disturbance_value("thrust_output",
                                                (t_ns - self.profile_start_ns) * 1e-9)
             thrust += d or 0.0
-        truth = self.bi.encode(THRUST_TOPIC, {"thrust": thrust}, t_ns)
-        truth.header.frame_id = "fan_truth"
         lag = self.p["lag_s"]
         if lag > 0.0 and self.filtered is not None and self.last_ns is not None:
             a = 1.0 - math.exp(-max(t_ns - self.last_ns, 0) * 1e-9 / lag)
@@ -108,9 +106,11 @@ class FanSim(DflsNode):
         measured = self.filtered + self.p["offset_n"] + self.p["noise_thrust_n"] * float(
             self.rng.standard_normal())
         meas = self.bi.encode(THRUST_TOPIC, {"thrust": measured}, t_ns)
-        self.sent = (t_ns, meas, truth)
-        self.pub.publish(meas)
+        self.pub.publish(meas)  # the controller waits for this one: the truth comes after
+        truth = self.bi.encode(THRUST_TOPIC, {"thrust": thrust}, t_ns)
+        truth.header.frame_id = "fan_truth"
         self.truth_pub.publish(truth)
+        self.sent = (t_ns, meas, truth)
 
 
 def main(args: list[str] | None = None) -> int:
