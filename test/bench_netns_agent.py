@@ -1,15 +1,17 @@
-"""Helper process for test_bench_netns.py: a stand-in controller or a bench-side monitor.
+"""Helper process for test_bench_netns.py: the operator's console on the controller side, or
+a monitor on the bench side.
 
 Prints one line per event on stdout (``time.monotonic()`` first, comparable across network
 namespaces: one kernel, one clock)::
 
     tel <t> <throttle_actual>                       every /dfls/engine/actuators message
     diag <t> <device_state> <commands_forwarded>    every bench_driver link status (monitor)
-    state <t> ERROR|OK                              ctrl: telemetry older than 0.3 s / back
-    srv <t> <name> <success> <message>              ctrl: result of a "call <name>" stdin line
+    state <t> ERROR|OK <mode>                       operator: the ampc_controller's /diagnostics
+                                                    level changed (WARN counts as OK)
+    srv <t> <name> <success> <message>              operator: result of a "call <name>" line
 
-``--mode ctrl`` also publishes ``/dfls/cmd/actuators`` at 10 Hz (``--cmd THROTTLE FUEL``) and
-reads ``call arm`` / ``call disarm`` / ... lines from stdin. Exits on SIGINT/SIGTERM or stdin EOF.
+``--mode operator`` reads ``call arm`` / ``call disarm`` / ... lines from stdin (Trigger services
+of bench_driver) and exits on stdin EOF; both modes exit on SIGINT/SIGTERM.
 """
 
 from __future__ import annotations
@@ -22,16 +24,13 @@ import threading
 import time
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from dfls_ros.interface import load_interface
-
-STALE_S = 0.3
 
 
 def say(*parts: object) -> None:
@@ -40,8 +39,7 @@ def say(*parts: object) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--mode", choices=("ctrl", "monitor"), required=True)
-    ap.add_argument("--cmd", type=float, nargs=2, default=(0.45, 0.003))
+    ap.add_argument("--mode", choices=("operator", "monitor"), required=True)
     args = ap.parse_args()
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()
@@ -49,15 +47,9 @@ def main() -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     node = rclpy.create_node(f"netns_{args.mode}")
     bi = load_interface()
-    last_tel = [0.0]
-    state = ["OK"]
 
     def on_tel(msg: JointState) -> None:
-        last_tel[0] = time.monotonic()
-        say("tel", f"{last_tel[0]:.6f}", msg.position[0])
-        if state[0] != "OK":
-            state[0] = "OK"
-            say("state", f"{time.monotonic():.6f}", "OK")
+        say("tel", f"{time.monotonic():.6f}", msg.position[0])
 
     node.create_subscription(JointState, "/dfls/engine/actuators", on_tel,
                              bi.qos("/dfls/engine/actuators"))
@@ -69,19 +61,17 @@ def main() -> int:
                     kv = {k.key: k.value for k in st.values}
                     say("diag", f"{time.monotonic():.6f}", kv.get("device_state"),
                         kv.get("commands_forwarded"))
-
-        node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     else:
-        pub = node.create_publisher(Float64MultiArray, "/dfls/cmd/actuators",
-                                    bi.qos("/dfls/cmd/actuators"))
-        node.create_timer(0.1, lambda: pub.publish(Float64MultiArray(data=list(args.cmd))))
+        state = [""]
 
-        def watchdog() -> None:
-            if last_tel[0] and time.monotonic() - last_tel[0] > STALE_S and state[0] != "ERROR":
-                state[0] = "ERROR"
-                say("state", f"{time.monotonic():.6f}", "ERROR")
-
-        node.create_timer(0.05, watchdog)
+        def on_diag(arr: DiagnosticArray) -> None:
+            for st in arr.status:
+                if st.name == "ampc_controller":
+                    level = "ERROR" if st.level == DiagnosticStatus.ERROR else "OK"
+                    if level != state[0]:
+                        state[0] = level
+                        mode = {k.key: k.value for k in st.values}.get("mode", "")
+                        say("state", f"{time.monotonic():.6f}", level, mode)
 
         def read_stdin() -> None:
             for line in sys.stdin:
@@ -90,6 +80,7 @@ def main() -> int:
             stop.set()
 
         threading.Thread(target=read_stdin, daemon=True).start()
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 50)
     clients: dict[str, object] = {}
     waiting: list[str] = []  # calls whose service is not discovered yet
     pending: list[tuple[str, object, float]] = []  # (name, future, resend deadline)

@@ -1,14 +1,17 @@
 """Two hosts on one machine: controller and bench in two network namespaces, DDS over a veth.
 
 The test makes two namespaces joined by one veth pair (the only addresses they have, plus their
-own loopback), runs bench_device + bench_driver + a monitor in the bench namespace and a
-stand-in controller (test/bench_netns_agent.py: 10 Hz commands, telemetry watchdog, Trigger
-calls) in the controller namespace, then cuts the veth:
+own loopback), runs bench_device + bench_driver + a monitor in the bench namespace and the real
+controller side in the controller namespace (ampc_controller, reference_profile with a hover
+profile, and an operator console, test/bench_netns_agent.py, that calls the arming service and
+watches the controller's /diagnostics), then cuts the veth:
 
-* the graph works across the namespaces (telemetry one way, commands and services the other);
+* the graph works across the namespaces (telemetry one way, commands and services the other):
+  the controller tracks and, once armed, the bench follows its commands off idle;
 * cutting the link puts the bench in its safe state within its watchdog time and the
-  controller in ERROR (no telemetry);
-* restoring it brings telemetry and commands back, but the bench moves only after re-arming.
+  controller in ERROR (stale inputs, safe command);
+* restoring it brings the controller back to tracking and the commands across, but the bench
+  moves only after re-arming.
 
 Skipped, with the reason, where network namespaces cannot be created (not root, no CAP_NET_ADMIN,
 no ``ip``). DDS: ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` (multicast discovery on the veth) and
@@ -114,14 +117,14 @@ class Lines:
         return [(float(t), float(v)) for t, v in self.events("tel")]
 
 
-def _start_ctrl(env: dict[str, str], prefix: list[str]) -> subprocess.Popen[bytes]:
+def _start_operator(env: dict[str, str], prefix: list[str]) -> subprocess.Popen[bytes]:
     """Like proc_utils.start_process, but with a stdin pipe for ``call`` lines."""
     out = tempfile.NamedTemporaryFile(prefix="dfls_proc_", suffix=".out", delete=False)
     err = tempfile.NamedTemporaryFile(prefix="dfls_proc_", suffix=".err", delete=False)
     try:
-        proc = subprocess.Popen([*prefix, PY, str(AGENT), "--mode", "ctrl", "--cmd", "0.45",
-                                 "0.003"], env=env, cwd=ROOT, stdin=subprocess.PIPE,
-                                stdout=out, stderr=err, start_new_session=True)
+        proc = subprocess.Popen([*prefix, PY, str(AGENT), "--mode", "operator"], env=env,
+                                cwd=ROOT, stdin=subprocess.PIPE, stdout=out, stderr=err,
+                                start_new_session=True)
     finally:
         out.close()
         err.close()
@@ -136,7 +139,17 @@ def _call(proc: subprocess.Popen[bytes], name: str) -> None:
     proc.stdin.flush()
 
 
-@pytest.mark.timeout(120)
+HOVER = """name: netns_hover
+description: hover 60 kgf at lambda 1.0 for as long as the test runs
+duration_s: 600.0
+thrust_kgf:
+  - [0.0, 60.0]
+lambda:
+  - [0.0, 1.0]
+"""
+
+
+@pytest.mark.timeout(150)
 def test_two_namespaces_over_dds_link_cut_and_restore(netns: Netns, ros_env, tmp_path):
     env = dict(ros_env)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
@@ -144,7 +157,9 @@ def test_two_namespaces_over_dds_link_cut_and_restore(netns: Netns, ros_env, tmp
     env.pop("ROS_STATIC_PEERS", None)
     sup = tmp_path / "supervisor.yaml"
     sup.write_text("supervisor:\n  lambda_min: 0.01\n  lambda_max: 100.0\n")
-    bench = netns.exec(netns.bench)
+    profile = tmp_path / "netns_hover.yaml"
+    profile.write_text(HOVER)
+    bench, ctrl_ns = netns.exec(netns.bench), netns.exec(netns.ctrl)
     procs: list[subprocess.Popen[bytes]] = []
     try:
         dev = start_process([*bench, PY, "-m", "dfls_ros.drivers.bench_device", "--port",
@@ -157,24 +172,44 @@ def test_two_namespaces_over_dds_link_cut_and_restore(netns: Netns, ros_env, tmp
         procs.append(drv)
         mon_p = start_process([*bench, PY, str(AGENT), "--mode", "monitor"], env=env, cwd=ROOT)
         procs.append(mon_p)
-        ctrl_p = _start_ctrl(env, netns.exec(netns.ctrl))
-        procs.append(ctrl_p)
-        mon, ctrl = Lines(mon_p), Lines(ctrl_p)
+        procs.append(start_process([*ctrl_ns, PY, "-m", "dfls_ros.nodes.reference_profile",
+                                    "--ros-args", "--params-file",
+                                    str(ROOT / "config" / "reference_profile.yaml"),
+                                    "-p", f"profile:={profile}"], env=env, cwd=ROOT))
+        procs.append(start_process([*ctrl_ns, PY, "-m", "dfls_ros.nodes.ampc_controller",
+                                    "--ros-args", "--params-file",
+                                    str(ROOT / "config" / "ampc_controller.yaml")],
+                                   env=env, cwd=ROOT))
+        op_p = _start_operator(env, ctrl_ns)
+        procs.append(op_p)
+        mon, op = Lines(mon_p), Lines(op_p)
 
         def alive() -> str:
             return "; ".join(f"{p.args[4:7]} rc={p.poll()} err={output(p)[1][-400:]!r}"
                              for p in procs)
 
-        # the graph works across the namespaces: telemetry reaches the controller
-        wait_for(lambda: len(ctrl.tel()) >= 5, 40.0,
+        def controller(level: str, after: float) -> bool:
+            return any(float(t) > after and s == level for t, s, *_ in op.events("state"))
+
+        def off_idle(after: float) -> bool:  # the bench follows the controller's commands
+            return any(t > after and v > SAFE_THROTTLE + 0.02 for t, v in mon.tel())
+
+        # the graph works across the namespaces: telemetry reaches the controller, which tracks
+        wait_for(lambda: len(op.tel()) >= 5, 40.0,
                  message=lambda: f"telemetry in the controller namespace: {alive()}")
+        wait_for(lambda: controller("OK", 0.0), 40.0,
+                 message=lambda: f"controller tracking: {op.events('state')} {alive()}")
         assert all(v == SAFE_THROTTLE for _, v in mon.tel())  # disarmed: commands ignored
         # the arming service, called from the controller namespace
-        _call(ctrl_p, "arm")
-        srv = wait_for(lambda: ctrl.events("srv"), 30.0, message=lambda: f"arm reply: {alive()}")
+        _call(op_p, "arm")
+        srv = wait_for(lambda: op.events("srv"), 30.0, message=lambda: f"arm reply: {alive()}")
         assert srv[-1][1] == "arm" and srv[-1][2] == "True", srv
-        wait_for(lambda: mon.tel() and mon.tel()[-1][1] == pytest.approx(0.45), 15.0,
+        wait_for(lambda: off_idle(0.0), 15.0,
                  message=lambda: f"bench follows the controller: {mon.tel()[-3:]}")
+        t_on = time.monotonic()  # a second of closed-loop control across the link
+        wait_for(lambda: len([t for t, v in mon.tel() if t > t_on and v > SAFE_THROTTLE]) >= 20,
+                 10.0, message=lambda: f"closed loop across the link: {mon.tel()[-3:]}")
+        assert not controller("ERROR", t_on), op.events("state")
 
         # cut the link
         t_cut = time.monotonic()
@@ -184,17 +219,17 @@ def test_two_namespaces_over_dds_link_cut_and_restore(netns: Netns, ros_env, tmp
                         message="bench safe after the cut")
         # the last command crossed the veth before t_cut; + DDS delivery and one 50 ms step
         assert safe[0] - t_cut <= WATCHDOG + 0.3, safe[0] - t_cut
-        wait_for(lambda: any(float(t) > t_cut and s == "ERROR" for t, s in ctrl.events("state")),
-                 10.0, message="controller in ERROR (no telemetry)")
+        wait_for(lambda: controller("ERROR", t_cut), 10.0,
+                 message=lambda: f"controller in ERROR (stale inputs): {op.events('state')}")
         wait_for(lambda: any(float(t) > safe[0] and st == "DISARMED"
                              for t, st, _ in mon.events("diag")), 10.0,
                  message="bench reports DISARMED")
 
-        # restore: telemetry and commands flow again, the bench stays at idle until re-armed
+        # restore: the controller tracks and commands again, the bench idles until re-armed
         t_back = time.monotonic()
         netns.restore()
-        wait_for(lambda: any(float(t) > t_back and s == "OK" for t, s in ctrl.events("state")),
-                 30.0, message=lambda: f"telemetry back in the controller: {alive()}")
+        wait_for(lambda: controller("OK", t_back), 30.0,
+                 message=lambda: f"controller tracking again: {op.events('state')} {alive()}")
 
         def forwarded_after_restore() -> bool:
             d = [(float(t), int(n)) for t, _, n in mon.events("diag") if float(t) > t_back]
@@ -205,13 +240,12 @@ def test_two_namespaces_over_dds_link_cut_and_restore(netns: Netns, ros_env, tmp
         wait_for(lambda: len([t for t, _ in mon.tel() if t > t_check]) >= 20, 10.0,
                  message="telemetry after restore")
         assert all(v == SAFE_THROTTLE for t, v in mon.tel() if t > t_cut + 1.0)
-        n_srv = len(ctrl.events("srv"))
-        _call(ctrl_p, "arm")
-        wait_for(lambda: len(ctrl.events("srv")) > n_srv, 30.0, message="second arm reply")
-        assert ctrl.events("srv")[-1][2] == "True"
+        n_srv = len(op.events("srv"))
+        _call(op_p, "arm")
+        wait_for(lambda: len(op.events("srv")) > n_srv, 30.0, message="second arm reply")
+        assert op.events("srv")[-1][2] == "True"
         t_arm = time.monotonic()
-        wait_for(lambda: any(t > t_arm and v == pytest.approx(0.45) for t, v in mon.tel()),
-                 15.0, message="bench resumes only after re-arming")
+        wait_for(lambda: off_idle(t_arm), 15.0, message="bench resumes only after re-arming")
     finally:
         codes = [stop_process(p) for p in reversed(procs)]
     assert all(c == 0 for c in codes), [(p.args, c, output(p)[1][-500:])
