@@ -11,6 +11,7 @@ ampc_controller:
     lockstep: false
     initial_tps_pct: 5.0
     initial_fuel_kg_s: 0.0011
+    use_applied_input: true     # u(t-1) from /dfls/engine/actuators (no wind-up when disarmed)
     mpc.epsilon: .nan
     mpc.xi: .nan
     mpc.n2: 0

@@ -162,3 +162,34 @@ def test_estimator_gain_schedule_on_speed():
         dx, _ = est.update(np.array([0.0, n, 1.0]), np.array([0.0, n, 0.95]), np.zeros(2),
                            None)
         assert dx[2] == pytest.approx(gain * 0.05)
+
+
+def test_applied_input_feedback_prevents_windup_at_arming():
+    """A disarmed bench holds idle for 4 s while the controller already tracks 70 kgf, then
+    applies the commands. Told the applied input (the bench's actuator feedback), the AMPC
+    starts from idle and does not overshoot; from its own commands it winds up (commands near
+    full throttle while disarmed) and overshoots by a third."""
+    idle = np.array([5.0, 0.0011])
+    ref = np.tile([70.0 * KGF, 0.95], (8, 1))
+
+    def arm_after_idle(track: bool) -> tuple[np.ndarray, np.ndarray]:
+        plant, ctl = SyntheticPlant(), _controller()
+        o = plant.reset(idle)
+        ctl.reset(idle)
+        applied, cmds, out = idle, [], []
+        for k in range(120):
+            if track:
+                ctl.track_applied_input(applied)
+            cmd = ctl.step(_meas(o), ref)
+            cmds.append(cmd.u)
+            applied = idle if k < 40 else cmd.u
+            o = plant.step(applied)
+            out.append(o.copy())
+        return np.array(cmds), np.array(out)
+
+    cmds, out = arm_after_idle(track=True)
+    assert cmds[:40, 0].max() < 20.0  # no wind-up while disarmed
+    assert out[40:, 3].max() / KGF < 72.0 and abs(out[-1, 3] / KGF - 70.0) < 0.5
+    assert 0.68 <= out[40:, 2].min() and out[40:, 2].max() <= 1.26
+    cmds, out = arm_after_idle(track=False)
+    assert cmds[:40, 0].max() > 60.0 and out[40:, 3].max() / KGF > 85.0

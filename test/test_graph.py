@@ -209,13 +209,14 @@ def test_garbage_on_every_sensor_never_gives_a_bad_command(ros_env, ros_domain, 
     try:
         probe.subscribe("/dfls/cmd/actuators", Float64MultiArray, bi.qos("/dfls/cmd/actuators"))
         probe.subscribe("/diagnostics", DiagnosticArray, 50)
-        pubs = {t: probe.publisher(t, bi.msg_type(t), bi.qos(t)) for t in
-                ("/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/fan/thrust")}
-        good = {"engine_speed": 480.0, "engine_torque": 37.0, "lambda": 0.85, "thrust": 785.0}
-        bad_values = [math.nan, math.inf, -math.inf, 1e12, -1e12, 0.0]
-        rng = np.random.default_rng(0)
         signals = {"/dfls/engine/shaft": ("engine_speed", "engine_torque"),
-                   "/dfls/engine/lambda": ("lambda",), "/dfls/fan/thrust": ("thrust",)}
+                   "/dfls/engine/lambda": ("lambda",), "/dfls/fan/thrust": ("thrust",),
+                   "/dfls/engine/actuators": ("throttle_actual", "fuel_flow_actual")}
+        pubs = {t: probe.publisher(t, bi.msg_type(t), bi.qos(t)) for t in signals}
+        good = {"engine_speed": 480.0, "engine_torque": 37.0, "lambda": 0.85, "thrust": 785.0,
+                "throttle_actual": 0.3, "fuel_flow_actual": 0.003}
+        bad_values = [math.nan, math.inf, -math.inf, 1e12, -1e12, -1.0]
+        rng = np.random.default_rng(0)
         wait_for(lambda: all(p.get_subscription_count() > 0 for p in pubs.values()), 60.0, 0.1,
                  lambda: f"controller did not subscribe:\n{output(ctl)}")
         t_end = time.monotonic() + 6.0

@@ -16,7 +16,8 @@ from dfls_ros.paths import config_dir
 
 pytestmark = pytest.mark.timeout(300)
 
-PLAYED = ["/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/fan/thrust", "/dfls/reference"]
+PLAYED = ["/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/fan/thrust",
+          "/dfls/engine/actuators", "/dfls/reference"]
 
 
 def test_open_loop_replay_reproduces_the_recorded_commands(ros_env, ros_domain, tmp_path):

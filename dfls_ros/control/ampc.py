@@ -223,6 +223,16 @@ class AMPC:
         self.last_result = None
         self._c0 = time.thread_time()
 
+    def track_applied_input(self, u: np.ndarray) -> None:
+        """Take ``u`` [TPS %, fuel kg/s], the input the bench reports it applied over the last
+        period, as u(t-1) in place of the last command: the increment cost, the linearisation
+        point and the estimator's one-step prediction then start from what the plant really
+        got, so a bench that did not follow (disarmed, watchdog, rate limits) causes no
+        wind-up. Equal to the last command when the bench follows it."""
+        u = np.asarray(u, dtype=float)
+        if u.shape == (2,) and np.all(np.isfinite(u)):
+            self.u_prev = np.clip(u, self._umin, self._umax)
+
     # ---------------------------------------------------------------- inputs
     def _state(self, m: Any) -> tuple[np.ndarray | None, np.ndarray | None, str]:
         try:

@@ -42,6 +42,9 @@ from dfls_ros.nodes.common import (
 from dfls_ros.paths import config_file
 
 SENSORS = ("/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/fan/thrust")
+ACTUATORS = "/dfls/engine/actuators"  # the bench's applied inputs (use_applied_input)
+# plausible applied inputs: throttle fraction, fuel flow [kg/s]; outside -> invalid input
+APPLIED_LIMITS = {"throttle_actual": (0.0, 1.0), "fuel_flow_actual": (0.0, 0.05)}
 REFERENCE = "/dfls/reference"
 COMMAND = "/dfls/cmd/actuators"
 PREDICTION = "/dfls/controller/prediction"
@@ -58,6 +61,9 @@ PARAMS = {
     "lockstep": (False, "sim-time lockstep: wait for every sensor stamped at the instant"),
     "initial_tps_pct": (5.0, "input held before the first solve; linear MPC operating point"),
     "initial_fuel_kg_s": (0.0011, "input held before the first solve [kg/s]"),
+    "use_applied_input": (True, "u(t-1) is the input the bench reports on "
+                                "/dfls/engine/actuators, not the last command: bumpless when "
+                                "the bench did not follow (disarmed, watchdog, rate limits)"),
     # the tuning knobs of eq. (16), defaults from ampc_config (ROS values override)
     "mpc.epsilon": (float("nan"), "weight on output tracking, eq. (16) (nan = from file)"),
     "mpc.xi": (float("nan"), "weight on input increments, eq. (16) (nan = from file)"),
@@ -88,7 +94,9 @@ class AmpcController(DflsNode):
             self.ctl = self._make_controller(None)  # fail fast on a bad model/config
         self.bi = load_interface()
         self.latest: dict[str, tuple[int, dict[str, float], int]] = {}
-        for topic in SENSORS:
+        self.sensors = SENSORS + ((ACTUATORS,) if p["use_applied_input"] else ())
+        self.applied: np.ndarray | None = None  # the bench's applied input of this period
+        for topic in self.sensors:
             self.create_subscription(self.bi.msg_type(topic), topic,
                                      lambda msg, t=topic: self.sensor_callback(t, msg),
                                      self.bi.qos(topic, p["lockstep"]))
@@ -180,12 +188,12 @@ class AmpcController(DflsNode):
                 del recent[min(recent)]
             if stamp % self.period_ns != 0:
                 return
-            if not all(stamp in self.by_stamp.get(t, {}) for t in SENSORS):
+            if not all(stamp in self.by_stamp.get(t, {}) for t in self.sensors):
                 return
             if stamp > self.last_done_ns and all(stamp != p[0] for p in self.pending):
                 # the period reads the samples of its own instant; lockstep waits for every
                 # input, the reference preview too, so periods may queue until it comes
-                self.pending.append((stamp, {t: self.by_stamp[t][stamp] for t in SENSORS}))
+                self.pending.append((stamp, {t: self.by_stamp[t][stamp] for t in self.sensors}))
                 self._run_pending()
             elif stamp == self.last_done_ns and self.last_cmd_msg is not None:
                 self.cmd_pub.publish(self.last_cmd_msg)  # a repeated tick: same command
@@ -232,8 +240,8 @@ class AmpcController(DflsNode):
         tick = self.next_tick_ns
         if now < tick:
             return
-        complete = len(self.latest) == len(SENSORS) and all(
-            self.latest[t][0] >= tick for t in SENSORS)
+        complete = len(self.latest) == len(self.sensors) and all(
+            self.latest[t][0] >= tick for t in self.sensors)
         if complete or (late and now >= tick + int(self.p["max_wait_s"] * 1e9)):
             if not complete:
                 self.counts["late_periods"] += 1
@@ -243,7 +251,7 @@ class AmpcController(DflsNode):
     def _measurement(self, now_ns: int) -> tuple[dict[str, float] | None, str]:
         stale_ns = self.p["stale_periods"] * self.period_ns
         vals: dict[str, float] = {}
-        for t in SENSORS:
+        for t in self.sensors:
             if t not in self.latest:
                 return None, f"no data on {t}"
             stamp, v, recv_ns = self.latest[t]
@@ -257,11 +265,19 @@ class AmpcController(DflsNode):
             vals.update(v)
         m = {"engine_torque": vals["engine_torque"], "engine_speed": vals["engine_speed"],
              "lambda_": vals["lambda"], "thrust": vals["thrust"]}
+        limits = dict(self.cfg.measurement_limits)
+        if self.p["use_applied_input"]:
+            limits.update(APPLIED_LIMITS)
+            m.update(throttle_actual=vals["throttle_actual"],
+                     fuel_flow_actual=vals["fuel_flow_actual"])
         for k, v in m.items():
-            lo, hi = self.cfg.measurement_limits[k]
+            lo, hi = limits[k]
             if not (math.isfinite(v) and lo <= v <= hi):
                 self.counts["invalid_inputs"] += 1
                 return None, f"measurement {k}={v!r} invalid (plausible {lo}..{hi})"
+        if self.p["use_applied_input"]:
+            self.applied = np.array([100.0 * m.pop("throttle_actual"),
+                                     m.pop("fuel_flow_actual")])
         return m, ""
 
     def _preview(self, t_ns: int) -> tuple[np.ndarray | None, str]:
@@ -322,6 +338,8 @@ class AmpcController(DflsNode):
                     self.ctl = self._make_controller(x0)
                 self.ctl.reset(self.u0 if self.mode == "starting" else self.idle)
             self.mode = "tracking"
+            if self.applied is not None and hasattr(self.ctl, "track_applied_input"):
+                self.ctl.track_applied_input(self.applied)
             cmd = self.ctl.step(meas, preview)
             cmd_u = np.array([cmd.tps, cmd.fuel])
             reason = cmd.reason
