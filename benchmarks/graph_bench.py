@@ -1,8 +1,9 @@
 """The whole node graph: real-time timing and sim-time speed (issue 7 targets). Prints JSON.
 
 * real time, paper profile: control period jitter p99 (target <= 2 ms), sensor-to-command
-  latency p99 (target <= 5 ms), from the controller's own diagnostics; default scheduling and
-  with ``dfls-bench --realtime`` (SCHED_RR for the control path; root only);
+  latency p99 (target <= 5 ms), from the controller's own diagnostics; default scheduling
+  (``--no-realtime``) and SCHED_RR for the control path (``--realtime``, dfls-bench's default
+  for real-time runs where permitted; root or CAP_SYS_NICE);
 * sim time (lockstep, as fast as possible): sim seconds per wall second of the run phase
   (target >= 20x), with a process per node and composed in one process (--compose), and
   that real and sim time agree (thrust/AFR error ranges side by side).
@@ -41,7 +42,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=25.0)
     ap.add_argument("--domain", type=int, default=91)
     a = ap.parse_args()
-    rt = bench_run([], a.domain, a.duration)
+    rt = bench_run(["--no-realtime"], a.domain, a.duration)
     rr = bench_run(["--realtime"], a.domain, a.duration) if os.geteuid() == 0 else None
     st = bench_run(["--sim-time", "--max-speed"], a.domain, a.duration)
     sc = bench_run(["--sim-time", "--max-speed", "--compose"], a.domain, a.duration)

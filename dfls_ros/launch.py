@@ -110,9 +110,9 @@ class RunData:
     lambda_meas: dict[int, float] = field(default_factory=dict)
     reference: dict[int, tuple[float, float]] = field(default_factory=dict)
     commands: list[tuple[int, float, float]] = field(default_factory=list)  # recv ns, u
-    solve_ms: list[float] = field(default_factory=list)
-    latency_ms: list[float] = field(default_factory=list)
-    control_ns: list[int] = field(default_factory=list)  # controller's period start times
+    # one row per control period from the controller's /diagnostics: the instant it controls,
+    # when it ran (node clock) [ns], its compute time and sensor-to-command latency [ms]
+    periods: dict[int, tuple[int, float, float]] = field(default_factory=dict)
     fallbacks: int = 0
     safe_periods: int = 0
     # the controller's own counters, from its /diagnostics (why a period was safe, late...)
@@ -172,13 +172,9 @@ def make_monitor(data: RunData):
             if st.name != "ampc_controller":
                 continue
             kv = {k.key: k.value for k in st.values}
-            for key, dest in (("solve_ms", data.solve_ms), ("latency_ms", data.latency_ms)):
-                try:
-                    dest.append(float(kv[key]))
-                except (KeyError, ValueError):
-                    pass
             try:
-                data.control_ns.append(int(kv["period_start_ns"]))
+                data.periods[int(kv["control_time_ns"])] = (
+                    int(kv["period_start_ns"]), float(kv["solve_ms"]), float(kv["latency_ms"]))
                 data.fallbacks = int(kv.get("fallbacks", data.fallbacks))
                 data.safe_periods = int(kv.get("safe_periods", data.safe_periods))
                 data.controller_counts.update(
@@ -239,16 +235,22 @@ def summarise(data: RunData, t_skip: float = 2.0) -> dict[str, Any]:
     out = np.column_stack([thrust, rows[:, 3]])
     t = (t_ns - data.profile_start_ns) * 1e-9
     inputs = rows[:, 5:7] if not measured else None
-    m = tracking_metrics(t, ref, out, inputs=inputs,
-                         step_s=np.asarray(data.solve_ms) * 1e-3, fallbacks=data.fallbacks,
-                         t_skip=t_skip)
+    # timing over the same window as the errors (t >= t_skip: no start-up transient)
+    instants = sorted(k for k in data.periods if k >= data.profile_start_ns + t_skip * 1e9)
+    timing = np.array([data.periods[k] for k in instants], dtype=float).reshape(-1, 3)
+    m = tracking_metrics(t, ref, out, inputs=inputs, step_s=timing[:, 1] * 1e-3,
+                         fallbacks=data.fallbacks, t_skip=t_skip)
     m["safe_periods"] = data.safe_periods
     m["controller_counts"] = {k: data.controller_counts.get(k, 0) for k in CONTROLLER_COUNTS}
     m["outputs"] = "measured (sensor noise included)" if measured else "true plant output"
-    m["sensor_to_command_ms"] = percentiles_ms(np.asarray(data.latency_ms) * 1e-3)
-    if len(data.control_ns) > 2:  # the controller's own period start times (node clock)
-        gaps = np.diff(np.array(sorted(set(data.control_ns)), dtype=np.int64)) * 1e-9
+    m["sensor_to_command_ms"] = percentiles_ms(timing[:, 2] * 1e-3)
+    if len(timing) > 2:  # the controller's own period start times (node clock)
+        gaps = np.diff(timing[:, 0].astype(np.int64)) * 1e-9
         m["control_period_jitter_ms"] = percentiles_ms(np.abs(gaps - 0.1))
+        # how long after its control instant each period ran: the sensor samples' phase
+        # (engine_sim samples on the instant grid) plus the input delay
+        m["period_start_delay_ms"] = percentiles_ms(
+            (timing[:, 0] - np.array(instants, dtype=float)) * 1e-9)
     m["commands_nonfinite"] = int(sum(not (math.isfinite(c[1]) and math.isfinite(c[2]))
                                       for c in data.commands))
     return m
@@ -263,7 +265,8 @@ def print_summary(m: dict[str, Any], args: argparse.Namespace, run_dir: Path | N
     lines = [
         "",
         f"== dfls-bench: {args.profile} / {args.controller} / "
-        f"{'sim time' if args.sim_time else 'real time'} ==",
+        f"{'sim time' if args.sim_time else 'real time'} ({m.get('scheduling', 'default')} "
+        "scheduling) ==",
         f"thrust relative error  {rng('thrust_rel_err_pct'):>22}   paper {p_t[0]:+.1f} % .. "
         f"{p_t[1]:+.1f} %",
         f"AFR relative error     {rng('afr_rel_err_pct'):>22}   paper {p_a[0]:+.1f} % .. "
@@ -281,6 +284,9 @@ def print_summary(m: dict[str, Any], args: argparse.Namespace, run_dir: Path | N
     if "control_period_jitter_ms" in m and not args.sim_time:
         j = m["control_period_jitter_ms"]
         lines.append(f"control period jitter  p50 {j['p50']:.2f} ms  p99 {j['p99']:.2f} ms")
+        d = m["period_start_delay_ms"]
+        lines.append(f"period start after its instant  p50 {d['p50']:.2f} ms  "
+                     f"p99 {d['p99']:.2f} ms")
     lines.append(f"errors computed on the {m.get('outputs', 'true plant output')}")
     if run_dir is not None:
         lines.append(f"run directory: {run_dir}")
@@ -329,9 +335,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="wall-clock bound on the graph coming up [s]")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--log-level", default="", help="ROS log level of the nodes (e.g. debug)")
-    ap.add_argument("--realtime", action="store_true",
-                    help="run the bench and controller processes under SCHED_RR (needs root "
-                         "or CAP_SYS_NICE): the control-period jitter a shared host adds")
+    rt = ap.add_mutually_exclusive_group()
+    rt.add_argument("--realtime", action="store_true",
+                    help="require SCHED_RR for the bench and controller processes (needs root "
+                         "or CAP_SYS_NICE; error if not permitted). Real-time runs use it by "
+                         "default where permitted: it removes the jitter a shared host adds")
+    rt.add_argument("--no-realtime", action="store_true",
+                    help="default scheduling even where SCHED_RR is permitted")
     return ap
 
 
@@ -387,6 +397,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     }
     env = _env(args)
     children: list[Child] = []
+    scheduling = "default"
     rclpy.init(args=None, domain_id=int(env["ROS_DOMAIN_ID"]))
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     data = RunData()
@@ -437,8 +448,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             children.append(start_child("container", node_argv(
                 "dfls_ros.nodes.container", files, args.log_level) + ["--sim-clock"], env,
                 run_dir / "logs"))
-        if args.realtime:
-            _make_realtime(children)
+        if args.realtime or not (sim or args.no_realtime):
+            scheduling = _make_realtime(children, required=args.realtime)
         _wait_for_graph(monitor, executor, children, args.startup_timeout, sim,
                         recording=not args.no_record)
         if sim and not composed:
@@ -477,6 +488,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     metrics = summarise(data)
     metrics.update(profile=profile.name, controller=args.controller, seed=args.seed,
                    duration_s=duration, mode="sim_time" if sim else "real_time",
+                   scheduling=scheduling,
                    wall_s=data.wall_run_s, run_dir=str(run_dir))
     if not args.no_record:
         metrics["bag"] = str(run_dir / "bag")
@@ -512,17 +524,31 @@ def _version() -> str:
     return f"{__version__}+{rev}" if rev else __version__
 
 
-def _make_realtime(children: list[Child], priority: int = 20) -> None:
-    """SCHED_RR for the processes on the control path (all threads of each process)."""
+def _make_realtime(children: list[Child], required: bool, priority: int = 20) -> str:
+    """SCHED_RR for the processes on the control path (all threads of each process); returns
+    the scheduling in use. Not permitted: an error if ``required``, else every process goes
+    back to default scheduling and a note says so."""
+    done: list[int] = []
     for c in children:
         if c.name in ("mcap_recorder", "foxglove_bridge"):
             continue
         try:
-            tids = [int(t) for t in os.listdir(f"/proc/{c.proc.pid}/task")]
-            for tid in tids:
+            for tid in [int(t) for t in os.listdir(f"/proc/{c.proc.pid}/task")]:
                 os.sched_setscheduler(tid, os.SCHED_RR, os.sched_param(priority))
+                done.append(tid)
         except (PermissionError, FileNotFoundError, OSError) as exc:
-            raise LaunchError(f"--realtime: cannot set SCHED_RR for {c.name}: {exc}") from None
+            if required:
+                raise LaunchError(f"--realtime: cannot set SCHED_RR for {c.name}: {exc}") \
+                    from None
+            for tid in done:
+                try:
+                    os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                except OSError:
+                    pass
+            print(f"dfls-bench: default scheduling (SCHED_RR not permitted: {exc}); control "
+                  "timing follows the host's load", file=sys.stderr)
+            return "default"
+    return "SCHED_RR"
 
 
 def _check_children(children: list[Child]) -> None:

@@ -109,9 +109,11 @@ def test_real_time_run_and_contract_matches_live_graph(ros_env, ros_domain, tmp_
         bi = load_interface()
         node = probe.node
 
-        def graph_complete() -> bool:
+        def graph_complete() -> bool:  # every contract topic has its graph-side publisher
             names = dict(node.get_topic_names_and_types())
-            return all(t in names for t in bi.topics)
+            return all(t in names and any(i.node_name != "dfls_bench_monitor"
+                                          for i in node.get_publishers_info_by_topic(t))
+                       for t in bi.topics)
 
         wait_for(graph_complete, 90.0, 0.2, lambda: f"contract topics missing; bench output:\n"
                  f"{output(bench)}")
@@ -141,6 +143,9 @@ def test_real_time_run_and_contract_matches_live_graph(ros_env, ros_domain, tmp_
     m = json.loads((tmp_path / "rt.json").read_text())
     assert m["mode"] == "real_time" and not m["diverged"] and m["commands_nonfinite"] == 0
     assert_safe_periods_only_from_host_stalls(m)
+    # engine_sim samples on the control instants' grid, so a period normally runs a few ms
+    # after its instant (a sampler off the grid makes it up to one sample period, 50 ms)
+    assert m["period_start_delay_ms"]["p50"] < 25.0, m["period_start_delay_ms"]
 
 
 def assert_safe_periods_only_from_host_stalls(m: dict) -> None:

@@ -37,6 +37,7 @@ import yaml
 from dfls_ros.drivers import protocol as proto
 from dfls_ros.drivers.protocol import FrameType, Status
 from dfls_ros.drivers.supervisor import SafetySupervisor, SupervisorConfig
+from dfls_ros.process import freeze_startup_heap
 
 LOG = logging.getLogger("bench_device")
 Address = tuple[str, int]
@@ -310,6 +311,7 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
     LOG.info("serving on udp %s:%d, telemetry to %s:%d at %g Hz", args.bind, port, *peer,
              args.rate)
+    freeze_startup_heap()
     period = 1.0 / args.rate
     next_t = t0 + period
     end_t = t0 + args.duration if args.duration is not None else math.inf

@@ -53,6 +53,7 @@ from std_srvs.srv import Trigger
 from dfls_ros.drivers import protocol as proto
 from dfls_ros.drivers.protocol import DeviceState, FrameType, Status, TripReason
 from dfls_ros.interface import BenchInterface, InterfaceError, load_interface
+from dfls_ros.process import freeze_startup_heap
 
 NODE_NAME = "bench_driver"
 DEVICE_TO_HOST = (FrameType.TELEMETRY, FrameType.DIAG, FrameType.ACK)
@@ -635,6 +636,7 @@ def main(args: list[str] | None = None) -> int:
             node.trigger_activate()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
+        freeze_startup_heap()
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -14,6 +14,8 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
+from dfls_ros.process import freeze_startup_heap
+
 #: diagnostic levels as ints (DiagnosticStatus stores them as one byte)
 DIAG_OK, DIAG_WARN, DIAG_ERROR = (int.from_bytes(DiagnosticStatus.OK, "little"),
                                   int.from_bytes(DiagnosticStatus.WARN, "little"),
@@ -119,6 +121,7 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
     code = 0
     try:
         node = factory()
+        freeze_startup_heap()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -17,6 +17,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from dfls_ros.nodes.common import ParameterError
+from dfls_ros.process import freeze_startup_heap
 
 
 def main(args: list[str] | None = None) -> int:
@@ -40,6 +41,7 @@ def main(args: list[str] | None = None) -> int:
         for cls in (EngineSim, FanSim, ReferenceProfile, AmpcController):
             nodes.append(cls())
             executor.add_node(nodes[-1])
+        freeze_startup_heap()
         if with_clock:
             clock = SimClock()
             nodes.append(clock)

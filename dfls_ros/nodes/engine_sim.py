@@ -54,6 +54,7 @@ TRUTH_NAMES = ("engine_speed", "engine_torque", "lambda", "thrust_fan_map", "thr
                "fuel_kg_s", "manifold_pressure")
 CONTROL_PERIOD_NS = 100_000_000
 STEP_QUANTUM_NS = 1_000_000  # plant steps are whole milliseconds (see advance_to)
+ALIGN_TOLERANCE_NS = 5_000_000  # a sample this far past its grid instant re-aligns the timer
 
 PARAMS = {
     "plant_params": ("", "YAML file overriding config/plant.yaml values ('' = nominal)"),
@@ -103,10 +104,15 @@ class EngineSim(DflsNode):
                                  self.bi.qos(cmd))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.counts = {"commands": 0, "rejected_commands": 0, "clamped_commands": 0,
-                       "watchdog_trips": 0, "lockstep_missed_commands": 0}
+                       "watchdog_trips": 0, "lockstep_missed_commands": 0,
+                       "sampling_alignments": 0}
         self.watchdog_tripped = True  # idle until the first valid command
         self.last_cmd_ns: int | None = None
-        self.t_ns = self.get_clock().now().nanoseconds
+        # plant time moves in whole STEP_QUANTUM_NS from a start on that grid, so the sample
+        # taken when the timer fires at k / rate + delay is stamped exactly k / rate (a start
+        # off the grid would stamp some samples just *before* their instant, and the
+        # controller would wait for the next one: a period 50 ms late)
+        self.t_ns = self.get_clock().now().nanoseconds // STEP_QUANTUM_NS * STEP_QUANTUM_NS
         self.dt_ns = int(round(1e9 / p["publish_rate_hz"]))
         self.awaiting_command = False
         self.ticks = 0
@@ -117,8 +123,8 @@ class EngineSim(DflsNode):
         else:
             # phase-lock the sample instants to the period grid of the clock (k / rate), so a
             # controller on the 0.1 s grid gets a fresh sample right after each of its instants
-            now = self.get_clock().now().nanoseconds
-            self._align = self.create_timer(((-now) % self.dt_ns) * 1e-9, self._start_sampling)
+            self._sampler = self._align = None
+            self._align_sampling(self.get_clock().now().nanoseconds)
             self.publish(self.t_ns)
         self.create_timer(1.0, self.diagnostics_callback)
         self.get_logger().info(
@@ -167,14 +173,29 @@ class EngineSim(DflsNode):
             self.plant.step(u, step_ns * 1e-9)
             self.t_ns += step_ns
 
+    def _align_sampling(self, now_ns: int) -> None:
+        """(Re)start the sample timer at the next instant of the grid k / rate. A periodic
+        timer keeps the phase it was started with, so it is started from a one-shot timer
+        that fires on the grid; if that fired late (start-up work, a loaded host), the first
+        sample shows it and the timer is aligned again."""
+        if self._sampler is not None:
+            self.destroy_timer(self._sampler)
+            self._sampler = None
+        self.counts["sampling_alignments"] += 1
+        self._align = self.create_timer(((-now_ns) % self.dt_ns) * 1e-9, self._start_sampling)
+
     def _start_sampling(self) -> None:
         self.destroy_timer(self._align)
-        self.create_timer(self.dt_ns * 1e-9, self.timer_callback)
+        self._align = None
+        self._sampler = self.create_timer(self.dt_ns * 1e-9, self.timer_callback)
         self.timer_callback()
 
     def timer_callback(self) -> None:
-        self.advance_to(self.get_clock().now().nanoseconds)
+        now = self.get_clock().now().nanoseconds
+        self.advance_to(now)
         self.publish(self.t_ns)
+        if now % self.dt_ns > ALIGN_TOLERANCE_NS and self._align is None:
+            self._align_sampling(now)
 
     def clock_callback(self, msg: Clock) -> None:
         """Lockstep tick: step to the new time, publish, acknowledge (after the command if
