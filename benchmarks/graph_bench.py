@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -37,34 +38,54 @@ def bench_run(extra: list[str], domain: int, duration: float) -> dict:
         return json.loads(out.read_text())
 
 
+def timing(m: dict) -> dict:
+    return {k: m.get(k) for k in ("control_period_jitter_ms", "sensor_to_command_ms",
+                                  "period_start_delay_ms", "step_ms", "scheduling")}
+
+
+def steal_ticks() -> int:
+    """CPU time the hypervisor gave to other guests (field 8 of /proc/stat's cpu line)."""
+    try:
+        with open("/proc/stat") as f:
+            return int(f.readline().split()[8])
+    except (OSError, IndexError, ValueError):
+        return -1
+
+
+def real_time(extra: list[str], domain: int, duration: float, repeats: int) -> dict:
+    """``repeats`` runs (the tails of one run on a shared host are noisy); each run's timing,
+    the median over runs of each p99, the tracking errors of the first."""
+    runs, first = [], None
+    for _ in range(repeats):
+        s0 = steal_ticks()
+        m = bench_run(extra, domain, duration)
+        runs.append({**timing(m), "steal_ticks": steal_ticks() - s0})
+        first = first or m
+    med = {k: statistics.median(r[k]["p99"] for r in runs)
+           for k in ("control_period_jitter_ms", "sensor_to_command_ms", "period_start_delay_ms")}
+    keys = ("thrust_rel_err_pct", "afr_rel_err_pct", "thrust_rmse_kgf", "afr_rmse")
+    return {"median_p99_ms": med, "runs": runs, **{k: first[k] for k in keys}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=25.0)
     ap.add_argument("--domain", type=int, default=91)
+    ap.add_argument("--repeats", type=int, default=3, help="real-time runs per scheduling")
     a = ap.parse_args()
-    rt = bench_run(["--no-realtime"], a.domain, a.duration)
-    rr = bench_run(["--realtime"], a.domain, a.duration) if os.geteuid() == 0 else None
+    rt = real_time(["--no-realtime"], a.domain, a.duration, a.repeats)
+    rr = (real_time(["--realtime"], a.domain, a.duration, a.repeats) if os.geteuid() == 0
+          else None)
     st = bench_run(["--sim-time", "--max-speed"], a.domain, a.duration)
     sc = bench_run(["--sim-time", "--max-speed", "--compose"], a.domain, a.duration)
     keys = ("thrust_rel_err_pct", "afr_rel_err_pct", "thrust_rmse_kgf", "afr_rmse")
     print(json.dumps({
-        "real_time": {
-            "control_period_jitter_ms": rt.get("control_period_jitter_ms"),
-            "sensor_to_command_ms": rt.get("sensor_to_command_ms"),
-            "controller_step_ms": rt["step_ms"],
-            "targets": {"jitter_p99_ms": 2.0, "latency_p99_ms": 5.0},
-            **{k: rt[k] for k in keys},
-        },
-        "real_time_sched_rr": None if rr is None else {
-            "control_period_jitter_ms": rr.get("control_period_jitter_ms"),
-            "sensor_to_command_ms": rr.get("sensor_to_command_ms"),
-            "controller_step_ms": rr["step_ms"],
-            **{k: rr[k] for k in keys},
-        },
+        "targets": {"jitter_p99_ms": 2.0, "latency_p99_ms": 5.0, "sim_time_factor": 20.0},
+        "real_time_default_scheduling": rt,
+        "real_time_sched_rr": rr,
         "sim_time_process_per_node": {
             "sim_s": st["duration_s"], "wall_s": st["wall_s"],
             "realtime_factor": st["duration_s"] / st["wall_s"],
-            "target_realtime_factor": 20.0,
             **{k: st[k] for k in keys},
         },
         "sim_time_composed": {

@@ -290,7 +290,7 @@ def bench_cpu(procs: Procs, tmp: Path, quick: bool) -> dict:
 def bench_player(procs: Procs, tmp: Path, quick: bool) -> dict:
     """Player timing, default scheduling and ``--realtime`` (SCHED_RR)."""
     src = make_player_bag(tmp, 5.0 if quick else 15.0)
-    return {'default': play_once(procs, tmp, src, []),
+    return {'default': play_once(procs, tmp, src, ['--no-realtime']),
             'realtime': play_once(procs, tmp, src, ['--realtime']),
             'target_p99_ms': 2.0}
 

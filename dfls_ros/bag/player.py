@@ -5,7 +5,8 @@ the calling thread), :func:`main` (command line, see ``bag_player --help``)::
 
     bag_player BAG [--rate R] [--loop] [--topics T ...] [--exclude-topics T ...]
                [--start-offset S] [--playback-duration S] [--delay S] [--clock [HZ]]
-               [--remap OLD:=NEW ...] [--wait-for-subscribers S] [--realtime] [--stats FILE]
+               [--remap OLD:=NEW ...] [--wait-for-subscribers S] [--realtime | --no-realtime]
+               [--stats FILE]
 
 Messages are published as the recorded raw CDR bytes (no deserialisation) with a QoS derived
 from the recorded ``offered_qos_profiles`` (:func:`dfls_ros.bag.qos.playback_qos`: reliable /
@@ -306,7 +307,8 @@ class BagPlayer(Node):
             self.get_logger().info('playing with nice -10')
             return lambda: os.setpriority(os.PRIO_PROCESS, 0, nice)
         except (OSError, AttributeError):
-            self.get_logger().warning('--realtime: no permission to raise the priority')
+            self.get_logger().warning('no permission to raise the priority: timing follows '
+                                      "the host's load")
             return None
 
     def _halt_prefetch(self, q: queue.Queue, th: threading.Thread) -> None:
@@ -379,9 +381,12 @@ def _parser() -> argparse.ArgumentParser:
                    help='publish recorded topic OLD as NEW')
     p.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
                    help='wait up to S seconds until every played topic has a subscriber')
-    p.add_argument('--realtime', action='store_true',
-                   help='publish under SCHED_RR (needs root/CAP_SYS_NICE) for ms timing on a '
-                        'busy machine')
+    rt = p.add_mutually_exclusive_group()
+    rt.add_argument('--realtime', action='store_true',
+                    help='publish under SCHED_RR for ms timing on a busy machine (the default '
+                         'where permitted: root or CAP_SYS_NICE; else nice -10, else as is)')
+    rt.add_argument('--no-realtime', action='store_true',
+                    help='publish with default scheduling')
     p.add_argument('--stats', default=None, metavar='FILE',
                    help='write playback statistics (counts, timing error percentiles) as JSON')
     return p
@@ -413,7 +418,7 @@ def main(args: list[str] | None = None) -> int:
         node = BagPlayer(ns.bag, rate=ns.rate, loop=ns.loop, topics=ns.topics,
                          exclude_topics=ns.exclude_topics, start_offset=ns.start_offset,
                          playback_duration=ns.playback_duration, clock_hz=ns.clock,
-                         remaps=remaps, realtime=ns.realtime)
+                         remaps=remaps, realtime=not ns.no_realtime)
         if node.reader.report.damaged:
             print(f'bag_player: error: bag {ns.bag} is damaged; playing what is recoverable:\n'
                   f'{node.reader.report.describe()}', file=sys.stderr)
