@@ -1,7 +1,9 @@
 """``ampc_controller``: the RBF-LPV adaptive MPC (or a baseline) at 10 Hz on the bench contract.
 
-Reads only bench-interface topics (shaft, lambda, force meter, reference preview), publishes
-``/dfls/cmd/actuators``, ``/dfls/controller/prediction`` and ``/diagnostics``.
+Reads only bench-interface topics (shaft, lambda, force meter, the bench's applied inputs,
+reference preview), publishes ``/dfls/cmd/actuators``, ``/dfls/controller/prediction`` and
+``/diagnostics``. The applied inputs (``use_applied_input``) stand in for u(t-1), so a bench
+that did not follow the last command (disarmed, watchdog, rate limits) causes no wind-up.
 
 Timing: control instants are the 0.1 s grid of the node clock. A period runs as soon as every
 sensor has a sample stamped at or after the instant (lowest sensor-to-command latency), or
