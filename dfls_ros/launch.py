@@ -108,6 +108,7 @@ class RunData:
     thrust_truth: dict[int, float] = field(default_factory=dict)
     thrust_meas: dict[int, float] = field(default_factory=dict)
     lambda_meas: dict[int, float] = field(default_factory=dict)
+    newest_sample_ns: int = 0  # the newest truth / measured-thrust stamp (run progress)
     reference: dict[int, tuple[float, float]] = field(default_factory=dict)
     commands: list[tuple[int, float, float]] = field(default_factory=list)  # recv ns, u
     # one row per control period from the controller's /diagnostics: the instant it controls,
@@ -145,13 +146,15 @@ def make_monitor(data: RunData):
         if data.truth and data.truth[-1][0] == t:
             return  # a repeated lockstep tick resends the identical sample
         data.truth.append((t, p[0], p[1], p[2], p[3], p[4], p[5]))
+        data.newest_sample_ns = max(data.newest_sample_ns, t)
 
     def thrust_truth_cb(msg: Any) -> None:
         data.thrust_truth[stamp_to_ns(msg.header.stamp)] = float(msg.wrench.force.z)
 
     def thrust_cb(msg: Any) -> None:
-        data.thrust_meas[stamp_to_ns(msg.header.stamp)] = bi.decode("/dfls/fan/thrust",
-                                                                    msg)["thrust"]
+        t = stamp_to_ns(msg.header.stamp)
+        data.thrust_meas[t] = bi.decode("/dfls/fan/thrust", msg)["thrust"]
+        data.newest_sample_ns = max(data.newest_sample_ns, t)
 
     def lambda_cb(msg: Any) -> None:
         data.lambda_meas[stamp_to_ns(msg.header.stamp)] = bi.decode("/dfls/engine/lambda",
@@ -643,9 +646,8 @@ def _run_until(monitor, executor, children, data: RunData, duration: float, sim:
             if data.profile_start_ns is None:
                 elapsed = 0.0
             elif sim:  # sim time as far as any stream has got (the clock or the samples)
-                newest = max(data.clock_ns, data.truth[-1][0] if data.truth else 0,
-                             max(data.thrust_meas, default=0))
-                elapsed = (newest - data.profile_start_ns) * 1e-9
+                elapsed = (max(data.clock_ns, data.newest_sample_ns)
+                           - data.profile_start_ns) * 1e-9
             else:
                 elapsed = time.monotonic() - wall0
             if bar is not None:  # update() honours tqdm's mininterval (no flood in logs)
@@ -665,12 +667,7 @@ def _run_until(monitor, executor, children, data: RunData, duration: float, sim:
         end_ns = (data.profile_start_ns or 0) + int((duration - 0.06) * 1e9)
         t_end = time.monotonic() + 10.0
 
-        def last_stamp() -> int:
-            if data.truth:
-                return data.truth[-1][0]
-            return max(data.thrust_meas, default=0)
-
-        while time.monotonic() < t_end and last_stamp() < end_ns:
+        while time.monotonic() < t_end and data.newest_sample_ns < end_ns:
             executor.spin_once(timeout_sec=0.05)
         t_tail = time.monotonic() + 0.3
         while time.monotonic() < t_tail:
