@@ -254,9 +254,10 @@ class EngineSim(DflsNode):
             "/dfls/engine/shaft": {"engine_speed": out.engine_speed + n[0],
                                    "engine_torque": out.engine_torque + n[1]},
             "/dfls/engine/lambda": {"lambda": out.lambda_ + n[2]},
-            "/dfls/engine/manifold_pressure": {"manifold_pressure": out.manifold_pressure + n[3]},
             "/dfls/engine/actuators": {"throttle_actual": out.throttle / 100.0,
                                        "fuel_flow_actual": out.fuel_flow},
+            # the controller does not read it: after the three topics it waits for
+            "/dfls/engine/manifold_pressure": {"manifold_pressure": out.manifold_pressure + n[3]},
         }
         for topic, vals in values.items():
             msg = self.bi.encode(topic, vals, t_ns)
