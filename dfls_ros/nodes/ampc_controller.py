@@ -327,6 +327,8 @@ class AmpcController(DflsNode):
             reason = why or why_ref
             if self.mode == "starting":  # no valid data yet: the bench idles meanwhile
                 self.counts["waiting_periods"] += 1
+                self.get_logger().info(f"waiting for valid data (idle command): {reason}",
+                                       throttle_duration_sec=5.0)
             else:
                 if self.mode != "safe":
                     self.get_logger().error(f"safe state: {reason}")
