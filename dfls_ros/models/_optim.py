@@ -23,7 +23,11 @@ _SET_NAMES = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threa
 
 
 def _blas_funcs() -> tuple:
-    """(get, set) thread-count functions of the OpenBLAS that numpy loaded, or (None, None)."""
+    """(get, set) thread-count functions of the OpenBLAS that numpy loaded, or (None, None).
+
+    Other libraries may bring their own OpenBLAS into the process (CasADi does): the symbol
+    decides, in the order of ``_SET_NAMES`` (numpy's wheels export the ``scipy_openblas``
+    ones), not the library path, or the thread limit lands on the wrong library."""
     global _BLAS_FUNCS
     if _BLAS_FUNCS is None:
         _BLAS_FUNCS = (None, None)
@@ -31,15 +35,15 @@ def _blas_funcs() -> tuple:
             with open("/proc/self/maps") as fh:
                 paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower()
                                 and ".so" in ln})
-            for path in paths:
-                lib = ctypes.CDLL(path)
-                for name in _SET_NAMES:
-                    get_name = name.replace("set_", "get_")
-                    if hasattr(lib, name) and hasattr(lib, get_name):
-                        _BLAS_FUNCS = (getattr(lib, get_name), getattr(lib, name))
-                        return _BLAS_FUNCS
+            libs = [ctypes.CDLL(path) for path in paths]
         except (OSError, IndexError):
-            pass
+            libs = []
+        for name in _SET_NAMES:
+            get_name = name.replace("set_", "get_")
+            for lib in libs:
+                if hasattr(lib, name) and hasattr(lib, get_name):
+                    _BLAS_FUNCS = (getattr(lib, get_name), getattr(lib, name))
+                    return _BLAS_FUNCS
     return _BLAS_FUNCS
 
 
