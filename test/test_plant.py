@@ -18,15 +18,23 @@ def plant() -> DFLSPlant:
 
 
 BOX = [(tps, fuel) for tps in (5.0, 20.0, 45.0, 90.0) for fuel in (0.0011, 0.0030, 0.0055)]
+FLOODED = (5.0, 0.0055)  # idle throttle, full fuel: lambda ~0.07, too rich to run
 
 
-@pytest.mark.parametrize("u", BOX)
+@pytest.mark.parametrize("u", [u for u in BOX if u != FLOODED])
 def test_energy_balance_at_equilibrium(plant: DFLSPlant, u) -> None:
     ss = plant.steady_state(u)
-    if ss.engine_speed <= plant.params.crankshaft.omega_min * 1.001:
-        pytest.skip("stalled corner: no running equilibrium")
+    assert ss.engine_speed > plant.params.crankshaft.omega_min * 1.001
     fan_power = plant.fan.power_at_speed(ss.fan_speed)
     assert ss.brake_power == pytest.approx(fan_power, rel=5e-3)
+
+
+def test_flooded_corner_has_no_running_equilibrium(plant: DFLSPlant) -> None:
+    """The one corner of the actuator box where the engine cannot run: it settles at the
+    crankshaft's minimum speed with a mixture far too rich to burn."""
+    ss = plant.steady_state(FLOODED)
+    assert ss.engine_speed <= plant.params.crankshaft.omega_min * 1.001
+    assert ss.lambda_ < 0.3 and ss.brake_power < 0.0
 
 
 @pytest.mark.parametrize("u", BOX)
