@@ -384,7 +384,9 @@ class AmpcController(DflsNode):
         for name in ("d_x", "d_y"):
             arr = getattr(est, name, None)
             if arr is not None:
-                values[f"estimator_{name}"] = np.array2string(np.asarray(arr), precision=4)
+                # (np.array2string costs ~0.1 ms a call: as much as a QP solve)
+                values[f"estimator_{name}"] = "[" + " ".join(
+                    f"{v:.4g}" for v in np.asarray(arr, dtype=float).ravel()) + "]"
         msg = {DIAG_OK: "tracking", DIAG_WARN: "fallback command",
                DIAG_ERROR: "safe state" if self.mode != "starting" else
                "waiting for valid data (safe state)"}[level]
