@@ -121,6 +121,7 @@ class RunData:
     profile_start_ns: int | None = None
     clock_ns: int = 0
     wall_run_s: float = float("nan")
+    first_tick_wall: float | None = None  # time.monotonic() at the first /clock (sim time)
 
 
 def make_monitor(data: RunData):
@@ -190,6 +191,8 @@ def make_monitor(data: RunData):
 
     def clock_cb(msg: Clock) -> None:
         data.clock_ns = stamp_to_ns(msg.clock)
+        if data.first_tick_wall is None:
+            data.first_tick_wall = time.monotonic()
 
     node.create_subscription(JointState, TRUTH_TOPIC, truth_cb, reliable)
     node.create_subscription(bi.msg_type("/dfls/fan/thrust"), THRUST_TRUTH_TOPIC,
@@ -655,7 +658,9 @@ def _run_until(monitor, executor, children, data: RunData, duration: float, sim:
                 if shown > bar.n:
                     bar.update(shown - bar.n)
             if elapsed >= duration:
-                data.wall_run_s = time.monotonic() - wall0  # the run itself, not the drain
+                # the run itself: from the first tick in sim time (not the clock process's
+                # start-up, 1-4 s here), and not the drain below
+                data.wall_run_s = time.monotonic() - (data.first_tick_wall or wall0)
                 break
             if time.monotonic() > limit:
                 raise LaunchError(

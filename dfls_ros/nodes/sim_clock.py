@@ -60,6 +60,7 @@ class SimClock(DflsNode):
         self.step_ns = int(round(p["step_s"] * 1e9))
         self.timeouts = 0
         self.retries = 0
+        self.finished = False
         self.t_ns = 0
         self.started = bool(p["autostart"])
         self.create_service(Trigger, "~/start", self.start_callback)
@@ -95,6 +96,12 @@ class SimClock(DflsNode):
                                f"speed {self.p['speed'] or 'max'}")
         while rclpy.ok():
             if end_ns is not None and self.t_ns > end_ns:  # done: hold the last time
+                if not self.finished:
+                    self.finished = True
+                    self.get_logger().info(
+                        f"lockstep done: {self.t_ns * 1e-9:.2f} s of sim time in "
+                        f"{time.monotonic() - wall0:.2f} s wall, {self.retries} repeated "
+                        f"ticks, {self.timeouts} acknowledgement timeouts")
                 executor.spin_once(timeout_sec=0.1)
                 continue
             self.publish_clock()
@@ -103,6 +110,8 @@ class SimClock(DflsNode):
             while not self.acked():
                 if time.monotonic() > retry_at:  # a message was not matched yet: repeat
                     self.retries += 1
+                    self.get_logger().debug(f"repeating tick t={self.t_ns * 1e-9:.2f} s; acks "
+                                            f"{self.acks}")
                     self.publish_clock()
                     retry_at = time.monotonic() + self.p["retry_s"]
                 if time.monotonic() > wait_until:
