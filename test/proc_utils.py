@@ -23,11 +23,12 @@ def start_process(
     args: Sequence[str | os.PathLike[str]],
     env: Mapping[str, str] | None = None,
     cwd: str | os.PathLike[str] | None = None,
+    stdin_pipe: bool = False,
 ) -> subprocess.Popen[bytes]:
     """Start ``args`` in a new session (its own process group), output to temp files.
 
     The returned ``Popen`` carries ``stdout_path`` and ``stderr_path`` (``pathlib.Path``);
-    read them with :func:`output`. stdin is ``/dev/null``.
+    read them with :func:`output`. stdin is ``/dev/null``, or a pipe with ``stdin_pipe``.
     """
     out = tempfile.NamedTemporaryFile(prefix="dfls_proc_", suffix=".out", delete=False)
     err = tempfile.NamedTemporaryFile(prefix="dfls_proc_", suffix=".err", delete=False)
@@ -36,7 +37,7 @@ def start_process(
             [os.fspath(a) for a in args],
             env=dict(env) if env is not None else None,
             cwd=cwd,
-            stdin=subprocess.DEVNULL,
+            stdin=subprocess.PIPE if stdin_pipe else subprocess.DEVNULL,
             stdout=out,
             stderr=err,
             start_new_session=True,

@@ -25,7 +25,6 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -117,22 +116,6 @@ class Lines:
         return [(float(t), float(v)) for t, v in self.events("tel")]
 
 
-def _start_operator(env: dict[str, str], prefix: list[str]) -> subprocess.Popen[bytes]:
-    """Like proc_utils.start_process, but with a stdin pipe for ``call`` lines."""
-    out = tempfile.NamedTemporaryFile(prefix="dfls_proc_", suffix=".out", delete=False)
-    err = tempfile.NamedTemporaryFile(prefix="dfls_proc_", suffix=".err", delete=False)
-    try:
-        proc = subprocess.Popen([*prefix, PY, str(AGENT), "--mode", "operator"], env=env,
-                                cwd=ROOT, stdin=subprocess.PIPE, stdout=out, stderr=err,
-                                start_new_session=True)
-    finally:
-        out.close()
-        err.close()
-    proc.stdout_path = Path(out.name)  # type: ignore[attr-defined]
-    proc.stderr_path = Path(err.name)  # type: ignore[attr-defined]
-    return proc
-
-
 def _call(proc: subprocess.Popen[bytes], name: str) -> None:
     assert proc.stdin is not None
     proc.stdin.write(f"call {name}\n".encode())
@@ -180,7 +163,8 @@ def test_two_namespaces_over_dds_link_cut_and_restore(netns: Netns, ros_env, tmp
                                     "--ros-args", "--params-file",
                                     str(ROOT / "config" / "ampc_controller.yaml")],
                                    env=env, cwd=ROOT))
-        op_p = _start_operator(env, ctrl_ns)
+        op_p = start_process([*ctrl_ns, PY, str(AGENT), "--mode", "operator"], env=env,
+                             cwd=ROOT, stdin_pipe=True)
         procs.append(op_p)
         mon, op = Lines(mon_p), Lines(op_p)
 
