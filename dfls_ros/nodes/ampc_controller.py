@@ -97,6 +97,8 @@ class AmpcController(DflsNode):
         self.bi = load_interface()
         self.latest: dict[str, tuple[int, dict[str, float], int]] = {}
         self.sensors = SENSORS + ((ACTUATORS,) if p["use_applied_input"] else ())
+        self.limits = {**self.cfg.measurement_limits,
+                       **(APPLIED_LIMITS if p["use_applied_input"] else {})}
         self.applied: np.ndarray | None = None  # the bench's applied input of this period
         for topic in self.sensors:
             self.create_subscription(self.bi.msg_type(topic), topic,
@@ -267,13 +269,11 @@ class AmpcController(DflsNode):
             vals.update(v)
         m = {"engine_torque": vals["engine_torque"], "engine_speed": vals["engine_speed"],
              "lambda_": vals["lambda"], "thrust": vals["thrust"]}
-        limits = dict(self.cfg.measurement_limits)
         if self.p["use_applied_input"]:
-            limits.update(APPLIED_LIMITS)
             m.update(throttle_actual=vals["throttle_actual"],
                      fuel_flow_actual=vals["fuel_flow_actual"])
         for k, v in m.items():
-            lo, hi = limits[k]
+            lo, hi = self.limits[k]
             if not (math.isfinite(v) and lo <= v <= hi):
                 self.counts["invalid_inputs"] += 1
                 return None, f"measurement {k}={v!r} invalid (plausible {lo}..{hi})"
