@@ -115,7 +115,6 @@ class RunData:
     # when it ran (node clock) [ns], its compute time and sensor-to-command latency [ms]
     periods: dict[int, tuple[int, float, float]] = field(default_factory=dict)
     fallbacks: int = 0
-    safe_periods: int = 0
     # the controller's own counters, from its /diagnostics (why a period was safe, late...)
     controller_counts: dict[str, int] = field(default_factory=dict)
     profile_start_ns: int | None = None
@@ -180,7 +179,6 @@ def make_monitor(data: RunData):
                 data.periods[int(kv["control_time_ns"])] = (
                     int(kv["period_start_ns"]), float(kv["solve_ms"]), float(kv["latency_ms"]))
                 data.fallbacks = int(kv.get("fallbacks", data.fallbacks))
-                data.safe_periods = int(kv.get("safe_periods", data.safe_periods))
                 data.controller_counts.update(
                     {k: int(kv[k]) for k in CONTROLLER_COUNTS if k in kv})
             except (KeyError, ValueError):
@@ -246,8 +244,8 @@ def summarise(data: RunData, t_skip: float = 2.0) -> dict[str, Any]:
     timing = np.array([data.periods[k] for k in instants], dtype=float).reshape(-1, 3)
     m = tracking_metrics(t, ref, out, inputs=inputs, step_s=timing[:, 1] * 1e-3,
                          fallbacks=data.fallbacks, t_skip=t_skip)
-    m["safe_periods"] = data.safe_periods
     m["controller_counts"] = {k: data.controller_counts.get(k, 0) for k in CONTROLLER_COUNTS}
+    m["safe_periods"] = m["controller_counts"]["safe_periods"]
     m["outputs"] = "measured (sensor noise included)" if measured else "true plant output"
     m["sensor_to_command_ms"] = percentiles_ms(timing[:, 2] * 1e-3)
     if len(timing) > 2:  # the controller's own period start times (node clock)
