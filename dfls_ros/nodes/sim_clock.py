@@ -31,6 +31,7 @@ from dfls_ros.nodes.common import (
     require_positive,
 )
 from dfls_ros.nodes.engine_sim import READY_TOPIC
+from dfls_ros.process import freeze_startup_heap
 
 PARAMS = {
     "step_s": (0.1, "clock step [s] (the control period; sensor samples in between are sent)"),
@@ -136,6 +137,7 @@ def main(args: list[str] | None = None) -> int:
     try:
         node = SimClock()
         executor.add_node(node)
+        freeze_startup_heap()
         node.run(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
