@@ -211,8 +211,14 @@ def make_monitor(data: RunData):
     return node
 
 
-def summarise(data: RunData, t_skip: float = 2.0) -> dict[str, Any]:
-    """Tracking metrics of the run (dfls_ros.metrics, the same keys as dfls-sim --json)."""
+def summarise(data: RunData, profile: Any, t_skip: float = 2.0) -> dict[str, Any]:
+    """Tracking metrics of the run (dfls_ros.metrics, the same keys as dfls-sim --json).
+
+    The reference is the profile the reference node serves, evaluated at each sample's time
+    since the profile start (as dfls-sim does): the previews the monitor received are only
+    the proof that the node ran. A latched preview topic keeps one message, so a monitor
+    that falls behind a fast sim-time run (2 s of preview is 90 ms of wall time at 23x) would
+    see gaps, and interpolating across a gap at a ramp corner made errors of several %."""
     from dfls_ros.metrics import percentiles_ms, tracking_metrics
 
     if data.profile_start_ns is None or not data.reference:
@@ -231,9 +237,7 @@ def summarise(data: RunData, t_skip: float = 2.0) -> dict[str, Any]:
     t_ns = rows[:, 0].astype(np.int64)
     keep = t_ns >= data.profile_start_ns
     rows, t_ns = rows[keep], t_ns[keep]
-    ref_t = np.array(sorted(data.reference), dtype=np.int64)
-    ref_v = np.array([data.reference[t] for t in ref_t.tolist()])
-    ref = np.column_stack([np.interp(t_ns, ref_t, ref_v[:, j]) for j in range(2)])
+    ref = profile.values((t_ns - data.profile_start_ns) * 1e-9)
     thrust = np.array([data.thrust_truth.get(int(t), r) for t, r in zip(t_ns, rows[:, 4],
                                                                          strict=True)])
     out = np.column_stack([thrust, rows[:, 3]])
@@ -489,7 +493,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for c in failed:
         print(f"dfls-bench: {c.name} exited with {c.proc.returncode}; log {c.log}",
               file=sys.stderr)
-    metrics = summarise(data)
+    metrics = summarise(data, profile)
     metrics.update(profile=profile.name, controller=args.controller, seed=args.seed,
                    duration_s=duration, mode="sim_time" if sim else "real_time",
                    scheduling=scheduling,
