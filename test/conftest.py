@@ -12,6 +12,15 @@ ros_env
 
 At import, the whole session gets its own locked default domain and LOCALHOST discovery, so any
 stray rclpy use outside the fixture is isolated as well.
+
+Markers (registered in pyproject.toml, ``--strict-markers``): ``integration`` (real processes,
+DDS) and ``slow``. Every test that uses ``ros_domain``/``ros_env`` is marked ``integration``
+here automatically; a test that starts a child with ``proc_utils.start_process`` without being
+marked fails with a message saying so. ``make test-fast`` runs the rest.
+
+Children's output (``proc_utils.start_process``) goes to the running test's ``tmp_path``
+(outside a test: a session directory), so nothing is left in the system temp directory; with
+``tmp_path_retention_policy = "failed"`` pytest keeps it only for failed tests.
 """
 
 from __future__ import annotations
@@ -25,6 +34,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import proc_utils  # noqa: E402
 from domain_lock import DomainLock, acquire_domain  # noqa: E402
 
 DISCOVERY_RANGE = "LOCALHOST"
@@ -34,6 +44,46 @@ _SESSION_DOMAIN: DomainLock = acquire_domain()
 os.environ["ROS_DOMAIN_ID"] = str(_SESSION_DOMAIN.domain_id)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = DISCOVERY_RANGE
 os.environ.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy; would conflict
+
+ROS_FIXTURES = frozenset({"ros_domain", "ros_env"})
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark every test that joins a ROS domain (``ros_domain``/``ros_env``) ``integration``."""
+    for item in items:
+        if ROS_FIXTURES.intersection(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.integration)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _session_proc_logs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Children started by session/module fixtures write to one session directory."""
+    holder: list[Path] = []
+
+    def provider() -> Path:
+        if not holder:
+            holder.append(tmp_path_factory.mktemp("proc_session"))
+        return holder[0]
+
+    proc_utils.set_log_dir_provider(provider)
+    yield
+    proc_utils.set_log_dir_provider(None)
+
+
+@pytest.fixture(autouse=True)
+def _test_proc_logs(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Children started during a test write to its ``tmp_path`` (created only when needed)."""
+    previous = proc_utils._log_dir_provider
+
+    def provider() -> Path:
+        if request.node.get_closest_marker("integration") is None:
+            pytest.fail(f"{request.node.nodeid} starts a child process but is not marked "
+                        "@pytest.mark.integration", pytrace=False)
+        return request.getfixturevalue("tmp_path")
+
+    proc_utils.set_log_dir_provider(provider)
+    yield
+    proc_utils.set_log_dir_provider(previous)
 
 
 @pytest.fixture

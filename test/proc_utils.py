@@ -3,11 +3,20 @@
 Entry points: :func:`start_process`, :func:`stop_process`, :func:`wait_for`, :func:`output`.
 Every wait is bounded; nothing here sleeps as a means of synchronisation (``wait_for`` polls a
 predicate).
+
+Where the children's output goes: ``log_dir`` if given, else the directory that
+:func:`set_log_dir_provider` installed (test/conftest.py installs the running test's
+``tmp_path``, so pytest removes the files with the test's other temp files), else a private
+temp directory removed when this process exits. Nothing is left in the system temp directory.
 """
 
 from __future__ import annotations
 
+import atexit
+import itertools
 import os
+import re
+import shutil
 import signal
 import subprocess
 import tempfile
@@ -18,20 +27,57 @@ from typing import TypeVar
 
 T = TypeVar("T")
 
+_log_dir_provider: Callable[[], Path] | None = None
+_fallback_dir: Path | None = None
+_counter = itertools.count()
+
+
+def set_log_dir_provider(provider: Callable[[], Path] | None) -> None:
+    """Install the callable giving the default directory for children's output (or None)."""
+    global _log_dir_provider
+    _log_dir_provider = provider
+
+
+def _default_log_dir() -> Path:
+    global _fallback_dir
+    if _log_dir_provider is not None:
+        return Path(_log_dir_provider())
+    if _fallback_dir is None:
+        _fallback_dir = Path(tempfile.mkdtemp(prefix="dfls_proc_"))
+        atexit.register(shutil.rmtree, _fallback_dir, ignore_errors=True)
+    return _fallback_dir
+
+
+def _log_stem(args: Sequence[str | os.PathLike[str]]) -> str:
+    """``proc_<n>_<module or script>``: which child wrote a file, readable in a failed test."""
+    words = [os.fspath(a) for a in args]
+    name = words[0] if words else "proc"
+    if "-m" in words[:-1]:
+        name = words[words.index("-m") + 1]
+    elif len(words) > 1 and words[1].endswith(".py"):
+        name = words[1]
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", os.path.basename(name))[:40]
+    return f"proc_{next(_counter):03d}_{name}"
+
 
 def start_process(
     args: Sequence[str | os.PathLike[str]],
     env: Mapping[str, str] | None = None,
     cwd: str | os.PathLike[str] | None = None,
     stdin_pipe: bool = False,
+    log_dir: str | os.PathLike[str] | None = None,
 ) -> subprocess.Popen[bytes]:
-    """Start ``args`` in a new session (its own process group), output to temp files.
+    """Start ``args`` in a new session (its own process group), output to files in ``log_dir``.
 
     The returned ``Popen`` carries ``stdout_path`` and ``stderr_path`` (``pathlib.Path``);
     read them with :func:`output`. stdin is ``/dev/null``, or a pipe with ``stdin_pipe``.
+    ``log_dir`` defaults to the running test's ``tmp_path`` (module docstring).
     """
-    out = tempfile.NamedTemporaryFile(prefix="dfls_proc_", suffix=".out", delete=False)
-    err = tempfile.NamedTemporaryFile(prefix="dfls_proc_", suffix=".err", delete=False)
+    directory = Path(log_dir) if log_dir is not None else _default_log_dir()
+    directory.mkdir(parents=True, exist_ok=True)
+    stem = _log_stem(args)
+    out = open(directory / f"{stem}.out", "wb")  # closed below; the child keeps its copy
+    err = open(directory / f"{stem}.err", "wb")
     try:
         proc = subprocess.Popen(
             [os.fspath(a) for a in args],
@@ -45,8 +91,8 @@ def start_process(
     finally:
         out.close()
         err.close()
-    proc.stdout_path = Path(out.name)  # type: ignore[attr-defined]
-    proc.stderr_path = Path(err.name)  # type: ignore[attr-defined]
+    proc.stdout_path = directory / f"{stem}.out"  # type: ignore[attr-defined]
+    proc.stderr_path = directory / f"{stem}.err"  # type: ignore[attr-defined]
     return proc
 
 

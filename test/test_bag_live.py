@@ -30,7 +30,7 @@ from dfls_ros.bag import BagError, BagReader, BagWriter  # noqa: E402
 from dfls_ros.bag.metadata import BagMetadata, qos_dict  # noqa: E402
 from dfls_ros.bag.reader import recover_bag  # noqa: E402
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.integration]
 
 LATCHED = '/bagtest/reference'
 SENSOR = '/bagtest/shaft'

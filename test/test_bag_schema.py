@@ -52,9 +52,44 @@ def test_rosbags_parses_every_bench_definition():
         assert t in types, t
 
 
-def test_type_hash_matches_rclpy_and_bad_names_raise():
-    h = type_description_hash('std_msgs/msg/Float64')
-    assert re.fullmatch(r'RIHS01_[0-9a-f]{64}', h)
+def _rclpy_type_hashes(types: list[str]) -> dict[str, str]:
+    """The hash rclpy itself reports for each type: from the graph info of a publisher of it
+    (rmw computes it from the type support compiled into the message library, not from the
+    ``.json`` file ``type_description_hash`` reads)."""
+    import importlib
+
+    import rclpy
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        node = rclpy.create_node('type_hash_probe', context=ctx)
+        hashes = {}
+        for i, t in enumerate(types):
+            pkg, _, name = t.split('/')
+            msg_type = getattr(importlib.import_module(f'{pkg}.msg'), name)
+            topic = f'/type_hash_probe_{i}'
+            node.create_publisher(msg_type, topic, 1)
+            (info,) = node.get_publishers_info_by_topic(topic)
+            hashes[t] = str(info.topic_type_hash)
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+    return hashes
+
+
+def test_type_hash_matches_rclpy(ros_domain):
+    """Every bench type's hash equals the one rclpy reports (that is what a subscriber of a
+    recorded topic compares); a different type's hash differs."""
+    reported = _rclpy_type_hashes(BENCH_TYPES)
+    for t in BENCH_TYPES:
+        assert re.fullmatch(r'RIHS01_[0-9a-f]{64}', reported[t]), reported[t]
+        assert type_description_hash(t) == reported[t], t
+    assert len(set(reported.values())) == len(BENCH_TYPES)
+
+
+def test_bad_type_names_raise():
     with pytest.raises(SchemaError, match='pkg/msg/Type'):
         message_definition('not a type')
     with pytest.raises(SchemaError, match='no .msg definition'):

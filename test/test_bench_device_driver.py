@@ -140,6 +140,7 @@ def _state(status: int) -> DeviceState:
 
 
 # ============================================================================ device only
+@pytest.mark.integration
 def test_device_bad_arguments_exit_2(tmp_path: Path):
     bad_sup = tmp_path / "bad.yaml"
     bad_sup.write_text("comand_timeout: 0.5\n")
@@ -156,6 +157,7 @@ def test_device_bad_arguments_exit_2(tmp_path: Path):
 
 
 @pytest.mark.timeout(60)
+@pytest.mark.integration
 def test_device_arming_gate_estop_watchdog_over_udp(sup_config: Path):
     host = UdpHost(0)
     proc, port = start_device(None, host.port, sup_config)
@@ -234,6 +236,7 @@ def test_device_arming_gate_estop_watchdog_over_udp(sup_config: Path):
 
 
 @pytest.mark.timeout(60)
+@pytest.mark.integration
 def test_device_fuzz_never_yields_a_command(sup_config: Path):
     """Corrupt, truncated, garbage and wrong-version set-point frames at full throttle while
     ARMED: the actuators never leave the safe set-point and the device keeps serving."""

@@ -133,6 +133,7 @@ lambda:
 
 
 @pytest.mark.timeout(150)
+@pytest.mark.integration
 def test_two_namespaces_over_dds_link_cut_and_restore(netns: Netns, ros_env, tmp_path):
     env = dict(ros_env)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"

@@ -48,6 +48,8 @@ def _in_install(install: Path, args: list[str], env: dict[str, str], cwd: Path) 
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.integration
+@pytest.mark.slow
 def test_colcon_build_and_run_installed_script(tmp_path: Path) -> None:
     colcon = VENV_BIN / "colcon"
     assert colcon.exists(), f"colcon console script not found beside {sys.executable}"

@@ -17,7 +17,7 @@ from proc_utils import output, stop_process, wait_for
 
 from dfls_ros.interface import load_interface
 
-pytestmark = pytest.mark.timeout(400)
+pytestmark = [pytest.mark.timeout(400), pytest.mark.integration, pytest.mark.slow]
 
 IDLE = (0.05, 0.0011)  # throttle fraction, fuel kg/s on the wire
 #: issue 4 / 7 targets for the AMPC on the paper profile (true output vs reference, after 2 s)

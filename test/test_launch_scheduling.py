@@ -17,6 +17,7 @@ def _child(name: str, tmp_path: Path) -> Child:
     return Child(name, proc, tmp_path / f"{name}.log")
 
 
+@pytest.mark.integration
 def test_gone_process_falls_back_to_default_or_fails_when_required(tmp_path, capsys):
     ok, gone = _child("engine_sim", tmp_path), _child("ampc_controller", tmp_path)
     gone.proc.kill()
@@ -34,6 +35,7 @@ def test_gone_process_falls_back_to_default_or_fails_when_required(tmp_path, cap
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_RR needs root or CAP_SYS_NICE")
+@pytest.mark.integration
 def test_control_path_gets_sched_rr_and_the_recorder_does_not(tmp_path):
     ctl, rec = _child("ampc_controller", tmp_path), _child("mcap_recorder", tmp_path)
     try:

@@ -14,7 +14,7 @@ from proc_utils import output, start_process, stop_process, wait_for
 from dfls_ros.bag import BagReader
 from dfls_ros.paths import config_dir
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.timeout(300), pytest.mark.integration, pytest.mark.slow]
 
 PLAYED = ["/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/fan/thrust",
           "/dfls/engine/actuators", "/dfls/reference"]

@@ -37,6 +37,7 @@ def _readline(proc: subprocess.Popen[str], timeout: float) -> str:
     return proc.stdout.readline()
 
 
+@pytest.mark.integration
 def test_concurrent_lockers_get_distinct_domains() -> None:
     procs = [
         subprocess.Popen(
@@ -89,9 +90,10 @@ def test_ros_domain_fixture_sets_env(ros_domain: int, ros_env: dict[str, str]) -
     assert "X_DFLS_PROBE" not in os.environ, "ros_env must be a copy"
 
 
+@pytest.mark.integration
 def test_fixture_restores_env_after_test(tmp_path: Path) -> None:
     """Run an inner pytest session with the real conftest: env is restored after each test."""
-    for name in ("conftest.py", "domain_lock.py"):
+    for name in ("conftest.py", "domain_lock.py", "proc_utils.py"):
         shutil.copy(TEST_DIR / name, tmp_path / name)
     (tmp_path / "pytest.ini").write_text("[pytest]\n")
     (tmp_path / "test_inner.py").write_text(
@@ -122,6 +124,59 @@ def test_fixture_restores_env_after_test(tmp_path: Path) -> None:
     assert "2 passed" in res.stdout
 
 
+_INNER_MARKS = textwrap.dedent(
+    """
+    import sys
+    import pytest
+    from proc_utils import output, start_process, stop_process
+
+    def test_ros(ros_env):
+        pass
+
+    def test_unit():
+        pass
+
+    def test_unmarked_child():
+        start_process([sys.executable, "-c", "pass"])
+
+    @pytest.mark.integration
+    def test_marked_child(tmp_path):
+        proc = start_process([sys.executable, "-c", "print('hi')"])
+        proc.wait(timeout=30)
+        stop_process(proc)
+        assert proc.stdout_path.parent == tmp_path and output(proc)[0] == "hi\\n"
+    """
+)
+
+
+@pytest.mark.integration
+def test_conftest_marks_ros_tests_and_keeps_child_output_in_tmp_path(tmp_path: Path) -> None:
+    """ros_domain/ros_env tests are marked integration; a child of an unmarked test is an
+    error; a child's output goes to the test's tmp_path, removed when the test passes."""
+    for name in ("conftest.py", "domain_lock.py", "proc_utils.py"):
+        shutil.copy(TEST_DIR / name, tmp_path / name)
+    (tmp_path / "pytest.ini").write_text(
+        "[pytest]\nmarkers =\n    integration: x\n    slow: x\n"
+        "tmp_path_retention_policy = failed\n")
+    (tmp_path / "test_inner.py").write_text(_INNER_MARKS)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
+    base = tmp_path / "basetemp"
+
+    def inner(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rA",
+             "--strict-markers", *args, str(tmp_path / "test_inner.py")],
+            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+
+    fast = inner("-m", "not integration")
+    assert "1 failed, 1 passed, 2 deselected" in fast.stdout, fast.stdout + fast.stderr
+    assert "test_unmarked_child starts a child process but is not marked" in fast.stdout
+    full = inner("--basetemp", str(base), "-k", "marked_child and not unmarked")
+    assert full.returncode == 0, full.stdout + full.stderr
+    assert not list(base.rglob("proc_*")), "a passing test's child output was kept"
+
+
+@pytest.mark.integration
 def test_stop_process_escalates_and_kills_group(tmp_path: Path) -> None:
     """A leader that ignores SIGINT/SIGTERM and has a child: both end, within the bound."""
     child_pid_file = tmp_path / "child.pid"
@@ -156,6 +211,7 @@ def test_stop_process_escalates_and_kills_group(tmp_path: Path) -> None:
     wait_for(child_gone, timeout=10.0, message="child of the stopped group to die")
 
 
+@pytest.mark.integration
 def test_stop_process_sigint_is_enough_for_a_polite_process() -> None:
     script = textwrap.dedent(
         """
