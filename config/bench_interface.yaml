@@ -4,6 +4,9 @@
 #
 # direction: bench_to_controller | controller_to_bench | reference_to_controller |
 #            controller_to_observer
+# range (optional): the quantity's physical / measuring range [lo, hi] in SI; a message with a
+#   value outside is not a reading and is rejected by every subscriber (BenchInterface.
+#   decode_checked). Commands have none: the bench clamps them to the actuator limits.
 # qos: sensor = best_effort, keep_last(5), volatile
 #      command = reliable, keep_last(1), volatile
 #      latched = reliable, keep_last(1), transient_local
@@ -18,9 +21,10 @@ topics:
     frame_id: crankshaft
     signals:
       - {name: engine_speed, field: "velocity[0]", unit: rad/s,
-         meaning: "crankshaft angular speed (torque and speed measuring unit)"}
+         meaning: "crankshaft angular speed (torque and speed measuring unit)",
+         range: [-100.0, 2000.0]}
       - {name: engine_torque, field: "effort[0]", unit: N.m,
-         meaning: "engine brake torque Q_eng, eq. (2)"}
+         meaning: "engine brake torque Q_eng, eq. (2)", range: [-500.0, 1000.0]}
   - name: /dfls/engine/lambda
     type: sensor_msgs/msg/JointState   # a stamped scalar: common_interfaces has no other
     direction: bench_to_controller
@@ -29,7 +33,8 @@ topics:
     frame_id: lambda_sensor
     signals:
       - {name: lambda, field: "position[0]", unit: "1",
-         meaning: "normalised air-fuel ratio, eq. (3) (wide-band lambda sensor)"}
+         meaning: "normalised air-fuel ratio, eq. (3) (wide-band lambda sensor)",
+         range: [0.0, 10.0]}
   - name: /dfls/engine/manifold_pressure
     type: sensor_msgs/msg/FluidPressure
     direction: bench_to_controller
@@ -38,7 +43,7 @@ topics:
     frame_id: intake_manifold
     signals:
       - {name: manifold_pressure, field: fluid_pressure, unit: Pa,
-         meaning: "intake manifold absolute pressure"}
+         meaning: "intake manifold absolute pressure", range: [0.0, 500000.0]}
   - name: /dfls/engine/actuators
     type: sensor_msgs/msg/JointState
     direction: bench_to_controller
@@ -48,9 +53,10 @@ topics:
     joint_names: [throttle, fuel_injector]
     signals:
       - {name: throttle_actual, field: "position[0]", unit: "1",
-         meaning: "measured throttle opening as a fraction 0..1 (TPS/100)"}
+         meaning: "measured throttle opening as a fraction 0..1 (TPS/100)",
+         range: [-0.05, 1.05]}
       - {name: fuel_flow_actual, field: "velocity[1]", unit: kg/s,
-         meaning: "measured fuel injection mass flow"}
+         meaning: "measured fuel injection mass flow", range: [-0.001, 0.05]}
   - name: /dfls/fan/thrust
     type: geometry_msgs/msg/WrenchStamped
     direction: bench_to_controller
@@ -59,7 +65,8 @@ topics:
     frame_id: force_meter
     signals:
       - {name: thrust, field: wrench.force.z, unit: N,
-         meaning: "ducted fan thrust T_DF measured by the force meter (up is +z)"}
+         meaning: "ducted fan thrust T_DF measured by the force meter (up is +z)",
+         range: [-5000.0, 10000.0]}
   - name: /dfls/cmd/actuators
     type: std_msgs/msg/Float64MultiArray
     direction: controller_to_bench
@@ -78,9 +85,10 @@ topics:
     joint_names: [thrust, lambda]
     signals:
       - {name: thrust_ref, field: "points[k].positions[0]", unit: N,
-         meaning: "thrust reference at header.stamp + points[k].time_from_start (preview)"}
+         meaning: "thrust reference at header.stamp + points[k].time_from_start (preview)",
+         range: [0.0, 5000.0]}
       - {name: lambda_ref, field: "points[k].positions[1]", unit: "1",
-         meaning: "normalised AFR reference (preview)"}
+         meaning: "normalised AFR reference (preview)", range: [0.3, 3.0]}
   - name: /dfls/controller/prediction
     type: trajectory_msgs/msg/JointTrajectory
     direction: controller_to_observer

@@ -8,6 +8,10 @@ analysis and a real bench driver go through :class:`BenchInterface`:
   (``velocity[0]``, ``wrench.force.z``, ``data[1]``) of the file;
 * :meth:`BenchInterface.encode_trajectory` / :meth:`BenchInterface.decode_trajectory`: the
   preview topics (``trajectory_msgs/JointTrajectory``, one point per future time);
+* :meth:`BenchInterface.decode_checked`: the guarded decode every subscriber uses (a
+  :class:`Decoded` or a :class:`Rejection` with its reason, never an exception), with
+  :class:`InputGuard` (per-topic stamp order, :class:`RejectCounter`: counts per topic and
+  reason, log lines at a bounded rate) around it;
 * :meth:`BenchInterface.qos`: the QoS profile named in the contract.
 
 Message classes are imported lazily (rosidl), so this module is usable without a ROS graph,
@@ -17,10 +21,13 @@ e.g. for reading bags.
 from __future__ import annotations
 
 import importlib
+import json
 import math
 import re
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from dataclasses import field as dc_field
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -30,7 +37,8 @@ import yaml
 
 from dfls_ros.paths import config_file
 
-__all__ = ["BenchInterface", "InterfaceError", "Signal", "Topic", "load_interface"]
+__all__ = ["BenchInterface", "Decoded", "InputGuard", "InterfaceError", "RejectCounter",
+           "Rejection", "Signal", "Topic", "load_interface"]
 
 _FIELD = re.compile(r"^([a-z_]+)(?:\[(\d+)\])?$")
 _KNOWN_QOS = ("sensor", "command", "latched")
@@ -48,6 +56,37 @@ class Signal:
     field: str
     unit: str
     meaning: str
+    #: the quantity's physical (measuring) range [lo, hi] from the contract's ``range``; a
+    #: value outside is not a reading (None: no range in the contract)
+    range: tuple[float, float] | None = None
+
+
+#: why :meth:`BenchInterface.decode_checked` rejected a message
+REJECT_REASONS = ("malformed", "missing_field", "bad_length", "wrong_names", "empty",
+                  "nonfinite", "out_of_range", "stale", "future", "out_of_order")
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A message that does not decode to valid signals: ``reason`` is one of
+    :data:`REJECT_REASONS`, ``detail`` says what exactly."""
+
+    topic: str
+    reason: str
+    detail: str
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """The valid signals of one message. ``stamp_ns``: its header stamp (None without a
+    header). Plain topics fill ``signals``; preview topics ``times`` (absolute, ns) and
+    ``values`` (one row per point, one column per joint)."""
+
+    topic: str
+    stamp_ns: int | None
+    signals: dict[str, float] = dc_field(default_factory=dict)
+    times: np.ndarray | None = None
+    values: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -66,6 +105,16 @@ class Topic:
         return self.type == "trajectory_msgs/msg/JointTrajectory"
 
 
+def _range(raw: Any) -> tuple[float, float] | None:
+    if raw is None:
+        return None
+    lo, hi = (float(v) for v in raw)
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ValueError(f"range {raw!r} must be two finite numbers lo < hi")
+    return lo, hi
+
+
+@cache
 def _parse_path(path: str) -> list[tuple[str, int | None]]:
     parts = []
     for token in path.split("."):
@@ -99,7 +148,8 @@ class BenchInterface:
         for raw in data["topics"]:
             try:
                 signals = tuple(Signal(str(s["name"]), str(s["field"]), str(s["unit"]),
-                                       str(s.get("meaning", ""))) for s in raw["signals"])
+                                       str(s.get("meaning", "")), _range(s.get("range")))
+                                for s in raw["signals"])
                 topic = Topic(str(raw["name"]), str(raw["type"]), str(raw["direction"]),
                               float(raw["rate_hz"]), str(raw["qos"]), signals,
                               str(raw.get("frame_id", "")),
@@ -215,6 +265,109 @@ class BenchInterface:
             out[sig.name] = float(obj)
         return out
 
+    def decode_checked(self, name: str, msg: Any, now_ns: int | None = None,
+                       newest_ns: int | None = None, max_age_ns: int | None = None,
+                       max_future_ns: int | None = None) -> Decoded | Rejection:
+        """The guarded decode: the message's signals if it follows the contract, else a
+        :class:`Rejection` naming why. Never raises for a bad message (only for a topic that
+        is not in the contract).
+
+        Checks: every field present, arrays of the contract's length (JointState: one entry
+        per joint name), the names (JointState ``name``, JointTrajectory ``joint_names``),
+        every value finite and inside the signal's ``range``, previews non-empty with
+        increasing times. Stamps, where the message has a header: older than ``newest_ns``
+        (the newest stamp accepted on this topic) -> ``out_of_order``; with ``now_ns``, older
+        than ``max_age_ns`` -> ``stale``, later than ``now + max_future_ns`` -> ``future``.
+        """
+        topic = self.topic(name)
+        try:
+            if topic.is_trajectory:
+                out = self._check_trajectory(topic, msg)
+            else:
+                out = self._check_plain(topic, msg)
+        except (AttributeError, TypeError, ValueError, IndexError, OverflowError) as exc:
+            return Rejection(name, "malformed", f"{type(exc).__name__}: {exc}")
+        if isinstance(out, Rejection) or out.stamp_ns is None:
+            return out
+        stamp = out.stamp_ns
+        if newest_ns is not None and stamp < newest_ns:
+            return Rejection(name, "out_of_order", f"stamp {stamp} ns is older than the "
+                             f"newest accepted, {newest_ns} ns")
+        if now_ns is not None:
+            if max_age_ns is not None and now_ns - stamp > max_age_ns:
+                return Rejection(name, "stale", f"stamp {(now_ns - stamp) * 1e-9:.3f} s old")
+            if max_future_ns is not None and stamp - now_ns > max_future_ns:
+                return Rejection(name, "future",
+                                 f"stamp {(stamp - now_ns) * 1e-9:.3f} s in the future")
+        return out
+
+    def _expected_names(self, topic: Topic) -> list[str]:
+        if topic.joint_names:
+            return list(topic.joint_names)
+        return [topic.frame_id] if topic.frame_id else []
+
+    def _check_plain(self, topic: Topic, msg: Any) -> Decoded | Rejection:
+        name = topic.name
+        if hasattr(msg, "name") and not isinstance(msg.name, str):
+            got = list(msg.name)
+            want = self._expected_names(topic)
+            if got != want:
+                return Rejection(name, "wrong_names", f"name {got[:4]!r} != {want!r}")
+            width = len(want)
+        else:
+            width = 0
+        arrays = _array_widths(topic)
+        values: dict[str, float] = {}
+        for sig in topic.signals:
+            obj = msg
+            for fname, idx in _parse_path(sig.field):
+                obj = getattr(obj, fname)
+                if idx is not None:
+                    n = len(obj)
+                    want_n = max(width, arrays[fname])
+                    if n <= idx:
+                        return Rejection(name, "missing_field" if n == 0 else "bad_length",
+                                         f"{sig.field} missing ({fname} has {n} entries)")
+                    if n != want_n:
+                        return Rejection(name, "bad_length",
+                                         f"{fname} has {n} entries, expected {want_n}")
+                    obj = obj[idx]
+            v = float(obj)
+            bad = _bad_value(sig, v)
+            if bad is not None:
+                return Rejection(name, bad, f"{sig.name}={v!r}" + (
+                    f" outside {sig.range[0]:g}..{sig.range[1]:g}" if bad == "out_of_range"
+                    else ""))
+            values[sig.name] = v
+        stamp = stamp_to_ns(msg.header.stamp) if hasattr(msg, "header") else None
+        return Decoded(name, stamp, values)
+
+    def _check_trajectory(self, topic: Topic, msg: Any) -> Decoded | Rejection:
+        name = topic.name
+        got = list(msg.joint_names)
+        if got != list(topic.joint_names):
+            return Rejection(name, "wrong_names",
+                             f"joint_names {got[:4]!r} != {list(topic.joint_names)!r}")
+        if len(msg.points) == 0:
+            return Rejection(name, "empty", "no points")
+        joints = len(topic.joint_names)
+        for k, p in enumerate(msg.points):
+            if len(p.positions) != joints:
+                return Rejection(name, "bad_length", f"point {k} has {len(p.positions)} "
+                                 f"positions, expected {joints}")
+        stamp, times, values = self.decode_trajectory(name, msg)
+        if np.any(np.diff(times) <= 0):
+            return Rejection(name, "malformed", "point times do not increase")
+        for j, sig in enumerate(topic.signals[:joints]):
+            col = values[:, j]
+            if not np.all(np.isfinite(col)):
+                return Rejection(name, "nonfinite", f"{sig.name} not finite")
+            if sig.range is not None and not np.all((col >= sig.range[0])
+                                                    & (col <= sig.range[1])):
+                return Rejection(name, "out_of_range", f"{sig.name} outside "
+                                 f"{sig.range[0]:g}..{sig.range[1]:g}")
+        return Decoded(name, stamp, {}, times, values)
+
     def encode_trajectory(self, name: str, stamp_ns: int, offsets_ns: Sequence[int],
                           values: np.ndarray) -> Any:
         """JointTrajectory for a preview topic: ``values[k]`` (one column per joint name) at
@@ -248,6 +401,119 @@ class BenchInterface:
         if values.size and values.shape[1] != len(topic.joint_names):
             raise InterfaceError(f"{name}: points must have {len(topic.joint_names)} positions")
         return stamp, times, values.reshape(len(msg.points), len(topic.joint_names))
+
+
+@cache
+def _array_widths_of(fields: tuple[str, ...]) -> dict[str, int]:
+    widths: dict[str, int] = {}
+    for f in fields:
+        parts = _parse_path(f)
+        if len(parts) == 1 and parts[0][1] is not None:
+            widths[parts[0][0]] = max(widths.get(parts[0][0], 0), parts[0][1] + 1)
+    return widths
+
+
+def _array_widths(topic: Topic) -> dict[str, int]:
+    """Array field -> the length the contract gives it (highest index + 1)."""
+    return _array_widths_of(tuple(s.field for s in topic.signals))
+
+
+def _bad_value(sig: Signal, v: float) -> str | None:
+    if not math.isfinite(v):
+        return "nonfinite"
+    if sig.range is not None and not (sig.range[0] <= v <= sig.range[1]):
+        return "out_of_range"
+    return None
+
+
+class RejectCounter:
+    """Counts rejected messages per topic and reason; logs them at a bounded rate (one line
+    per topic per ``interval_s`` at most, saying how many were rejected since the last one).
+
+    ``log``: a callable taking one string (e.g. an rclpy logger's ``warning``).
+    """
+
+    def __init__(self, log: Callable[[str], Any] | None = None, interval_s: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.log = log
+        self.interval_s = float(interval_s)
+        self.clock = clock
+        self.total = 0
+        self.by_topic: dict[str, dict[str, int]] = {}
+        self._last_log: dict[str, float] = {}
+        self._unlogged: dict[str, int] = {}
+
+    def add(self, rej: Rejection) -> None:
+        self.total += 1
+        reasons = self.by_topic.setdefault(rej.topic, {})
+        reasons[rej.reason] = reasons.get(rej.reason, 0) + 1
+        self._unlogged[rej.topic] = self._unlogged.get(rej.topic, 0) + 1
+        if self.log is None:
+            return
+        now = self.clock()
+        last = self._last_log.get(rej.topic)
+        if last is not None and now - last < self.interval_s:
+            return
+        n = self._unlogged.pop(rej.topic)
+        self._last_log[rej.topic] = now
+        more = f" ({n - 1} more since the last report)" if n > 1 else ""
+        try:
+            self.log(f"rejected a message on {rej.topic}: {rej.reason}: {rej.detail}{more}")
+        except Exception:  # noqa: BLE001 - logging must not take the subscriber down
+            pass
+
+    def count(self, topic: str | None = None, reason: str | None = None) -> int:
+        """Rejections so far (of one topic and/or one reason)."""
+        return sum(n for t, rs in self.by_topic.items() if topic in (None, t)
+                   for r, n in rs.items() if reason in (None, r))
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"total": self.total,
+                "by_topic": {t: dict(sorted(r.items())) for t, r in sorted(self.by_topic.items())}}
+
+    def diagnostics(self) -> dict[str, Any]:
+        """Key/values for a node's /diagnostics: ``rejected_messages`` (total) and
+        ``rejections`` (strict JSON: {topic: {reason: count}})."""
+        return {"rejected_messages": self.total,
+                "rejections": json.dumps(self.as_dict()["by_topic"], separators=(",", ":"))}
+
+
+class InputGuard:
+    """One subscriber's guarded input path: :meth:`BenchInterface.decode_checked` with the
+    newest accepted stamp per topic (``ordered``), stamp sanity against ``clock_ns`` (None:
+    no age/future check, e.g. sim time or bags) and a :class:`RejectCounter`.
+
+    ``decode(topic, msg)`` returns the :class:`Decoded` message, or None if it was rejected
+    (counted and logged; the caller drops it). Never raises for a bad message.
+    """
+
+    def __init__(self, bi: BenchInterface, log: Callable[[str], Any] | None = None,
+                 clock_ns: Callable[[], int] | None = None, max_age_s: float = 1.0,
+                 max_future_s: float = 0.1, ordered: bool = True,
+                 log_interval_s: float = 5.0) -> None:
+        self.bi = bi
+        self.clock_ns = clock_ns
+        self.max_age_ns = int(max_age_s * 1e9)
+        self.max_future_ns = int(max_future_s * 1e9)
+        self.ordered = ordered
+        self.newest: dict[str, int] = {}
+        self.rejects = RejectCounter(log, log_interval_s)
+
+    def decode(self, name: str, msg: Any) -> Decoded | None:
+        now = self.clock_ns() if self.clock_ns is not None else None
+        out = self.bi.decode_checked(name, msg, now_ns=now,
+                                     newest_ns=self.newest.get(name) if self.ordered else None,
+                                     max_age_ns=self.max_age_ns, max_future_ns=self.max_future_ns)
+        if isinstance(out, Rejection):
+            self.rejects.add(out)
+            return None
+        if out.stamp_ns is not None and out.stamp_ns > self.newest.get(name, -1 << 62):
+            self.newest[name] = out.stamp_ns
+        return out
+
+    def reject(self, topic: str, reason: str, detail: str) -> None:
+        """Count a message the caller found bad itself (e.g. on a topic outside the contract)."""
+        self.rejects.add(Rejection(topic, reason, detail))
 
 
 def stamp_to_ns(stamp: Any) -> int:

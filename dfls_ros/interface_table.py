@@ -40,7 +40,7 @@ def load_spec(path: str | Path | None = None) -> dict[str, Any]:
     return dict(spec)
 
 
-_SIGNAL_KEYS = frozenset({"name", "field", "unit", "meaning"})
+_SIGNAL_KEYS = frozenset({"name", "field", "unit", "meaning", "range"})
 
 
 def render(spec: Mapping[str, Any]) -> str:
@@ -49,7 +49,7 @@ def render(spec: Mapping[str, Any]) -> str:
     Raises
     ------
     ValueError
-        If a signal has keys other than name/field/unit/meaning: in a YAML flow mapping an
+        If a signal has keys other than name/field/unit/meaning/range: in a YAML flow mapping an
         unquoted ``,`` or ``[`` inside ``meaning`` silently splits it into stray keys.
     """
     lines = [

@@ -118,13 +118,19 @@ class RunData:
     # the controller's own counters, from its /diagnostics (why a period was safe, late...)
     controller_counts: dict[str, int] = field(default_factory=dict)
     profile_start_ns: int | None = None
+    # rejected messages: the monitor's own (a RejectCounter) and every node's, from the
+    # rejected_messages / rejections keys of its /diagnostics status
+    monitor_rejects: Any = None
+    node_rejections: dict[str, dict[str, Any]] = field(default_factory=dict)
     clock_ns: int = 0
     wall_run_s: float = float("nan")
     first_tick_wall: float | None = None  # time.monotonic() at the first /clock (sim time)
 
 
-def make_monitor(data: RunData):
+def make_monitor(data: RunData, sim_time: bool = False):
     """An rclpy node in the launcher's process that collects the summary's signals."""
+    import json
+
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.node import Node
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -132,7 +138,7 @@ def make_monitor(data: RunData):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Header
 
-    from dfls_ros.interface import load_interface, stamp_to_ns
+    from dfls_ros.interface import InputGuard, load_interface, stamp_to_ns
     from dfls_ros.nodes.engine_sim import TRUTH_TOPIC
     from dfls_ros.nodes.fan_sim import THRUST_TRUTH_TOPIC
     from dfls_ros.nodes.reference_profile import PROFILE_START_TOPIC
@@ -140,38 +146,63 @@ def make_monitor(data: RunData):
     bi = load_interface()
     node = Node("dfls_bench_monitor")
     reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    # every message through the contract's guarded decode: a bad one is counted and dropped
+    # (wall-clock stamp checks in real time; sim-time stamps are not comparable with it)
+    guard = InputGuard(bi, log=node.get_logger().warning, max_age_s=5.0,
+                       clock_ns=None if sim_time else (lambda: time.time_ns()))
+    data.monitor_rejects = guard.rejects
 
-    def truth_cb(msg: JointState) -> None:
+    def truth_cb(msg: JointState) -> None:  # internal to the simulated bench
         p, t = list(msg.position), stamp_to_ns(msg.header.stamp)
+        if len(p) < 6 or not all(math.isfinite(v) for v in p[:6]):
+            guard.reject(TRUTH_TOPIC, "bad_length" if len(p) < 6 else "nonfinite",
+                         f"{len(p)} positions")
+            return
         if data.truth and data.truth[-1][0] == t:
             return  # a repeated lockstep tick resends the identical sample
         data.truth.append((t, p[0], p[1], p[2], p[3], p[4], p[5]))
         data.newest_sample_ns = max(data.newest_sample_ns, t)
 
     def thrust_truth_cb(msg: Any) -> None:
-        data.thrust_truth[stamp_to_ns(msg.header.stamp)] = float(msg.wrench.force.z)
+        v = float(msg.wrench.force.z)
+        if not math.isfinite(v):
+            guard.reject(THRUST_TRUTH_TOPIC, "nonfinite", f"thrust={v!r}")
+            return
+        data.thrust_truth[stamp_to_ns(msg.header.stamp)] = v
 
     def thrust_cb(msg: Any) -> None:
-        t = stamp_to_ns(msg.header.stamp)
-        data.thrust_meas[t] = bi.decode("/dfls/fan/thrust", msg)["thrust"]
-        data.newest_sample_ns = max(data.newest_sample_ns, t)
+        d = guard.decode("/dfls/fan/thrust", msg)
+        if d is not None:
+            data.thrust_meas[d.stamp_ns] = d.signals["thrust"]
+            data.newest_sample_ns = max(data.newest_sample_ns, d.stamp_ns)
 
     def lambda_cb(msg: Any) -> None:
-        data.lambda_meas[stamp_to_ns(msg.header.stamp)] = bi.decode("/dfls/engine/lambda",
-                                                                    msg)["lambda"]
+        d = guard.decode("/dfls/engine/lambda", msg)
+        if d is not None:
+            data.lambda_meas[d.stamp_ns] = d.signals["lambda"]
 
     def ref_cb(msg: Any) -> None:
-        _, times, values = bi.decode_trajectory("/dfls/reference", msg)
-        for t, v in zip(times.tolist(), values.tolist(), strict=True):
-            data.reference[int(t)] = (v[0], v[1])
+        d = guard.decode("/dfls/reference", msg)
+        if d is not None:
+            for t, v in zip(d.times.tolist(), d.values.tolist(), strict=True):
+                data.reference[int(t)] = (v[0], v[1])
 
     def cmd_cb(msg: Any) -> None:
-        d = list(msg.data)
-        if len(d) == 2:
-            data.commands.append((time.monotonic_ns(), 100.0 * d[0], d[1]))
+        d = guard.decode("/dfls/cmd/actuators", msg)
+        if d is not None:
+            data.commands.append((time.monotonic_ns(), 100.0 * d.signals["throttle_cmd"],
+                                  d.signals["fuel_flow_cmd"]))
 
     def diag_cb(msg: DiagnosticArray) -> None:
         for st in msg.status:
+            try:  # every node's rejection counters (dfls_ros.interface.RejectCounter)
+                kv = {k.key: k.value for k in st.values}
+                if "rejected_messages" in kv:
+                    data.node_rejections[st.name] = {
+                        "total": int(kv["rejected_messages"]),
+                        "by_topic": json.loads(kv.get("rejections") or "{}")}
+            except (ValueError, TypeError):
+                pass
             if st.name != "ampc_controller":
                 continue
             kv = {k.key: k.value for k in st.values}
@@ -296,6 +327,10 @@ def print_summary(m: dict[str, Any], args: argparse.Namespace, run_dir: Path | N
         lines.append(f"period start after its instant  p50 {d['p50']:.2f} ms  "
                      f"p99 {d['p99']:.2f} ms")
     lines.append(f"errors computed on the {m.get('outputs', 'true plant output')}")
+    rej = {k: v["total"] for k, v in m.get("rejections", {}).items() if v.get("total")}
+    if rej:
+        lines.append("rejected messages (dropped): " + ", ".join(
+            f"{k} {n}" for k, n in sorted(rej.items())))
     if run_dir is not None:
         lines.append(f"run directory: {run_dir}")
     if "bag" in m:
@@ -339,6 +374,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--bench", choices=("sim", "device"), default="sim",
                     help="sim: engine_sim + fan_sim nodes; device: the emulated bench "
                          "electronics (bench_device, UDP wire protocol) behind bench_driver")
+    ap.add_argument("--device-port", type=int, default=0,
+                    help="--bench device: bench_device's UDP port (default: a free port)")
+    ap.add_argument("--driver-port", type=int, default=0,
+                    help="--bench device: bench_driver's UDP port for telemetry (default: a "
+                         "free port)")
     ap.add_argument("--startup-timeout", type=float, default=60.0,
                     help="wall-clock bound on the graph coming up [s]")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -409,7 +449,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     rclpy.init(args=None, domain_id=int(env["ROS_DOMAIN_ID"]))
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     data = RunData()
-    monitor = make_monitor(data)
+    monitor = make_monitor(data, sim_time=bool(args.sim_time))
     executor = SingleThreadedExecutor()
     executor.add_node(monitor)
     try:
@@ -498,6 +538,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                    duration_s=duration, mode="sim_time" if sim else "real_time",
                    scheduling=scheduling,
                    wall_s=data.wall_run_s, run_dir=str(run_dir))
+    metrics["rejections"] = {"dfls_bench_monitor": data.monitor_rejects.as_dict(),
+                             **data.node_rejections}
     if not args.no_record:
         metrics["bag"] = str(run_dir / "bag")
         metrics.update(_analyse_bag(run_dir))
@@ -627,10 +669,41 @@ def _start_device(args, env, run_dir: Path, plant_file: str, pdir: Path, u0) -> 
               "--noise-pressure", str(eng["noise_pressure_pa"])]
     if plant_file:
         device += ["--plant-params", plant_file]
-    driver = node_argv("dfls_ros.drivers.bench_driver", [config_dir() / "bench_driver.yaml"],
-                       args.log_level)
+    # free UDP ports unless named: a second run (or a test) on this host must not collide
+    dev_port, drv_port = _udp_ports(args.device_port, args.driver_port)
+    device += ["--port", str(dev_port), "--peer", f"127.0.0.1:{drv_port}"]
+    ports = _write_params(pdir / "bench_driver.yaml", "bench_driver", {
+        "device_host": "127.0.0.1", "device_port": dev_port, "local_host": "127.0.0.1",
+        "local_port": drv_port})
+    driver = node_argv("dfls_ros.drivers.bench_driver", [config_dir() / "bench_driver.yaml",
+                                                         ports], args.log_level)
     return [start_child("bench_device", device, env, run_dir / "logs"),
             start_child("bench_driver", driver, env, run_dir / "logs")]
+
+
+def _udp_ports(*wanted: int) -> list[int]:
+    """The named UDP ports, a free loopback port for each 0 (bound together, so distinct;
+    released just before the processes bind them)."""
+    import socket
+
+    socks, out = [], []
+    try:
+        for port in wanted:
+            if not 0 <= port < 65536:
+                raise LaunchError(f"UDP port out of range: {port}")
+            if port:
+                out.append(port)
+                continue
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+            out.append(s.getsockname()[1])
+    finally:
+        for s in socks:
+            s.close()
+    if len(set(out)) != len(out):
+        raise LaunchError(f"--device-port and --driver-port must differ, got {out}")
+    return out
 
 
 def _run_until(monitor, executor, children, data: RunData, duration: float, sim: bool,

@@ -46,7 +46,14 @@ from dfls_ros.analysis.extract import (
     parse_controller_status,
     reference_at,
 )
-from dfls_ros.interface import BenchInterface, Signal, Topic, load_interface, stamp_to_ns
+from dfls_ros.interface import (
+    BenchInterface,
+    InputGuard,
+    Signal,
+    Topic,
+    load_interface,
+    stamp_to_ns,
+)
 from dfls_ros.units import KGF, RPM_PER_RAD_S
 
 __all__ = ["CONTROLLER_CHANNEL", "DEFAULT_PORT", "LIVE_PREFIX", "LiveBridge", "build_layout",
@@ -145,6 +152,9 @@ class LiveBridge:
         self.raw_channels: dict[str, Any] = {}
         self.live_channels: dict[str, Any] = {}
         self.counts: dict[str, int] = {}
+        # the contract's guarded decode: a message that is not valid signals is counted
+        # (self.guard.rejects), logged at a bounded rate and not shown (its raw CDR still is)
+        self.guard = InputGuard(self.itf, log=node.get_logger().warning, ordered=False)
         self._previews: dict[str, deque[Preview]] = {}
         self._graph_ns = 0
         self._subs: list[Any] = []
@@ -232,13 +242,17 @@ class LiveBridge:
             stamp = self._graph_ns
         if contract.is_trajectory and contract.direction == "controller_to_observer":
             # a prediction: its first point, the controller's next-step prediction
-            _, _, vals = self.itf.decode_trajectory(name, msg)
-            if not vals.size:
+            d = self.guard.decode(name, msg)
+            if d is None:
                 return None
+            vals = d.values
             signals = {s.name: float(vals[0, j]) for j, s in enumerate(contract.signals)
                        if j < vals.shape[1]}
         elif contract.is_trajectory:
-            st, times, vals = self.itf.decode_trajectory(name, msg)
+            d = self.guard.decode(name, msg)
+            if d is None:
+                return None
+            st, times, vals = int(d.stamp_ns or 0), d.times, d.values
             self._graph_ns = max(self._graph_ns, st)
             q = self._previews.setdefault(name, deque(maxlen=_PREVIEWS_KEPT))
             q.append(Preview(st, times, vals))
@@ -248,7 +262,10 @@ class LiveBridge:
             signals = {s.name: float(row[j]) for j, s in enumerate(contract.signals)
                        if j < row.size}
         else:
-            signals = self.itf.decode(name, msg)
+            d = self.guard.decode(name, msg)
+            if d is None:
+                return None
+            signals = d.signals
         out: dict[str, Any] = {}
         for sig in contract.signals:
             if sig.name not in signals:

@@ -52,7 +52,13 @@ from std_srvs.srv import Trigger
 
 from dfls_ros.drivers import protocol as proto
 from dfls_ros.drivers.protocol import DeviceState, FrameType, Status, TripReason
-from dfls_ros.interface import BenchInterface, InterfaceError, load_interface
+from dfls_ros.interface import (
+    BenchInterface,
+    InterfaceError,
+    RejectCounter,
+    Rejection,
+    load_interface,
+)
 from dfls_ros.process import freeze_startup_heap
 
 NODE_NAME = "bench_driver"
@@ -86,16 +92,17 @@ class _ContractMessages:
         return {t: self.bi.encode(t, {s.name: values[s.name] for s in self.bi.topic(t).signals},
                                   stamp_ns) for t in self.topics}
 
-    def command(self, msg: Any) -> tuple[float, float] | None:
-        """(throttle fraction, fuel kg/s) of a command; None if malformed or non-finite."""
-        try:
-            v = self.bi.decode(TOPIC_CMD, msg)
-        except (InterfaceError, TypeError, ValueError):
+    def command(self, msg: Any, rejects: RejectCounter | None = None
+                ) -> tuple[float, float] | None:
+        """(throttle fraction, fuel kg/s) of a command; None if it does not decode to valid
+        signals (:meth:`BenchInterface.decode_checked`; counted in ``rejects``). The device's
+        supervisor clamps it to the actuator limits."""
+        out = self.bi.decode_checked(TOPIC_CMD, msg)
+        if isinstance(out, Rejection):
+            if rejects is not None:
+                rejects.add(out)
             return None
-        thr, fuel = v["throttle_cmd"], v["fuel_flow_cmd"]
-        if not (math.isfinite(thr) and math.isfinite(fuel)):
-            return None
-        return thr, fuel
+        return out.signals["throttle_cmd"], out.signals["fuel_flow_cmd"]
 
 
 #: contract signal name -> Telemetry attribute (SI on both sides)
@@ -291,6 +298,7 @@ class BenchDriver(LifecycleNode):
         self.params = _coerce_params({n: self.get_parameter(n).value for n in PARAM_NAMES})
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._contract = _ContractMessages()
+        self._rejects = RejectCounter(self.get_logger().warning)
         self._link: DeviceLink | None = None
         self._pubs: dict[str, Any] = {}
         self._entities: list[Any] = []
@@ -443,8 +451,8 @@ class BenchDriver(LifecycleNode):
 
     # ------------------------------------------------------------------ ROS callbacks
     def _on_command(self, msg: Float64MultiArray) -> None:
-        cmd = self._contract.command(msg)
         with self._lock:
+            cmd = self._contract.command(msg, self._rejects)
             if cmd is None:
                 self.stats["commands_rejected"] += 1
                 return
@@ -551,6 +559,8 @@ class BenchDriver(LifecycleNode):
             "latency_max_ms": f"{1e3 * link.max_latency_s:.3f}" if link else "nan",
         }
         values.update(stats)
+        with self._lock:
+            values.update(self._rejects.diagnostics())
         values.update({k: dec[k] for k in ("rx_frames", "crc_errors", "bad_version",
                                            "bad_length", "unknown_type", "resyncs",
                                            "garbage_bytes", "truncated", "seq_gaps",

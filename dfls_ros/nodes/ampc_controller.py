@@ -14,6 +14,12 @@ Safety: a sensor older than ``stale_periods`` periods, non-finite or outside the
 range, or a missing/stale reference, puts the command at the safe state (idle throttle, minimum
 fuel) with diagnostics ERROR; the controller restarts from idle by itself when valid data
 returns. Whatever it receives, it never publishes a NaN or out-of-limit command.
+
+Every message goes through :class:`dfls_ros.interface.InputGuard` first: one that does not
+decode to valid signals (missing or short arrays, wrong names, non-finite or outside the
+contract's range, a stamp out of order, stale or in the future) is dropped, counted per topic
+and reason (``rejected_messages``, ``rejections`` in ``/diagnostics``) and logged at a bounded
+rate; the period then works with the newest valid sample (until it is stale).
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ import numpy as np
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 
-from dfls_ros.interface import InterfaceError, load_interface, stamp_to_ns
+from dfls_ros.interface import InputGuard, load_interface
 from dfls_ros.nodes.common import (
     DIAG_ERROR,
     DIAG_OK,
@@ -95,6 +101,10 @@ class AmpcController(DflsNode):
         if p["controller"] not in ("linear-mpc", "linear-mpc-paper"):
             self.ctl = self._make_controller(None)  # fail fast on a bad model/config
         self.bi = load_interface()
+        # lockstep: the clock is driven from outside, so stamps are not compared with it
+        self.guard = InputGuard(self.bi, log=self.get_logger().warning,
+                                clock_ns=None if p["lockstep"] else
+                                (lambda: self.get_clock().now().nanoseconds))
         self.latest: dict[str, tuple[int, dict[str, float], int]] = {}
         self.sensors = SENSORS + ((ACTUATORS,) if p["use_applied_input"] else ())
         self.limits = {**self.cfg.measurement_limits,
@@ -175,11 +185,11 @@ class AmpcController(DflsNode):
 
     # -- inputs --------------------------------------------------------------------------
     def sensor_callback(self, topic: str, msg: Any) -> None:
-        try:
-            values = self.bi.decode(topic, msg)
-        except InterfaceError:
-            values = {s.name: float("nan") for s in self.bi.topic(topic).signals}
-        stamp = stamp_to_ns(msg.header.stamp) if hasattr(msg, "header") else \
+        decoded = self.guard.decode(topic, msg)
+        if decoded is None:
+            return  # counted and logged by the guard; the newest valid sample stays
+        values = decoded.signals
+        stamp = decoded.stamp_ns if decoded.stamp_ns is not None else \
             self.get_clock().now().nanoseconds
         self.latest[topic] = (stamp, values, self.get_clock().now().nanoseconds)
         self.get_logger().debug(f"{topic} @ {stamp}")
@@ -205,11 +215,10 @@ class AmpcController(DflsNode):
             self._maybe_run(late=False)
 
     def reference_callback(self, msg: Any) -> None:
-        try:
-            ref = self.bi.decode_trajectory(REFERENCE, msg)
-        except InterfaceError as exc:
-            self.get_logger().warn(f"bad reference: {exc}", throttle_duration_sec=2.0)
+        decoded = self.guard.decode(REFERENCE, msg)
+        if decoded is None:
             return
+        ref = (int(decoded.stamp_ns or 0), decoded.times, decoded.values)
         self.refs = [r for r in self.refs if r[0] < ref[0]][-4:] + [ref]  # by stamp, last 5
         self._run_pending()
 
@@ -380,6 +389,7 @@ class AmpcController(DflsNode):
             "qp_status": self.last["qp_status"], "reason": self.last["reason"],
             "fallbacks": stats.get("fallbacks", 0), "tps_pct": u[0], "fuel_kg_s": u[1],
             "control_time_ns": t_ns, "period_start_ns": self.period_start_ns, **self.counts,
+            **self.guard.rejects.diagnostics(),
         }
         for name in ("d_x", "d_y"):
             arr = getattr(est, name, None)

@@ -7,9 +7,11 @@ It also publishes the fan shaft speed on the internal topic ``/dfls/sim/fan_shaf
 ``fan_sim`` (the force meter) derives thrust: the physics stays one ODE whatever the process
 scheduling, the fan node only adds its sensor.
 
-Actuator commands (``/dfls/cmd/actuators``) are clamped to the actuator limits; invalid ones
-(NaN, wrong length) are rejected and counted; with no valid command for ``command_timeout_s``
-the bench falls back to idle (TPS 5 %, minimum fuel).
+Actuator commands (``/dfls/cmd/actuators``) are clamped to the actuator limits
+(``clamped_commands``); invalid ones (NaN, wrong length: :meth:`BenchInterface.decode_checked`)
+are rejected, counted (``rejected_commands``, ``rejections`` by reason in ``/diagnostics``) and
+logged at a bounded rate; with no valid command for ``command_timeout_s`` the bench falls back
+to idle (TPS 5 %, minimum fuel).
 
 Lockstep (``lockstep: true`` with ``use_sim_time``; driven by ``sim_clock``): the plant steps on
 every ``/clock`` tick, and at control instants the node acknowledges the tick on
@@ -28,7 +30,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 
-from dfls_ros.interface import load_interface, stamp_to_ns
+from dfls_ros.interface import InputGuard, load_interface, stamp_to_ns
 from dfls_ros.nodes.common import (
     DIAG_OK,
     DIAG_WARN,
@@ -92,6 +94,7 @@ class EngineSim(DflsNode):
         self.u = self.plant.clamp(u0)[0]
         self.rng = np.random.default_rng(int(p["seed"]))
         self.bi = load_interface()
+        self.guard = InputGuard(self.bi, log=self.get_logger().warning)  # commands: no stamp
         self.pubs = {t.name: self.create_publisher(self.bi.msg_type(t.name), t.name,
                                                    self.bi.qos(t.name, p["lockstep"]))
                      for t in self.bi.by_direction("bench_to_controller")
@@ -133,13 +136,11 @@ class EngineSim(DflsNode):
 
     # -- commands ------------------------------------------------------------------------
     def command_callback(self, msg: Float64MultiArray) -> None:
-        data = list(msg.data)
-        self.get_logger().debug(f"command {data} at {self.t_ns}")
-        if len(data) != 2 or not all(math.isfinite(v) for v in data):
+        decoded = self.guard.decode("/dfls/cmd/actuators", msg)
+        if decoded is None:  # counted (by reason) and logged by the guard
             self.counts["rejected_commands"] += 1
-            self.get_logger().warn(f"rejected actuator command {data!r}",
-                                   throttle_duration_sec=2.0)
             return
+        data = decoded.signals["throttle_cmd"], decoded.signals["fuel_flow_cmd"]
         (tps, fuel), clamped = self.plant.clamp((100.0 * data[0], data[1]))
         self.counts["commands"] += 1
         self.counts["clamped_commands"] += int(clamped)
@@ -284,6 +285,7 @@ class EngineSim(DflsNode):
             level = max(level, DIAG_WARN)
         out = self.plant.output()
         values = dict(self.counts)
+        values.update(self.guard.rejects.diagnostics())
         values.update(tps_pct=out.throttle, fuel_kg_s=out.fuel_flow, thrust_n=out.thrust,
                       plant_time_s=out.t)
         self.diag_pub.publish(diag_array(self, [diag_status("engine_sim", level, msg, values)]))
