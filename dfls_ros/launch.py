@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import math
 import os
 import signal
@@ -32,6 +31,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from dfls_ros.metrics import CONTROLLER_COUNTS as _CONTROLLER_COUNTS
+from dfls_ros.metrics import PeriodRecord, RunRecord, dumps_strict, run_metrics
 from dfls_ros.paths import bags_dir, config_dir
 
 BENCH_NODES = ("engine_sim", "fan_sim")
@@ -95,8 +96,7 @@ def node_argv(module: str, param_files: list[Path], log_level: str = "") -> list
 
 # ---------------------------------------------------------------------------- the monitor
 # counters the controller reports in /diagnostics, carried into the summary
-CONTROLLER_COUNTS = ("periods", "waiting_periods", "safe_periods", "stale_inputs",
-                     "invalid_inputs", "reference_faults", "late_periods", "skipped_periods")
+CONTROLLER_COUNTS = _CONTROLLER_COUNTS
 
 
 @dataclass
@@ -111,9 +111,9 @@ class RunData:
     newest_sample_ns: int = 0  # the newest truth / measured-thrust stamp (run progress)
     reference: dict[int, tuple[float, float]] = field(default_factory=dict)
     commands: list[tuple[int, float, float]] = field(default_factory=list)  # recv ns, u
-    # one row per control period from the controller's /diagnostics: the instant it controls,
-    # when it ran (node clock) [ns], its compute time and sensor-to-command latency [ms]
-    periods: dict[int, tuple[int, float, float]] = field(default_factory=dict)
+    # one record per control period from the controller's /diagnostics, by the instant it
+    # controls: when it ran (node clock), compute time, latency, cumulative counters
+    periods: dict[int, PeriodRecord] = field(default_factory=dict)
     fallbacks: int = 0
     # the controller's own counters, from its /diagnostics (why a period was safe, late...)
     controller_counts: dict[str, int] = field(default_factory=dict)
@@ -139,6 +139,7 @@ def make_monitor(data: RunData, sim_time: bool = False):
     from std_msgs.msg import Header
 
     from dfls_ros.interface import InputGuard, load_interface, stamp_to_ns
+    from dfls_ros.metrics import parse_period
     from dfls_ros.nodes.engine_sim import TRUTH_TOPIC
     from dfls_ros.nodes.fan_sim import THRUST_TRUTH_TOPIC
     from dfls_ros.nodes.reference_profile import PROFILE_START_TOPIC
@@ -206,9 +207,10 @@ def make_monitor(data: RunData, sim_time: bool = False):
             if st.name != "ampc_controller":
                 continue
             kv = {k.key: k.value for k in st.values}
+            period = parse_period(kv)
+            if period is not None:
+                data.periods[period[0]] = period[1]
             try:
-                data.periods[int(kv["control_time_ns"])] = (
-                    int(kv["period_start_ns"]), float(kv["solve_ms"]), float(kv["latency_ms"]))
                 data.fallbacks = int(kv.get("fallbacks", data.fallbacks))
                 data.controller_counts.update(
                     {k: int(kv[k]) for k in CONTROLLER_COUNTS if k in kv})
@@ -242,57 +244,38 @@ def make_monitor(data: RunData, sim_time: bool = False):
     return node
 
 
-def summarise(data: RunData, profile: Any, t_skip: float = 2.0) -> dict[str, Any]:
-    """Tracking metrics of the run (dfls_ros.metrics, the same keys as dfls-sim --json).
+def run_record(data: RunData) -> RunRecord:
+    """The monitor's signals keyed by stamp (a stamp seen twice: its first sample)."""
+    truth: dict[int, tuple[float, ...]] = {}
+    for row in data.truth:
+        truth.setdefault(int(row[0]), tuple(row[1:]))
+    return RunRecord(
+        truth=truth, thrust_truth=dict(data.thrust_truth), thrust_meas=dict(data.thrust_meas),
+        lambda_meas=dict(data.lambda_meas), periods=dict(data.periods),
+        commands_nonfinite=sum(not (math.isfinite(c[1]) and math.isfinite(c[2]))
+                               for c in data.commands))
+
+
+def summarise(data: RunData, profile: Any, t_skip: float = 2.0, duration_s: float | None = None,
+              sim_time: bool = False) -> dict[str, Any]:
+    """Tracking metrics of the run: :func:`dfls_ros.metrics.run_metrics`, the function
+    ``dfls-analyze`` applies to the bag, so a recorded run analyses to this summary.
 
     The reference is the profile the reference node serves, evaluated at each sample's time
     since the profile start (as dfls-sim does): the previews the monitor received are only
     the proof that the node ran. A latched preview topic keeps one message, so a monitor
     that falls behind a fast sim-time run (2 s of preview is 90 ms of wall time at 23x) would
-    see gaps, and interpolating across a gap at a ramp corner made errors of several %."""
-    from dfls_ros.metrics import percentiles_ms, tracking_metrics
-
+    see gaps, and interpolating across a gap at a ramp corner made errors of several %.
+    Without the simulator's truth topics (a real bench) the errors are on the measurements."""
     if data.profile_start_ns is None or not data.reference:
         raise LaunchError("the run produced no data to summarise (see the node logs)")
-    measured = not data.truth
-    if measured:  # a bench without the simulator's truth topics: what the sensors say
-        if not data.thrust_meas or not data.lambda_meas:
-            raise LaunchError("no thrust/lambda data to summarise (see the node logs)")
-        ts = np.array(sorted(data.thrust_meas), dtype=np.int64)
-        lt = np.array(sorted(data.lambda_meas), dtype=np.int64)
-        lam = np.interp(ts, lt, [data.lambda_meas[t] for t in lt.tolist()])
-        nan = np.full(len(ts), np.nan)
-        data.truth = [(int(t), n, n, la, data.thrust_meas[int(t)], n, n)
-                      for t, la, n in zip(ts, lam, nan, strict=True)]
-    rows = np.array(data.truth, dtype=float)
-    t_ns = rows[:, 0].astype(np.int64)
-    keep = t_ns >= data.profile_start_ns
-    rows, t_ns = rows[keep], t_ns[keep]
-    ref = profile.values((t_ns - data.profile_start_ns) * 1e-9)
-    thrust = np.array([data.thrust_truth.get(int(t), r) for t, r in zip(t_ns, rows[:, 4],
-                                                                         strict=True)])
-    out = np.column_stack([thrust, rows[:, 3]])
-    t = (t_ns - data.profile_start_ns) * 1e-9
-    inputs = rows[:, 5:7] if not measured else None
-    # timing over the same window as the errors (t >= t_skip: no start-up transient)
-    instants = sorted(k for k in data.periods if k >= data.profile_start_ns + t_skip * 1e9)
-    timing = np.array([data.periods[k] for k in instants], dtype=float).reshape(-1, 3)
-    m = tracking_metrics(t, ref, out, inputs=inputs, step_s=timing[:, 1] * 1e-3,
-                         fallbacks=data.fallbacks, t_skip=t_skip)
-    m["controller_counts"] = {k: data.controller_counts.get(k, 0) for k in CONTROLLER_COUNTS}
-    m["safe_periods"] = m["controller_counts"]["safe_periods"]
-    m["outputs"] = "measured (sensor noise included)" if measured else "true plant output"
-    m["sensor_to_command_ms"] = percentiles_ms(timing[:, 2] * 1e-3)
-    if len(timing) > 2:  # the controller's own period start times (node clock)
-        gaps = np.diff(timing[:, 0].astype(np.int64)) * 1e-9
-        m["control_period_jitter_ms"] = percentiles_ms(np.abs(gaps - 0.1))
-        # how long after its control instant each period ran: the sensor samples' phase
-        # (engine_sim samples on the instant grid) plus the input delay
-        m["period_start_delay_ms"] = percentiles_ms(
-            (timing[:, 0] - np.array(instants, dtype=float)) * 1e-9)
-    m["commands_nonfinite"] = int(sum(not (math.isfinite(c[1]) and math.isfinite(c[2]))
-                                      for c in data.commands))
-    return m
+    if not data.truth and (not data.thrust_meas or not data.lambda_meas):
+        raise LaunchError("no thrust/lambda data to summarise (see the node logs)")
+    try:
+        return run_metrics(run_record(data), profile.values, data.profile_start_ns,
+                           duration_s, sim_time, t_skip=t_skip)
+    except ValueError as exc:
+        raise LaunchError(f"cannot summarise the run: {exc} (see the node logs)") from None
 
 
 def print_summary(m: dict[str, Any], args: argparse.Namespace, run_dir: Path | None) -> None:
@@ -317,10 +300,13 @@ def print_summary(m: dict[str, Any], args: argparse.Namespace, run_dir: Path | N
             "{reference_faults})".format(**m["controller_counts"])
             if m["safe_periods"] else ""),
         f"controller step  p50 {m['step_ms']['p50']:.2f} ms  p99 {m['step_ms']['p99']:.2f} ms",
-        f"sensor->command  p50 {m['sensor_to_command_ms']['p50']:.2f} ms  "
-        f"p99 {m['sensor_to_command_ms']['p99']:.2f} ms",
     ]
-    if "control_period_jitter_ms" in m and not args.sim_time:
+    if "sensor_to_command_ms" in m:
+        lt = m["sensor_to_command_ms"]
+        lines.append(f"sensor->command  p50 {lt['p50']:.2f} ms  p99 {lt['p99']:.2f} ms")
+    else:  # sim time: latency and jitter are wall-clock figures
+        lines.append("sensor->command, control period jitter: n/a (sim time)")
+    if "control_period_jitter_ms" in m:
         j = m["control_period_jitter_ms"]
         lines.append(f"control period jitter  p50 {j['p50']:.2f} ms  p99 {j['p99']:.2f} ms")
         d = m["period_start_delay_ms"]
@@ -465,7 +451,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                     f"seed={args.seed}",
                                     f"plant_params={plant_file or 'nominal'}",
                                     f"mode={'sim_time' if sim else 'real_time'}",
-                                    f"package_version={_version()}"]})
+                                    f"duration_s={duration!r}",
+                                    f"profile_file={profile.source}",
+                                    f"package_version={_version()}"],
+                    # the profile's text goes into the bag: dfls-analyze scores against it
+                    "parameter_files": [profile.source] if profile.source else [""]})
                 children.append(start_child("mcap_recorder",
                                             node_argv("dfls_ros.bag.recorder", [rec]), env,
                                             run_dir / "logs"))
@@ -533,7 +523,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for c in failed:
         print(f"dfls-bench: {c.name} exited with {c.proc.returncode}; log {c.log}",
               file=sys.stderr)
-    metrics = summarise(data, profile)
+    metrics = summarise(data, profile, duration_s=duration, sim_time=sim)
     metrics.update(profile=profile.name, controller=args.controller, seed=args.seed,
                    duration_s=duration, mode="sim_time" if sim else "real_time",
                    scheduling=scheduling,
@@ -543,7 +533,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if not args.no_record:
         metrics["bag"] = str(run_dir / "bag")
         metrics.update(_analyse_bag(run_dir))
-    (run_dir / "summary.json").write_text(json.dumps(metrics, indent=2, default=float))
+    (run_dir / "summary.json").write_text(dumps_strict(metrics) + "\n")
     np.savez(run_dir / "signals.npz", truth=np.array(data.truth, dtype=float),
              commands=np.array([c[1:] for c in data.commands], dtype=float),
              thrust_meas=np.array(sorted(data.thrust_meas.items()), dtype=float))
@@ -772,7 +762,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print_summary(metrics, args, Path(metrics["run_dir"]))
     if args.json:
-        text = json.dumps(metrics, indent=2, default=float)
+        text = dumps_strict(metrics)
         if args.json == "-":
             print(text)
         else:

@@ -1,7 +1,9 @@
 r"""Tracking metrics of a closed-loop run: the one implementation shared by ``dfls-sim``, the
 controller benchmark and the bag analysis.
 
-Entry point: :func:`tracking_metrics` (arrays in, JSON-ready dict out).
+Entry points: :func:`tracking_metrics` (arrays in, JSON-ready dict out); :func:`run_metrics`
+(a bench run's summary from a :class:`RunRecord` keyed by message stamps: ``dfls-bench`` and
+``dfls-analyze`` both call it); :func:`dumps_strict` (strict JSON: ``null``, never ``NaN``).
 
 Definitions (all on the *true* plant output, never the noisy measurement, and only over the
 samples with ``t >= t_skip``, default 2 s, the paper's figs. 23b/24b start after the idle hold):
@@ -29,14 +31,20 @@ samples with ``t >= t_skip``, default 2 s, the paper's figs. 23b/24b start after
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import json
+import math
+import os
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from dfls_ros.units import KGF
 
-__all__ = ["DEFAULT_LIMITS", "tracking_metrics", "percentiles_ms"]
+__all__ = ["CONTROLLER_COUNTS", "DEFAULT_LIMITS", "TRUTH_FIELDS", "WALL_CLOCK_KEYS",
+           "PeriodRecord", "RunRecord", "dumps_strict", "json_safe", "parse_period",
+           "percentiles_ms", "run_metrics", "tracking_metrics"]
 
 #: Limits checked by ``constraint_violation_max``: (lo, hi) per signal, SI units.
 DEFAULT_LIMITS: dict[str, tuple[float, float]] = {
@@ -182,3 +190,159 @@ def tracking_metrics(
         "n_samples": int(sel.sum()),
         "t_skip_s": float(t_skip),
     }
+
+
+# ------------------------------------------------------------------------ a bench run
+#: The controller's counters in its ``/diagnostics`` entry, carried into a run's summary.
+CONTROLLER_COUNTS = ("periods", "waiting_periods", "safe_periods", "stale_inputs",
+                     "invalid_inputs", "reference_faults", "late_periods", "skipped_periods")
+#: Leading values of ``/dfls/sim/truth`` (``position``) a run's metrics use, in order.
+TRUTH_FIELDS = ("engine_speed", "engine_torque", "lambda", "thrust_fan_map", "throttle_pct",
+                "fuel_kg_s")
+#: Keys of :func:`run_metrics` that only wall-clock time can measure (left out in sim time).
+WALL_CLOCK_KEYS = ("sensor_to_command_ms", "control_period_jitter_ms", "period_start_delay_ms")
+CONTROL_PERIOD_S = 0.1
+
+
+@dataclass(frozen=True)
+class PeriodRecord:
+    """One control period from the controller's ``/diagnostics`` entry."""
+
+    period_start_ns: int            # when it ran (node clock)
+    solve_ms: float                 # compute time
+    latency_ms: float               # sensor stamp -> command published (NaN in lockstep)
+    fallbacks: int | None = None    # cumulative, as reported
+    counts: Mapping[str, int] = field(default_factory=dict)  # CONTROLLER_COUNTS, cumulative
+
+
+def parse_period(values: Mapping[str, str]) -> tuple[int, PeriodRecord] | None:
+    """``(control_time_ns, PeriodRecord)`` from a controller diagnostics entry's key/values;
+    None when a timing key is missing or not a number (the entry is not a period report)."""
+    try:
+        ct = int(values["control_time_ns"])
+        rec = PeriodRecord(int(values["period_start_ns"]), float(values["solve_ms"]),
+                           float(values["latency_ms"]),
+                           int(values["fallbacks"]) if "fallbacks" in values else None,
+                           {k: int(values[k]) for k in CONTROLLER_COUNTS if k in values})
+    except (KeyError, TypeError, ValueError):
+        return None
+    return ct, rec
+
+
+@dataclass
+class RunRecord:
+    """The signals a run's metrics are computed from, each keyed by the messages' own stamps
+    [ns] (never by receive or log time): what ``dfls-bench``'s monitor collects and what
+    ``dfls-analyze`` reads back from the bag.
+
+    ``truth``: stamp -> the :data:`TRUTH_FIELDS` values of ``/dfls/sim/truth``;
+    ``thrust_truth``: stamp -> fan_sim's true thrust [N]; ``thrust_meas`` / ``lambda_meas``:
+    the measured thrust [N] and lambda (used only when there is no truth: a real bench);
+    ``periods``: control instant -> :class:`PeriodRecord`; ``commands_nonfinite``: commands
+    with a non-finite value.
+    """
+
+    truth: dict[int, tuple[float, ...]] = field(default_factory=dict)
+    thrust_truth: dict[int, float] = field(default_factory=dict)
+    thrust_meas: dict[int, float] = field(default_factory=dict)
+    lambda_meas: dict[int, float] = field(default_factory=dict)
+    periods: dict[int, PeriodRecord] = field(default_factory=dict)
+    commands_nonfinite: int = 0
+
+
+def run_metrics(rec: RunRecord, reference: Callable[[np.ndarray], np.ndarray],
+                profile_start_ns: int, duration_s: float | None, sim_time: bool,
+                t_skip: float = 2.0) -> dict[str, Any]:
+    """Metrics of a bench run: the one function behind ``dfls-bench``'s summary and
+    ``dfls-analyze``'s first block, so the two agree by construction.
+
+    ``reference(t)`` gives (len(t), 2) [thrust N, lambda] at ``t`` seconds since the profile
+    start (the profile the reference node serves). Samples and control periods count from
+    ``profile_start_ns`` to ``profile_start_ns + duration_s`` (inclusive; no end when
+    ``duration_s`` is None). Outputs are the truth (``thrust_truth`` at a stamp, else the
+    truth's fan-map thrust; the truth's lambda), or, without truth, the measured thrust with
+    the measured lambda interpolated to its stamps. The :func:`tracking_metrics` keys plus
+    ``controller_counts``, ``safe_periods``, ``outputs``, ``commands_nonfinite`` and, in wall-
+    clock time only (:data:`WALL_CLOCK_KEYS`), latency and period timing.
+
+    Raises ``ValueError`` when there is no sample in the run's span.
+    """
+    start = int(profile_start_ns)
+    end = start + int(round(duration_s * 1e9)) if duration_s is not None else None
+
+    def span(keys: Iterable[int]) -> list[int]:
+        return sorted(k for k in keys if k >= start and (end is None or k <= end))
+
+    measured = not rec.truth
+    if measured:
+        ts = span(rec.thrust_meas)
+        lt = sorted(rec.lambda_meas)
+        if not ts or not lt:
+            raise ValueError("no thrust/lambda samples in the run's span")
+        t_ns = np.array(ts, dtype=np.int64)
+        lam = np.interp(t_ns, np.array(lt, dtype=np.int64), [rec.lambda_meas[t] for t in lt])
+        out = np.column_stack([[rec.thrust_meas[t] for t in ts], lam])
+        inputs = None
+    else:
+        ts = span(rec.truth)
+        if not ts:
+            raise ValueError("no truth samples in the run's span")
+        t_ns = np.array(ts, dtype=np.int64)
+        rows = np.array([rec.truth[t][:len(TRUTH_FIELDS)] for t in ts], dtype=float)
+        thrust = np.array([rec.thrust_truth.get(t, r) for t, r in zip(ts, rows[:, 3],
+                                                                    strict=True)])
+        out = np.column_stack([thrust, rows[:, 2]])
+        inputs = rows[:, 4:6]
+    t = (t_ns - start) * 1e-9
+    ref = np.asarray(reference(t), dtype=float).reshape(-1, 2)
+    # timing over the same window as the errors (t >= t_skip: no start-up transient)
+    instants = [k for k in span(rec.periods) if k >= start + t_skip * 1e9]
+    timing = np.array([(rec.periods[k].period_start_ns, rec.periods[k].solve_ms,
+                        rec.periods[k].latency_ms) for k in instants],
+                      dtype=float).reshape(-1, 3)
+    # the controller's cumulative counters as of the run's last control period
+    last = next((rec.periods[k] for k in reversed(span(rec.periods))), None)
+    fallbacks = last.fallbacks if last is not None and last.fallbacks is not None else 0
+    m = tracking_metrics(t, ref, out, inputs=inputs, step_s=timing[:, 1] * 1e-3,
+                         fallbacks=fallbacks, t_skip=t_skip)
+    counts = dict(last.counts) if last is not None else {}
+    m["controller_counts"] = {k: int(counts.get(k, 0)) for k in CONTROLLER_COUNTS}
+    m["safe_periods"] = m["controller_counts"]["safe_periods"]
+    m["outputs"] = "measured (sensor noise included)" if measured else "true plant output"
+    if not sim_time:
+        m["sensor_to_command_ms"] = percentiles_ms(timing[:, 2] * 1e-3)
+        if len(timing) > 2:  # the controller's own period start times (node clock)
+            gaps = np.diff(timing[:, 0].astype(np.int64)) * 1e-9
+            m["control_period_jitter_ms"] = percentiles_ms(np.abs(gaps - CONTROL_PERIOD_S))
+            # how long after its control instant each period ran: the sensor samples' phase
+            # plus the input delay
+            m["period_start_delay_ms"] = percentiles_ms(
+                (timing[:, 0] - np.array(instants, dtype=float)) * 1e-9)
+    m["commands_nonfinite"] = int(rec.commands_nonfinite)
+    return m
+
+
+# ------------------------------------------------------------------------ strict JSON
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float as None (JSON ``null``), numpy scalars and arrays
+    as Python values, paths as strings: what :func:`dumps_strict` writes."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, (str, int, bool)) or obj is None:
+        return obj
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def dumps_strict(obj: Any, indent: int | None = 2) -> str:
+    """Strict JSON text (``null`` for NaN/inf, never the non-standard ``NaN``)."""
+    return json.dumps(json_safe(obj), indent=indent, allow_nan=False)

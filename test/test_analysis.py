@@ -31,7 +31,7 @@ from dfls_ros.analysis.extract import (
 )
 from dfls_ros.bag.writer import BagWriter
 from dfls_ros.interface import load_interface
-from dfls_ros.metrics import tracking_metrics
+from dfls_ros.metrics import TRUTH_FIELDS, tracking_metrics
 from dfls_ros.units import KGF
 
 T0_NS = 1_700_000_000 * 1_000_000_000
@@ -44,26 +44,39 @@ def _ns(t: float) -> int:
     return T0_NS + int(round(t * 1e9))
 
 
-def _diag_msg(solve_ms: float, fallbacks: int, name: str = "ampc_controller"):
+def _diag_msg(solve_ms: float, fallbacks: int, name: str = "ampc_controller",
+              control_ns: int | None = None, u: tuple[float, float] | None = None,
+              latency_ms: float = float("nan"), periods: int = 0):
+    """The controller's diagnostics entry; with ``control_ns`` the period keys the real
+    controller reports (its instant, start, latency, command, counters)."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
     st = DiagnosticStatus(name=name, hardware_id="dfls", message="ok")
-    st.values = [KeyValue(key="solve_ms", value=repr(float(solve_ms))),
-                 KeyValue(key="fallbacks", value=str(int(fallbacks))),
-                 KeyValue(key="qp_status", value="solved"),
-                 KeyValue(key="level", value="0")]
+    kv = {"solve_ms": repr(float(solve_ms)), "fallbacks": str(int(fallbacks)),
+          "qp_status": "solved", "level": "0"}
+    if control_ns is not None:
+        kv.update(control_time_ns=str(control_ns), period_start_ns=str(control_ns + 1_000_000),
+                  latency_ms=repr(float(latency_ms)), periods=str(periods), safe_periods="0")
+        if u is not None:
+            kv.update(tps_pct=repr(float(u[0])), fuel_kg_s=repr(float(u[1])))
+    st.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
     return DiagnosticArray(status=[st])
 
 
 def write_run_bag(path: Path, run: dict, topics: set[str] | None = None,
                   diagnostics: bool = True, run_metadata: dict | None = None,
-                  idle_periods: int = 0) -> Path:
+                  idle_periods: int = 0, truth: bool = False, period_keys: bool = True,
+                  preview_every: int = 1) -> Path:
     """A bag of one run. ``run``: t (N,), reference(t) callable -> (n, 2), measured (N, 2)
-    [N, -], inputs (N, 2) [TPS %, kg/s], engine (N, 2) [rad/s, N.m], step_s (N,), fallback (N,).
+    [N, -], inputs (N, 2) [TPS %, kg/s], engine (N, 2) [rad/s, N.m], step_s (N,), fallback (N,)
+    (and for ``truth``: true (N, 2) [N, -], the simulator's true outputs).
 
     ``idle_periods`` > 0: the graph idles that many periods before the profile starts (sensors,
     commands and previews holding the initial values, no diagnostics), and the start is latched
-    on ``/dfls/sim/profile_start`` as ``reference_profile`` does."""
+    on ``/dfls/sim/profile_start`` as ``reference_profile`` does. ``truth``: also
+    ``/dfls/sim/truth`` and ``/dfls/sim/thrust_truth`` as the simulated bench publishes them.
+    ``period_keys``: diagnostics carry the controller's period keys (instant, command).
+    ``preview_every`` > 1: only every n-th preview is recorded (a lossy recording)."""
     want = set(ITF.topics) if topics is None else topics
     w = BagWriter(path, run_metadata=run_metadata or {"profile": "takeoff_preparation",
                                                       "controller": "pi-lut", "seed": "0"})
@@ -89,6 +102,10 @@ def write_run_bag(path: Path, run: dict, topics: set[str] | None = None,
         w.write_message("/dfls/cmd/actuators", ITF.encode(
             "/dfls/cmd/actuators", {"throttle_cmd": u[0] / 100.0, "fuel_flow_cmd": u[1]}),
             ns + 2_000_000)
+        if diagnostics:  # the controller reports its idle periods too (no compute time)
+            w.write_message("/diagnostics", _diag_msg(
+                float("nan"), 0, control_ns=ns if period_keys else None, u=(u[0], u[1])),
+                ns + 2_000_000)
     if idle_periods:
         from std_msgs.msg import Header
 
@@ -112,7 +129,21 @@ def write_run_bag(path: Path, run: dict, topics: set[str] | None = None,
         for name, values in sensors.items():
             if name in want:
                 w.write_message(name, ITF.encode(name, values, stamp_ns=ns), ns)
-        if "/dfls/reference" in want:
+        if truth:
+            from geometry_msgs.msg import WrenchStamped
+            from sensor_msgs.msg import JointState
+
+            y_true = run["true"][k]
+            js = JointState(name=list(TRUTH_FIELDS))
+            js.header.stamp.sec, js.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+            # the fan map's thrust differs from fan_sim's: the analysis must take fan_sim's
+            js.position = [e[0], e[1], y_true[1], 0.9 * y_true[0], u[0], u[1]]
+            w.write_message("/dfls/sim/truth", js, ns)
+            ws = WrenchStamped()
+            ws.header.stamp = js.header.stamp
+            ws.wrench.force.z = float(y_true[0])
+            w.write_message("/dfls/sim/thrust_truth", ws, ns)
+        if "/dfls/reference" in want and k % preview_every == 0:
             vals = run["reference"](tk + DT * np.arange(1, N2 + 1))
             w.write_message("/dfls/reference",
                             ITF.encode_trajectory("/dfls/reference", ns, offsets, vals), ns)
@@ -123,7 +154,9 @@ def write_run_bag(path: Path, run: dict, topics: set[str] | None = None,
                 cmd_ns)
         if diagnostics:
             cum += int(run["fallback"][k])
-            w.write_message("/diagnostics", _diag_msg(run["step_s"][k] * 1e3, cum), cmd_ns)
+            w.write_message("/diagnostics", _diag_msg(
+                run["step_s"][k] * 1e3, cum, control_ns=ns if period_keys else None,
+                u=(u[0], u[1]), latency_ms=1.0 + 0.01 * k, periods=k + 1), cmd_ns)
     w.close()
     return path
 
@@ -142,6 +175,7 @@ def synthetic_run(duration: float = 6.0, seed: int = 1, thrust_gain: float = 1.0
     for k in range(1, t.size):
         y[k] = y[k - 1] + 0.6 * (ref[k] - y[k - 1])
     y[:, 0] *= thrust_gain
+    true = y.copy()
     y += rng.normal(0.0, [0.375 * KGF, 0.00145], size=y.shape)
     tps = 8.0 + 60.0 * (ref[:, 0] / (80 * KGF))
     fuel = 0.0012 + 0.002 * (ref[:, 0] / (80 * KGF)) / ref[:, 1]
@@ -149,14 +183,14 @@ def synthetic_run(duration: float = 6.0, seed: int = 1, thrust_gain: float = 1.0
     torque = 2.0 + 10.0 * ref[:, 0] / (80 * KGF)
     fb = np.zeros(t.size, dtype=bool)
     fb[[t.size // 3, 2 * t.size // 3]] = True
-    return {"t": t, "reference": prof.values, "ref": ref, "measured": y,
+    return {"t": t, "reference": prof.values, "ref": ref, "measured": y, "true": true,
             "inputs": np.column_stack([tps, fuel]), "engine": np.column_stack([speed, torque]),
             "step_s": 1e-3 * (1.0 + 0.1 * rng.random(t.size)), "fallback": fb}
 
 
 def expected_reference(run: dict) -> np.ndarray:
-    """Reference at t_1 .. t_N-1: the first point (t_k-1 + dt) of the previous preview."""
-    return run["reference"](run["t"][:-1] + DT)
+    """Reference at t_1 .. t_N-1: the run's profile (named in the bag's run metadata)."""
+    return run["reference"](run["t"][1:])
 
 
 def expected_metrics(run: dict, t_skip: float = 2.0) -> dict:
@@ -188,13 +222,11 @@ def synth_bag(tmp_path_factory) -> tuple[Path, dict]:
 
 @pytest.fixture(scope="module")
 def sim_run():
-    """A 5 s closed loop of dfls-sim (PI + LUT: no trained model needed)."""
-    try:
-        from dfls_ros.sim import run_closed_loop
+    """A 5 s closed loop of dfls-sim (PI + LUT: no trained model needed). A broken simulator
+    fails the tests that use it (it is part of this package, not an optional peer)."""
+    from dfls_ros.sim import run_closed_loop
 
-        return run_closed_loop("takeoff_preparation", "pi-lut", seed=3, duration=5.0)
-    except Exception as exc:  # noqa: BLE001 - the offline simulator is someone else's module
-        pytest.skip(f"dfls_ros.sim.run_closed_loop unavailable: {type(exc).__name__}: {exc}")
+    return run_closed_loop("takeoff_preparation", "pi-lut", seed=3, duration=5.0)
 
 
 # ------------------------------------------------------------------------ pieces
@@ -244,7 +276,7 @@ def test_synthetic_bag_signals_and_metrics(synth_bag):
     path, run = synth_bag
     sig = extract_bag(path)
     np.testing.assert_allclose(sig.t, run["t"][1:], atol=1e-9)
-    np.testing.assert_array_equal(sig.reference, expected_reference(run))
+    np.testing.assert_allclose(sig.reference, expected_reference(run), rtol=1e-12)
     np.testing.assert_allclose(sig.reference, run["ref"][1:], rtol=1e-12)
     np.testing.assert_array_equal(sig.output, run["measured"][1:])
     np.testing.assert_allclose(sig.inputs, run["inputs"][:-1], rtol=1e-12)
@@ -254,8 +286,9 @@ def test_synthetic_bag_signals_and_metrics(synth_bag):
     assert sig.fallbacks == 2 and sig.controller_diag["qp_status"] == {"solved": run["t"].size}
     assert sig.recovery == "" and sig.inputs_source == "command"
     an = analyze(path)
-    _assert_metrics_equal(an.metrics, expected_metrics(run))
+    _assert_metrics_equal(an.metrics["measured"], expected_metrics(run))
     assert an.metrics["profile"] == "takeoff_preparation" and an.metrics["seed"] == 0
+    assert an.metrics["measured"]["profile"] == "takeoff_preparation"
 
 
 def test_sim_run_bag_metrics_match_tracking_metrics_and_dfls_sim_keys(sim_run, tmp_path):
@@ -267,18 +300,19 @@ def test_sim_run_bag_metrics_match_tracking_metrics_and_dfls_sim_keys(sim_run, t
                         run_metadata={"profile": r.profile, "controller": r.controller,
                                       "seed": str(r.seed)})
     an = analyze(bag)
-    _assert_metrics_equal(an.metrics, expected_metrics(run))
-    # same keys as `dfls-sim --json` (which dumps SimResult.metrics), nested ones included
-    assert set(an.metrics) == set(r.metrics)
+    meas = an.metrics["measured"]
+    _assert_metrics_equal(meas, expected_metrics(run))
+    # the measured block has the keys of `dfls-sim --json` (SimResult.metrics), nested too
+    assert set(meas) == set(r.metrics)
     for k, v in r.metrics.items():
         if isinstance(v, dict) and k != "controller_stats":
-            assert set(an.metrics[k]) == set(v), k
-    assert {"steps", "fallbacks"} <= set(an.metrics["controller_stats"])
+            assert set(meas[k]) == set(v), k
+    assert {"steps", "fallbacks"} <= set(meas["controller_stats"])
     # the bag's (measured) errors vs the simulator's (true output) errors: same loop, so close
-    assert an.metrics["thrust_rmse_kgf"] == pytest.approx(r.metrics["thrust_rmse_kgf"], abs=0.6)
+    assert meas["thrust_rmse_kgf"] == pytest.approx(r.metrics["thrust_rmse_kgf"], abs=0.6)
     out = tmp_path / "m.json"
     assert analyze_main([str(bag), "--json", str(out), "--out", str(tmp_path / "rep")]) == 0
-    assert set(json.loads(out.read_text())) == set(r.metrics)
+    assert set(json.loads(out.read_text())["measured"]) == set(r.metrics)
 
 
 # ------------------------------------------------------------------------ CLI / report
@@ -295,8 +329,8 @@ def test_cli_two_bags_side_by_side(synth_bag, tmp_path, capsys):
     data = json.loads(cap.out)
     assert isinstance(data, list) and len(data) == 2
     assert [d["controller"] for d in data] == ["pi-lut", "linear-mpc"]
-    _assert_metrics_equal(data[0], expected_metrics(run, t_skip=3.0))
-    _assert_metrics_equal(data[1], expected_metrics(worse, t_skip=3.0))
+    _assert_metrics_equal(data[0]["measured"], expected_metrics(run, t_skip=3.0))
+    _assert_metrics_equal(data[1]["measured"], expected_metrics(worse, t_skip=3.0))
     assert data[1]["thrust_rel_err_pct"]["max"] > data[0]["thrust_rel_err_pct"]["max"]
     assert (out / "tracking.png").stat().st_size > 10_000
     assert (out / "timing.png").is_file()
@@ -312,7 +346,8 @@ def test_bag_without_diagnostics_or_commands(tmp_path):
     bag = write_run_bag(tmp_path / "nodiag", run, topics=topics, diagnostics=False)
     an = analyze(bag)
     assert an.signals.inputs_source == "actuators"
-    assert math.isnan(an.metrics["step_ms"]["p99"]) and an.metrics["fallbacks"] == 0
+    meas = an.metrics["measured"]
+    assert math.isnan(meas["step_ms"]["p99"]) and meas["fallbacks"] == 0
     assert any("/diagnostics" in w for w in an.signals.warnings)
     assert any("/dfls/cmd/actuators absent" in w for w in an.signals.warnings)
     np.testing.assert_allclose(an.signals.inputs, run["inputs"][:-1], rtol=1e-12)
@@ -362,7 +397,7 @@ def test_truncated_bag_is_analysed_with_recovery_message(tmp_path, capsys):
     assert rc == 0, cap.err
     assert "damaged" in cap.err and "recovered" in cap.err
     m = json.loads((tmp_path / "m.json").read_text())
-    assert 0 < m["duration_s"] < 8.0
+    assert 0 < m["measured"]["duration_s"] < 8.0
     assert "DAMAGED" in (tmp_path / "rep" / "report.md").read_text()
 
 
@@ -378,9 +413,9 @@ def test_profile_start_marker_sets_time_origin_after_idling(tmp_path):
     sig = an.signals
     np.testing.assert_allclose(sig.t, run["t"], atol=1e-9)
     ref = np.vstack([run["reference"](np.array([0.0])), expected_reference(run)])
-    np.testing.assert_array_equal(sig.reference, ref)
+    np.testing.assert_allclose(sig.reference, ref, rtol=1e-12)
     inputs = np.vstack([run["inputs"][:1], run["inputs"][:-1]])
     np.testing.assert_allclose(sig.inputs, inputs, rtol=1e-12)
     want = tracking_metrics(run["t"], ref, run["measured"], inputs, step_s=run["step_s"],
                             fallbacks=int(np.sum(run["fallback"])))
-    _assert_metrics_equal(an.metrics, want)
+    _assert_metrics_equal(an.metrics["measured"], want)

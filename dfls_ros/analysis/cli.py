@@ -5,44 +5,50 @@
     dfls-analyze BAG [BAG2] [--json PATH|-] [--out DIR] [--t-skip S] [--label A [B]]
 
 ``BAG`` is a bag directory (``metadata.yaml`` + ``.mcap``) or one ``.mcap`` file that follows the
-bench interface contract. The JSON has the keys of ``dfls-sim --json`` (one object for one bag,
-a list of two for two bags, in command-line order); figures (``tracking.png``, ``timing.png``)
-and ``report.md`` go to ``--out`` (default ``<BAG name>_analysis/`` in the current directory,
-not written when only ``--json -`` is asked for). Exit status 2 with a message naming the problem
-when a bag is missing, unreadable or lacks the contract topics; a damaged but partly readable
-bag is analysed with a warning that says what was recovered.
+bench interface contract. The JSON (strict: ``null`` for a missing number; one object for one
+bag, a list of two for two bags, in command-line order) holds the run's metrics first, as
+``dfls-bench`` summarised the run (on the true plant output when the bag holds the simulator's
+truth: the same keys and values as the run's ``summary.json``), and the metrics of the measured
+signals (the keys of ``dfls-sim --json``) as the block ``measured``; figures (``tracking.png``,
+``timing.png``) and ``report.md`` go to ``--out`` (default ``<BAG name>_analysis/`` in the
+current directory, not written when only ``--json -`` is asked for). Exit status 2 with a
+message naming the problem when a bag is missing, unreadable or lacks the contract topics; a
+damaged but partly readable bag is analysed with a warning that says what was recovered.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 __all__ = ["main"]
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def _summary(label: str, m: dict[str, Any]) -> str:
-    return (f"{label}: thrust err {m['thrust_rel_err_pct']['min']:+.2f} .. "
-            f"{m['thrust_rel_err_pct']['max']:+.2f} %, lambda err "
-            f"{m['afr_rel_err_pct']['min']:+.2f} .. {m['afr_rel_err_pct']['max']:+.2f} %, "
-            f"thrust RMSE {m['thrust_rmse_kgf']:.3f} kgf, solve p99 {m['step_ms']['p99']:.2f} ms,"
-            f" fallbacks {m['fallbacks']}, diverged {m['diverged']}")
+    def f(v: Any, spec: str) -> str:
+        return "n/a" if v is None or (isinstance(v, float) and v != v) else format(v, spec)
+
+    def block(b: dict[str, Any]) -> str:
+        return (f"thrust err {f(b['thrust_rel_err_pct']['min'], '+.2f')} .. "
+                f"{f(b['thrust_rel_err_pct']['max'], '+.2f')} %, lambda err "
+                f"{f(b['afr_rel_err_pct']['min'], '+.2f')} .. "
+                f"{f(b['afr_rel_err_pct']['max'], '+.2f')} %, thrust RMSE "
+                f"{f(b['thrust_rmse_kgf'], '.3f')} kgf")
+
+    lines = []
+    if "measured" in m:
+        lines.append(f"{label}: {m['outputs']}: {block(m)}, solve p99 "
+                     f"{f(m['step_ms']['p99'], '.2f')} ms, fallbacks {m['fallbacks']}, "
+                     f"diverged {m['diverged']}")
+        lines.append(f"{label}: measured signals: {block(m['measured'])}")
+    else:
+        lines.append(f"{label}: measured signals: {block(m)}, solve p99 "
+                     f"{f(m['step_ms']['p99'], '.2f')} ms, fallbacks {m['fallbacks']}, "
+                     f"diverged {m['diverged']}")
+    return "\n".join(lines)
 
 
 def _default_out(bag: Path) -> Path:
@@ -72,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     from dfls_ros.analysis.extract import AnalysisError
     from dfls_ros.analysis.report import analyze, write_report
     from dfls_ros.interface import InterfaceError, load_interface
+    from dfls_ros.metrics import dumps_strict
 
     # we print the reader's recovery report ourselves (once, with the bag's name)
     logging.getLogger("dfls_ros.bag").addHandler(logging.NullHandler())
@@ -97,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
             an.signals.label = f"{an.signals.label} [{i + 1}]"
 
     metrics: Any = analyses[0].metrics if len(analyses) == 1 else [x.metrics for x in analyses]
-    text = json.dumps(metrics, indent=2, default=_json_default)
+    text = dumps_strict(metrics)
     if a.json == "-":
         print(text)
     elif a.json is not None:

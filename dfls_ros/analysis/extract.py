@@ -1,6 +1,7 @@
 """Bag -> time-aligned numpy signals, through the bench interface contract.
 
-Entry points: :func:`extract_bag` (a bag directory or ``.mcap`` -> :class:`BagSignals`),
+Entry points: :func:`extract_bag` (a bag directory or ``.mcap`` -> :class:`BagSignals`, with the
+run's signals keyed by stamp in :attr:`BagSignals.run`),
 :func:`reference_at` (the reference value at given times from preview messages),
 :func:`parse_controller_status` (the controller's ``/diagnostics`` entry), :class:`AnalysisError`.
 
@@ -10,23 +11,27 @@ message is decoded with :meth:`BenchInterface.decode` / :meth:`BenchInterface.de
 
 Time alignment
 --------------
-* Clock: the bag's log time (receive time on the recorder's clock; simulated time when the graph
-  runs on ``/clock``) for every sampled topic, since not every contract type has a header. The
-  reference previews are placed by their own absolute point times (``header.stamp +
-  time_from_start``), which are on the same clock as the publishers.
+* Clock: every signal is placed by its message's own stamp (``header.stamp``; the controller's
+  ``control_time_ns`` for its diagnostics), never by the bag's log time, so a bag whose log
+  times were delayed or reordered analyses the same. The commands (``Float64MultiArray``, no
+  header) are counted from their topic and placed by the controller's diagnostics, which report
+  each period's command (``tps_pct``, ``fuel_kg_s``) with its control instant.
 * Time origin ``t = 0``: the profile's start, i.e. the stamp on ``/dfls/sim/profile_start``
-  (``std_msgs/Header``, latched by ``reference_profile``) when the bag has it, else the stamp of
-  the first reference preview. ``t_skip`` of the metrics counts from there; samples before it
-  (the graph idling before ``~/start``) are not analysed.
-* Grid: the log times of the thrust measurements (the controlled output), from the first instant
-  at which thrust, lambda, the reference and the inputs are all known, to the last thrust sample.
-* Every other sampled signal is a zero-order hold: the latest sample received at or before the
-  grid time (the command in force, the last lambda reading ...); NaN before its first sample.
-* Reference: for a grid time ``t``, the latest preview stamped at or before ``t`` that has a point
-  at or before ``t`` gives its last such point (so a preview whose first point is at
-  ``stamp + dt``, as :meth:`dfls_ros.profiles.Profile.preview` builds them, yields the profile's
-  value at ``t`` from the previous preview); when no preview has such a point, the first point of
-  the latest preview stamped at or before ``t``.
+  (``std_msgs/Header``, latched by ``reference_profile``) when the bag has it, else sim time 0
+  for a sim-time run, else the stamp of the first reference preview.
+* Reference: the run's profile (from the bag's run metadata: the profile text stored with the
+  bag, else the profile of that name) at each time since the start, as ``dfls-bench`` scores
+  it; only a bag without a usable profile falls back to the recorded previews (the latest
+  preview stamped at or before ``t`` that has a point at or before ``t`` gives its last such
+  point; else the first point of the latest preview stamped at or before ``t``).
+* Grid (the measured block): the stamps of the thrust measurements, from the first instant at
+  which thrust, lambda, the reference and the inputs are all known, to the last thrust sample.
+  Every other sampled signal is a zero-order hold (the latest sample stamped at or before the
+  grid time; a command is in force after its control instant); NaN before its first sample.
+* The run block (:attr:`BagSignals.run`, a :class:`dfls_ros.metrics.RunRecord`) holds the
+  truth, the measurements and the controller's periods keyed by stamp, for
+  :func:`dfls_ros.metrics.run_metrics`, the function behind ``dfls-bench``'s summary.
+* Malformed messages are counted per topic (``TopicStats.decode_errors``) and skipped.
 """
 
 from __future__ import annotations
@@ -40,7 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from dfls_ros.interface import BenchInterface, load_interface, stamp_to_ns
+from dfls_ros.interface import BenchInterface, Rejection, load_interface, stamp_to_ns
+from dfls_ros.metrics import TRUTH_FIELDS, PeriodRecord, RunRecord, parse_period
 
 __all__ = [
     "AnalysisError",
@@ -48,6 +54,8 @@ __all__ = [
     "CONTROLLER_STATUS_NAME",
     "DIAGNOSTICS_TOPIC",
     "PROFILE_START_TOPIC",
+    "THRUST_TRUTH_TOPIC",
+    "TRUTH_TOPIC",
     "ControllerStatus",
     "Preview",
     "TopicStats",
@@ -66,6 +74,15 @@ DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 #: without it falls back to the first preview's stamp).
 PROFILE_START_TOPIC = "/dfls/sim/profile_start"
 PROFILE_START_TYPE = "std_msgs/msg/Header"
+#: The simulated bench's truth (not part of the bench contract; absent on a real bench).
+TRUTH_TOPIC = "/dfls/sim/truth"
+THRUST_TRUTH_TOPIC = "/dfls/sim/thrust_truth"
+#: Topics outside the contract that the analysis reads, with their types.
+EXTRA_TOPICS = {DIAGNOSTICS_TOPIC: DIAGNOSTICS_TYPE, PROFILE_START_TOPIC: PROFILE_START_TYPE,
+                TRUTH_TOPIC: "sensor_msgs/msg/JointState",
+                THRUST_TRUTH_TOPIC: "geometry_msgs/msg/WrenchStamped"}
+#: MCAP Metadata record with the text of the recorder's parameter files ({path: text}).
+PARAMETER_FILES_RECORD = "dfls_parameter_files"
 #: ``DiagnosticStatus.name`` of the controller's entry.
 CONTROLLER_STATUS_NAME = "ampc_controller"
 
@@ -250,6 +267,17 @@ class BagSignals:
     topics: dict[str, TopicStats]
     recovery: str = ""                      # BagReader's recovery report if damaged
     warnings: list[str] = field(default_factory=list)
+    run: RunRecord = field(default_factory=RunRecord)  # by stamp, for run_metrics
+    reference_fn: Any = None                # t [s since t0] -> (n, 2) reference
+    profile: Any = None                     # the run's Profile, if the bag names a usable one
+    profile_note: str = ""                  # where the reference came from
+    duration_s: float | None = None         # the run's length (run metadata, else profile)
+    sim_time: bool = False                  # recorded in simulated time
+
+    @property
+    def has_truth(self) -> bool:
+        """True if the bag holds the simulator's truth (true plant outputs)."""
+        return bool(self.run.truth)
 
     def get(self, name: str) -> np.ndarray:
         """Signal ``name`` on the grid (all NaN if the bag lacks it)."""
@@ -296,6 +324,43 @@ def _open(path: Path) -> Any:
         raise AnalysisError(f"cannot read bag {path}: {type(exc).__name__}: {exc}") from None
 
 
+def _profile_of(meta: dict[str, str], files: dict[str, str]) -> tuple[Any, str]:
+    """The run's profile from the bag's run metadata: the text stored with the bag (the
+    ``profile_file`` entry of the parameter files record), else the profile of that name.
+    ``(profile or None, where it came from or why not)``."""
+    import yaml
+
+    from dfls_ros.profiles import ProfileError, load_profile, profile_from_dict
+
+    src = meta.get("profile_file", "")
+    if src and src in files:
+        try:
+            return profile_from_dict(yaml.safe_load(files[src]), source=src), \
+                f"the profile text stored in the bag ({src})"
+        except (ProfileError, yaml.YAMLError, ValueError, TypeError) as exc:
+            return None, f"the profile stored in the bag is not valid ({exc})"
+    name = meta.get("profile") or meta.get("profile_name")
+    if not name:
+        return None, "the bag's run metadata names no profile"
+    try:
+        return load_profile(name), f"profile {name!r} ({name} in the run metadata)"
+    except (FileNotFoundError, ProfileError, OSError) as exc:
+        return None, f"profile {name!r} of the run metadata is not available ({exc})"
+
+
+def _first_per_stamp(rows: list[tuple[int, Any]]) -> list[tuple[int, Any]]:
+    """Rows sorted by stamp, one per stamp (its first sample in the bag)."""
+    seen: dict[int, Any] = {}
+    for t, v in rows:
+        seen.setdefault(t, v)
+    return sorted(seen.items(), key=lambda r: r[0])
+
+
+def _header_stamp(msg: Any) -> int | None:
+    header = getattr(msg, "header", None)
+    return stamp_to_ns(header.stamp) if header is not None else None
+
+
 def extract_bag(
     path: str | Path,
     interface: BenchInterface | None = None,
@@ -303,6 +368,10 @@ def extract_bag(
     controller_status: str = CONTROLLER_STATUS_NAME,
 ) -> BagSignals:
     """Read a bag that follows the bench interface contract into :class:`BagSignals`.
+
+    Every signal is placed by its message's own stamp (the bag's log times are not used for
+    anything but the topic statistics of header-less topics). A message that does not decode
+    is counted (``TopicStats.decode_errors``, a warning) and skipped.
 
     Raises
     ------
@@ -336,44 +405,75 @@ def extract_bag(
             raise AnalysisError(
                 f"bag {path} lacks the contract topic(s) {', '.join(missing)} needed for the "
                 f"tracking metrics; it has: {', '.join(sorted(present))}")
-        has_diag = DIAGNOSTICS_TOPIC in present and present[DIAGNOSTICS_TOPIC].type in (
-            DIAGNOSTICS_TYPE, "")
-        has_start = PROFILE_START_TOPIC in present and present[PROFILE_START_TOPIC].type in (
-            PROFILE_START_TYPE, "")
-        wanted = list(contract) + ([DIAGNOSTICS_TOPIC] if has_diag else []) + (
-            [PROFILE_START_TOPIC] if has_start else [])
-        starts_ns: list[int] = []
+        extra = {n: ty for n, ty in EXTRA_TOPICS.items()
+                 if n in present and present[n].type in (ty, "")}
+        wanted = list(contract) + list(extra)
 
         classes: dict[str, Any] = {}
         samples: dict[str, list[tuple[int, dict[str, float]]]] = {n: [] for n in contract}
         previews: dict[str, list[Preview]] = {n: [] for n, t in contract.items()
                                               if t.is_trajectory}
-        diag: list[tuple[int, ControllerStatus]] = []
+        diag: list[tuple[int | None, int, ControllerStatus]] = []
+        periods: list[tuple[int, PeriodRecord]] = []
+        commands: list[tuple[int, tuple[float, float]]] = []   # control instant -> u
+        truth: list[tuple[int, tuple[float, ...]]] = []
+        thrust_truth: dict[int, float] = {}
+        starts_ns: list[int] = []
+        nonfinite_cmds = 0
         stats = {n: TopicStats(n, present[n].type) for n in wanted}
-        log_times: dict[str, list[int]] = {n: [] for n in wanted}
+        times_of: dict[str, list[int]] = {n: [] for n in wanted}
         first_error: dict[str, str] = {}
+        cmd_name = itf.topic_of("throttle_cmd").name
         try:
             for m in reader.messages(wanted):
                 st = stats[m.topic]
                 try:
                     cls = classes.get(m.topic)
                     if cls is None:
-                        tname = m.type or {DIAGNOSTICS_TOPIC: DIAGNOSTICS_TYPE,
-                                           PROFILE_START_TOPIC: PROFILE_START_TYPE}.get(
-                                               m.topic) or itf.topic(m.topic).type
+                        tname = m.type or extra.get(m.topic) or itf.topic(m.topic).type
                         cls = classes[m.topic] = get_message_class(tname, m.topic)
                     msg = deserialize_message(m.data, cls)
+                    stamp = _header_stamp(msg)
                     if m.topic == PROFILE_START_TOPIC:
-                        starts_ns.append(stamp_to_ns(msg.stamp))
+                        stamp = stamp_to_ns(msg.stamp)
+                        starts_ns.append(stamp)
+                    elif m.topic == TRUTH_TOPIC:  # the checks of dfls-bench's monitor
+                        p = tuple(float(v) for v in msg.position)
+                        if len(p) < len(TRUTH_FIELDS):
+                            raise ValueError(f"{len(p)} values, {len(TRUTH_FIELDS)} expected")
+                        if not all(math.isfinite(v) for v in p[:len(TRUTH_FIELDS)]):
+                            raise ValueError(f"non-finite truth {p!r}")
+                        truth.append((stamp, p))
+                    elif m.topic == THRUST_TRUTH_TOPIC:
+                        v = float(msg.wrench.force.z)
+                        if not math.isfinite(v):
+                            raise ValueError(f"non-finite thrust {v!r}")
+                        thrust_truth[stamp] = v
                     elif m.topic == DIAGNOSTICS_TOPIC:
                         cs = parse_controller_status(msg, controller_status)
+                        per = _period_of(msg, controller_status)
+                        stamp = per[0] if per is not None else None
                         if cs is not None:
-                            diag.append((m.log_time_ns, cs))
-                    elif contract[m.topic].is_trajectory:
-                        stamp, times, vals = itf.decode_trajectory(m.topic, msg)
-                        previews[m.topic].append(Preview(stamp, times, vals))
-                    else:
-                        samples[m.topic].append((m.log_time_ns, itf.decode(m.topic, msg)))
+                            diag.append((stamp, m.log_time_ns, cs))
+                        if per is not None:
+                            periods.append(per)
+                            u = _command_of(msg, controller_status)
+                            if u is not None:
+                                commands.append((per[0], u))
+                    else:  # the contract's guarded decode, as every subscriber uses it
+                        dec = itf.decode_checked(m.topic, msg)
+                        if isinstance(dec, Rejection):
+                            raise ValueError(f"rejected ({dec.reason}): {dec.detail}")
+                        if contract[m.topic].is_trajectory:
+                            previews[m.topic].append(Preview(dec.stamp_ns, dec.times,
+                                                             dec.values))
+                        elif m.topic == cmd_name:  # no stamp: placed by the diagnostics
+                            nonfinite_cmds += not all(math.isfinite(v)
+                                                      for v in dec.signals.values())
+                        elif dec.stamp_ns is None:
+                            raise ValueError("no header stamp")
+                        else:
+                            samples[m.topic].append((dec.stamp_ns, dec.signals))
                 except BagError:
                     raise
                 except Exception as exc:  # noqa: BLE001 - corrupt payloads raise anything
@@ -381,12 +481,16 @@ def extract_bag(
                     first_error.setdefault(m.topic, f"{type(exc).__name__}: {exc}")
                     continue
                 st.count += 1
-                log_times[m.topic].append(m.log_time_ns)
+                times_of[m.topic].append(stamp if stamp is not None else m.log_time_ns)
         except BagError as exc:
             raise AnalysisError(f"bag {path}: {exc}") from None
         recovery = reader.report.describe() if reader.report.damaged else ""
         run_meta = dict(reader.custom_data)
         run_meta.update(reader.run_metadata)
+        stored_files: dict[str, str] = {}
+        for name, data in reader.mcap_metadata:
+            if name == PARAMETER_FILES_RECORD:
+                stored_files.update(data)
     finally:
         reader.close()
 
@@ -395,47 +499,75 @@ def extract_bag(
         warnings.append(f"bag {path} is damaged; analysed what was recoverable:\n{recovery}")
     for n, err in first_error.items():
         warnings.append(f"{n}: {stats[n].decode_errors} message(s) could not be decoded "
-                        f"(first: {err})")
+                        f"and were skipped (first: {err})")
 
     ref_topic = itf.topic_of("thrust_ref")
     ref_previews = sorted(previews[ref_topic.name], key=lambda p: p.stamp_ns)
     thrust_topic = itf.topic_of("thrust").name
-    for need in (thrust_topic, itf.topic_of("lambda").name):
+    lambda_topic = itf.topic_of("lambda").name
+    for need in (thrust_topic, lambda_topic):
         if not samples[need]:
             raise AnalysisError(f"bag {path}: topic {need} has no decodable message"
                                 + (f" ({first_error[need]})" if need in first_error else ""))
-    if not ref_previews or not any(p.values.size for p in ref_previews):
+    profile, profile_note = _profile_of(run_meta, stored_files)
+    if profile is None and (not ref_previews or not any(p.values.size for p in ref_previews)):
         raise AnalysisError(f"bag {path}: topic {ref_topic.name} has no reference point"
                             + (f" ({first_error[ref_topic.name]})"
-                               if ref_topic.name in first_error else ""))
-    starts_ns = [t for t in starts_ns if t > 0]
-    t0 = starts_ns[0] if starts_ns else next(p.stamp_ns for p in ref_previews if p.values.size)
-    if len(set(starts_ns)) > 1:
-        warnings.append(f"{PROFILE_START_TOPIC}: {len(set(starts_ns))} different starts; "
-                        "t = 0 at the first")
+                               if ref_topic.name in first_error else "")
+                            + f" and {profile_note}")
+    sim_time = (run_meta.get("mode") == "sim_time"
+                or run_meta.get("use_sim_time", "").lower() == "true")
+    if starts_ns:
+        t0 = max(starts_ns)
+        if len(set(starts_ns)) > 1:
+            warnings.append(f"{PROFILE_START_TOPIC}: {len(set(starts_ns))} different starts; "
+                            "t = 0 at the latest")
+    elif sim_time:
+        t0 = 0  # lockstep profiles start at sim time 0 (as dfls-bench assumes)
+    elif ref_previews:
+        t0 = min(p.stamp_ns for p in ref_previews if p.values.size) if any(
+            p.values.size for p in ref_previews) else ref_previews[0].stamp_ns
+    else:
+        t0 = min(t for t, _ in samples[thrust_topic])
+    duration = _to_float(run_meta.get("duration_s"))
+    duration_s: float | None = duration if math.isfinite(duration) else (
+        float(profile.duration_s) if profile is not None else None)
+    if profile is None:
+        warnings.append(f"reference from the recorded previews: {profile_note}")
 
-    # per-topic sample arrays (log time sorted: the reader yields log-time order)
+    def reference(t_s: np.ndarray) -> np.ndarray:
+        """(len(t), 2) [thrust_ref, lambda_ref] at ``t_s`` seconds since the profile start."""
+        if profile is not None:
+            return profile.values(t_s)
+        t_ns = t0 + np.round(np.asarray(t_s, dtype=float) * 1e9).astype(np.int64)
+        return reference_at(ref_previews, t_ns)[:, :2]
+
+    # per-topic sample arrays, by stamp
     series: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
     for n, rows in samples.items():
+        rows = _first_per_stamp(rows)
         if not rows:
             continue
         times = np.array([r[0] for r in rows], dtype=np.int64)
         series[n] = (times, {s.name: np.array([r[1][s.name] for r in rows])
                              for s in contract[n].signals})
-
-    cmd_topic = itf.topic_of("throttle_cmd").name
+    cmd_rows = _first_per_stamp(commands)
     act_topic = itf.topic_of("throttle_actual").name
-    inputs_source = ("command" if cmd_topic in series else
-                     "actuators" if act_topic in series else "")
+    inputs_source = ("command" if cmd_rows else "actuators" if act_topic in series else "")
     if inputs_source != "command":
-        warnings.append(f"{cmd_topic} absent: " + (
+        why = (f"{cmd_name} absent" if cmd_name not in present else
+               f"{cmd_name} carries no stamp and no controller diagnostics place its commands")
+        warnings.append(why + ": " + (
             f"the metrics' inputs are the measured actuators ({act_topic})"
             if inputs_source else "no inputs in the metrics (no constraint check on TPS/fuel)"))
 
     thrust_ns = series[thrust_topic][0]
-    starts = [series[itf.topic_of("lambda").name][0][0], t0]
-    if inputs_source:
-        starts.append(series[cmd_topic if inputs_source == "command" else act_topic][0][0])
+    starts = [series[lambda_topic][0][0], t0]
+    if inputs_source == "command":
+        cmd_t = np.array([r[0] for r in cmd_rows], dtype=np.int64)
+        starts.append(int(cmd_t[0]) + 1)  # a command is in force after its instant
+    elif inputs_source:
+        starts.append(series[act_topic][0][0])
     on_grid = thrust_ns >= max(starts)
     grid_ns = thrust_ns[on_grid]
     if grid_ns.size == 0:
@@ -446,26 +578,41 @@ def extract_bag(
     for n, (times, vals) in series.items():
         for name, v in vals.items():
             signals[name] = v[on_grid] if n == thrust_topic else _hold(times, v, grid_ns)
+    if cmd_rows:  # the command computed at instant t_k is in force after t_k
+        u = np.array([r[1] for r in cmd_rows], dtype=float)
+        held = _hold(cmd_t, u, grid_ns - 1)
+        signals["throttle_cmd"], signals["fuel_flow_cmd"] = held[:, 0] / 100.0, held[:, 1]
+    ref = reference((grid_ns - t0) / 1e9)
+    signals["thrust_ref"], signals["lambda_ref"] = ref[:, 0], ref[:, 1]
     for tname, plist in previews.items():
-        topic = contract[tname]
-        plist = sorted(plist, key=lambda p: p.stamp_ns)
-        ref = reference_at(plist, grid_ns)
-        for j, s in enumerate(topic.signals):
+        if tname == ref_topic.name:
+            continue
+        ref = reference_at(sorted(plist, key=lambda p: p.stamp_ns), grid_ns)
+        for j, s in enumerate(contract[tname].signals):
             if j < ref.shape[1]:
                 signals[s.name] = ref[:, j]
+    truth_rows = _first_per_stamp(truth)
+    if truth_rows:  # the true outputs on the grid, for the figures
+        tt = np.array([r[0] for r in truth_rows], dtype=np.int64)
+        tv = np.array([r[1][:len(TRUTH_FIELDS)] for r in truth_rows], dtype=float)
+        thr = np.array([thrust_truth.get(int(t), v) for t, v in zip(tt, tv[:, 3],
+                                                                    strict=True)])
+        signals["thrust_true"] = _hold(tt, thr, grid_ns)
+        signals["lambda_true"] = _hold(tt, tv[:, 2], grid_ns)
 
-    # diagnostics (not on the grid: one entry per controller report)
-    d_t = np.array([(lt - t0) / 1e9 for lt, _ in diag])
-    solve_s = np.array([cs.solve_ms / 1e3 for _, cs in diag])
-    solve_cpu_s = np.array([cs.cpu_ms / 1e3 for _, cs in diag])
-    ctl_names = sorted({cs.controller for _, cs in diag if cs.controller})
+    # diagnostics (not on the grid: one entry per controller report), in control-time order
+    diag.sort(key=lambda d: (d[0] is None, d[0] if d[0] is not None else d[1]))
+    d_t = np.array([((ct if ct is not None else lt) - t0) / 1e9 for ct, lt, _ in diag])
+    solve_s = np.array([cs.solve_ms / 1e3 for _, _, cs in diag])
+    solve_cpu_s = np.array([cs.cpu_ms / 1e3 for _, _, cs in diag])
+    ctl_names = sorted({cs.controller for _, _, cs in diag if cs.controller})
     if ctl_names and not (run_meta.get("controller") or run_meta.get("controller_name")):
         run_meta["controller"] = "+".join(ctl_names)
-    fallbacks = total_fallbacks([cs.fallbacks for _, cs in diag])
+    fallbacks = total_fallbacks([cs.fallbacks for _, _, cs in diag])
     qp: dict[str, int] = {}
     levels: dict[str, int] = {}
     modes: dict[str, int] = {}
-    for _, cs in diag:
+    for _, _, cs in diag:
         if cs.mode:
             modes[cs.mode] = modes.get(cs.mode, 0) + 1
         if cs.qp_status:
@@ -476,7 +623,7 @@ def extract_bag(
         warnings.append(f"no '{controller_status}' entry on {DIAGNOSTICS_TOPIC}: compute times "
                         "are NaN and fallbacks 0")
     controller_diag = {
-        "steps": int(series[cmd_topic][0].size) if cmd_topic in series else 0,
+        "steps": stats[cmd_name].count if cmd_name in stats else 0,
         "fallbacks": fallbacks,
         "diagnostics": len(diag),
         "qp_status": qp,
@@ -485,7 +632,7 @@ def extract_bag(
     }
 
     for n, st in stats.items():
-        lt = np.asarray(log_times[n], dtype=np.int64)
+        lt = np.sort(np.asarray(times_of[n], dtype=np.int64))
         if lt.size:
             rel = (lt - t0) / 1e9
             st.first_s, st.last_s = float(rel[0]), float(rel[-1])
@@ -494,6 +641,13 @@ def extract_bag(
         if n not in stats:
             stats[n] = TopicStats(n, itf.topics[n].type)
 
+    record = RunRecord(
+        truth=dict(truth_rows), thrust_truth=thrust_truth,
+        thrust_meas={int(t): float(v) for t, v in zip(
+            series[thrust_topic][0], series[thrust_topic][1]["thrust"], strict=True)},
+        lambda_meas={int(t): float(v) for t, v in zip(
+            series[lambda_topic][0], series[lambda_topic][1]["lambda"], strict=True)},
+        periods=dict(_first_per_stamp(periods)), commands_nonfinite=int(nonfinite_cmds))
     return BagSignals(
         path=path,
         label=label or _default_label(path, run_meta),
@@ -510,7 +664,33 @@ def extract_bag(
         topics=stats,
         recovery=recovery,
         warnings=warnings,
+        run=record,
+        reference_fn=reference,
+        profile=profile,
+        profile_note=profile_note,
+        duration_s=duration_s,
+        sim_time=sim_time,
     )
+
+
+def _controller_values(msg: Any, name: str) -> dict[str, str] | None:
+    """Key/values of the controller's status in a DiagnosticArray (matched by name)."""
+    for st in getattr(msg, "status", ()):
+        if _status_matches(str(getattr(st, "name", "")), name):
+            return {str(kv.key): str(kv.value) for kv in getattr(st, "values", ())}
+    return None
+
+
+def _period_of(msg: Any, name: str) -> tuple[int, PeriodRecord] | None:
+    values = _controller_values(msg, name)
+    return parse_period(values) if values is not None else None
+
+
+def _command_of(msg: Any, name: str) -> tuple[float, float] | None:
+    """The command [TPS %, fuel kg/s] the controller reports it sent in this period."""
+    values = _controller_values(msg, name) or {}
+    u = (_to_float(values.get("tps_pct")), _to_float(values.get("fuel_kg_s")))
+    return u if "tps_pct" in values and "fuel_kg_s" in values else None
 
 
 def _default_label(path: Path, meta: dict[str, str]) -> str:

@@ -24,19 +24,23 @@ from typing import Any
 import numpy as np
 
 from dfls_ros.analysis.extract import BagSignals, extract_bag
-from dfls_ros.metrics import percentiles_ms, tracking_metrics
+from dfls_ros.metrics import percentiles_ms, run_metrics, tracking_metrics
 from dfls_ros.units import KGF, RPM_PER_RAD_S
 
 __all__ = ["MEASURED_NOTE", "Analysis", "analyze", "bag_metrics", "markdown_report",
-           "plot_timing", "plot_tracking", "write_report"]
+           "plot_timing", "plot_tracking", "run_block", "write_report"]
 
 MEASURED_NOTE = (
-    "Metrics are computed on the **measured** thrust (force meter) and lambda (wide-band "
-    "sensor) recorded in the bag: the true plant output that `dfls-sim` scores is not "
-    "observable on a bench. Sensor noise therefore enters these errors (in `dfls-sim` about "
-    "0.375 kgf and 0.00145 lambda, 1 sigma), so they read wider than the offline study's for the "
-    "same closed loop. Definitions and keys are those of `dfls-sim --json` "
-    "(`dfls_ros.metrics.tracking_metrics`).")
+    "The **measured** block is computed on the measured thrust (force meter) and lambda "
+    "(wide-band sensor) recorded in the bag, which is all a real bench gives, so sensor noise "
+    "enters these errors (in `dfls-sim` about 0.375 kgf and 0.00145 lambda, 1 sigma) and they "
+    "read wider than the true-output errors of the same closed loop. Definitions and keys are "
+    "those of `dfls-sim --json` (`dfls_ros.metrics.tracking_metrics`).")
+RUN_NOTE = (
+    "The **run** block is `dfls_ros.metrics.run_metrics`, the function behind the "
+    "`dfls-bench` summary, on the bag's stamped signals: the true plant output when the bag "
+    "holds the simulator's truth (`/dfls/sim/truth`, `/dfls/sim/thrust_truth`), against the "
+    "run's profile; it equals the run's `summary.json`.")
 
 
 @dataclass
@@ -59,32 +63,57 @@ def _meta_value(meta: dict[str, str], *keys: str) -> str | None:
     return None
 
 
-def bag_metrics(sig: BagSignals, t_skip: float = 2.0) -> dict[str, Any]:
-    """The ``dfls-sim --json`` dictionary for a bag's signals (measured outputs)."""
-    m = tracking_metrics(sig.t, sig.reference, sig.output, sig.inputs, step_s=sig.solve_s,
-                         fallbacks=sig.fallbacks, t_skip=t_skip)
-    m["step_cpu_ms"] = percentiles_ms(sig.solve_cpu_s)
+def _run_info(sig: BagSignals) -> dict[str, Any]:
     meta = sig.run_metadata
     seed_text = _meta_value(meta, "seed")
     try:
         seed: int | None = int(seed_text) if seed_text is not None else None
     except ValueError:
         seed = None
-    m.update(
-        profile=_meta_value(meta, "profile", "profile_name"),
-        controller=_meta_value(meta, "controller", "controller_name"),
-        seed=seed,
-        duration_s=float(sig.t[-1]) if sig.t.size else 0.0,
-        controller_stats=dict(sig.controller_diag),
-    )
+    return {"profile": _meta_value(meta, "profile", "profile_name"),
+            "controller": _meta_value(meta, "controller", "controller_name"),
+            "seed": seed}
+
+
+def bag_metrics(sig: BagSignals, t_skip: float = 2.0) -> dict[str, Any]:
+    """The ``dfls-sim --json`` dictionary for a bag's **measured** signals (the block
+    ``measured`` of :func:`analyze`'s metrics)."""
+    m = tracking_metrics(sig.t, sig.reference, sig.output, sig.inputs, step_s=sig.solve_s,
+                         fallbacks=sig.fallbacks, t_skip=t_skip)
+    m["step_cpu_ms"] = percentiles_ms(sig.solve_cpu_s)
+    m.update(_run_info(sig), duration_s=float(sig.t[-1]) if sig.t.size else 0.0,
+             controller_stats=dict(sig.controller_diag))
+    return m
+
+
+def run_block(sig: BagSignals, t_skip: float = 2.0) -> dict[str, Any] | None:
+    """The run's metrics as ``dfls-bench`` summarised them (:func:`run_metrics` on the bag's
+    stamped truth, else measurements, against the run's profile), with ``profile``,
+    ``controller``, ``seed``, ``duration_s`` and ``mode``; None (and a warning) if the bag
+    has no sample in the run's span."""
+    try:
+        m = run_metrics(sig.run, sig.reference_fn, sig.t0_ns, sig.duration_s, sig.sim_time,
+                        t_skip=t_skip)
+    except ValueError as exc:
+        sig.warnings.append(f"no run metrics: {exc}")
+        return None
+    mode = sig.run_metadata.get("mode") or ("sim_time" if sig.sim_time else "real_time")
+    m.update(_run_info(sig), duration_s=sig.duration_s, mode=mode)
     return m
 
 
 def analyze(path: str | Path, t_skip: float = 2.0, label: str | None = None,
             interface: Any = None) -> Analysis:
-    """Extract a bag and compute its metrics (raises :class:`AnalysisError`)."""
+    """Extract a bag and compute its metrics (raises :class:`AnalysisError`).
+
+    ``metrics``: the run's metrics first (:func:`run_block`: on the true plant output when
+    the bag holds the simulator's truth, equal to the ``dfls-bench`` summary of the run), with
+    the measured-signal metrics (:func:`bag_metrics`) as the block ``measured``; a bag
+    without a scoreable run span has the measured metrics only."""
     sig = extract_bag(path, interface=interface, label=label)
-    return Analysis(sig, bag_metrics(sig, t_skip))
+    measured = bag_metrics(sig, t_skip)
+    run = run_block(sig, t_skip)
+    return Analysis(sig, measured if run is None else {**run, "measured": measured})
 
 
 # ------------------------------------------------------------------------ figures
@@ -194,6 +223,32 @@ def _fmt(v: Any, spec: str = ".3f") -> str:
     return str(v)
 
 
+def _metric_rows(ms: Sequence[dict[str, Any] | None]) -> list[str]:
+    """Table rows of metric blocks side by side (None: '-')."""
+    def cells(get: Any) -> list[str]:
+        return [get(m) if m is not None else "-" for m in ms]
+
+    return [
+        _row("thrust rel. error min [%]",
+             cells(lambda m: _fmt(m["thrust_rel_err_pct"]["min"], "+.2f"))),
+        _row("thrust rel. error max [%]",
+             cells(lambda m: _fmt(m["thrust_rel_err_pct"]["max"], "+.2f"))),
+        _row("lambda rel. error min [%]",
+             cells(lambda m: _fmt(m["afr_rel_err_pct"]["min"], "+.2f"))),
+        _row("lambda rel. error max [%]",
+             cells(lambda m: _fmt(m["afr_rel_err_pct"]["max"], "+.2f"))),
+        _row("thrust RMSE [kgf]", cells(lambda m: _fmt(m["thrust_rmse_kgf"]))),
+        _row("lambda RMSE [-]", cells(lambda m: _fmt(m["afr_rmse"], ".4f"))),
+        _row("diverged", cells(lambda m: _fmt(m["diverged"]))),
+        _row("QP solve p50 / p99 / max [ms]", cells(lambda m: " / ".join(
+            _fmt(m["step_ms"][k], ".2f") for k in ("p50", "p99", "max")))),
+        _row("fallbacks", cells(lambda m: str(m["fallbacks"]))),
+        _row("max constraint violation [range fraction]",
+             cells(lambda m: _fmt(m["constraint_violation_max"], ".4f"))),
+        _row("scored samples", cells(lambda m: str(m["n_samples"]))),
+    ]
+
+
 def _row(name: str, cells: Sequence[str]) -> str:
     return "| " + " | ".join([name, *cells]) + " |"
 
@@ -218,8 +273,6 @@ def markdown_report(analyses: Sequence[Analysis], figures: Sequence[Path] = (),
         f"Generated {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')} by `dfls-analyze` "
         f"(dfls_ros {version}).",
         "",
-        f"> {MEASURED_NOTE}",
-        "",
         "## Runs",
         "",
         head, sep,
@@ -234,32 +287,21 @@ def markdown_report(analyses: Sequence[Analysis], figures: Sequence[Path] = (),
              "": "none"}[s.inputs_source] for s in ss]),
         _row("bag integrity", [_md_escape("DAMAGED: " + s.recovery) if s.recovery else "intact"
                                for s in ss]),
-        "",
-        f"## Metrics (t >= {ms[0]['t_skip_s']:g} s)",
-        "",
-        head, sep,
-        _row("thrust rel. error min [%]", [_fmt(m["thrust_rel_err_pct"]["min"], "+.2f")
-                                           for m in ms]),
-        _row("thrust rel. error max [%]", [_fmt(m["thrust_rel_err_pct"]["max"], "+.2f")
-                                           for m in ms]),
-        _row("lambda rel. error min [%]", [_fmt(m["afr_rel_err_pct"]["min"], "+.2f")
-                                           for m in ms]),
-        _row("lambda rel. error max [%]", [_fmt(m["afr_rel_err_pct"]["max"], "+.2f")
-                                           for m in ms]),
-        _row("thrust RMSE [kgf]", [_fmt(m["thrust_rmse_kgf"]) for m in ms]),
-        _row("lambda RMSE [-]", [_fmt(m["afr_rmse"], ".4f") for m in ms]),
-        _row("diverged", [_fmt(m["diverged"]) for m in ms]),
-        _row("QP solve p50 / p99 / max [ms]", [
-            " / ".join(_fmt(m["step_ms"][k], ".2f") for k in ("p50", "p99", "max"))
-            for m in ms]),
-        _row("fallbacks", [str(m["fallbacks"]) for m in ms]),
-        _row("max constraint violation [range fraction]",
-             [_fmt(m["constraint_violation_max"], ".4f") for m in ms]),
-        _row("scored samples", [str(m["n_samples"]) for m in ms]),
-        _row("controller diagnostics", [_md_escape(", ".join(
-            f"{k}: {v}" for k, v in m["controller_stats"].items())) for m in ms]),
+        _row("reference", [_md_escape(s.profile_note) for s in ss]),
         "",
     ]
+    runs = [a.metrics if "measured" in a.metrics else None for a in analyses]
+    meas = [a.metrics.get("measured", a.metrics) for a in analyses]
+    if any(r is not None for r in runs):
+        lines += [f"## Run metrics (t >= {ms[0]['t_skip_s']:g} s)", "", f"> {RUN_NOTE}", "",
+                  head, sep,
+                  _row("scored on", [_fmt(r["outputs"]) if r else "-" for r in runs]),
+                  *_metric_rows(runs), ""]
+    lines += [f"## Measured-signal metrics (t >= {ms[0]['t_skip_s']:g} s)", "",
+              f"> {MEASURED_NOTE}", "", head, sep, *_metric_rows(meas),
+              _row("controller diagnostics", [_md_escape(", ".join(
+                  f"{k}: {v}" for k, v in m["controller_stats"].items())) for m in meas]),
+              ""]
     if figures:
         lines += ["## Figures", ""]
         for f in figures:
