@@ -1,4 +1,5 @@
-# dfls_ros: one-command set-up. `make bench` runs the emulated bench, `make test` lints + tests.
+# dfls_ros: one-command set-up. `make bench` runs the emulated bench, `make test` lints + tests
+# (`make test-fast`: unit tests only, markers in pyproject.toml).
 # Both create .venv when missing and reinstall only when the requirements or build files change
 # (a stamp .venv/.installed-<hash> records what was installed).
 
@@ -14,7 +15,7 @@ STAMP := $(VENV)/.installed-$(INSTALL_HASH)
 BENCH_HASH := $(shell cat requirements-bench.txt 2>/dev/null | sha256sum | cut -c1-16)
 BENCH_STAMP := $(VENV)/.installed-bench-$(BENCH_HASH)
 
-.PHONY: bench test install bench-deps benchmarks
+.PHONY: bench test test-fast install bench-deps benchmarks
 
 bench: $(STAMP)
 	$(BIN)/dfls-bench $(ARGS)
@@ -22,6 +23,11 @@ bench: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q test
+
+# The edit-test loop: lint + unit tests only (no child processes, no DDS, nothing slow), < 1 min.
+test-fast: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m "not integration and not slow" test
 
 install: $(STAMP)
 

@@ -23,36 +23,76 @@ def rbf():
     return RBFModel.load(MODEL)
 
 
-@needs_model
-@pytest.mark.parametrize("seed", [0, 1])
-def test_paper_profile_closed_loop(rbf, seed):
-    """What the AMPC achieves now on the paper's take-off profile (docs/control_report.md):
-    thrust -2.2 .. +5.6 %, AFR -0.9 .. +3.7 % over 10 seeds; no divergence, fallback or limit
-    violation. Bounds with a small margin, to catch regressions."""
-    r = run_closed_loop("takeoff_preparation", "ampc", seed, engine_model=rbf)
+SEEDS = range(6)
+
+
+@pytest.fixture(scope="module")
+def seed0_run(rbf):
+    """The shipped AMPC on the paper's take-off profile, noise seed 0 (~2 s)."""
+    return run_closed_loop("takeoff_preparation", "ampc", 0, engine_model=rbf)
+
+
+@pytest.fixture(scope="module")
+def takeoff_runs(rbf, seed0_run):
+    """The same for each of SEEDS (~2 s each)."""
+    return {s: seed0_run if s == 0 else
+            run_closed_loop("takeoff_preparation", "ampc", s, engine_model=rbf) for s in SEEDS}
+
+
+def _check_run(seed: int, r) -> float:
+    """The per-seed bounds of :func:`test_paper_profile_meets_issue_targets_over_seeds`."""
     m = r.metrics
-    assert not m["diverged"]
-    assert -3.0 <= m["thrust_rel_err_pct"]["min"] and m["thrust_rel_err_pct"]["max"] <= 6.5
-    assert -1.5 <= m["afr_rel_err_pct"]["min"] and m["afr_rel_err_pct"]["max"] <= 4.5
-    assert m["thrust_rmse_kgf"] < 0.6 and m["afr_rmse"] < 0.009
-    assert m["fallbacks"] == 0
-    assert m["constraint_violation_max"] == 0.0
+    th, afr = m["thrust_rel_err_pct"], m["afr_rel_err_pct"]
+    where = f"seed {seed}: thrust {th}, AFR {afr}"
+    assert not m["diverged"], where
+    assert -2.0 <= th["min"] and th["max"] <= 2.0, where
+    assert -1.5 <= afr["min"] and afr["max"] <= 1.5, where
+    assert -0.75 <= afr["min"] and afr["max"] <= 0.75, where
+    assert m["thrust_rmse_kgf"] < 0.22 and m["afr_rmse"] < 0.0013, (seed, m)
+    assert m["fallbacks"] == 0 and m["constraint_violation_max"] == 0.0, (seed, m)
     assert np.all(np.isfinite(r.inputs))
+    return m["thrust_rmse_kgf"]
 
 
 @needs_model
-def test_paper_profile_meets_issue_targets(rbf):
-    m = run_closed_loop("takeoff_preparation", "ampc", 0, engine_model=rbf).metrics
-    assert -2.0 <= m["thrust_rel_err_pct"]["min"] and m["thrust_rel_err_pct"]["max"] <= 2.0
-    assert -1.5 <= m["afr_rel_err_pct"]["min"] and m["afr_rel_err_pct"]["max"] <= 1.5
+def test_paper_profile_meets_issue_targets_seed0(seed0_run):
+    """The per-seed bounds below on one seed, for ``make test-fast``."""
+    _check_run(0, seed0_run)
 
 
 @needs_model
-def test_linear_mpc_is_worse_than_ampc(rbf):
+@pytest.mark.slow
+def test_paper_profile_meets_issue_targets_over_seeds(takeoff_runs):
+    """The shipped setting (Nc 8, xi 0.25) meets the issue's targets on every seed, and tracks
+    as well as it was measured to.
+
+    Seed spread measured with ``dfls_ros.sim`` (seeds 0-19, this controller and network):
+    per-seed thrust error min -1.24 +/- 0.08 % (worst -1.44), max +0.90 +/- 0.34 % (worst
+    +1.69); AFR -0.37 +/- 0.05 % (worst -0.45) .. +0.41 +/- 0.05 % (worst +0.51); thrust RMSE
+    0.165 +/- 0.0095 kgf (worst 0.194), AFR RMSE 0.00105 +/- 0.00006 (worst 0.00117).
+
+    * +/-2 % thrust, +/-1.5 % AFR on each seed: the targets themselves; all 20 seeds meet them
+      (thrust headroom 0.31 %, about one sd of the per-seed maximum).
+    * AFR within +/-0.75 % on each seed: the 20-seed worst plus about 5 sd.
+    * Thrust RMSE < 0.22 kgf on each seed (20-seed mean + 5.8 sd) and < 0.185 kgf averaged
+      over the seeds: the sd of a 6-seed mean is about 0.004 kgf, so 0.185 is the 20-seed mean
+      + 5 sd; another machine's floating point (different BLAS/libm kernels) perturbs a run
+      less than a different noise seed does. This is the sensitive one: xi 0.35 instead of
+      0.25 gives 0.189, xi 0.5 gives 0.216, Nc 5 / xi 0.5 gives 0.294 (seeds 0-5), the
+      paper's Nc 3 about -3.2 .. +5.2 % thrust error.
+    * AFR RMSE < 0.0013 on each seed (20-seed worst + 2 sd, mean + 4 sd).
+    """
+    rmse = [_check_run(seed, r) for seed, r in takeoff_runs.items()]
+    assert np.mean(rmse) < 0.185, rmse
+
+
+@needs_model
+@pytest.mark.slow
+def test_linear_mpc_is_worse_than_ampc(rbf, seed0_run):
     """The paper's comparison: the model frozen at idle diverges while the thrust ramps."""
     lin = run_closed_loop("takeoff_preparation", "linear-mpc", 0, engine_model=rbf)
     lin_paper = run_closed_loop("takeoff_preparation", "linear-mpc-paper", 0, engine_model=rbf)
-    ampc = run_closed_loop("takeoff_preparation", "ampc", 0, engine_model=rbf)
+    ampc = seed0_run
     assert lin.metrics["diverged"] and lin_paper.metrics["diverged"]
     assert lin.metrics["thrust_rmse_kgf"] > 10.0 * ampc.metrics["thrust_rmse_kgf"]
 
