@@ -133,7 +133,37 @@ def test_config_from_nested_and_dotted_dicts():
         AMPCConfig.from_dict({"output_map": "torque"})
 
 
-def test_short_preview_is_held_and_frozen_model_runs():
+def test_short_preview_is_held_and_long_one_truncated():
+    """A preview shorter than N2 is completed with its last row (not its first, not zeros),
+    one (2,) reference is held over the whole horizon, a longer one is cut at N2: each gives
+    exactly the command and prediction of the explicit (N2, 2) preview."""
+    o = SyntheticPlant().reset(U0)
+    n2 = AMPCConfig().mpc.n2
+    short = np.array([[70 * KGF, 0.95], [72 * KGF, 0.95], [80 * KGF, 0.97]])  # from ~69 kgf
+
+    def first(ref):
+        ctl = _controller()
+        ctl.reset(U0)
+        cmd = ctl.step(_meas(o), ref)
+        assert not cmd.fallback, cmd.reason
+        return cmd
+
+    held = first(np.vstack((short, np.repeat(short[-1:], n2 - 3, axis=0))))
+    got = first(short)
+    np.testing.assert_array_equal(got.u, held.u)
+    np.testing.assert_array_equal(got.y_pred, held.y_pred)
+    # the comparison can tell: holding the first row instead gives another command (measured
+    # 22.8 vs 24.3 % TPS) and a prediction ending ~8 kgf lower
+    first_held = first(np.vstack((short, np.repeat(short[:1], n2 - 3, axis=0))))
+    assert held.tps - first_held.tps > 0.5
+    assert held.y_pred[-1, 0] - first_held.y_pred[-1, 0] > 4.0 * KGF
+    one = np.array([60 * KGF, 0.95])
+    np.testing.assert_array_equal(first(one).u, first(np.tile(one, (n2, 1))).u)
+    long = np.vstack((np.tile(one, (n2, 1)), np.tile([120 * KGF, 1.2], (4, 1))))
+    np.testing.assert_array_equal(first(long).u, first(long[:n2]).u)
+
+
+def test_frozen_model_runs():
     lpv = EngineLPV(SyntheticEngine(), PowerMatchedOutput(SyntheticFan()))
     o = SyntheticPlant().reset(U0)
     frozen = FrozenLPV(lpv.linearise(o[:3], U0))
