@@ -125,30 +125,67 @@ def noisy20():
 
 
 def test_networks_track_at_20db(noisy20) -> None:
-    """With 20 dB noise on the targets the nets stay close to the truth (torque within 5 % of
-    its range on average, speed within 1.5x of the strong 'no change' baseline)."""
+    """With 20 dB noise on the targets the nets stay close to the truth: torque within 3 % of
+    its range on average (measured RBF 1.4 %, MLP 0.9 %); the RBF (persistence prior) also
+    predicts the speed at under 0.7x the 'no change' error (measured 0.49x)."""
     ds = noisy20
     base = persistence_mape(ds)
     span = ds.out_scaler.hi - ds.out_scaler.lo
     r = RBFModel.fit(ds.z_train, ds.y_train, ds.in_scaler, ds.out_scaler)
     m = MLPModel.fit(ds.z_train, ds.y_train, ds.in_scaler, ds.out_scaler)
-    for pred in (r.predict(ds.h_test_eval), m.predict(ds.h_test_eval)):
-        err = mape(ds.p_test_eval, pred)
+    for name, pred in (("rbf", r.predict(ds.h_test_eval)), ("mlp", m.predict(ds.h_test_eval))):
         nmae = np.mean(np.abs(pred - ds.p_test_eval), axis=0) / span
-        assert err[1] < 1.5 * base[0] and nmae[0] < 0.05, (err, nmae, base)
+        assert nmae[0] < 0.03, (name, nmae)
+    err = mape(ds.p_test_eval, r.predict(ds.h_test_eval))
+    assert err[1] < 0.7 * base[0], (err, base)
 
 
 def test_rbf_prior_helps_at_5db(noisy) -> None:
-    """At the paper's 5 dB the persistence prior + GCV ridge beats the pure eq. (15) net."""
+    """At the paper's 5 dB the persistence prior + GCV ridge beats the pure eq. (15) net by far
+    on the speed (measured 0.31 % vs 2.08 %). Against 'no change' see
+    test_learned_speed_beats_persistence."""
     r = RBFModel.fit(noisy.z_train, noisy.y_train, noisy.in_scaler, noisy.out_scaler)
     r0 = RBFModel.fit(noisy.z_train, noisy.y_train, noisy.in_scaler, noisy.out_scaler,
                       output_terms="none")
     e = mape(noisy.p_test_eval, r.predict(noisy.h_test_eval))
     e0 = mape(noisy.p_test_eval, r0.predict(noisy.h_test_eval))
-    assert e[1] < e0[1] and e[1] < 2.0 * persistence_mape(noisy)[0], (e, e0)
+    assert e[1] < 0.25 * e0[1], (e, e0)
+
+
+def _fit_predict(kind: str, ds) -> tuple[np.ndarray, np.ndarray]:
+    """(true, predicted) test-set outputs of a freshly trained network of ``kind``."""
+    cls = {"rbf": RBFModel, "mlp": MLPModel, "elman": ElmanModel}[kind]
+    m = cls.fit(ds.z_train, ds.y_train, ds.in_scaler, ds.out_scaler)
+    pred = elman_test_pred(m, ds) if kind == "elman" else m.predict(ds.h_test_eval)
+    return ds.p_test_eval, pred
+
+
+_KNOWN_GAP = pytest.mark.xfail(strict=True, reason="known gap, see the test's docstring")
+
+
+@pytest.mark.parametrize(("kind", "snr"), [
+    ("rbf", "clean"), ("mlp", "clean"), ("elman", "clean"),
+    ("rbf", "20db"), ("elman", "20db"), pytest.param("mlp", "20db", marks=_KNOWN_GAP),
+    pytest.param("rbf", "5db", marks=_KNOWN_GAP),
+])
+def test_learned_speed_beats_persistence(kind, snr, request) -> None:
+    """A learned model must predict n(t+1) better than n(t+1) = n(t) (the 'no change'
+    prediction, test MAPE 0.27 % here). Measured speed-MAPE ratios to it: clean RBF 0.12,
+    MLP 0.20, Elman 0.94; 20 dB RBF 0.49, Elman 0.87.
+
+    Known gaps (strict xfail: they turn into failures once fixed, then drop the mark):
+    20 dB MLP 1.19 (no persistence prior: it learns n(t+1) from scratch and the target noise
+    leaks into it); 5 dB RBF 1.14: GCV picks the top of its ridge grid (1.0) for the speed
+    output, here as on the plant's Table-2 data; with the grid extended to 1e3 it picks 21.5 and
+    gets 0.98 (changes config/models/rbf_paper_engine.npz, so left to a retraining)."""
+    ds = request.getfixturevalue({"clean": "clean", "20db": "noisy20", "5db": "noisy"}[snr])
+    p, pred = _fit_predict(kind, ds)
+    ratio = mape(p, pred)[1] / persistence_mape(ds)[0]
+    assert ratio < 1.0, f"{kind} at {snr}: speed MAPE {ratio:.3f}x the 'no change' prediction"
 
 
 def test_training_is_deterministic(clean) -> None:
+    """Bit for bit, but only within one process (same BLAS kernels, same SIMD paths)."""
     a = RBFModel.fit(clean.z_train, clean.y_train, clean.in_scaler, clean.out_scaler, seed=5)
     b = RBFModel.fit(clean.z_train, clean.y_train, clean.in_scaler, clean.out_scaler, seed=5)
     for k, v in a.arrays().items():
