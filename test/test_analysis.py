@@ -419,3 +419,248 @@ def test_profile_start_marker_sets_time_origin_after_idling(tmp_path):
     want = tracking_metrics(run["t"], ref, run["measured"], inputs, step_s=run["step_s"],
                             fallbacks=int(np.sum(run["fallback"])))
     _assert_metrics_equal(an.metrics["measured"], want)
+
+
+# ------------------------------------------------------------------------ analysis = run
+RUN_INFO_KEYS = ("profile", "controller", "seed", "duration_s", "mode")
+
+
+def _assert_close_tree(got, want, path="") -> None:
+    """Same keys and values, floats to 1e-9 (None for NaN in strict JSON)."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and set(got) == set(want), (path, got, want)
+        for k in want:
+            _assert_close_tree(got[k], want[k], f"{path}.{k}")
+    elif isinstance(want, float) and not isinstance(want, bool):
+        if math.isnan(want):
+            assert got is None or math.isnan(got), path
+        else:
+            assert got == pytest.approx(want, rel=1e-9, abs=1e-12), path
+    else:
+        assert got == want, path
+
+
+def monitor_data(run: dict):
+    """What dfls-bench's monitor collects of the run ``write_run_bag(truth=True)`` records."""
+    from dfls_ros.launch import RunData
+    from dfls_ros.metrics import parse_period
+
+    data = RunData(profile_start_ns=T0_NS)
+    cum = 0
+    for k, tk in enumerate(run["t"]):
+        ns = _ns(tk)
+        y, u, e, yt = run["measured"][k], run["inputs"][k], run["engine"][k], run["true"][k]
+        data.truth.append((ns, e[0], e[1], yt[1], 0.9 * yt[0], u[0], u[1]))
+        data.thrust_truth[ns] = float(yt[0])
+        data.thrust_meas[ns], data.lambda_meas[ns] = float(y[0]), float(y[1])
+        data.reference[ns] = (0.0, 0.0)
+        data.commands.append((ns, u[0], u[1]))
+        cum += int(run["fallback"][k])
+        kv = {v.key: v.value for v in _diag_msg(run["step_s"][k] * 1e3, cum, control_ns=ns,
+                                                latency_ms=1.0 + 0.01 * k,
+                                                periods=k + 1).status[0].values}
+        ct, rec = parse_period(kv)
+        data.periods[ct] = rec
+    return data
+
+
+@pytest.fixture(scope="module")
+def truth_bag(tmp_path_factory) -> tuple[Path, dict]:
+    run = synthetic_run(duration=8.0, seed=5)
+    return write_run_bag(tmp_path_factory.mktemp("truth") / "truth", run, truth=True), run
+
+
+@pytest.mark.parametrize("sim_time", [False, True])
+def test_truth_bag_analyses_to_the_run_summary(truth_bag, tmp_path, sim_time):
+    from dfls_ros.launch import summarise
+    from dfls_ros.metrics import WALL_CLOCK_KEYS, dumps_strict
+    from dfls_ros.profiles import load_profile
+
+    path, run = truth_bag
+    if sim_time:  # the same run recorded as a sim-time run (its start latched)
+        def start(w: BagWriter) -> None:
+            from std_msgs.msg import Header
+
+            h = Header(frame_id="takeoff_preparation")
+            h.stamp.sec, h.stamp.nanosec = divmod(T0_NS, 1_000_000_000)
+            w.write_message("/dfls/sim/profile_start", h, T0_NS)
+
+        path = _rewrite(path, tmp_path / "sim", lambda i, lt: lt,
+                        meta={"mode": "sim_time", "duration_s": "25.0"}, extra=start)
+    prof = load_profile("takeoff_preparation")
+    want = json.loads(dumps_strict(summarise(monitor_data(run), prof, duration_s=25.0,
+                                             sim_time=sim_time)))
+    an = analyze(path)
+    got = json.loads(dumps_strict(an.metrics))
+    assert got["outputs"] == "true plant output" and an.signals.has_truth
+    measured = got.pop("measured")
+    info = {k: got.pop(k) for k in RUN_INFO_KEYS}
+    assert info == {"profile": "takeoff_preparation", "controller": "pi-lut", "seed": 0,
+                    "duration_s": 25.0, "mode": "sim_time" if sim_time else "real_time"}
+    _assert_close_tree(got, want)
+    # sim time: no wall-clock figure at all; real time: latency from the diagnostics
+    assert all((k in got) != sim_time for k in WALL_CLOCK_KEYS)
+    if not sim_time:
+        assert got["sensor_to_command_ms"]["max"] == pytest.approx(1.0 + 0.01 * 79)
+    # the truth block scores fan_sim's thrust (not the fan map's 0.9x) and the true lambda
+    true_t = tracking_metrics(run["t"], run["ref"], run["true"], run["inputs"])
+    assert got["thrust_rel_err_pct"] == pytest.approx(true_t["thrust_rel_err_pct"], rel=1e-9)
+    # the measured block is the noisy one, labelled
+    assert measured["thrust_rmse_kgf"] > got["thrust_rmse_kgf"]
+
+
+def _rewrite(src: Path, dst: Path, log_time, meta: dict | None = None, extra=None) -> Path:
+    """``src`` rewritten by our writer with log time ``log_time(i, lt)`` of message i (and run
+    metadata updated with ``meta``; ``extra(writer)`` adds messages)."""
+    from dfls_ros.bag.reader import BagReader
+
+    with BagReader(src) as r:
+        w = BagWriter(dst, custom_data={**r.custom_data, **(meta or {})},
+                      run_metadata={**r.run_metadata, **(meta or {})})
+        for t in r.topics.values():
+            w.add_topic(t.name, t.type, t.offered_qos_profiles)
+        for i, m in enumerate(r.messages()):
+            w.write(m.topic, m.data, int(log_time(i, m.log_time_ns)), m.publish_time_ns)
+        if extra is not None:
+            extra(w)
+        w.close()
+    return dst
+
+
+def test_log_times_shuffled_or_delayed_analyse_the_same(truth_bag, tmp_path):
+    from dfls_ros.bag.reader import BagReader
+    from dfls_ros.metrics import dumps_strict
+
+    path, _ = truth_bag
+    base = dumps_strict(analyze(path).metrics)
+    with BagReader(path) as r:
+        order = [(m.topic, m.data) for m in r.messages()]
+        logs = [m.log_time_ns for m in r.messages()]
+    rng = np.random.default_rng(7)
+    perm = rng.permutation(len(logs))
+    delay = rng.integers(0, 400_000_000, size=len(logs))   # up to 0.4 s, per message
+    shuffled = _rewrite(path, tmp_path / "shuffled", lambda i, lt: logs[perm[i]])
+    delayed = _rewrite(path, tmp_path / "delayed", lambda i, lt: lt + delay[i])
+    with BagReader(shuffled) as r:   # the rewrite really reordered the messages
+        assert [(m.topic, m.data) for m in r.messages()] != order
+    for bag in (shuffled, delayed):
+        an = analyze(bag)
+        assert dumps_strict(an.metrics) == base, bag.name
+
+
+def test_profile_from_the_run_metadata_not_the_received_previews(truth_bag, tmp_path):
+    from dfls_ros.metrics import dumps_strict
+
+    path, run = truth_bag
+    lossy = write_run_bag(tmp_path / "lossy", run, truth=True, preview_every=7)
+    full = analyze(path)
+    got = analyze(lossy)
+    assert dumps_strict(got.metrics) == dumps_strict(full.metrics)
+    assert "profile 'takeoff_preparation'" in got.signals.profile_note
+    # no profile in the run metadata: the previews (and a warning that says so)
+    nameless = write_run_bag(tmp_path / "nameless", run, truth=True,
+                             run_metadata={"controller": "pi-lut"})
+    an = analyze(nameless)
+    assert any("reference from the recorded previews" in w for w in an.signals.warnings)
+    _assert_close_tree(json.loads(dumps_strict(an.metrics["thrust_rel_err_pct"])),
+                       json.loads(dumps_strict(full.metrics["thrust_rel_err_pct"])))
+
+
+def test_profile_text_stored_in_the_bag_wins_over_the_name(truth_bag, tmp_path):
+    """dfls-bench stores the profile's text (parameter files record): a later edit of the
+    profile file, or a machine without it, analyses the same run the same way."""
+    import yaml
+
+    from dfls_ros.analysis.extract import PARAMETER_FILES_RECORD
+    from dfls_ros.bag.recorder import PARAMETER_FILES_RECORD as RECORDER_RECORD
+    from dfls_ros.profiles import profiles_dir
+
+    assert PARAMETER_FILES_RECORD == RECORDER_RECORD
+    path, _ = truth_bag
+    text = yaml.safe_load((profiles_dir() / "takeoff_preparation.yaml").read_text())
+    text["thrust_kgf"] = [[t, 1.1 * v] for t, v in text["thrust_kgf"]]   # 10 % more
+    src = "/elsewhere/my_profile.yaml"
+    w_meta = {"profile_file": src}
+    bag = _rewrite(path, tmp_path / "stored", lambda i, lt: lt, meta=w_meta,
+                   extra=lambda w: w.add_metadata(PARAMETER_FILES_RECORD,
+                                                  {src: yaml.safe_dump(text)}))
+    an = analyze(bag)
+    assert an.signals.profile_note.startswith("the profile text stored in the bag")
+    assert an.signals.profile is not None and an.signals.profile.source == src
+    np.testing.assert_allclose(an.signals.get("thrust_ref"),
+                               1.1 * analyze(path).signals.get("thrust_ref"), rtol=1e-12)
+
+
+def test_malformed_messages_are_counted_and_skipped(truth_bag, tmp_path):
+    from geometry_msgs.msg import WrenchStamped
+    from sensor_msgs.msg import JointState
+
+    from dfls_ros.metrics import dumps_strict
+
+    path, _ = truth_bag
+
+    def junk(w: BagWriter) -> None:
+        ns = _ns(3.05)
+        w.write("/dfls/fan/thrust", b"\x00\x01\x00\x00garbage", ns)      # not CDR
+        w.write_message("/dfls/engine/lambda", JointState(), ns)           # no position
+        short = JointState(position=[1.0, 2.0])
+        short.header.stamp.sec, short.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+        w.write_message("/dfls/sim/truth", short, ns)                       # 2 of 6 values
+        nan = WrenchStamped()
+        nan.header.stamp = short.header.stamp
+        nan.wrench.force.z = float("nan")
+        w.write_message("/dfls/sim/thrust_truth", nan, ns)
+        w.write("/dfls/reference", b"\xff" * 7, ns)
+
+    bag = _rewrite(path, tmp_path / "junk", lambda i, lt: lt, extra=junk)
+    an = analyze(bag)
+    st = an.signals.topics
+    assert {n: st[n].decode_errors for n in ("/dfls/fan/thrust", "/dfls/engine/lambda",
+                                             "/dfls/sim/truth", "/dfls/sim/thrust_truth",
+                                             "/dfls/reference")} == dict.fromkeys(
+        ("/dfls/fan/thrust", "/dfls/engine/lambda", "/dfls/sim/truth",
+         "/dfls/sim/thrust_truth", "/dfls/reference"), 1)
+    assert sum("could not be decoded" in w for w in an.signals.warnings) == 5
+    assert dumps_strict(an.metrics) == dumps_strict(analyze(path).metrics)
+
+
+def test_cli_json_is_strict(tmp_path):
+    run = synthetic_run(duration=4.0)
+    bag = write_run_bag(tmp_path / "nodiag", run, diagnostics=False)
+    out = tmp_path / "m.json"
+    assert analyze_main([str(bag), "--json", str(out), "--out", str(tmp_path / "rep")]) == 0
+
+    def reject(name: str):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    m = json.loads(out.read_text(), parse_constant=reject)
+    assert m["measured"]["step_ms"]["p99"] is None and m["step_ms"]["p50"] is None
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_dfls_bench_sim_time_run_and_its_bag_agree(ros_env, tmp_path):
+    """A real sim-time run: summary.json is strict JSON without wall-clock figures, and
+    dfls-analyze of its bag gives the summary's keys and values (1e-9)."""
+    import subprocess
+    import sys
+
+    from dfls_ros.metrics import WALL_CLOCK_KEYS, dumps_strict
+
+    run_dir = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-m", "dfls_ros.launch", "--sim-time", "--max-speed",
+                        "--duration", "5", "--no-progress", "--out", str(run_dir)],
+                       env=ros_env, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "n/a (sim time)" in p.stdout and "jitter  p50" not in p.stdout
+
+    def reject(name: str):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    summary = json.loads((run_dir / "summary.json").read_text(), parse_constant=reject)
+    assert not set(WALL_CLOCK_KEYS) & set(summary)
+    assert summary["n_samples"] > 50 and "analysis_error" not in summary
+    got = json.loads(dumps_strict(analyze(run_dir / "bag").metrics))
+    got.pop("measured")
+    assert got["outputs"] == "true plant output"
+    _assert_close_tree(got, {k: summary[k] for k in got})
