@@ -1,5 +1,6 @@
 """NMPC peer (benchmark only): skipped without CasADi; one closed-loop second on the real
-plant when the trained model is present."""
+plant when the trained model is present. (The BLAS thread limit with CasADi's OpenBLAS loaded
+is checked in test_blas_threads.py, which also runs without CasADi, against scipy's.)"""
 
 from __future__ import annotations
 
@@ -31,22 +32,3 @@ def test_nmpc_runs_and_matches_the_rbf_forward_map():
     assert np.all(np.isfinite(r.inputs)) and r.metrics["fallbacks"] == 0
     assert abs(r.metrics["thrust_rel_err_pct"]["max"]) < 3.0
 
-
-def test_blas_thread_limit_reaches_numpys_openblas_with_casadis_loaded(monkeypatch):
-    """IPOPT brings CasADi's own OpenBLAS into the process; the trainers' single-thread BLAS
-    limit (bit-reproducible training) must still land on the one numpy uses."""
-    import ctypes
-
-    from dfls_ros.models import _optim
-
-    x = casadi.SX.sym("x")
-    casadi.nlpsol("s", "ipopt", {"x": x, "f": (x - 1) ** 2},
-                  {"print_time": False, "ipopt.print_level": 0})(x0=0)
-    with open("/proc/self/maps") as fh:
-        numpy_blas = [ln.split()[-1] for ln in fh if "numpy.libs" in ln and "openblas" in ln]
-    if not numpy_blas:
-        pytest.skip("numpy is not using its bundled OpenBLAS here")
-    numpy_threads = ctypes.CDLL(numpy_blas[0]).scipy_openblas_get_num_threads64_
-    monkeypatch.setattr(_optim, "_BLAS_FUNCS", None)
-    with _optim.blas_threads(1):
-        assert numpy_threads() == 1
