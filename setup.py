@@ -54,6 +54,7 @@ setup(
             'dfls-sim = dfls_ros.sim:main',
             'dfls-train = dfls_ros.models.train:main',
             'dfls-analyze = dfls_ros.analysis.cli:main',
+            'dfls-bag = dfls_ros.bag.tools:main',
             'dfls-plant = dfls_ros.plant.cli:main',
         ],
     },
