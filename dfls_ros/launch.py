@@ -509,6 +509,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             data.profile_start_ns = monitor.get_clock().now().nanoseconds
         wall0 = time.monotonic()
         _run_until(monitor, executor, children, data, duration, sim, args, wall0)
+    except LaunchError as exc:
+        recorder = next((c for c in children if c.name == "mcap_recorder"), None)
+        if recorder is None or recorder.proc.poll() is None:
+            raise
+        # the recorder died: stop the run (below: the clock, then the controller, so the
+        # bench idles on its command watchdog, then the rest) and say how to repair the bag
+        bag = run_dir / "bag"
+        raise LaunchError(f"{exc}\nthe recorder died during the run: the bench was brought "
+                          f"to idle and every node stopped; the bag is unfinished, repair it "
+                          f"with:\n  dfls-bag recover {bag}") from None
     finally:
         # the clock first, then the controller (the bench idles on its command watchdog rather
         # than the controller seeing its sensors go stale), the recorder last (it sees the
