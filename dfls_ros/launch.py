@@ -455,7 +455,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                     f"profile_file={profile.source}",
                                     f"package_version={_version()}"],
                     # the profile's text goes into the bag: dfls-analyze scores against it
-                    "parameter_files": [profile.source] if profile.source else [""]})
+                    "parameter_files": [profile.source] if profile.source else [""],
+                    # sim time: the recorder is a lockstep participant (lossless, log time =
+                    # the tick of publication; dfls_ros.bag.recorder, docs/graph.md)
+                    "lockstep": sim, "lockstep_nodes": list(GRAPH_NODES)})
                 children.append(start_child("mcap_recorder",
                                             node_argv("dfls_ros.bag.recorder", [rec]), env,
                                             run_dir / "logs"))
@@ -464,6 +467,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         composed = args.compose and sim and args.bench == "sim"
         if args.compose and not composed:
             raise LaunchError("--compose needs --sim-time and the simulated bench")
+        participants = ["engine_sim", "reference_profile"] + (
+            [] if args.no_record else ["mcap_recorder"])
         files_of = {}
         for name in (GRAPH_NODES if args.bench == "sim" else GRAPH_NODES[2:]):
             files_of[name] = [config_dir() / f"{name}.yaml",
@@ -479,7 +484,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if composed:
             clock = _write_params(pdir / "sim_clock.yaml", "sim_clock", {
                 "speed": 0.0 if args.max_speed else float(args.speed), "duration_s": duration,
-                "participants": ["engine_sim", "reference_profile"],
+                "participants": participants,
                 "start_timeout_s": args.startup_timeout + 30.0, "autostart": False})
             files = [f for name in GRAPH_NODES for f in files_of[name]]
             files += [config_dir() / "sim_clock.yaml", clock]
@@ -493,7 +498,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if sim and not composed:
             clock = _write_params(pdir / "sim_clock.yaml", "sim_clock", {
                 "speed": 0.0 if args.max_speed else float(args.speed),
-                "duration_s": duration, "participants": ["engine_sim", "reference_profile"]})
+                "duration_s": duration, "participants": participants})
             children.append(start_child("sim_clock", node_argv(
                 "dfls_ros.nodes.sim_clock", [config_dir() / "sim_clock.yaml", clock]), env,
                 run_dir / "logs"))

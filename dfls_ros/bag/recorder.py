@@ -15,13 +15,15 @@ subscription, so messages published before the recorder started are caught.
 
 Times
 -----
-``log_time``: receive time on the recorder's clock.  With ``use_sim_time`` it is the node's ROS
-clock (``/clock``) when the message is taken; otherwise the middleware's reception timestamp
-(system clock; falls back to ``time.time_ns()``).  ``publish_time`` (``publish_time_source``):
-``middleware`` (default, as rosbag2 Jazzy) = the sender's source timestamp from the rmw message
-info (system clock of the sender); ``header`` = ``header.stamp`` for types whose first field is
-``std_msgs/Header``; ``receive`` = ``log_time``.  When the chosen source is missing (zero
-timestamp, no header) ``log_time`` is used.  ``sequence`` = the publisher's sequence number.
+``log_time``: receive time on the recorder's clock: the middleware's reception timestamp
+(system clock; falls back to ``time.time_ns()``); with ``use_sim_time`` (and no ``lockstep``)
+the node's ROS clock (``/clock``) when the message is taken.  With ``lockstep`` it is the sim
+time at which the message was *published* (see "Lockstep" below).  ``publish_time``
+(``publish_time_source``): ``middleware`` (default, as rosbag2 Jazzy) = the sender's source
+timestamp from the rmw message info (system clock of the sender); ``header`` = ``header.stamp``
+for types whose first field is ``std_msgs/Header``; ``receive`` = ``log_time``.  When the
+chosen source is missing (zero timestamp, no header) ``log_time`` is used.  ``sequence`` = the
+publisher's sequence number.
 
 Throughput
 ----------
@@ -31,6 +33,38 @@ rcl wait set and drains every ready subscription (~20 k msg/s without loss measu
 2 busy cores, benchmarks/recorder_bench.py).  Only the discovery timer,
 parameters and ``/clock`` run on the executor.  The subscriptions use rclpy's implementation
 module directly (``rclpy.impl.implementation_singleton``), as rclpy itself does.
+
+Lockstep (sim time, ``lockstep: true``)
+---------------------------------------
+The recorder joins sim_clock's lockstep as a participant (it acknowledges ticks on
+``/dfls/sim/ready``) and reads the tick ledgers of the ``lockstep_nodes``
+(:mod:`dfls_ros.nodes.sim_clock`): each says how many messages the node has published on each
+of its topics by the end of tick t.  A message with sequence number n on a topic of node N was
+published in the tick of N's first ledger whose count reaches n; that tick is its log time (a
+message published before the first tick, e.g. a latched one, gets 0).  ``/clock``,
+``/dfls/sim/ready`` and the ledgers are stamped with their tick; other topics (``/rosout``,
+``/diagnostics``, ...) get the newest tick seen.  The recorder acknowledges tick t only when
+every lockstep node's ledger has reached t and every message those ledgers count has been
+taken, so the clock never runs ahead of the bag (lossless at any speed) and the log times do
+not depend on scheduling.  Each tick's messages are written together, sorted by topic and
+sequence number; an identical payload on the same topic within one tick is a repeat of a
+retried tick and is dropped (counted as ``duplicates``).  It starts the lockstep (creates its
+``/dfls/sim/ready`` publisher, which sim_clock waits for) only once it has subscribed to every
+topic of the lockstep nodes.  A message a ledger announces that does not arrive within
+``lockstep_timeout`` (wall s) is given up for that tick (the run goes on) and counted lost at
+close unless it arrives later.
+
+Losses
+------
+Counted per topic at close and reported in the log and in ``metadata.yaml`` ``custom_data``
+(``recorder_lost_messages``, ``recorder_lost_by_topic`` as JSON): with ``lockstep``, messages a
+ledger announced that never arrived; otherwise gaps in the publisher sequence numbers of
+topics with a single publisher (rclpy does not say which of several publishers sent a
+message).  ``queue_depth`` (default 1000) is the subscription history: at the bench's rates
+(<= 20 Hz per topic, ~200 msg/s in all) it holds 50 s of any topic, so a recorder stalled for
+seconds loses nothing on its side; what a stalled recorder can lose is decided by the
+*publishers'* history (a reliable keep-last(1) publisher overwrites a sample the recorder has
+not acknowledged yet), see docs/graph.md.
 
 Shutdown
 --------
@@ -44,6 +78,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import json
 import re
 import signal
 import socket
@@ -51,6 +86,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter, defaultdict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,13 +99,16 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 from rclpy.type_support import check_is_valid_msg_type
+from std_msgs.msg import Header
 
 from dfls_ros.bag.qos import adapt_subscription_qos, is_compatible, qos_to_dict
 from dfls_ros.bag.reader import get_message_class
 from dfls_ros.bag.writer import BagError, BagWriter
+from dfls_ros.nodes.sim_clock import LEDGER_TOPIC, LOCKSTEP_QOS, READY_TOPIC, parse_ledger
 
 __all__ = ['McapRecorder', 'main', 'parse_custom_data']
 
@@ -236,6 +275,188 @@ class _TakeLoop(threading.Thread):
             self._gc.destroy_when_not_in_use()
 
 
+# ---------------------------------------------------------------------- lockstep
+_CLOCK = '/clock'
+_STAMPED = (_CLOCK, READY_TOPIC, LEDGER_TOPIC)   # log time = the tick they carry
+_SEEN_TICKS = 64                                  # ticks kept for dropping late repeats
+
+
+def _cdr_time(data: bytes, off: int = 4) -> int:
+    """builtin_interfaces/Time at byte ``off`` of little-endian CDR (``/clock``, a Header)."""
+    return (int.from_bytes(data[off:off + 4], 'little', signed=True) * 1_000_000_000
+            + int.from_bytes(data[off + 4:off + 8], 'little'))
+
+
+class _Lockstep:
+    """The recorder's side of the tick protocol (module docstring, "Lockstep"). All methods
+    but :meth:`start` run in the take thread."""
+
+    def __init__(self, rec: McapRecorder, nodes: list[str], timeout_s: float) -> None:
+        self.rec = rec
+        self.nodes = list(nodes)
+        self.timeout_s = timeout_s
+        self.ready_pub: Any = None
+        self.tick = 0                 # newest tick seen (sim time is 0 before the first)
+        self.ticks_seen = 0
+        self.acked = -1
+        self.incomplete_since: float | None = None
+        self.ledger_tick = dict.fromkeys(self.nodes, -1)
+        self.owner: dict[str, str] = {}                       # counted topic -> node
+        self.segments: dict[str, deque] = defaultdict(deque)  # topic -> (count, tick)
+        self.covered: dict[str, int] = defaultdict(int)       # topic -> announced count
+        self.waived: dict[str, int] = defaultdict(int)
+        self.got: dict[str, int] = defaultdict(int)           # topic -> newest seq taken
+        self.received: Counter = Counter()
+        self.pending: dict[str, deque] = defaultdict(deque)   # not yet covered by a ledger
+        self.buffers: dict[int, list] = defaultdict(list)     # tick -> messages to write
+        self.seen: dict[int, set] = {}                        # tick -> {(topic, payload)}
+        self.duplicates = 0
+        self.given_up_ticks = 0
+
+    def start(self) -> None:
+        """Join the lockstep (executor thread): sim_clock waits for this publisher."""
+        self.ready_pub = self.rec.create_publisher(Header, READY_TOPIC, LOCKSTEP_QOS)
+        self.rec.get_logger().info(f'lockstep: subscribed to every topic of {self.nodes}; '
+                                   'acknowledging ticks')
+
+    # -- messages
+    def on_message(self, st: _TopicState, data: bytes, info: dict, pub: int) -> None:
+        name = st.name
+        if name in _STAMPED:
+            t = _cdr_time(data)
+            if name == _CLOCK:
+                self.ticks_seen += 1
+                if t > self.tick or self.ticks_seen == 1:
+                    self.tick = t
+            elif name == LEDGER_TOPIC:
+                try:
+                    self._ledger(*parse_ledger(deserialize_message(data, st.msg_type)))
+                except (ValueError, TypeError) as exc:
+                    self.rec.get_logger().warning(f'bad ledger: {exc}',
+                                                  throttle_duration_sec=5.0)
+            self._place(st, 0, data, pub, t)
+            return
+        seq = info.get('publication_sequence_number') or 0
+        if name not in self.owner and st.owner not in self.ledger_tick or st.publishers != 1 \
+                or not seq:
+            self._write(st, data, self.tick, pub, seq)   # not counted by any ledger
+            return
+        if seq <= self.got[name]:
+            self.duplicates += 1                          # delivered twice (never expected)
+            return
+        self.got[name] = seq
+        self.received[name] += 1
+        tick = self._attribute(name, seq)
+        if tick is None:
+            self.pending[name].append((seq, st, data, pub, self.tick))
+        else:
+            self._place(st, seq, data, pub, tick)
+
+    def _attribute(self, topic: str, seq: int) -> int | None:
+        segs = self.segments[topic]
+        while segs and segs[0][0] < seq:
+            segs.popleft()
+        return segs[0][1] if segs else None
+
+    def _ledger(self, node: str, t: int, counts: dict[str, int]) -> None:
+        if node not in self.ledger_tick:
+            return
+        self.ledger_tick[node] = max(self.ledger_tick[node], t)
+        for topic, c in counts.items():
+            self.owner[topic] = node
+            if c > self.covered[topic]:
+                self.segments[topic].append((c, t))
+                self.covered[topic] = c
+            q = self.pending.get(topic)
+            while q and q[0][0] <= c:
+                seq, st, data, pub, _ = q.popleft()
+                self._place(st, seq, data, pub, self._attribute(topic, seq))
+        for topic, q in self.pending.items():  # the node's topics its ledger does not count
+            if topic not in counts and q and q[0][1].owner == node:
+                while q:
+                    seq, st, data, pub, tick = q.popleft()
+                    self._place(st, seq, data, pub, tick)
+
+    def _place(self, st: _TopicState, seq: int, data: bytes, pub: int, tick: int) -> None:
+        seen = self.seen.get(tick)
+        if seen is None:
+            seen = self.seen[tick] = set()
+            while len(self.seen) > _SEEN_TICKS:
+                del self.seen[min(self.seen)]
+        key = (st.name, data)
+        if key in seen:
+            self.duplicates += 1       # a retried tick sent it again
+            return
+        seen.add(key)
+        if tick <= self.acked:         # late (after a given-up tick, or a stamped repeat)
+            self._write(st, data, tick, pub, seq)
+        else:
+            self.buffers[tick].append((st.name, seq, st, data, pub))
+
+    def _write(self, st: _TopicState, data: bytes, log: int, pub: int, seq: int) -> None:
+        try:
+            self.rec._writer.write(st.name, data, log, pub, seq)
+        except BagError:
+            return  # closed during shutdown
+        st.count += 1
+
+    # -- ticks
+    def missing(self) -> tuple[list[str], dict[str, int]]:
+        """Nodes whose ledger has not reached the tick; topics with announced messages not
+        taken yet (count)."""
+        nodes = [n for n, t in self.ledger_tick.items() if t < self.tick]
+        topics = {k: c - max(self.got[k], self.waived[k]) for k, c in self.covered.items()
+                  if c > max(self.got[k], self.waived[k])}
+        return nodes, topics
+
+    def check(self) -> None:
+        """After each take round: acknowledge the current tick once it is complete."""
+        if self.ready_pub is None or self.ticks_seen == 0 or self.tick <= self.acked:
+            return
+        nodes, topics = self.missing()
+        if nodes or topics:
+            now = time.monotonic()
+            if self.incomplete_since is None:
+                self.incomplete_since = now
+                return
+            if now - self.incomplete_since < self.timeout_s:
+                return
+            self.given_up_ticks += 1
+            self.rec.get_logger().warning(
+                f'lockstep: tick {self.tick * 1e-9:.3f} s incomplete after '
+                f'{self.timeout_s} s (ledgers missing from {nodes}, messages missing {topics}); '
+                'acknowledging it anyway', throttle_duration_sec=2.0)
+            for k in topics:
+                self.waived[k] = self.covered[k]
+        self.incomplete_since = None
+        self.flush(self.tick)
+        self.acked = self.tick
+        h = Header()
+        h.stamp.sec, h.stamp.nanosec = divmod(self.tick, 1_000_000_000)
+        h.frame_id = self.rec.get_name()
+        self.ready_pub.publish(h)
+
+    def flush(self, upto: int | None = None) -> None:
+        """Write the buffered ticks (<= ``upto``; all if None), each sorted by topic and
+        sequence number."""
+        for tick in sorted(self.buffers):
+            if upto is not None and tick > upto:
+                break
+            for _name, seq, st, data, pub in sorted(self.buffers.pop(tick),
+                                                   key=lambda m: (m[0], m[1], m[3])):
+                self._write(st, data, tick, pub, seq)
+
+    def close(self) -> dict[str, int]:
+        """Write everything still held; lost messages per topic."""
+        for q in self.pending.values():   # published after the node's last ledger
+            while q:
+                seq, st, data, pub, tick = q.popleft()
+                self._place(st, seq, data, pub, tick)
+        self.flush()
+        return {k: c - self.received[k] for k, c in self.covered.items()
+                if c > self.received[k]}
+
+
 # ---------------------------------------------------------------------- node
 @dataclass
 class _TopicState:
@@ -248,6 +469,10 @@ class _TopicState:
     seen: set | None = None          # dedupe keys while two subscriptions overlap
     seen_until: float = 0.0
     count: int = 0
+    publishers: int = 0              # publishers in the graph (sequence numbers are per one)
+    owner: str = ''                  # node of the only publisher
+    last_seq: int = 0                # real time: newest sequence number (gap = loss)
+    lost: int = 0
 
 
 def _gid(info: Any) -> bytes:
@@ -277,6 +502,9 @@ class McapRecorder(Node):
     queue_depth (int): subscription keep-last depth (1000 buffers 1 s of a 1 kHz topic; raise it
     for topics of several kHz so a scheduling stall does not overflow it).
     publish_time_source (str): ``middleware`` | ``header`` | ``receive``.
+    lockstep (bool): take part in sim_clock's lockstep (needs ``use_sim_time``; module doc).
+    lockstep_nodes (str[]): the nodes whose tick ledgers are awaited (with ``lockstep``).
+    lockstep_timeout (float, s): wall-clock bound on waiting for a tick's announced messages.
     """
 
     def __init__(self, *, node_name: str = 'mcap_recorder', **kwargs: Any) -> None:
@@ -299,6 +527,9 @@ class McapRecorder(Node):
         d('compression', 'zstd')
         d('queue_depth', 1000)
         d('publish_time_source', 'middleware')
+        d('lockstep', False)
+        d('lockstep_nodes', [''], sa)
+        d('lockstep_timeout', 2.0, ParameterDescriptor(description='wall s per tick'))
         p = self.get_parameter
         self._include = {self._full(t) for t in p('topics').value if t}
         self._regex = re.compile(p('regex').value) if p('regex').value else None
@@ -323,6 +554,13 @@ class McapRecorder(Node):
             except OSError as exc:
                 self.get_logger().warning(f'parameter file {path} not stored: {exc}')
         self._sim = bool(p('use_sim_time').value)
+        lockstep_nodes = [n for n in p('lockstep_nodes').value if n]
+        self._lockstep: _Lockstep | None = None
+        if bool(p('lockstep').value):
+            if not self._sim or not lockstep_nodes:
+                raise ValueError('lockstep needs use_sim_time and lockstep_nodes')
+            self._lockstep = _Lockstep(self, lockstep_nodes,
+                                       float(p('lockstep_timeout').value))
         run_info = {
             **_package_info(),
             'hostname': socket.gethostname(),
@@ -344,7 +582,15 @@ class McapRecorder(Node):
         self._skipped: set[str] = set()
         self._state_lock = threading.Lock()
         self._finished = False
-        self._take = _TakeLoop(self, self._writer.flush_if_due)
+        self._take = _TakeLoop(self, self._on_round)
+        if self._lockstep is not None:  # the clock and the ledgers from the start (volatile)
+            for name, tname, qos in ((_CLOCK, 'rosgraph_msgs/msg/Clock',
+                                      QoSProfile(depth=10,
+                                                 reliability=ReliabilityPolicy.RELIABLE)),
+                                     (LEDGER_TOPIC, 'diagnostic_msgs/msg/DiagnosticArray',
+                                      LOCKSTEP_QOS),
+                                     (READY_TOPIC, 'std_msgs/msg/Header', LOCKSTEP_QOS)):
+                self._add_topic(name, [tname], [], offered=[qos])
         self._take.start()
         self.get_logger().info(
             f'recording to {self.output} ({"all topics" if self._records_all else "selected"})')
@@ -383,6 +629,34 @@ class McapRecorder(Node):
         with self._state_lock:
             if not self._finished:
                 self._discover()
+                if self._lockstep is not None and self._lockstep.ready_pub is None \
+                        and self._lockstep_ready():
+                    self._lockstep.start()
+
+    def _lockstep_ready(self) -> bool:
+        """Every lockstep node is up and every topic it publishes is subscribed, each
+        subscription matched with all of the topic's publishers."""
+        assert self._lockstep is not None
+        nodes = dict(self.get_node_names_and_namespaces())
+        for node in self._lockstep.nodes:
+            if node not in nodes:
+                return False
+            try:
+                topics = self.get_publisher_names_and_types_by_node(node, nodes[node])
+            except Exception:  # noqa: BLE001 - the node went away meanwhile
+                return False
+            if LEDGER_TOPIC not in {t for t, _ in topics}:
+                return False
+            for topic, _ in topics:
+                if not self.wants(topic) and topic not in _STAMPED:
+                    continue
+                if topic not in self._topics:
+                    return False
+                subs = self._take.subs_for(topic)
+                if not subs or min(s.handle.get_publisher_count() for s in subs) < \
+                        self.count_publishers(topic):
+                    return False
+        return True
 
     def _discover(self) -> None:
         for name, types in self.get_topic_names_and_types():
@@ -400,7 +674,13 @@ class McapRecorder(Node):
             else:
                 self._update_topic(st, infos)
 
-    def _add_topic(self, name: str, types: list[str], infos: list[Any]) -> None:
+    def _on_round(self) -> None:
+        if self._lockstep is not None:
+            self._lockstep.check()
+        self._writer.flush_if_due()
+
+    def _add_topic(self, name: str, types: list[str], infos: list[Any],
+                   offered: list[QoSProfile] | None = None) -> None:
         tname = types[0]
         if len(types) > 1:
             key = f'{name}:multi'
@@ -417,8 +697,11 @@ class McapRecorder(Node):
                 self._skipped.add(name)
                 self.get_logger().warning(f'not recording {name}: {exc}')
             return
+        profiles = offered if offered is not None else [i.qos_profile for i in infos]
         offered = {_gid(i): qos_to_dict(i.qos_profile) for i in infos}
-        qos = adapt_subscription_qos([i.qos_profile for i in infos], self._depth)
+        if not infos:  # subscribed before its publishers appear (lockstep topics)
+            offered = {b'': qos_to_dict(profiles[0])}
+        qos = adapt_subscription_qos(profiles, self._depth)
         type_hash = str(infos[0].topic_type_hash) if infos else ''
         if not type_hash.startswith('RIHS'):
             type_hash = None
@@ -426,6 +709,7 @@ class McapRecorder(Node):
         has_header = bool(fields) and fields[0][1] == 'std_msgs/Header'
         st = _TopicState(name=name, type=tname, msg_type=msg_type, has_header=has_header,
                          qos=qos, offered=offered)
+        self._set_publishers(st, infos)
         self._writer.add_topic(name, tname, list(offered.values()), type_hash)
         self._topics[name] = st
         self._subscribe(st, qos)
@@ -434,8 +718,15 @@ class McapRecorder(Node):
             f'{"reliable" if qos.reliability == ReliabilityPolicy.RELIABLE else "best_effort"}'
             f'{", transient_local" if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL else ""}')
 
+    @staticmethod
+    def _set_publishers(st: _TopicState, infos: list[Any]) -> None:
+        st.publishers = len({_gid(i) for i in infos})
+        st.owner = infos[0].node_name if st.publishers == 1 else ''
+
     def _update_topic(self, st: _TopicState, infos: list[Any]) -> None:
         infos = [i for i in infos if i.topic_type == st.type]
+        self._set_publishers(st, infos)
+        st.offered.pop(b'', None)
         new = {_gid(i): qos_to_dict(i.qos_profile) for i in infos}
         if not set(new) - set(st.offered):
             return
@@ -470,6 +761,7 @@ class McapRecorder(Node):
         name = st.name
         time_ns = time.time_ns
         from_bytes = int.from_bytes
+        lockstep = self._lockstep
 
         def callback(data: bytes, info: dict) -> None:
             if st.seen is not None:
@@ -480,7 +772,10 @@ class McapRecorder(Node):
                     if key in st.seen:
                         return
                     st.seen.add(key)
-            if sim:
+            seq = info.get('publication_sequence_number') or 0
+            if lockstep is not None:
+                log = lockstep.tick
+            elif sim:
                 log = clock.now().nanoseconds
             else:
                 log = info.get('received_timestamp') or time_ns()
@@ -491,8 +786,15 @@ class McapRecorder(Node):
                        + from_bytes(data[8:12], 'little')) or log
             else:
                 pub = log
+            if lockstep is not None:
+                lockstep.on_message(st, data, info, pub)
+                return
+            if seq and st.publishers == 1:  # a gap in the publisher's numbers: lost
+                if st.last_seq and seq > st.last_seq + 1:
+                    st.lost += seq - st.last_seq - 1
+                st.last_seq = max(st.last_seq, seq)
             try:
-                write(name, data, log, pub, info.get('publication_sequence_number') or 0)
+                write(name, data, log, pub, seq)
             except BagError:
                 return  # closed during shutdown
             st.count += 1
@@ -523,6 +825,7 @@ class McapRecorder(Node):
             self._timer.cancel()
         self._take.stop()
         self._take.join(timeout=10.0)
+        self._report_losses()
         meta = self._writer.close()
         self._take.destroy()
         if self._take.error is not None:
@@ -531,6 +834,36 @@ class McapRecorder(Node):
             f'bag {self.output} closed: {meta.message_count} messages on '
             f'{len(meta.topics)} topics, {meta.duration_ns / 1e9:.3f} s')
         return meta
+
+    @property
+    def lost_messages(self) -> dict[str, int]:
+        """Topic -> messages known lost so far (module docstring, "Losses")."""
+        return {k: v.lost for k, v in self._topics.items() if v.lost}
+
+    def _report_losses(self) -> dict[str, int]:
+        """At close: count what is lost, log it, store it in custom_data."""
+        ls = self._lockstep
+        if ls is not None:
+            with contextlib.suppress(Exception):
+                for topic, n in ls.close().items():
+                    if topic in self._topics:
+                        self._topics[topic].lost = n
+        lost = self.lost_messages
+        total = sum(lost.values())
+        self._writer.custom_data['recorder_lost_messages'] = str(total)
+        self._writer.custom_data['recorder_lost_by_topic'] = json.dumps(lost, sort_keys=True)
+        if ls is not None:
+            self._writer.custom_data['recorder_lockstep'] = json.dumps(
+                {'ticks_acknowledged': ls.acked, 'ticks_given_up': ls.given_up_ticks,
+                 'repeats_dropped': ls.duplicates})
+        log = self.get_logger()
+        if total:
+            log.error(f'lost {total} messages: {lost}')
+        else:
+            log.info('no message lost' + (f' ({ls.duplicates} repeats of retried ticks '
+                                          f'dropped, {ls.given_up_ticks} ticks given up)'
+                                          if ls is not None else ''))
+        return lost
 
     def destroy_node(self) -> None:
         """Finish the bag, then destroy the node."""

@@ -47,6 +47,7 @@ from dfls_ros.nodes.common import (
     require_positive,
     run_node,
 )
+from dfls_ros.nodes.sim_clock import LockstepParticipant
 from dfls_ros.paths import config_file
 
 SENSORS = ("/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/fan/thrust")
@@ -137,6 +138,10 @@ class AmpcController(DflsNode):
                      "reason": ""}
         if not p["lockstep"]:
             self.create_timer(p["period_s"] / 5.0, self.timer_callback)
+        # lockstep: tick ledger of the command and prediction (the recorder's completeness)
+        self.lockstep = LockstepParticipant(
+            self, [self.cmd_pub, self.pred_pub], ack=False,
+            works_at=lambda t: t % self.period_ns == 0) if p["lockstep"] else None
         self.get_logger().info(f"ampc_controller up: controller={p['controller']}, "
                                f"N2={self.n2}, Nc={self.cfg.mpc.nc}, "
                                f"estimator={'on' if self.cfg.estimator.enabled else 'off'}")
@@ -211,6 +216,7 @@ class AmpcController(DflsNode):
                 self._run_pending()
             elif stamp == self.last_done_ns and self.last_cmd_msg is not None:
                 self.cmd_pub.publish(self.last_cmd_msg)  # a repeated tick: same command
+                self.lockstep.progress(stamp)
         else:
             self._maybe_run(late=False)
 
@@ -378,6 +384,8 @@ class AmpcController(DflsNode):
         self.last.update(solve_ms=(time.perf_counter() - t0) * 1e3, latency_ms=latency,
                          reason=reason)
         self.publish_diagnostics(level, t_ns, cmd_u)
+        if self.lockstep is not None:
+            self.lockstep.progress(t_ns)
 
     def publish_diagnostics(self, level: int, t_ns: int, u: np.ndarray) -> None:
         stats = dict(getattr(self.ctl, "stats", {}) or {})

@@ -28,7 +28,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, Header
+from std_msgs.msg import Float64MultiArray
 
 from dfls_ros.interface import InputGuard, load_interface, stamp_to_ns
 from dfls_ros.nodes.common import (
@@ -45,6 +45,7 @@ from dfls_ros.nodes.common import (
     require_positive,
     run_node,
 )
+from dfls_ros.nodes.sim_clock import LockstepParticipant
 from dfls_ros.plant import DFLSPlant, load_plant_params
 
 FAN_SHAFT_TOPIC = "/dfls/sim/fan_shaft"
@@ -120,8 +121,9 @@ class EngineSim(DflsNode):
         self.awaiting_command = False
         self.ticks = 0
         self.sent: list = []
-        if p["lockstep"]:
-            self.ready_pub = self.create_publisher(Header, READY_TOPIC, internal)
+        if p["lockstep"]:  # acks + tick ledger of every sample topic (recorder: lossless)
+            self.lockstep = LockstepParticipant(
+                self, [*self.pubs.values(), self.fan_pub, self.truth_pub])
             self.create_subscription(Clock, "/clock", self.clock_callback, internal)
         else:
             # phase-lock the sample instants to the period grid of the clock (k / rate), so a
@@ -233,10 +235,7 @@ class EngineSim(DflsNode):
 
     def ready(self, t_ns: int) -> None:
         self.get_logger().debug(f"ready {t_ns}")
-        h = Header()
-        h.stamp.sec, h.stamp.nanosec = divmod(t_ns, 1_000_000_000)
-        h.frame_id = "engine_sim"
-        self.ready_pub.publish(h)
+        self.lockstep.done(t_ns)
 
     def publish(self, t_ns: int) -> None:
         """Publish the sample at t_ns, the fan shaft first: the force meter (fan_sim) derives

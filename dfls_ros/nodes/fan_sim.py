@@ -28,6 +28,7 @@ from dfls_ros.nodes.common import (
 )
 from dfls_ros.nodes.engine_sim import FAN_SHAFT_TOPIC
 from dfls_ros.nodes.reference_profile import PROFILE_START_TOPIC
+from dfls_ros.nodes.sim_clock import LockstepParticipant
 from dfls_ros.plant import DuctedFan, load_plant_params
 from dfls_ros.profiles import ProfileError, load_profile
 
@@ -72,6 +73,9 @@ class FanSim(DflsNode):
         self.truth_pub = self.create_publisher(self.bi.msg_type(THRUST_TOPIC), THRUST_TRUTH_TOPIC,
                                                internal)
         self.create_subscription(JointState, FAN_SHAFT_TOPIC, self.shaft_callback, internal)
+        # lockstep: tick ledger (tick t is done once the shaft sample stamped t is served)
+        self.lockstep = LockstepParticipant(self, [self.pub, self.truth_pub], ack=False,
+                                            works_at=lambda t: True) if p["lockstep"] else None
         self.create_subscription(Header, PROFILE_START_TOPIC, self.start_callback,
                                  QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                             durability=DurabilityPolicy.TRANSIENT_LOCAL))
@@ -90,6 +94,8 @@ class FanSim(DflsNode):
         if self.sent is not None and self.sent[0] == t_ns:  # repeated sample (lockstep retry)
             self.pub.publish(self.sent[1])
             self.truth_pub.publish(self.sent[2])
+            if self.lockstep is not None:
+                self.lockstep.progress(t_ns)
             return
         thrust = self.fan.thrust_at_speed(float(msg.velocity[0]))
         if self.profile is not None and self.profile_start_ns is not None:
@@ -111,6 +117,8 @@ class FanSim(DflsNode):
         truth.header.frame_id = "fan_truth"
         self.truth_pub.publish(truth)
         self.sent = (t_ns, meas, truth)
+        if self.lockstep is not None:
+            self.lockstep.progress(t_ns)
 
 
 def main(args: list[str] | None = None) -> int:

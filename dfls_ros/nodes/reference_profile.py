@@ -29,6 +29,7 @@ from dfls_ros.nodes.common import (
     require_positive,
     run_node,
 )
+from dfls_ros.nodes.sim_clock import LockstepParticipant
 from dfls_ros.profiles import ProfileError, load_profile
 
 REFERENCE_TOPIC = "/dfls/reference"
@@ -71,7 +72,7 @@ class ReferenceProfile(DflsNode):
             # a lockstep participant: the preview for a tick is out before the tick is acked,
             # so the controller never runs on a preview that is more than one tick old
             reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-            self.ready_pub = self.create_publisher(Header, READY_TOPIC, reliable)
+            self.lockstep = LockstepParticipant(self, [self.pub, self.start_pub])
             self.create_subscription(Clock, "/clock", self.clock_callback, reliable)
         else:
             self.create_timer(1.0 / p["rate_hz"], self.timer_callback)
@@ -101,10 +102,7 @@ class ReferenceProfile(DflsNode):
         t_ns = stamp_to_ns(msg.clock)
         if t_ns % self.offsets_ns[1] == 0:  # previews only on their own grid: the points a
             self.timer_callback(t_ns)        # controller reads are then exact, never blended
-        ready = Header()
-        ready.stamp = msg.clock
-        ready.frame_id = "reference_profile"
-        self.ready_pub.publish(ready)
+        self.lockstep.done(t_ns)  # ack + tick ledger (the recorder's completeness)
 
     def timer_callback(self, now_ns: int | None = None) -> None:
         if now_ns is None:

@@ -5,15 +5,32 @@ Publishes ``/clock`` in steps of ``step_s``; after each tick it waits (wall cloc
 ``/dfls/sim/ready``, then advances. ``engine_sim`` acknowledges a control instant only after
 the controller's command for it has arrived, so the whole graph moves in lockstep and two runs
 with the same seeds give the same messages. ``speed`` paces it against the wall clock (1.0 =
-real time, 20 = twenty times faster); ``speed: 0`` runs as fast as the graph allows.
+real time, 20 = twenty times faster); ``speed: 0`` runs as fast as the graph allows. It starts
+once every participant (by node name) subscribes to ``/clock`` and publishes on
+``/dfls/sim/ready``.
+
+The tick ledger (:class:`LockstepParticipant`)
+----------------------------------------------
+Every node that publishes in the lockstep graph counts what it publishes and, when it has done
+its work for tick t (and again after any repeat of that work on a retried tick), publishes a
+*ledger* on ``/lockstep/ledger`` (diagnostic_msgs/DiagnosticArray: ``header.stamp`` = t,
+``header.frame_id`` = node, one status whose values are ``topic = messages published so far``).
+A publisher's n-th message carries the middleware sequence number n, so the recording
+participant (``mcap_recorder`` with ``lockstep``) knows exactly which messages exist, which
+tick each was published in (the first ledger whose count covers its sequence number) and when
+it has all of them; it acknowledges a tick only then, so the clock cannot run ahead of the bag.
+See docs/graph.md, "Recording".
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable, Iterable
+from typing import Any
 
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -30,8 +47,12 @@ from dfls_ros.nodes.common import (
     require_nonneg,
     require_positive,
 )
-from dfls_ros.nodes.engine_sim import READY_TOPIC
 from dfls_ros.process import freeze_startup_heap
+
+READY_TOPIC = "/dfls/sim/ready"
+LEDGER_TOPIC = "/lockstep/ledger"
+#: lossless, in-order lockstep traffic (a tick is acknowledged once; depth covers retries)
+LOCKSTEP_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 
 PARAMS = {
     "step_s": (0.1, "clock step [s] (the control period; sensor samples in between are sent)"),
@@ -45,6 +66,94 @@ PARAMS = {
 }
 
 
+class LockstepParticipant:
+    """A lockstep node's side of the tick protocol: counts the messages of ``publishers``
+    (every ``publish`` call of each, one topic per publisher), acknowledges ticks on
+    ``/dfls/sim/ready`` (``ack``) and publishes the tick ledger (module docstring).
+
+    Two ways to use it: call :meth:`done` when the node has finished tick t (engine_sim,
+    reference_profile, which follow ``/clock`` themselves), or give ``works_at`` and call
+    :meth:`progress` after publishing for a sample/instant (fan_sim, ampc_controller): the
+    helper then follows ``/clock`` itself and finishes tick t once progress reaches t (at once
+    for ticks at which ``works_at`` is false). Progress at or before a finished tick is a
+    repeat (a retried tick): the ledger of that tick is sent again.
+    """
+
+    def __init__(self, node: Any, publishers: Iterable[Any], *, ack: bool = True,
+                 works_at: Callable[[int], bool] | None = None) -> None:
+        self.node = node
+        self.name = node.get_name()
+        self.counts: dict[str, int] = {}
+        for pub in publishers:
+            self._count(pub)
+        self.ready_pub = node.create_publisher(Header, READY_TOPIC, LOCKSTEP_QOS) if ack \
+            else None
+        self.ledger_pub = node.create_publisher(DiagnosticArray, LEDGER_TOPIC, LOCKSTEP_QOS)
+        self.works_at = works_at
+        self.finished_ns = -1          # newest tick finished
+        self.pending_ns: int | None = None
+        self.progress_ns = -1
+        if works_at is not None:
+            node.create_subscription(Clock, "/clock", self._clock_callback, LOCKSTEP_QOS)
+
+    def _count(self, pub: Any) -> None:
+        topic = pub.topic_name
+        if topic in self.counts:
+            raise ValueError(f"{self.name}: two counted publishers on {topic}")
+        self.counts[topic] = 0
+        publish = pub.publish
+
+        def counted(msg: Any) -> None:
+            publish(msg)
+            self.counts[topic] += 1
+
+        pub.publish = counted
+
+    def done(self, t_ns: int) -> None:
+        """Tick t_ns finished (or repeated): acknowledge it, then publish the ledger."""
+        self.finished_ns = max(self.finished_ns, t_ns)
+        sec, nsec = divmod(t_ns, 1_000_000_000)
+        if self.ready_pub is not None:
+            h = Header()
+            h.stamp.sec, h.stamp.nanosec = sec, nsec
+            h.frame_id = self.name
+            self.ready_pub.publish(h)
+        led = DiagnosticArray()
+        led.header.stamp.sec, led.header.stamp.nanosec = sec, nsec
+        led.header.frame_id = self.name
+        st = DiagnosticStatus(name=self.name)
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
+        led.status = [st]
+        self.ledger_pub.publish(led)
+
+    def progress(self, t_ns: int) -> None:
+        """The node has published everything for the sample/instant t_ns."""
+        if t_ns <= self.finished_ns:
+            self.done(self.finished_ns)  # a repeat: its messages belong to that tick
+            return
+        self.progress_ns = max(self.progress_ns, t_ns)
+        if self.pending_ns is not None and self.progress_ns >= self.pending_ns:
+            t, self.pending_ns = self.pending_ns, None
+            self.done(t)
+
+    def _clock_callback(self, msg: Clock) -> None:
+        t = stamp_to_ns(msg.clock)
+        if t <= self.finished_ns:
+            return
+        assert self.works_at is not None
+        if not self.works_at(t) or self.progress_ns >= t:
+            self.pending_ns = None
+            self.done(t)
+        else:
+            self.pending_ns = t  # a newer tick supersedes one that never completed
+
+
+def parse_ledger(msg: DiagnosticArray) -> tuple[str, int, dict[str, int]]:
+    """(node, tick ns, {topic: messages published so far}) of a ledger message."""
+    counts = {kv.key: int(kv.value) for st in msg.status for kv in st.values}
+    return msg.header.frame_id, stamp_to_ns(msg.header.stamp), counts
+
+
 class SimClock(DflsNode):
     def __init__(self) -> None:
         super().__init__("sim_clock")
@@ -56,7 +165,7 @@ class SimClock(DflsNode):
                 "participants must be a list of node names")
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pub = self.create_publisher(Clock, "/clock", qos)
-        self.create_subscription(Header, READY_TOPIC, self.ready_callback, qos)
+        self.create_subscription(Header, READY_TOPIC, self.ready_callback, LOCKSTEP_QOS)
         self.acks: dict[str, int] = {}
         self.step_ns = int(round(p["step_s"] * 1e9))
         self.timeouts = 0
@@ -83,13 +192,18 @@ class SimClock(DflsNode):
     def acked(self) -> bool:
         return all(self.acks.get(n, -1) >= self.t_ns for n in self.p["participants"])
 
+    def missing_participants(self) -> list[str]:
+        """Participants (by node name) not yet subscribed to /clock or publishing acks."""
+        clock = {i.node_name for i in self.get_subscriptions_info_by_topic("/clock")}
+        ready = {i.node_name for i in self.get_publishers_info_by_topic(READY_TOPIC)}
+        return [n for n in self.p["participants"] if n not in clock or n not in ready]
+
     def run(self, executor: SingleThreadedExecutor) -> None:
         deadline = time.monotonic() + self.p["start_timeout_s"]
-        while not self.started or (
-                self.pub.get_subscription_count() < len(self.p["participants"])
-                or self.count_publishers(READY_TOPIC) < len(self.p["participants"])):
+        while not self.started or self.missing_participants():
             if time.monotonic() > deadline:
-                raise ParameterError("participants did not appear within start_timeout_s")
+                raise ParameterError("participants did not appear within start_timeout_s: "
+                                     f"{self.missing_participants()}")
             executor.spin_once(timeout_sec=0.05)
         end_ns = int(self.p["duration_s"] * 1e9) if self.p["duration_s"] > 0 else None
         wall0 = time.monotonic()
