@@ -34,11 +34,14 @@ LM iteration fewer moves the controller's predictions by 2.4e-3 (and its iterati
 another ridge, width scale, iteration count or best epoch fails the exact checks. Every role is
 checked and every failure reported, not only the first.
 
-Bit-exact comparisons remain only inside one process (``test_models_learn.py::
-test_training_is_deterministic``: two trainings, same process, same kernels).
+Bit-exact comparisons remain only where both sides run on the same machine:
+``test_models_learn.py::test_training_is_deterministic`` (two trainings in one process),
+``test_replay.py`` (a run and its replay) and ``test_graph.py``'s sim-time repeatability (two
+runs on this machine, same kernels).
 
-Runtime: data generation ~12 s (shared module fixture), training ~2 s, closed loop ~4 s; the
-cross-core-type retraining runs two workers in parallel subprocesses (~20 s on 2 cores, slow).
+Runtime (2 cores): data generation ~12 s (module fixture, shared), training ~2 s, the take-off
+closed loop ~4 s; the cross-core-type check (slow) runs its two workers (each regenerates its
+data and retrains every role, ~22 s) in parallel subprocesses: ~25 s more.
 """
 
 from __future__ import annotations
@@ -304,6 +307,10 @@ def test_retraining_agrees_across_openblas_core_types(committed, datasets, h_op,
     a, b = runs
     if _blas_info()["numpy_x86_v3"]:     # the second worker ran numpy's baseline SIMD paths
         assert results[b][1]["numpy_x86_v3"] is False, results[b][1]
+    # the core types must have changed the arithmetic, or this proves nothing
+    assert any(not np.array_equal(results[a][0][r].arrays()[k], v)
+               for r in ROLES for k, v in results[b][0][r].arrays().items()), \
+        f"{a} and {b} retrained bit-identical models: the kernels did not change"
     failures, measured = compare(results[a][0], results[b][0], datasets, h_op, f"{a} vs {b}")
     for core in runs:
         f, m = compare(committed, results[core][0], datasets, h_op, f"committed vs {core}")
