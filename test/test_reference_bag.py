@@ -15,6 +15,7 @@ from proc_utils import output, start_process, stop_process, wait_for
 from dfls_ros.analysis.report import analyze
 from dfls_ros.bag.metadata import BagMetadata
 from dfls_ros.interface import load_interface
+from dfls_ros.metrics import dumps_strict
 from dfls_ros.paths import repo_root
 
 BAG = repo_root() / "bags" / "reference" / "takeoff_preparation_ampc"
@@ -35,19 +36,42 @@ def test_rosbags_decodes_the_reference_bag_and_counts_match_metadata() -> None:
     assert BagMetadata.load(BAG).message_count == sum(counts.values())
 
 
-def test_analysis_of_the_reference_bag() -> None:
-    a = analyze(BAG)
-    m = a.metrics
-    summary = json.loads((BAG.parent / (BAG.name + ".summary.json")).read_text())
-    assert not m["diverged"] and m["fallbacks"] == 0
-    assert m["n_samples"] > 400
-    # the bag holds measured thrust: its RMSE is the run's true-output RMSE combined with the
-    # force meter's noise (sigma 3.678 N = 0.375 kgf), sqrt(true^2 + sigma^2)
-    sigma_kgf = 3.678 / 9.80665
-    assert m["thrust_rmse_kgf"] == pytest.approx(
-        math.hypot(summary["thrust_rmse_kgf"], sigma_kgf), rel=0.2)
-    assert abs(m["afr_rel_err_pct"]["max"]) < 10.0 and abs(m["thrust_rel_err_pct"]["min"]) < 15.0
-    assert math.isfinite(m["step_ms"]["p50"])
+def _close(got, want, path=""):
+    """Same keys and values; floats to 1e-9 relative (strict JSON: null for NaN)."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and set(got) == set(want), (path, got, want)
+        for k in want:
+            _close(got[k], want[k], f"{path}.{k}")
+    elif isinstance(want, float):
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-12), path
+    else:
+        assert got == want, path
+
+
+def test_analysis_of_the_reference_bag_is_its_summary() -> None:
+    """The committed bag is deterministic: dfls-analyze gives the run's summary.json (same
+    keys, same values to 1e-9), its truth block first; the measured block is pinned too."""
+    def reject(name: str):
+        raise ValueError(f"summary.json is not strict JSON: {name}")
+
+    summary = json.loads((BAG.parent / (BAG.name + ".summary.json")).read_text(),
+                         parse_constant=reject)
+    m = json.loads(dumps_strict(analyze(BAG).metrics))
+    measured = m.pop("measured")
+    assert m["outputs"] == "true plant output" and m["mode"] == "sim_time"
+    _close(m, {k: summary[k] for k in m})
+    # what the summary has beyond the analysis: the run's own facts, none a bag holds
+    assert set(summary) - set(m) <= {"scheduling", "wall_s", "run_dir", "bag", "analysis",
+                                     "figures", "rejections", "analysis_error"}
+    assert not {"sensor_to_command_ms", "control_period_jitter_ms"} & set(summary)
+    # the measured (force meter, lambda sensor) errors of the same run, pinned
+    _close({k: measured[k] for k in ("thrust_rel_err_pct", "afr_rel_err_pct",
+                                     "thrust_rmse_kgf", "afr_rmse", "n_samples")},
+           {"thrust_rel_err_pct": {"min": -5.9779570979992345, "max": 5.943618165851466},
+            "afr_rel_err_pct": {"min": -1.069579380733111, "max": 0.6749697485759709},
+            "thrust_rmse_kgf": 0.39870002870547255, "afr_rmse": 0.0020648698954464574,
+            "n_samples": 461})
+    assert math.isfinite(measured["step_ms"]["p50"])
 
 
 def test_player_replays_the_reference_bag(ros_env, ros_domain) -> None:
