@@ -196,7 +196,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report", default=None, metavar="FIG_DIR",
                     help="instead: the control report's seed table and figures into FIG_DIR")
     ap.add_argument("--report-seeds", type=int, default=10)
+    ap.add_argument("--duration", type=float, default=None, help="[s], default the profile's")
+    ap.add_argument("--smoke", action="store_true",
+                    help="tiny run (ampc and nmpc, one seed, 3 s) to check the benchmark works")
     a = ap.parse_args(argv)
+    if a.smoke:
+        a.seeds, a.duration, a.controllers, a.report = 1, 3.0, "ampc,nmpc", None
     if a.report:
         table = report(Path(a.report), a.report_seeds, Path(a.out) if a.out else None)
         print(json.dumps(table, indent=2))
@@ -213,10 +218,13 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     for seed in range(a.seeds):
         for n in names:
-            r = run_closed_loop(a.profile, n, seed, ampc_config=cfg, engine_model=model)
+            r = run_closed_loop(a.profile, n, seed, duration=a.duration, ampc_config=cfg,
+                                engine_model=model)
             runs[n].append(r)
     out: dict = {
         "profile": a.profile,
+        "smoke": a.smoke,
+        "duration_s": a.duration,
         "seeds": a.seeds,
         "host": {"python": platform.python_version(), "machine": platform.machine()},
         "wall_s": round(time.time() - t0, 1),

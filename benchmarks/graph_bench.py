@@ -70,20 +70,43 @@ def real_time(extra: list[str], domain: int, duration: float, repeats: int) -> d
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=25.0)
-    ap.add_argument("--domain", type=int, default=91)
+    ap.add_argument("--domain", type=int, default=None,
+                    help="ROS_DOMAIN_ID (default: a free one, locked as the tests do)")
     ap.add_argument("--repeats", type=int, default=3, help="real-time runs per scheduling")
+    ap.add_argument("--smoke", action="store_true",
+                    help="tiny run (3 s; one real-time run, composed sim time; SCHED_RR and "
+                         "sim time per process skipped) to check that the benchmark works")
     a = ap.parse_args()
+    if a.smoke:
+        a.duration, a.repeats = 3.0, 1
+    lock = None
+    if a.domain is None:
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
+        from domain_lock import acquire_domain
+
+        lock = acquire_domain()
+        a.domain = lock.domain_id
+    try:
+        report(a)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def report(a: argparse.Namespace) -> None:
     rt = real_time(["--no-realtime"], a.domain, a.duration, a.repeats)
-    rr = (real_time(["--realtime"], a.domain, a.duration, a.repeats) if os.geteuid() == 0
-          else None)
-    st = bench_run(["--sim-time", "--max-speed"], a.domain, a.duration)
+    rr = (real_time(["--realtime"], a.domain, a.duration, a.repeats)
+          if os.geteuid() == 0 and not a.smoke else None)
+    st = None if a.smoke else bench_run(["--sim-time", "--max-speed"], a.domain, a.duration)
     sc = bench_run(["--sim-time", "--max-speed", "--compose"], a.domain, a.duration)
     keys = ("thrust_rel_err_pct", "afr_rel_err_pct", "thrust_rmse_kgf", "afr_rmse")
     print(json.dumps({
+        "smoke": a.smoke,
+        "duration_s": a.duration,
         "targets": {"jitter_p99_ms": 2.0, "latency_p99_ms": 5.0, "sim_time_factor": 20.0},
         "real_time_default_scheduling": rt,
         "real_time_sched_rr": rr,
-        "sim_time_process_per_node": {
+        "sim_time_process_per_node": None if st is None else {
             "sim_s": st["duration_s"], "wall_s": st["wall_s"],
             "realtime_factor": st["duration_s"] / st["wall_s"],
             **{k: st[k] for k in keys},

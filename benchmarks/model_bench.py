@@ -11,6 +11,7 @@ Uses ``config/models/rbf_engine.npz`` when present, otherwise trains one.
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 from pathlib import Path
@@ -37,8 +38,17 @@ def _percentiles(fn, points: np.ndarray, repeat: int = 5) -> dict[str, float]:
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--smoke", action="store_true",
+                    help="tiny run (few timing points) to check the benchmark works")
+    a = ap.parse_args()
+    n_pts, repeat = (100, 1) if a.smoke else (2000, 5)
     t0 = time.perf_counter()
-    ds = generate_dataset(plant_factory, DataConfig(seed=0, snr_db=5.0))
+    cfg = DataConfig(seed=0, snr_db=5.0)
+    if a.smoke:  # a tenth of the data, one test trajectory
+        cfg = DataConfig(seed=0, snr_db=5.0, n_samples=100, n_train=95, n_test_traj=1,
+                         test_len=60)
+    ds = generate_dataset(plant_factory, cfg)
     t_data = time.perf_counter() - t0
     times = {}
     models = {}
@@ -50,19 +60,22 @@ def main() -> None:
     rbf = RBFModel.load(path) if Path(path).is_file() else models["rbf"]
     rng = np.random.default_rng(0)
     lo, hi = rbf.in_scaler.lo, rbf.in_scaler.hi
-    pts = lo + rng.uniform(0, 1, (2000, 4)) * (hi - lo)
+    pts = lo + rng.uniform(0, 1, (n_pts, 4)) * (hi - lo)
     for h in pts[:200]:   # warm-up
         rbf.predict_and_jacobian(h)
     out = {
+        "smoke": a.smoke,
         "model_file": str(path) if Path(path).is_file() else None,
-        "rbf_predict_and_jacobian_one_point": _percentiles(rbf.predict_and_jacobian, pts),
-        "rbf_lpv_matrices_one_point": _percentiles(rbf.lpv_matrices, pts),
+        "rbf_predict_and_jacobian_one_point": _percentiles(rbf.predict_and_jacobian, pts,
+                                                           repeat),
+        "rbf_lpv_matrices_one_point": _percentiles(rbf.lpv_matrices, pts, repeat),
         "rbf_predict_then_jacobian_one_point": _percentiles(
-            lambda h: (rbf.predict(h), rbf.jacobian(h)), pts[:500], repeat=2),
+            lambda h: (rbf.predict(h), rbf.jacobian(h)), pts[:500], repeat=min(repeat, 2)),
         "target_us": 50.0,
         "train_time_s": {**times, "all_three": round(sum(times.values()), 3)},
         "train_target_s": 120.0,
         "data_generation_s": round(t_data, 3),
+        "train_samples": cfg.n_train,
     }
     out["rbf_predict_and_jacobian_meets_target"] = (
         out["rbf_predict_and_jacobian_one_point"]["p50_us"] <= 50.0)

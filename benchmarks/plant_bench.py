@@ -6,6 +6,7 @@ reports the best and median, plus the accuracy check used by the tests (halved i
 
 from __future__ import annotations
 
+import argparse
 import json
 import statistics
 import time
@@ -28,26 +29,33 @@ def run(plant: DFLSPlant, steps: int = 1000, dt: float = 0.1) -> tuple[float, np
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--smoke", action="store_true",
+                    help="tiny run (10 s of bench time, once) to check the benchmark works")
+    a = ap.parse_args()
+    steps, repeats = (100, 1) if a.smoke else (1000, 5)
     params = load_plant_params()
     plant = DFLSPlant(params)
     t_init = time.perf_counter()
     DFLSPlant(params)
     t_init = time.perf_counter() - t_init
-    times = [run(plant)[0] for _ in range(5)]
-    _, coarse = run(plant)
+    times = [run(plant, steps)[0] for _ in range(repeats)]
+    _, coarse = run(plant, steps)
     fine_plant = DFLSPlant(load_plant_params(
         overrides={"integration": {"h_max": params.integration.h_max / 2}}))
-    _, fine = run(fine_plant)
+    _, fine = run(fine_plant, steps)
     span = fine.max(axis=0) - fine.min(axis=0)
     err = (np.max(np.abs(coarse - fine), axis=0) / span).tolist()
+    bench_s = steps * 0.1
     print(json.dumps({
-        "bench_time_s": 100.0,
+        "smoke": a.smoke,
+        "bench_time_s": bench_s,
         "dt_s": 0.1,
         "h_max_s": params.integration.h_max,
         "wall_s_best": min(times),
         "wall_s_median": statistics.median(times),
-        "realtime_factor_best": 100.0 / min(times),
-        "realtime_factor_median": 100.0 / statistics.median(times),
+        "realtime_factor_best": bench_s / min(times),
+        "realtime_factor_median": bench_s / statistics.median(times),
         "target_realtime_factor": 200.0,
         "halved_step_max_diff_over_range": dict(zip(
             ["thrust", "lambda", "engine_speed", "engine_torque"], err, strict=True)),

@@ -12,7 +12,8 @@ Measures, each with publishers in separate processes over real DDS (own ROS doma
   time inside the player, and at a receiving recorder (inter-arrival vs. recorded spacing).
   Target p99 <= 2 ms.  Run twice: default scheduling and ``--realtime`` (SCHED_RR).
 
-Usage: ``python benchmarks/recorder_bench.py [--quick]``.
+Usage: ``python benchmarks/recorder_bench.py [--quick | --smoke]`` (``--smoke``: every section
+for about a second, to check the benchmark runs; its numbers mean nothing).
 """
 
 from __future__ import annotations
@@ -221,12 +222,13 @@ def run_publisher(procs: Procs, args: list[str], out: Path, rec_params: dict) ->
     return json.loads(pout.strip().splitlines()[-1]), rec
 
 
-def bench_sustained(procs: Procs, tmp: Path, quick: bool) -> dict:
+def bench_sustained(procs: Procs, tmp: Path, size: str) -> dict:
     from dfls_ros.bag import BagReader
-    seconds = 3.0 if quick else 5.0
+    seconds = {'smoke': 0.5, 'quick': 3.0}.get(size, 5.0)
+    rates = (1_000,) if size == 'smoke' else (5_000, 10_000, 15_000, 20_000, 30_000)
     trials = []
     best = 0
-    for rate in (5_000, 10_000, 15_000, 20_000, 30_000):
+    for rate in rates:
         out = tmp / f'sustained_{rate}'
         info, _ = run_publisher(procs, ['fast', '/bench/fast', str(rate), str(seconds)], out,
                                 {'regex': '^/bench/', 'queue_depth': FAST_DEPTH})
@@ -249,9 +251,9 @@ def bench_sustained(procs: Procs, tmp: Path, quick: bool) -> dict:
             'queue_depth': FAST_DEPTH, 'trials': trials}
 
 
-def bench_khz(procs: Procs, tmp: Path, quick: bool) -> dict:
+def bench_khz(procs: Procs, tmp: Path, size: str) -> dict:
     from dfls_ros.bag import BagReader
-    seconds = 10.0 if quick else 60.0
+    seconds = {'smoke': 0.5, 'quick': 10.0}.get(size, 60.0)
     out = tmp / 'khz'
     info, _ = run_publisher(procs, ['khz', '/bench/khz', '1000', str(seconds)], out,
                             {'regex': '^/bench/'})
@@ -263,14 +265,15 @@ def bench_khz(procs: Procs, tmp: Path, quick: bool) -> dict:
             'publisher_rate': round(info['published'] / info['seconds'])}
 
 
-def bench_cpu(procs: Procs, tmp: Path, quick: bool) -> dict:
-    window = 5.0 if quick else 15.0
+def bench_cpu(procs: Procs, tmp: Path, size: str) -> dict:
+    window = {'smoke': 0.5, 'quick': 5.0}.get(size, 15.0)
+    settle = 0.5 if size == 'smoke' else 3.0
     out = tmp / 'cpu'
     rec = procs.start(recorder_args(out))
     wait_recording(rec)
-    pub = procs.start([PY, __file__, '--worker', 'bench', str(window + 4.0)])
+    pub = procs.start([PY, __file__, '--worker', 'bench', str(window + settle + 1.0)])
     # measure over a window that starts once the publisher is publishing
-    time.sleep(3.0)
+    time.sleep(settle)
     c0, t0 = cpu_seconds(rec.pid), time.monotonic()
     time.sleep(window)
     c1, t1 = cpu_seconds(rec.pid), time.monotonic()
@@ -287,9 +290,9 @@ def bench_cpu(procs: Procs, tmp: Path, quick: bool) -> dict:
             'window_s': window}
 
 
-def bench_player(procs: Procs, tmp: Path, quick: bool) -> dict:
+def bench_player(procs: Procs, tmp: Path, size: str) -> dict:
     """Player timing, default scheduling and ``--realtime`` (SCHED_RR)."""
-    src = make_player_bag(tmp, 5.0 if quick else 15.0)
+    src = make_player_bag(tmp, {'smoke': 0.5, 'quick': 5.0}.get(size, 15.0))
     return {'default': play_once(procs, tmp, src, ['--no-realtime']),
             'realtime': play_once(procs, tmp, src, ['--realtime']),
             'target_p99_ms': 2.0}
@@ -326,7 +329,7 @@ def make_player_bag(tmp: Path, seconds: float) -> Path:
 
 def play_once(procs: Procs, tmp: Path, src: Path, extra: list[str]) -> dict:
     from dfls_ros.bag import BagReader
-    tag = 'rt' if extra else 'default'
+    tag = 'rt' if '--realtime' in extra else 'default'  # each run records to its own bag
     out = tmp / f'player_rec_{tag}'
     rec = procs.start(recorder_args(out, regex='^/(dfls|bench)/'))
     wait_recording(rec)
@@ -366,6 +369,8 @@ def play_once(procs: Procs, tmp: Path, src: Path, extra: list[str]) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--quick', action='store_true', help='shorter runs (1 kHz test: 10 s)')
+    ap.add_argument('--smoke', action='store_true',
+                    help='tiny runs (about 1 s each) to check that the benchmark works')
     ap.add_argument('--only', nargs='+', default=None,
                     choices=['sustained', 'khz', 'cpu', 'player'])
     ap.add_argument('--worker', nargs='+', default=None, help=argparse.SUPPRESS)
@@ -384,7 +389,8 @@ def main() -> None:
     env = dict(os.environ, ROS_DOMAIN_ID=str(lock.domain_id),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
     procs = Procs(env)
-    result: dict = {'quick': ns.quick, 'cpus': os.cpu_count(),
+    size = 'smoke' if ns.smoke else ('quick' if ns.quick else 'full')
+    result: dict = {'quick': ns.quick, 'smoke': ns.smoke, 'cpus': os.cpu_count(),
                     'loadavg_start': os.getloadavg()[0]}
     wanted = ns.only or ['sustained', 'khz', 'cpu', 'player']
     funcs = {'sustained': bench_sustained, 'khz': bench_khz, 'cpu': bench_cpu,
@@ -394,7 +400,7 @@ def main() -> None:
             for name in wanted:
                 t = time.monotonic()
                 try:
-                    result[name] = funcs[name](procs, Path(tmpdir), ns.quick)
+                    result[name] = funcs[name](procs, Path(tmpdir), size)
                 except Exception as exc:  # noqa: BLE001 - report and go on
                     result[name] = {'error': repr(exc)}
                 result[name]['wall_s'] = round(time.monotonic() - t, 1)

@@ -1,4 +1,5 @@
-"""Physical plant: the oracles of issue 2 (energy balance, eq. 3, momentum limit, envelope)."""
+"""Physical plant: the oracles of issue 2 (energy balance, eq. 3, momentum limit, envelope),
+each checked against something the solver does not compute itself."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import pytest
 
 from dfls_ros.plant import DFLSPlant, load_plant_params
 from dfls_ros.plant.engine import normalised_afr
+from dfls_ros.plant.fan import DuctedFan, solve_bemt
 from dfls_ros.units import KGF
 
 
@@ -21,12 +23,33 @@ BOX = [(tps, fuel) for tps in (5.0, 20.0, 45.0, 90.0) for fuel in (0.0011, 0.003
 FLOODED = (5.0, 0.0055)  # idle throttle, full fuel: lambda ~0.07, too rich to run
 
 
-@pytest.mark.parametrize("u", [u for u in BOX if u != FLOODED])
-def test_energy_balance_at_equilibrium(plant: DFLSPlant, u) -> None:
+RUNNING = [u for u in BOX if u != FLOODED]
+
+
+@pytest.mark.parametrize("u", RUNNING)
+def test_equilibrium_obeys_momentum_power_bound(plant: DFLSPlant, u) -> None:
+    """Energy balance from outside the solver: the engine's brake power at the equilibrium must
+    pay at least the ideal (momentum-theory) power of the thrust the fan makes there, and not
+    absurdly more. Ideal ducted fan (exit/disc area ratio sigma):
+    P_ideal = sqrt(T^3 / (4 sigma rho A)); the figure of merit P_ideal / P is < 1."""
     ss = plant.steady_state(u)
+    f = plant.params.fan
     assert ss.engine_speed > plant.params.crankshaft.omega_min * 1.001
-    fan_power = plant.fan.power_at_speed(ss.fan_speed)
-    assert ss.brake_power == pytest.approx(fan_power, rel=5e-3)
+    p_ideal = math.sqrt(ss.thrust**3 / (4.0 * f.area_ratio * f.rho_air * math.pi * f.R_tip**2))
+    figure_of_merit = p_ideal / ss.brake_power
+    assert 0.45 < figure_of_merit < 1.0, (u, figure_of_merit)
+
+
+@pytest.mark.parametrize("u", RUNNING)
+def test_equilibrium_is_a_rest_point_of_the_integrator(plant: DFLSPlant, u) -> None:
+    """The root of the steady-state solver, integrated for 1 s with the integrator's own
+    right-hand side (shaft ODE, manifold filling, fuel film and delay), does not move."""
+    start = plant.reset(u)
+    end = plant.step(u, 1.0)
+    assert end.engine_speed == pytest.approx(start.engine_speed, rel=1e-6)
+    assert end.manifold_pressure == pytest.approx(start.manifold_pressure, rel=1e-6)
+    assert end.thrust == pytest.approx(start.thrust, rel=1e-6)
+    assert end.lambda_ == pytest.approx(start.lambda_, rel=1e-6)
 
 
 def test_flooded_corner_has_no_running_equilibrium(plant: DFLSPlant) -> None:
@@ -37,12 +60,54 @@ def test_flooded_corner_has_no_running_equilibrium(plant: DFLSPlant) -> None:
     assert ss.lambda_ < 0.3 and ss.brake_power < 0.0
 
 
+def test_eq3_at_a_hand_computed_operating_point(plant: DFLSPlant) -> None:
+    """p_m = 60 kPa, omega = 400 rad/s, delayed fuel 2 g/s, config/plant.yaml values, by hand:
+    rho_m = 60000 / (287.05 * 300) = 0.696743 kg/m^3; m_as = eta_del rho_m V_d omega / 2 pi
+    = 0.82 * 0.696743 * 6.25e-4 * 400 / 2 pi = 0.0227325 kg/s; lambda = m_as / (L_th m_f)
+    = 0.0227325 / (14.7 * 0.002) = 0.773213."""
+    m_as, lam, _, _ = plant.engine.shaft_terms(60_000.0, 0.002, 400.0)
+    assert m_as == pytest.approx(0.0227325, rel=1e-5)
+    assert lam == pytest.approx(0.773213, rel=1e-5)
+    assert normalised_afr(0.0227325, 0.002, 14.7) == pytest.approx(0.773213, rel=1e-5)
+
+
 @pytest.mark.parametrize("u", BOX)
-def test_lambda_is_eq3(plant: DFLSPlant, u) -> None:
+def test_lambda_at_equilibrium_is_eq3_from_the_states(plant: DFLSPlant, u) -> None:
+    """At equilibrium the delayed fuel equals the injected fuel, so eq. (3) holds with the
+    crankcase-pumping air flow written out from the parameters (not the engine's methods)."""
     ss = plant.steady_state(u)
-    # at equilibrium the delayed fuel equals the injected fuel
-    assert ss.lambda_ == pytest.approx(
-        normalised_afr(ss.air_flow, ss.fuel_flow, plant.params.fuel.L_th), rel=1e-9)
+    pp = plant.params
+    rho_m = ss.manifold_pressure / (pp.ambient.R_air * pp.manifold.T_m)
+    air = pp.scavenging.eta_del * rho_m * pp.scavenging.V_d * ss.engine_speed / (2 * math.pi)
+    assert ss.lambda_ == pytest.approx(air / (pp.fuel.L_th * u[1]), rel=1e-9)
+
+
+IDEAL_TWIST = {"chord_root": 0.08, "chord_tip": 0.08, "cd_0": 0.0, "k_cd": 0.0,
+               "alpha_0": 0.0, "cl_max": 1000.0, "theta_tip": 0.03}
+
+
+@pytest.mark.parametrize("fan_speed", [100.0, 300.0, 450.0])
+def test_ideal_twist_rotor_matches_the_analytic_bemt_solution(fan_speed: float) -> None:
+    """Constant chord, ideal twist, linear lift, no drag: blade element + momentum theory
+    has the closed form (Leishman, eq. 3.63): uniform inflow ratio
+    lambda = sigma a / 16 (sqrt(1 + 32 theta_tip / (sigma a)) - 1), sigma = B c / (pi R),
+    T = 2 pi rho v_i^2 (R^2 - R_hub^2) with v_i = lambda Omega R, and the torque is induced
+    power only, Q Omega = T v_i. Measured agreement 0.03 % (thrust) and 0.05 % (power): the
+    solver's exact atan twist and inflow angle vs the closed form's small angles."""
+    p = load_plant_params(overrides={"fan": IDEAL_TWIST})
+    f = p.fan
+    thrust, torque = solve_bemt(p, fan_speed)
+    sigma = f.n_blades * f.chord_tip / (math.pi * f.R_tip)
+    sa = sigma * f.cl_alpha
+    inflow = sa / 16.0 * (math.sqrt(1.0 + 32.0 * f.theta_tip / sa) - 1.0)
+    v_i = inflow * fan_speed * f.R_tip
+    analytic = 2.0 * math.pi * f.rho_air * v_i**2 * (f.R_tip**2 - f.R_hub**2)
+    assert thrust == pytest.approx(analytic, rel=2e-3)
+    assert torque * fan_speed == pytest.approx(analytic * v_i, rel=2e-3)
+    # the ducted fan applies eq. (7) to it
+    fan = DuctedFan(p)
+    assert fan.thrust_at_speed(fan_speed) == pytest.approx(
+        1.26 * f.area_ratio ** (1 / 3) * analytic, rel=3e-3)
 
 
 @pytest.mark.parametrize("fan_speed", [50.0, 150.0, 300.0, 450.0])
