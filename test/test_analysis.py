@@ -664,3 +664,24 @@ def test_dfls_bench_sim_time_run_and_its_bag_agree(ros_env, tmp_path):
     got.pop("measured")
     assert got["outputs"] == "true plant output"
     _assert_close_tree(got, {k: summary[k] for k in got})
+
+
+def test_run_span_ends_at_the_run_duration(truth_bag, tmp_path):
+    """Real time: the bag goes on after the run (the recorder stops last), the monitor stops
+    listening ~0.3 s after the end; both score the run's span only, so they agree."""
+    from dfls_ros.launch import summarise
+    from dfls_ros.metrics import dumps_strict
+    from dfls_ros.profiles import load_profile
+
+    path, run = truth_bag
+    bag = _rewrite(path, tmp_path / "short", lambda i, lt: lt, meta={"duration_s": "5.0"})
+    data = monitor_data(run)
+    late = T0_NS + 5_300_000_000
+    data.truth = [r for r in data.truth if r[0] <= late]
+    data.periods = {k: v for k, v in data.periods.items() if k <= late}
+    want = json.loads(dumps_strict(summarise(data, load_profile("takeoff_preparation"),
+                                             duration_s=5.0)))
+    got = json.loads(dumps_strict(analyze(bag).metrics))
+    assert got["n_samples"] == 31 and got["duration_s"] == 5.0   # 2.0 .. 5.0 s at 10 Hz
+    assert got["controller_counts"]["periods"] == 51
+    _assert_close_tree({k: got[k] for k in want}, want)
