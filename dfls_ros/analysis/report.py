@@ -141,6 +141,11 @@ def plot_tracking(analyses: Sequence[Analysis], path: str | Path, t_skip: float 
         ax[0, 0].plot(t, s.get("thrust") / KGF, color=c, lw=1, label=f"{lab} (measured)")
         ax[1, 0].plot(t, s.get("lambda_ref"), label=ref_lab, **ref_style)
         ax[1, 0].plot(t, s.get("lambda"), color=c, lw=1, label=f"{lab} (measured)")
+        if "thrust_true" in s.signals:  # the simulator's true outputs
+            ax[0, 0].plot(t, s.get("thrust_true") / KGF, color=c, lw=1.4, alpha=0.6,
+                          label=f"{lab} (true)")
+            ax[1, 0].plot(t, s.get("lambda_true"), color=c, lw=1.4, alpha=0.6,
+                          label=f"{lab} (true)")
         e_t = _rel_err(s.get("thrust"), s.get("thrust_ref"))
         e_t[s.get("thrust_ref") < KGF] = np.nan  # as the metrics: no rel. error below 1 kgf
         ax[0, 1].plot(t, e_t, color=c, lw=0.8, label=lab)
