@@ -26,7 +26,6 @@ its nominal fan/plant parameters (a model-mismatch test).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -295,7 +294,9 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as exc:
         print(f"dfls-sim: error: {exc}", file=sys.stderr)
         return 2
-    text = json.dumps(res.metrics, indent=2, default=_json_default)
+    from dfls_ros.metrics import dumps_strict
+
+    text = dumps_strict(res.metrics)  # strict JSON: null, never NaN
     if a.json in (None, "-"):
         print(text)
     else:
