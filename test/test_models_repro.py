@@ -276,10 +276,12 @@ def test_retraining_agrees_across_openblas_core_types(committed, datasets, h_op,
     if len(usable) < 2:
         pytest.skip(f"need two of {[c for c, _ in CORE_TYPES]} on this CPU (x86-64 only)")
     runs = usable[:2]
+    numpy_v3 = _blas_info()["numpy_x86_v3"]
     procs = []
     for k, core in enumerate(runs):
-        env = dict(os.environ, OPENBLAS_CORETYPE=core, OPENBLAS_VERBOSE="0")
-        if k == 1:
+        env = dict(os.environ, OPENBLAS_CORETYPE=core)
+        env.pop("NPY_DISABLE_CPU_FEATURES", None)
+        if k == 1 and numpy_v3:
             env["NPY_DISABLE_CPU_FEATURES"] = "X86_V3"
         out = tmp_path / core
         out.mkdir()
@@ -305,7 +307,7 @@ def test_retraining_agrees_across_openblas_core_types(committed, datasets, h_op,
                 proc.wait(timeout=10)
             log.close()
     a, b = runs
-    if _blas_info()["numpy_x86_v3"]:     # the second worker ran numpy's baseline SIMD paths
+    if numpy_v3:                          # the second worker ran numpy's baseline SIMD paths
         assert results[b][1]["numpy_x86_v3"] is False, results[b][1]
     # the core types must have changed the arithmetic, or this proves nothing
     assert any(not np.array_equal(results[a][0][r].arrays()[k], v)
