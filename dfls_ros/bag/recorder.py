@@ -59,12 +59,10 @@ Losses
 Counted per topic at close and reported in the log and in ``metadata.yaml`` ``custom_data``
 (``recorder_lost_messages``, ``recorder_lost_by_topic`` as JSON): with ``lockstep``, messages a
 ledger announced that never arrived; otherwise gaps in the publisher sequence numbers of
-topics with a single publisher (rclpy does not say which of several publishers sent a
-message).  ``queue_depth`` (default 1000) is the subscription history: at the bench's rates
-(<= 20 Hz per topic, ~200 msg/s in all) it holds 50 s of any topic, so a recorder stalled for
-seconds loses nothing on its side; what a stalled recorder can lose is decided by the
-*publishers'* history (a reliable keep-last(1) publisher overwrites a sample the recorder has
-not acknowledged yet), see docs/graph.md.
+topics that have had a single publisher throughout (rclpy does not say which of several
+publishers sent a message).  ``queue_depth`` (default 1000) is the subscription history: at
+the bench's rates (<= 20 Hz per topic) it holds 50 s of any topic; the bound for a stalled
+recorder process is set by the middleware's buffers (docs/graph.md, "Recording").
 
 Shutdown
 --------
@@ -110,7 +108,7 @@ from dfls_ros.bag.reader import get_message_class
 from dfls_ros.bag.writer import BagError, BagWriter
 from dfls_ros.nodes.sim_clock import LEDGER_TOPIC, LOCKSTEP_QOS, READY_TOPIC, parse_ledger
 
-__all__ = ['McapRecorder', 'main', 'parse_custom_data']
+__all__ = ['McapRecorder', 'main', 'parse_custom_data', 'recorded_sequence', 'sequence_digest']
 
 PUBLISH_TIME_SOURCES = ('middleware', 'header', 'receive')
 #: MCAP Metadata record holding the text of the ``parameter_files`` ({path: text}).
@@ -155,6 +153,29 @@ def _package_info() -> dict[str, str]:
     except (OSError, subprocess.SubprocessError):
         pass
     return info
+
+
+def recorded_sequence(bag: str | Path, prefix: str = '/dfls/') -> list[tuple[str, int, bytes]]:
+    """The (topic, log time ns, payload) of every message on topics starting with
+    ``prefix``, sorted by log time, topic and payload (messages of one topic and tick carry
+    the same log time; sorting makes the order within a tick canonical)."""
+    from dfls_ros.bag.reader import BagReader
+
+    out = [(m.topic, m.log_time_ns, bytes(m.data)) for m in BagReader(bag).messages()
+           if m.topic.startswith(prefix)]
+    out.sort(key=lambda m: (m[1], m[0], m[2]))
+    return out
+
+
+def sequence_digest(seq: list[tuple[str, int, bytes]]) -> str:
+    """SHA-256 of a :func:`recorded_sequence` (equal digests = identical sequences)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for topic, log, data in seq:
+        h.update(topic.encode() + b'\0' + log.to_bytes(8, 'little', signed=True)
+                 + len(data).to_bytes(4, 'little') + data)
+    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------- take loop
@@ -720,7 +741,11 @@ class McapRecorder(Node):
 
     @staticmethod
     def _set_publishers(st: _TopicState, infos: list[Any]) -> None:
-        st.publishers = len({_gid(i) for i in infos})
+        n = len({_gid(i) for i in infos})
+        if n > 1 or st.publishers > 1:  # sequence numbers interleave: gaps mean nothing
+            st.publishers, st.lost = max(n, st.publishers), 0
+        else:
+            st.publishers = n
         st.owner = infos[0].node_name if st.publishers == 1 else ''
 
     def _update_topic(self, st: _TopicState, infos: list[Any]) -> None:

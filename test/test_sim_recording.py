@@ -1,0 +1,213 @@
+"""Lossless, repeatable sim-time recording (issue 11, part 2): the recorder takes part in the
+lockstep, so a sim-time bag holds every message of the run, each logged at the sim time (tick)
+at which it was published, whatever the load.
+
+Sim time: the same seed twice under two CPU hogs at ``--max-speed``, once with a process per
+node and once composed (``--compose``); the (topic, log time, payload) sequences of every
+``/dfls/`` topic must be identical (so each mode is repeatable, and both give the same bag). Bit-exact comparison is right here: the same machine and the same code, and in
+lockstep every payload is a deterministic function of the seed (the middleware's timing can
+reorder deliveries, never change what is computed). Completeness is checked independently of
+the recorder's own accounting: per tick, the samples, reference, command, prediction and
+acknowledgements the graph publishes in that tick.
+
+Real time: a recorder process stopped (SIGSTOP) for 1 s loses nothing at the bench's rates; a
+recorder with a deliberately tiny queue stopped alongside loses messages, and counts exactly
+the gaps in the publishers' sequence numbers found in its bag.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+from proc_utils import output, start_process, stop_process, wait_for
+
+from dfls_ros.bag import BagReader
+from dfls_ros.bag.recorder import recorded_sequence
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(400)]
+
+DURATION_S = 4.0
+STEP_NS = 100_000_000      # sim_clock step = control period
+SAMPLE_NS = 50_000_000     # engine_sim's 20 Hz samples (two per tick)
+SAMPLE_TOPICS = ("/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/engine/actuators",
+                 "/dfls/engine/manifold_pressure", "/dfls/sim/fan_shaft", "/dfls/sim/truth",
+                 "/dfls/fan/thrust", "/dfls/sim/thrust_truth")
+ACKING = ["engine_sim", "mcap_recorder", "reference_profile"]
+
+
+@contextmanager
+def cpu_hogs(n: int = 2):
+    """``n`` busy-looping Python processes (stopped on exit, whatever happens)."""
+    hogs = [start_process([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield hogs
+    finally:
+        for h in hogs:
+            stop_process(h, timeout=5)
+
+
+def _bench(args: list[str], env: dict[str, str], timeout: float = 240.0) -> None:
+    proc = subprocess.run([sys.executable, "-m", "dfls_ros.launch", "--no-progress", *args],
+                          env=env, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, f"dfls-bench failed:\n{proc.stdout}\n{proc.stderr}"
+
+
+@pytest.fixture(scope="module")
+def sim_bags(tmp_path_factory):
+    """Two sim-time runs of one seed under two CPU hogs: a process per node, composed."""
+    from domain_lock import acquire_domain
+
+    tmp = tmp_path_factory.mktemp("simrec")
+    lock = acquire_domain()
+    env = dict(os.environ, ROS_DOMAIN_ID=str(lock.domain_id),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    bags = {}
+    try:
+        with cpu_hogs():
+            for name, extra in (("a", []), ("composed", ["--compose"])):
+                _bench(["--sim-time", "--max-speed", "--profile", "hover_hold", "--duration",
+                        str(DURATION_S), "--seed", "7", "--out", str(tmp / name), *extra], env)
+                bags[name] = tmp / name / "bag"
+    finally:
+        lock.release()
+    return bags
+
+
+def _first_difference(x: list, y: list) -> str:
+    for i, (p, q) in enumerate(zip(x, y, strict=False)):
+        if p != q:
+            return f"message {i}: {p[:2]} vs {q[:2]}"
+    return f"lengths {len(x)} vs {len(y)}"
+
+
+def test_same_seed_gives_identical_bags_with_or_without_compose(sim_bags) -> None:
+    seqs = {k: recorded_sequence(v) for k, v in sim_bags.items()}
+    assert len(seqs["a"]) > 800  # 41 ticks of ~22 messages
+    assert seqs["composed"] == seqs["a"], _first_difference(seqs["a"], seqs["composed"])
+
+
+def _stamp(data: bytes) -> int:
+    """header.stamp of a CDR message whose first field is a std_msgs/Header."""
+    return (int.from_bytes(data[4:8], "little", signed=True) * 1_000_000_000
+            + int.from_bytes(data[8:12], "little"))
+
+
+def _frame_id(data: bytes) -> str:
+    n = int.from_bytes(data[12:16], "little")
+    return data[16:16 + n - 1].decode()
+
+
+@pytest.mark.parametrize("run", ["a", "composed"])
+def test_every_tick_is_complete_and_logged_at_its_publication(sim_bags, run) -> None:
+    """Per tick t (log time t): both 20 Hz samples of (t - 0.1 s, t] on every sample topic, one
+    reference preview stamped t, one command, the prediction for t once tracking, and the
+    acknowledgements of t; nothing off the tick grid; the recorder reports no loss."""
+    by = collections.defaultdict(list)
+    for topic, log, data in recorded_sequence(sim_bags[run]):
+        assert log % STEP_NS == 0, f"{topic}: log time {log} off the tick grid"
+        by[(topic, log)].append(data)
+    last = int(round(DURATION_S * 1e9))
+    predicting = False
+    for t in range(0, last + 1, STEP_NS):
+        want = [0] if t == 0 else [t - SAMPLE_NS, t]
+        for topic in SAMPLE_TOPICS:
+            got = sorted(_stamp(d) for d in by[(topic, t)])
+            assert got == want, f"{topic} at tick {t}: stamps {got}"
+        assert [_stamp(d) for d in by[("/dfls/reference", t)]] == [t], f"reference at {t}"
+        assert len(by[("/dfls/cmd/actuators", t)]) == 1, f"command at tick {t}"
+        pred = [_stamp(d) for d in by[("/dfls/controller/prediction", t)]]
+        predicting = predicting or bool(pred)
+        assert pred == ([t] if predicting else []), f"prediction at tick {t}: {pred}"
+        acks = by[("/dfls/sim/ready", t)]
+        assert sorted(_frame_id(d) for d in acks) == ACKING, f"acks at tick {t}"
+        assert {_stamp(d) for d in acks} == {t}
+    assert predicting
+    assert len(by[("/dfls/sim/profile_start", 0)]) == 1
+    beyond = [k for k in by if k[1] > last]
+    assert not beyond, f"messages after the last tick: {beyond[:5]}"
+    custom = BagReader(sim_bags[run]).custom_data
+    assert custom["recorder_lost_messages"] == "0", custom.get("recorder_lost_by_topic")
+
+
+# ---------------------------------------------------------------------------- real time
+def _mcap_sequences(bag: Path) -> dict[str, list[int]]:
+    from mcap.reader import make_reader
+
+    seqs = collections.defaultdict(list)
+    for f in sorted(bag.glob("*.mcap")):
+        with open(f, "rb") as fh:
+            for _, channel, message in make_reader(fh).iter_messages(log_time_order=False):
+                seqs[channel.topic].append(message.sequence)
+    return seqs
+
+
+def _gaps(seq: list[int]) -> int:
+    return sum(b - a - 1 for a, b in zip(seq, seq[1:], strict=False) if b > a + 1)
+
+
+def _recorder_pid(run_dir: Path) -> int | None:
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{d}/cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if "dfls_ros.bag.recorder" in cmd and str(run_dir) in cmd:
+            return int(d)
+    return None
+
+
+def test_real_time_recorder_stalled_for_1s_loses_nothing_and_counts_losses(
+        ros_env, tmp_path) -> None:
+    """dfls-bench in real time; once the controller tracks, its recorder and a second
+    recorder with queue_depth 2 are stopped (SIGSTOP) for 1 s. The bench's bag has every
+    message (no gap in any single-publisher /dfls/ topic's sequence numbers) and says so; the
+    tiny-queue recorder lost messages and reports exactly the gaps its bag shows."""
+    run_dir = tmp_path / "rt"
+    bench = start_process([sys.executable, "-m", "dfls_ros.launch", "--no-progress",
+                           "--no-realtime", "--profile", "hover_hold", "--duration", "8",
+                           "--out", str(run_dir)], env=ros_env)
+    small = start_process([sys.executable, "-m", "dfls_ros.bag.recorder", "--ros-args",
+                           "-p", f"output:={tmp_path / 'small'}", "-p", "queue_depth:=2"],
+                          env=ros_env)
+    try:
+        ctl_log = run_dir / "logs" / "ampc_controller.log"
+        wait_for(lambda: ctl_log.exists() and "valid inputs: tracking" in ctl_log.read_text(),
+                 120, message=lambda: "controller tracking: " + output(bench)[1][-2000:])
+        pid = wait_for(lambda: _recorder_pid(run_dir), 10)
+        os.kill(pid, signal.SIGSTOP)
+        os.kill(small.pid, signal.SIGSTOP)
+        try:
+            time.sleep(1.0)  # the stall under test (not a synchronisation)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+            os.kill(small.pid, signal.SIGCONT)
+        assert bench.wait(timeout=120) == 0, output(bench)
+    finally:
+        stop_process(bench)
+        stop_process(small)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["mode"] == "real_time"
+    seqs = _mcap_sequences(run_dir / "bag")
+    dfls = {t: s for t, s in seqs.items() if t.startswith("/dfls/")}
+    assert len(dfls) >= 12 and all(len(s) > 0 for s in dfls.values())
+    assert {t: _gaps(s) for t, s in dfls.items() if _gaps(s)} == {}
+    assert len(dfls["/dfls/cmd/actuators"]) >= 60  # ~8 s at 10 Hz, the stall inside
+    custom = BagReader(run_dir / "bag").custom_data
+    assert custom["recorder_lost_messages"] == "0", custom["recorder_lost_by_topic"]
+    # the tiny queue: losses happened and are counted exactly (single-publisher topics)
+    small_seqs = _mcap_sequences(tmp_path / "small")
+    reported = json.loads(BagReader(tmp_path / "small").custom_data["recorder_lost_by_topic"])
+    found = {t: _gaps(s) for t, s in small_seqs.items() if t.startswith("/dfls/") and _gaps(s)}
+    assert sum(found.values()) > 0
+    assert {t: n for t, n in reported.items() if t.startswith("/dfls/")} == found
