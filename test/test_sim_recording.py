@@ -4,10 +4,11 @@ at which it was published, whatever the load.
 
 Sim time: the same seed twice under two CPU hogs at ``--max-speed``, once with a process per
 node and once composed (``--compose``); the (topic, log time, payload) sequences of every
-``/dfls/`` topic must be identical (so each mode is repeatable, and both give the same bag). Bit-exact comparison is right here: the same machine and the same code, and in
-lockstep every payload is a deterministic function of the seed (the middleware's timing can
-reorder deliveries, never change what is computed). Completeness is checked independently of
-the recorder's own accounting: per tick, the samples, reference, command, prediction and
+``/dfls/`` topic must be identical (so each mode is repeatable, and both give the same bag).
+Bit-exact comparison is right here: the same machine and the same code, and in lockstep every
+payload is a deterministic function of the seed (the middleware's timing can reorder
+deliveries, never change what is computed). Completeness is checked independently of the
+recorder's own accounting: per tick, the samples, reference, command, prediction and
 acknowledgements the graph publishes in that tick.
 
 Real time: a recorder process stopped (SIGSTOP) for 1 s loses nothing at the bench's rates; a

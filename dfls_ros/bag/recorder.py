@@ -62,7 +62,7 @@ ledger announced that never arrived; otherwise gaps in the publisher sequence nu
 topics that have had a single publisher throughout (rclpy does not say which of several
 publishers sent a message).  ``queue_depth`` (default 1000) is the subscription history: at
 the bench's rates (<= 20 Hz per topic) it holds 50 s of any topic; the bound for a stalled
-recorder process is set by the middleware's buffers (docs/graph.md, "Recording").
+recorder *process* is the middleware's, about 1 s here (docs/graph.md, "Recording").
 
 Shutdown
 --------
