@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dfls_ros.models import ElmanModel, MLPModel, RBFModel, mape
+from dfls_ros.models import ElmanModel, EngineModel, MLPModel, RBFModel, mape
 from dfls_ros.models.data import DataConfig, SyntheticEngine, generate_dataset
 
 
@@ -52,10 +52,12 @@ def test_mlp_learns_clean(clean) -> None:
 
 
 def test_mlp_paper_gd_reduces_error(clean) -> None:
+    paper = dict(method="gd", prior="none", ridge=None)     # eq. (10) as the paper trains it
     m0 = MLPModel.fit(clean.z_train, clean.y_train, clean.in_scaler, clean.out_scaler,
-                      method="gd", max_epochs=1)
+                      max_epochs=1, **paper)
     m = MLPModel.fit(clean.z_train, clean.y_train, clean.in_scaler, clean.out_scaler,
-                     method="gd", lr=0.1, max_epochs=1000)
+                     lr=0.1, max_epochs=1000, **paper)
+    assert np.all(m.linear == 0)
     e0 = mape(clean.p_test_eval, m0.predict(clean.h_test_eval))
     e = mape(clean.p_test_eval, m.predict(clean.h_test_eval))
     assert np.all(e < e0) and e[1] < 3.0, (e0, e)
@@ -87,16 +89,20 @@ def test_elman_full_bptt_gradient_matches_fd() -> None:
     try:
         s4 = el.MinMaxScaler(-np.ones(4), np.ones(4))
         s3 = el.MinMaxScaler(-np.ones(3), np.ones(3))
-        el.ElmanModel.fit(z, y, s4, s3, n_hidden=5, max_epochs=1, n_chunks=1, val_fraction=0.0)
+        fitted = el.ElmanModel.fit(z, y, s4, s3, n_hidden=5, max_epochs=1, n_chunks=1,
+                                   val_fraction=0.0, ridge=None)
     finally:
         el.Adam = orig
+    A0 = fitted.linear                  # persistence prior (default): fixed, not trained
+    assert A0[1, 2] == 1.0 and A0[2, 3] == 1.0 and np.count_nonzero(A0) == 2
     theta, grad = grads["theta"], grads["grad"]
     H = 5
     sizes = np.cumsum([H * 4, H * H, H, 3 * H, 3])[:-1]
 
     def loss(th):
         iw, lw1, b1, lw2, b2 = np.split(th, sizes)
-        m = el.ElmanModel(s4, s3, iw.reshape(H, 4), lw1.reshape(H, H), b1, lw2.reshape(3, H), b2)
+        m = el.ElmanModel(s4, s3, iw.reshape(H, 4), lw1.reshape(H, H), b1, lw2.reshape(3, H), b2,
+                          linear=A0)
         e = m._run(z, np.zeros(H))[1] - y
         return np.mean(e * e)
 
@@ -160,28 +166,61 @@ def _fit_predict(kind: str, ds) -> tuple[np.ndarray, np.ndarray]:
     return ds.p_test_eval, pred
 
 
-_KNOWN_GAP = pytest.mark.xfail(strict=True, reason="known gap, see the test's docstring")
+#: Upper bounds of the speed-MAPE ratio to 'no change', per (network, data); measured on these
+#: data (seed 3) in brackets. Clean and 20 dB: a real margin. 5 dB (the paper's SNR): the
+#: noise std on the speed targets is ~0.38 of the half range (~95 rad/s per sample) against a
+#: one-step change of a few rad/s; even the best linear correction to persistence fitted by
+#: least squares scores 1.36x, and the most a learned model can do is to shrink its correction
+#: almost to zero: the GCV ridge does (21.5 for the speed), 0.984 (0.95 .. 1.000 over data seeds
+#: 0-5: at 1.000 it is persistence itself).
+SPEED_RATIO_BOUND: dict[tuple[str, str], float] = {
+    ("rbf", "clean"): 0.3,      # 0.12
+    ("mlp", "clean"): 0.3,      # 0.067
+    ("elman", "clean"): 0.3,    # 0.12
+    ("rbf", "20db"): 0.7,       # 0.49
+    ("mlp", "20db"): 0.8,       # 0.54
+    ("elman", "20db"): 0.7,     # 0.46
+    ("rbf", "5db"): 0.99,       # 0.984
+}
 
 
-@pytest.mark.parametrize(("kind", "snr"), [
-    ("rbf", "clean"), ("mlp", "clean"), ("elman", "clean"),
-    ("rbf", "20db"), ("elman", "20db"), pytest.param("mlp", "20db", marks=_KNOWN_GAP),
-    pytest.param("rbf", "5db", marks=_KNOWN_GAP),
-])
+@pytest.mark.parametrize(("kind", "snr"), list(SPEED_RATIO_BOUND))
 def test_learned_speed_beats_persistence(kind, snr, request) -> None:
     """A learned model must predict n(t+1) better than n(t+1) = n(t) (the 'no change'
-    prediction, test MAPE 0.27 % here). Measured speed-MAPE ratios to it: clean RBF 0.12,
-    MLP 0.20, Elman 0.94; 20 dB RBF 0.49, Elman 0.87.
+    prediction, test MAPE 0.27 % here), by the margin of ``SPEED_RATIO_BOUND``.
 
-    Known gaps (strict xfail: they turn into failures once fixed, then drop the mark):
-    20 dB MLP 1.19 (no persistence prior: it learns n(t+1) from scratch and the target noise
-    leaks into it); 5 dB RBF 1.14: GCV picks the top of its ridge grid (1.0) for the speed
-    output, here as on the plant's Table-2 data; with the grid extended to 1e3 it picks 21.5 and
-    gets 0.98 (changes config/models/rbf_paper_engine.npz, so left to a retraining)."""
+    What makes it (issue 10): every network learns the correction to the persistence prior
+    (RBF: in its linear term; MLP, Elman: a fixed linear term), the output layer's ridge is
+    chosen per output (RBF: GCV over 0, 1e-9 .. 1e3; MLP, Elman: on the held-out samples), so a
+    noise-dominated speed row is shrunk towards 'no change'. Before: 20 dB MLP 1.19x (no prior),
+    5 dB RBF 1.14x (GCV grid ending at 1.0, chosen for the speed)."""
     ds = request.getfixturevalue({"clean": "clean", "20db": "noisy20", "5db": "noisy"}[snr])
     p, pred = _fit_predict(kind, ds)
     ratio = mape(p, pred)[1] / persistence_mape(ds)[0]
-    assert ratio < 1.0, f"{kind} at {snr}: speed MAPE {ratio:.3f}x the 'no change' prediction"
+    bound = SPEED_RATIO_BOUND[(kind, snr)]
+    assert ratio < bound, f"{kind} at {snr}: speed MAPE {ratio:.3f}x the 'no change' prediction"
+
+
+def test_prior_is_an_exact_linear_term(clean) -> None:
+    """MLP and Elman with the prior: the fixed linear term is the 'no change' map, so a network
+    whose nonlinear part outputs zero predicts n(t+1) = n(t), lambda(t+1) = lambda(t)."""
+    from dfls_ros.models.base import persistence_prior
+
+    A0, c0 = persistence_prior(clean.in_scaler, clean.out_scaler)
+    h = clean.h_test_eval[:50]
+    for cls in (MLPModel, ElmanModel):
+        m = cls.fit(clean.z_train[:200], clean.y_train[:200], clean.in_scaler,
+                    clean.out_scaler, max_epochs=2)
+        np.testing.assert_array_equal(m.linear, A0)
+        arr = {k[6:]: v for k, v in m.arrays().items() if k.startswith("param_")}
+        for k in arr:
+            if k.startswith("lw"):
+                arr[k] = np.zeros_like(arr[k])
+        arr["b2"] = c0
+        zero = cls.__new__(cls)
+        EngineModel.__init__(zero, m.in_scaler, m.out_scaler, {})
+        zero._set_param_arrays(arr)
+        np.testing.assert_allclose(zero.predict(h)[:, 1:], h[:, 2:], rtol=1e-12)
 
 
 def test_training_is_deterministic(clean) -> None:

@@ -4,6 +4,8 @@
   analytic residual Jacobian, early stopping on a held-out loss (as MATLAB's ``trainlm`` with
   ``max_fail``), returning the best parameters seen on the held-out set.
 * :class:`Adam` - Kingma & Ba (2015) first-order update.
+* :func:`ridge_lstsq`, :func:`gcv_ridge` - ridge-regularised linear least squares for the
+  output layer of a network and its penalty per output by generalised cross-validation.
 """
 
 from __future__ import annotations
@@ -15,7 +17,87 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Adam", "LMResult", "blas_threads", "levenberg_marquardt", "single_blas"]
+__all__ = ["RIDGE_GRID", "Adam", "LMResult", "blas_threads", "gcv_ridge", "levenberg_marquardt",
+           "refit_output_layer", "ridge_lstsq", "single_blas"]
+
+#: Ridge candidates of :func:`gcv_ridge`: 0 and 1e-9 .. 1e3, 3 per decade. The top must be large
+#: enough for GCV to shrink a noise-dominated output (the speed at 5 dB SNR) all the way to the
+#: network's prior: with the grid ending at 1 the RBF picked the top, 1.0, and its speed
+#: prediction was worse than "no change" (issue 10).
+RIDGE_GRID: tuple[float, ...] = (0.0, *np.logspace(-9, 3, 37).tolist())
+
+
+def ridge_lstsq(G: np.ndarray, t: np.ndarray, lam: float | np.ndarray) -> np.ndarray:
+    """Ridge solution (ncols, k) of G coef ~ t (n, k), penalty ``lam * n * ||coef||^2``;
+    ``lam`` a scalar or one value per output column."""
+    k_out = t.shape[1]
+    lam_k = np.broadcast_to(np.asarray(lam, dtype=float), (k_out,))
+    A = G.T @ G
+    Gt = G.T @ t
+    jitter = 1e-10 * np.trace(A) / A.shape[0]
+    out = np.empty((G.shape[1], k_out))
+    for k in range(k_out):
+        Ak = A.copy()
+        Ak[np.diag_indices_from(Ak)] += lam_k[k] * G.shape[0] + jitter
+        out[:, k] = np.linalg.solve(Ak, Gt[:, k])
+    return out
+
+
+def refit_output_layer(
+    a: np.ndarray, t: np.ndarray, ridge: float | str, val_idx: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """(LW (k, H), b (k,), ridge per output) of t ~ a LW^T + b: the ridge least-squares refit of
+    a linear output layer on hidden outputs a (n, H), on all n samples.
+
+    ``ridge``: a number; 'gcv' (per output, :func:`gcv_ridge`); 'holdout' (per output, the grid
+    value whose fit on the samples outside ``val_idx`` has the lowest error on ``val_idx``). GCV
+    trusts the hidden layer as fixed; when the hidden layer was itself fitted to the same noisy
+    targets it is optimistic, and only the held-out samples judge the noise honestly.
+    """
+    G = np.hstack([a, np.ones((a.shape[0], 1))])
+    if ridge == "gcv":
+        lam = gcv_ridge(G, t)[1]
+    elif ridge == "holdout":
+        if val_idx is None or len(val_idx) == 0:
+            raise ValueError("ridge='holdout' needs held-out samples (val_fraction > 0)")
+        val = np.zeros(G.shape[0], dtype=bool)
+        val[val_idx] = True
+        best = np.full(t.shape[1], np.inf)
+        lam = np.zeros(t.shape[1])
+        for r in RIDGE_GRID:
+            e = G[val] @ ridge_lstsq(G[~val], t[~val], r) - t[val]
+            mse = np.mean(e * e, axis=0)
+            better = mse < best
+            best[better] = mse[better]
+            lam[better] = r
+    elif isinstance(ridge, str):
+        raise ValueError(f"ridge must be 'gcv', 'holdout', a number or None, got {ridge!r}")
+    else:
+        lam = np.full(t.shape[1], float(ridge))
+    coef = ridge_lstsq(G, t, lam)
+    return coef[:-1].T.copy(), coef[-1].copy(), [float(v) for v in lam]
+
+
+def gcv_ridge(
+    G: np.ndarray, t: np.ndarray, grid: tuple[float, ...] = RIDGE_GRID
+) -> tuple[float, np.ndarray]:
+    """(summed GCV score, ridge per output column) of :func:`ridge_lstsq` on the design G (n, c)
+    and targets t (n, k), by generalised cross-validation over ``grid`` (Golub, Heath & Wahba
+    1979), each output on its own."""
+    n = G.shape[0]
+    U, sv, _ = np.linalg.svd(G, full_matrices=False)
+    ut = U.T @ t                                      # (ncols, k)
+    base = np.sum(t * t, axis=0) - np.sum(ut * ut, axis=0)   # outside range(G)
+    best = np.full(t.shape[1], np.inf)
+    lam_k = np.zeros(t.shape[1])
+    for r in grid:
+        f = sv**2 / (sv**2 + r * n + 1e-12 * sv[0] ** 2)
+        rss = base + np.sum(((1.0 - f)[:, None] * ut) ** 2, axis=0)
+        score = n * rss / (n - f.sum()) ** 2
+        better = score < best
+        best[better] = score[better]
+        lam_k[better] = r
+    return float(best.sum()), lam_k
 
 _BLAS_FUNCS: tuple | None = None
 _SET_NAMES = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",

@@ -38,6 +38,7 @@ __all__ = [
     "ModelFileError",
     "load_model",
     "mape",
+    "persistence_prior",
 ]
 
 FORMAT_VERSION = 1
@@ -60,6 +61,32 @@ def mape(y_true: np.ndarray, y_pred: np.ndarray) -> np.ndarray:
     y_true = np.atleast_2d(np.asarray(y_true, dtype=float))
     y_pred = np.atleast_2d(np.asarray(y_pred, dtype=float))
     return 100.0 * np.mean(np.abs(y_pred - y_true) / np.abs(y_true), axis=0)
+
+
+def persistence_prior(
+    in_scaler: MinMaxScaler, out_scaler: MinMaxScaler
+) -> tuple[np.ndarray, np.ndarray]:
+    """'No change' map y0 = A0 z + c0 in normalised units: n(t+1) = n(t), lambda(t+1) = lambda(t).
+
+    A0 (3, 4), c0 (3,); the torque row is zero. The networks that use it (``prior=
+    'persistence'``) learn the correction y - y0 and add A0 z + c0 back as an exact linear term,
+    so their regularisation (ridge, early stopping) shrinks towards "no change", not towards 0.
+    """
+    A0 = np.zeros((N_OUT, N_IN))
+    c0 = np.zeros(N_OUT)
+    for out_k, in_k in ((1, 2), (2, 3)):
+        # y = (x - out_lo) * out_scale - 1 with x = in_lo + (z + 1) * in_inv_scale
+        A0[out_k, in_k] = in_scaler.inv_scale[in_k] * out_scaler.scale[out_k]
+        c0[out_k] = (in_scaler.lo[in_k] + in_scaler.inv_scale[in_k]
+                     - out_scaler.lo[out_k]) * out_scaler.scale[out_k] - 1.0
+    return A0, c0
+
+
+def check_prior(prior: str) -> str:
+    """Validate a ``prior`` argument ('none' | 'persistence')."""
+    if prior not in ("none", "persistence"):
+        raise ValueError(f"prior must be 'none' or 'persistence', got {prior!r}")
+    return prior
 
 
 class EngineModel:

@@ -1,11 +1,14 @@
 """Elman recurrent engine network (paper section 3.2, eqs. 13-14).
 
     a(k) = tanh(IW z(k) + LW1 a(k-1) + b1)                     eq. (13), 12 hidden units
-    y(k) = LW2 a(k) + b2                                        eq. (14)
+    y(k) = LW2 a(k) + b2 [+ W z(k)]                             eq. (14)
 
-in normalised units; the context layer holds a(k-1). ``predict`` runs over a sequence of
-samples (rows of h in time order, 0.1 s apart) and carries the context; ``step`` is the
-stateful one-sample form.
+in normalised units (``W``, parameter ``linear``, zero in the paper's eq. (14): a fixed linear
+term; with ``prior='persistence'``, the default, the "no change" map of
+:func:`base.persistence_prior`, so that the recurrent layer learns only the correction to
+n(t+1) = n(t), lambda(t+1) = lambda(t), as in the RBF and MLP); the context layer holds
+a(k-1). ``predict`` runs over a sequence of samples (rows of h in time order, 0.1 s apart)
+and carries the context; ``step`` is the stateful one-sample form.
 
 Training is back-propagation through time over the training sequence (one forward pass over
 the whole sequence, gradients accumulated backwards). ``n_chunks`` > 1 splits the sequence into
@@ -26,8 +29,15 @@ from typing import Any
 
 import numpy as np
 
-from dfls_ros.models._optim import Adam, single_blas
-from dfls_ros.models.base import N_IN, N_OUT, EngineModel, check_shape
+from dfls_ros.models._optim import Adam, refit_output_layer, single_blas
+from dfls_ros.models.base import (
+    N_IN,
+    N_OUT,
+    EngineModel,
+    check_prior,
+    check_shape,
+    persistence_prior,
+)
 from dfls_ros.models.mlp import nguyen_widrow
 from dfls_ros.models.scaling import MinMaxScaler
 
@@ -48,13 +58,18 @@ class ElmanModel(EngineModel):
         b1: np.ndarray,
         lw2: np.ndarray,
         b2: np.ndarray,
+        linear: np.ndarray | None = None,
         meta: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__(in_scaler, out_scaler, meta)
-        self._set_param_arrays({"iw": iw, "lw1": lw1, "b1": b1, "lw2": lw2, "b2": b2})
+        arrays = {"iw": iw, "lw1": lw1, "b1": b1, "lw2": lw2, "b2": b2}
+        if linear is not None:
+            arrays["linear"] = linear
+        self._set_param_arrays(arrays)
 
     def _param_arrays(self) -> dict[str, np.ndarray]:
-        return {"iw": self.iw, "lw1": self.lw1, "b1": self.b1, "lw2": self.lw2, "b2": self.b2}
+        return {"iw": self.iw, "lw1": self.lw1, "b1": self.b1, "lw2": self.lw2, "b2": self.b2,
+                "linear": self.linear}
 
     def _set_param_arrays(self, arrays: Mapping[str, np.ndarray]) -> None:
         for key in ("iw", "lw1", "b1", "lw2", "b2"):
@@ -67,6 +82,9 @@ class ElmanModel(EngineModel):
         self.b1 = check_shape("b1", arrays["b1"], (nh,))
         self.lw2 = check_shape("lw2", arrays["lw2"], (N_OUT, nh))
         self.b2 = check_shape("b2", arrays["b2"], (N_OUT,))
+        w = arrays.get("linear")     # absent in files without the term: zero
+        self.linear = (np.zeros((N_OUT, N_IN)) if w is None
+                       else check_shape("linear", w, (N_OUT, N_IN)))
         self.reset_state()
 
     @property
@@ -87,7 +105,7 @@ class ElmanModel(EngineModel):
         for k in range(z.shape[0]):
             prev = np.tanh(pre_in[k] + prev @ lw1t)
             a[k] = prev
-        return a, a @ self.lw2.T + self.b2
+        return a, a @ self.lw2.T + self.b2 + z @ self.linear.T
 
     def _predict_norm(self, z: np.ndarray) -> np.ndarray:
         return self._run(z, np.zeros(self.iw.shape[0]))[1]
@@ -111,7 +129,7 @@ class ElmanModel(EngineModel):
         """One sample with the stored context (updated), physical units (3,)."""
         z = self.in_scaler.transform(np.asarray(h, dtype=float).reshape(N_IN))
         self.context = np.tanh(self.iw @ z + self.lw1 @ self.context + self.b1)
-        return self.out_scaler.inverse(self.lw2 @ self.context + self.b2)
+        return self.out_scaler.inverse(self.lw2 @ self.context + self.b2 + self.linear @ z)
 
     # ------------------------------------------------------------------ training
     @classmethod
@@ -131,13 +149,25 @@ class ElmanModel(EngineModel):
         n_chunks: int = 10,
         val_fraction: float = 0.15,
         patience: int = 100,
+        prior: str = "persistence",
+        ridge: float | str | None = "holdout",
         seed: int = 0,
         meta: Mapping[str, Any] | None = None,
         progress: Any = None,
     ) -> ElmanModel:
-        """BPTT training on a normalised time sequence z (T, 4) -> y (T, 3)."""
+        """BPTT training on a normalised time sequence z (T, 4) -> y (T, 3).
+
+        ``prior``: 'persistence' (default; the network is trained on y - (A0 z + c0)) or
+        'none' (the paper's eq. (14)). ``ridge``: as the MLP's, the output layer (LW2, b2) is
+        refitted after training on the hidden states of the whole training sequence, penalty
+        per output chosen on the held-out time steps ('holdout', default), by GCV ('gcv'),
+        or fixed (a number); ``None``: keep the trainer's.
+        """
+        check_prior(prior)
         z = np.asarray(z, dtype=float)
-        y = np.asarray(y, dtype=float)
+        A0, c0 = (persistence_prior(in_scaler, out_scaler) if prior == "persistence"
+                  else (np.zeros((N_OUT, N_IN)), np.zeros(N_OUT)))
+        y = np.asarray(y, dtype=float) - (z @ A0.T + c0)    # the recurrent net's target
         T = z.shape[0]
         H = n_hidden
         rng = np.random.default_rng(seed)
@@ -225,12 +255,16 @@ class ElmanModel(EngineModel):
         if not use_val:
             best_theta, best_ep = theta, ep
         iw, lw1, b1, lw2, b2 = unpack(best_theta)
+        lam = None
+        if ridge is not None:
+            hidden = cls(in_scaler, out_scaler, iw, lw1, b1, lw2, b2)._run(z, np.zeros(H))[0]
+            lw2, b2, lam = refit_output_layer(hidden, y, ridge, np.flatnonzero(val_mask))
         m = dict(meta or {})
         m["training"] = dict(
             m.get("training", {}), method=method, n_hidden=H, lr=lr, goal=goal,
             max_epochs=int(max_epochs), epochs=ep, best_epoch=best_ep, n_chunks=B,
             val_fraction=val_fraction if use_val else 0.0, final_train_mse=loss_tr,
-            best_val_mse=None if not use_val else best_val, seed=seed,
+            best_val_mse=None if not use_val else best_val, prior=prior, ridge=lam, seed=seed,
         )
         m.setdefault("seed", seed)
-        return cls(in_scaler, out_scaler, iw, lw1, b1, lw2, b2, meta=m)
+        return cls(in_scaler, out_scaler, iw, lw1, b1, lw2, b2 + c0, linear=A0, meta=m)

@@ -1,8 +1,14 @@
 """Multi-layer perceptron engine network (paper section 3.1, eqs. 10-12).
 
-    y = LW tanh(IW z + b1) + b2                               eq. (10), 26 tanh hidden units
+    y = LW tanh(IW z + b1) + b2 [+ W z]                       eq. (10), 26 tanh hidden units
 
-in normalised units (z = in_scaler(h), y = out_scaler(p)). Two trainers:
+in normalised units (z = in_scaler(h), y = out_scaler(p)). ``W`` (parameter ``linear``, zero
+in the paper's eq. (10)) is a fixed linear term: with ``prior='persistence'`` (default) it is
+the "no change" map n(t+1) = n(t), lambda(t+1) = lambda(t) (:func:`base.persistence_prior`,
+also folded into ``b2``), and the tanh layer learns only the correction. Without it the net has
+to rebuild the near-identity speed map from tanh units, and at 20 dB (let alone the paper's
+5 dB) target noise leaks into it: its speed prediction was worse than "no change" (issue 10).
+Two trainers:
 
 * ``method='gd'`` - the paper setting: full-batch back-propagation gradient descent on the mean
   squared error E (over all samples and outputs), W <- W - alpha dE/dW, b <- b - beta dE/db,
@@ -21,8 +27,15 @@ from typing import Any
 
 import numpy as np
 
-from dfls_ros.models._optim import levenberg_marquardt, single_blas
-from dfls_ros.models.base import N_IN, N_OUT, EngineModel, check_shape
+from dfls_ros.models._optim import levenberg_marquardt, refit_output_layer, single_blas
+from dfls_ros.models.base import (
+    N_IN,
+    N_OUT,
+    EngineModel,
+    check_prior,
+    check_shape,
+    persistence_prior,
+)
 from dfls_ros.models.scaling import MinMaxScaler
 
 __all__ = ["MLPModel", "nguyen_widrow"]
@@ -52,13 +65,18 @@ class MLPModel(EngineModel):
         b1: np.ndarray,
         lw: np.ndarray,
         b2: np.ndarray,
+        linear: np.ndarray | None = None,
         meta: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__(in_scaler, out_scaler, meta)
-        self._set_param_arrays({"iw": iw, "b1": b1, "lw": lw, "b2": b2})
+        arrays = {"iw": iw, "b1": b1, "lw": lw, "b2": b2}
+        if linear is not None:
+            arrays["linear"] = linear
+        self._set_param_arrays(arrays)
 
     def _param_arrays(self) -> dict[str, np.ndarray]:
-        return {"iw": self.iw, "b1": self.b1, "lw": self.lw, "b2": self.b2}
+        return {"iw": self.iw, "b1": self.b1, "lw": self.lw, "b2": self.b2,
+                "linear": self.linear}
 
     def _set_param_arrays(self, arrays: Mapping[str, np.ndarray]) -> None:
         for key in ("iw", "b1", "lw", "b2"):
@@ -70,13 +88,16 @@ class MLPModel(EngineModel):
         self.b1 = check_shape("b1", arrays["b1"], (nh,))
         self.lw = check_shape("lw", arrays["lw"], (N_OUT, nh))
         self.b2 = check_shape("b2", arrays["b2"], (N_OUT,))
+        w = arrays.get("linear")     # absent in files without the term: zero
+        self.linear = (np.zeros((N_OUT, N_IN)) if w is None
+                       else check_shape("linear", w, (N_OUT, N_IN)))
 
     @property
     def n_hidden(self) -> int:
         return int(self.iw.shape[0])
 
     def _predict_norm(self, z: np.ndarray) -> np.ndarray:
-        return np.tanh(z @ self.iw.T + self.b1) @ self.lw.T + self.b2
+        return np.tanh(z @ self.iw.T + self.b1) @ self.lw.T + self.b2 + z @ self.linear.T
 
     # ------------------------------------------------------------------ training
     @classmethod
@@ -94,6 +115,8 @@ class MLPModel(EngineModel):
         goal: float = 1e-4,
         max_epochs: int | None = None,
         val_fraction: float = 0.15,
+        prior: str = "persistence",
+        ridge: float | str | None = "holdout",
         seed: int = 0,
         meta: Mapping[str, Any] | None = None,
         progress: Any = None,
@@ -101,10 +124,22 @@ class MLPModel(EngineModel):
         """Train on normalised z (N, 4), y (N, 3); see the module docstring for the methods.
 
         ``max_epochs`` defaults to 1000 for 'gd' (MATLAB's default epoch limit) and 200 LM
-        iterations for 'lm'.
+        iterations for 'lm'. ``prior``: 'persistence' (default; the tanh layer is trained on
+        y - (A0 z + c0)) or 'none' (the paper's eq. (10)). ``ridge``: after the trainer, the
+        output layer (LW, b2) is refitted on all samples by ridge least squares on the hidden
+        layer's outputs, the penalty per output chosen on the LM's held-out samples
+        ('holdout', default; 'gcv' is optimistic here, the hidden layer having been fitted to
+        the same noisy targets: on the synthetic engine at 20 dB it left the speed worse than
+        "no change" for 2 of 6 data seeds, 'holdout' for none) or fixed (a number); ``None``
+        keeps the trainer's output layer. With the prior, a noise-dominated output (the speed
+        at 20 dB or less) is shrunk towards "no change": early stopping on one loss over all
+        outputs stops where the torque is best, by then the speed row has fitted noise.
         """
+        check_prior(prior)
         z = np.asarray(z, dtype=float)
-        y = np.asarray(y, dtype=float)
+        A0, c0 = (persistence_prior(in_scaler, out_scaler) if prior == "persistence"
+                  else (np.zeros((N_OUT, N_IN)), np.zeros(N_OUT)))
+        y = np.asarray(y, dtype=float) - (z @ A0.T + c0)    # the tanh layer's target
         rng = np.random.default_rng(seed)
         iw, b1 = nguyen_widrow(rng, n_hidden, N_IN)
         lw = rng.uniform(-0.5, 0.5, (N_OUT, n_hidden))
@@ -117,7 +152,8 @@ class MLPModel(EngineModel):
             return a.reshape(n_hidden, N_IN), b, c.reshape(N_OUT, n_hidden), d
 
         theta = np.concatenate([iw.ravel(), b1, lw.ravel(), b2])
-        info: dict[str, Any] = {"method": method, "n_hidden": n_hidden, "seed": seed}
+        info: dict[str, Any] = {"method": method, "n_hidden": n_hidden, "prior": prior,
+                                "seed": seed}
         if method == "gd":
             epochs = 1000 if max_epochs is None else int(max_epochs)
             iw, b1, lw, b2 = unpack(theta)
@@ -195,7 +231,10 @@ class MLPModel(EngineModel):
             )
         else:
             raise ValueError(f"unknown MLP training method {method!r} (gd | lm)")
+        if ridge is not None:
+            lw, b2, info["ridge"] = refit_output_layer(
+                np.tanh(z @ iw.T + b1), y, ridge, val_idx if method == "lm" else None)
         m = dict(meta or {})
         m["training"] = dict(m.get("training", {}), **info)
         m.setdefault("seed", seed)
-        return cls(in_scaler, out_scaler, iw, b1, lw, b2, meta=m)
+        return cls(in_scaler, out_scaler, iw, b1, lw, b2 + c0, linear=A0, meta=m)

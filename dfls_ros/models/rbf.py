@@ -33,8 +33,14 @@ from typing import Any
 
 import numpy as np
 
-from dfls_ros.models._optim import levenberg_marquardt, single_blas
-from dfls_ros.models.base import N_IN, N_OUT, EngineModel, check_shape
+from dfls_ros.models._optim import (
+    RIDGE_GRID,
+    gcv_ridge,
+    levenberg_marquardt,
+    ridge_lstsq,
+    single_blas,
+)
+from dfls_ros.models.base import N_IN, N_OUT, EngineModel, check_shape, persistence_prior
 from dfls_ros.models.scaling import MinMaxScaler
 
 __all__ = ["RBFModel", "kmeans", "rnn_radii"]
@@ -273,7 +279,7 @@ class RBFModel(EngineModel):
            default is the plain heuristic, 1.0);
         3. output weights: ridge-regularised linear least squares, penalty
            ``ridge * N * ||coef||^2`` on the normalised design; ``ridge='gcv'`` (default)
-           picks it per output from {0, 1e-9 .. 1} by generalised cross-validation on all
+           picks it per output from :data:`RIDGE_GRID` by generalised cross-validation on all
            samples (Golub, Heath & Wahba 1979), 'auto' by the held-out error, a number fixes
            it;
         4. if ``refine``: Levenberg-Marquardt on centres, log-radii and output weights, early
@@ -303,15 +309,10 @@ class RBFModel(EngineModel):
         val_idx, tr_idx = np.sort(perm[:n_val]), np.sort(perm[n_val:])
 
         # persistence prior y0 = A0 z + c0 (rows n, lambda), in normalised units
-        A0 = np.zeros((N_OUT, N_IN))
-        c0 = np.zeros(N_OUT)
         if prior == "persistence":
-            for out_k, in_k in ((1, 2), (2, 3)):
-                # y = (x - out_lo) * out_scale - 1 with x = in_lo + (z + 1) * in_inv_scale
-                g = in_scaler.inv_scale[in_k] * out_scaler.scale[out_k]
-                A0[out_k, in_k] = g
-                c0[out_k] = (in_scaler.lo[in_k] + in_scaler.inv_scale[in_k]
-                             - out_scaler.lo[out_k]) * out_scaler.scale[out_k] - 1.0
+            A0, c0 = persistence_prior(in_scaler, out_scaler)
+        else:
+            A0, c0 = np.zeros((N_OUT, N_IN)), np.zeros(N_OUT)
         t = y - (z @ A0.T + c0)
 
         centres = kmeans(z, n_centres, rng)
@@ -326,42 +327,18 @@ class RBFModel(EngineModel):
                 cols.append(zz)
             return np.hstack(cols)
 
-        def lstsq(G: np.ndarray, tt: np.ndarray, lam: float | np.ndarray) -> np.ndarray:
-            """Ridge solution (ncols, 3); ``lam`` scalar or one value per output column."""
-            lam_k = np.broadcast_to(np.asarray(lam, dtype=float), (N_OUT,))
-            A = G.T @ G
-            Gt = G.T @ tt
-            jitter = 1e-10 * np.trace(A) / A.shape[0]
-            out = np.empty((G.shape[1], N_OUT))
-            for k in range(N_OUT):
-                Ak = A.copy()
-                Ak[np.diag_indices_from(Ak)] += lam_k[k] * G.shape[0] + jitter
-                out[:, k] = np.linalg.solve(Ak, Gt[:, k])
-            return out
+        lstsq = ridge_lstsq
 
         def holdout_mse(s: np.ndarray, lam: float) -> float:
             coef = lstsq(design(z[tr_idx], centres, s), t[tr_idx], lam)
             e = design(z[val_idx], centres, s) @ coef - t[val_idx]
             return float(np.mean(e * e))
 
-        ridge_grid = (0.0, *np.logspace(-9, 0, 28).tolist())
+        ridge_grid = RIDGE_GRID
 
         def gcv(s: np.ndarray) -> tuple[float, np.ndarray]:
             """(summed GCV score, ridge per output) by generalised cross-validation, per output."""
-            G = design(z, centres, s)
-            U, sv, _ = np.linalg.svd(G, full_matrices=False)
-            ut = U.T @ t                                      # (ncols, 3)
-            base = np.sum(t * t, axis=0) - np.sum(ut * ut, axis=0)   # outside range(G)
-            best = np.full(N_OUT, np.inf)
-            lam_k = np.zeros(N_OUT)
-            for r in ridge_grid:
-                f = sv**2 / (sv**2 + r * n + 1e-12 * sv[0] ** 2)
-                rss = base + np.sum(((1.0 - f)[:, None] * ut) ** 2, axis=0)
-                score = n * rss / (n - f.sum()) ** 2
-                better = score < best
-                best[better] = score[better]
-                lam_k[better] = r
-            return float(best.sum()), lam_k
+            return gcv_ridge(design(z, centres, s), t, ridge_grid)
 
         lam0 = 1e-6 if ridge in ("auto", "gcv") else float(ridge)
         if width_scale == "auto":

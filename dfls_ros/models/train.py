@@ -67,17 +67,20 @@ RBF_SETTINGS: dict[str, Any] = dict(
     n_centres=25, r_neighbours=3, width_scale=1.0, output_terms="linear", prior="persistence",
     ridge="gcv", refine=True, max_iter=60, val_fraction=0.15,
 )
-MLP_SETTINGS: dict[str, Any] = dict(n_hidden=26, method="lm", max_epochs=200, val_fraction=0.15)
+MLP_SETTINGS: dict[str, Any] = dict(n_hidden=26, method="lm", max_epochs=200, val_fraction=0.15,
+                                    prior="persistence", ridge="holdout")
 ELMAN_SETTINGS: dict[str, Any] = dict(
     n_hidden=12, method="adam", lr=0.01, goal=1e-4, max_epochs=1000, n_chunks=10,
-    val_fraction=0.15, patience=100,
+    val_fraction=0.15, patience=100, prior="persistence", ridge="holdout",
 )
 #: The paper's own settings (reported beside the defaults; not saved).
 PAPER_VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "rbf_eq15": ("rbf", dict(RBF_SETTINGS, output_terms="none", prior="none")),
-    "mlp_paper_gd": ("mlp", dict(n_hidden=26, method="gd", lr=0.1, goal=1e-4, max_epochs=1000)),
+    "mlp_paper_gd": ("mlp", dict(n_hidden=26, method="gd", lr=0.1, goal=1e-4, max_epochs=1000,
+                                 prior="none", ridge=None)),
     "elman_paper_gd": ("elman", dict(n_hidden=12, method="gd", lr=0.01, goal=1e-4,
-                                     max_epochs=1000, n_chunks=10)),
+                                     max_epochs=1000, n_chunks=10, prior="none",
+                                     ridge=None)),
 }
 #: The controller's data set (DataConfig overrides; the seed is dfls-train's --seed).
 CONTROLLER_DATA: dict[str, Any] = dict(
