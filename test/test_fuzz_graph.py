@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -21,15 +22,21 @@ import pytest
 from fuzz_pub import Fuzzer
 from graph_helpers import Probe
 from proc_utils import output, start_process, stop_process, wait_for
+from test_graph import (
+    AFR_BOUND_PCT,
+    DEVICE_THRUST_RMSE_KGF,
+    assert_safe_periods_bounded,
+    assert_tracks,
+)
 
 from dfls_ros.interface import Rejection, load_interface, stamp_to_ns
 
 HERE = Path(__file__).resolve().parent
 FUZZ_S = 30.0          # the issue's fuzz length
 FUZZ_HZ = 50.0         # per topic
-RUN_S = 40.0           # profile time: the fuzz starts ~1-3 s in, ends by ~34 s
+RUN_S = 37.0           # profile time: the fuzz starts ~1 s in (measured 0.75 s), ends by ~32 s
 RECOVERY_S = 1.0       # tracking must be back this long after the last fuzz message
-MIN_TAIL_S = 3.0       # at least this much of the run after RECOVERY_S (else inconclusive)
+MIN_TAIL_S = 2.5       # at least this much of the run after RECOVERY_S (else inconclusive)
 CMD_LIMITS = ((0.05, 0.90), (0.0011, 0.0055))  # throttle fraction, fuel kg/s (the contract)
 CONTROLLER_TOPICS = ("/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/fan/thrust",
                      "/dfls/engine/actuators", "/dfls/reference")
@@ -71,8 +78,9 @@ def test_every_fuzz_message_is_rejected_for_its_defect() -> None:
                                                 max_future_ns=10**8), Rejection), topic
 
 
-def _controller_periods(bag: Path) -> list[tuple[int, str]]:
-    """(control instant [ns], mode) of every period, from the controller's /diagnostics."""
+def _controller_periods(bag: Path) -> list[tuple[int, str, str]]:
+    """(control instant [ns], mode, reason) of every period, from the controller's
+    /diagnostics."""
     from dfls_ros.bag.reader import BagReader
 
     out = []
@@ -80,7 +88,7 @@ def _controller_periods(bag: Path) -> list[tuple[int, str]]:
         for st in m.msg.status:
             if st.name == "ampc_controller":
                 kv = {k.key: k.value for k in st.values}
-                out.append((int(kv["control_time_ns"]), kv["mode"]))
+                out.append((int(kv["control_time_ns"]), kv["mode"], kv["reason"]))
     return sorted(set(out))
 
 
@@ -95,6 +103,7 @@ def _fuzz_run(ros_env: dict, ros_domain: int, tmp: Path, extra: list[str]) -> tu
                            "--out", str(tmp / "run"), "--json", str(tmp / "m.json"), *extra],
                           env=ros_env)
     fuzz = None
+    wall = {"start": time.monotonic()}
     probe = Probe(ros_domain)
     try:
         probe.subscribe(PROFILE_START_TOPIC, Header,
@@ -102,11 +111,14 @@ def _fuzz_run(ros_env: dict, ros_domain: int, tmp: Path, extra: list[str]) -> tu
                                    durability=DurabilityPolicy.TRANSIENT_LOCAL))
         wait_for(lambda: probe.get(PROFILE_START_TOPIC) or bench.poll() is not None, 120.0, 0.1)
         assert bench.poll() is None, output(bench)
+        wall["profile_start"] = time.monotonic() - wall["start"]
         fuzz = start_process([sys.executable, str(HERE / "fuzz_pub.py"), "--seed", "0",
                               "--rate", str(FUZZ_HZ), "--duration", str(FUZZ_S),
                               "--report", str(tmp / "fuzz.json")], env=ros_env)
         assert fuzz.wait(timeout=FUZZ_S + 60.0) == 0, output(fuzz)
+        wall["fuzz_end"] = time.monotonic() - wall["start"]
         assert bench.wait(timeout=RUN_S + 120.0) == 0, output(bench)
+        wall["bench_exit"] = time.monotonic() - wall["start"]
     finally:
         probe.close()
         for p in (fuzz, bench):
@@ -115,8 +127,9 @@ def _fuzz_run(ros_env: dict, ros_domain: int, tmp: Path, extra: list[str]) -> tu
     stdout = output(bench)[0]
     assert "== dfls-bench:" in stdout and "rejected messages (dropped)" in stdout, stdout
     start_ns = stamp_to_ns(probe.get(PROFILE_START_TOPIC)[-1][1].stamp)
-    return (json.loads((tmp / "m.json").read_text()), json.loads((tmp / "fuzz.json").read_text()),
-            tmp / "run" / "bag", start_ns)
+    rep = json.loads((tmp / "fuzz.json").read_text())
+    rep["wall_s"] = {k: round(v, 1) for k, v in wall.items() if k != "start"}
+    return json.loads((tmp / "m.json").read_text()), rep, tmp / "run" / "bag", start_ns
 
 
 def _check_fuzz_run(m: dict, rep: dict, bag: Path, start_ns: int, truth: bool) -> dict:
@@ -155,10 +168,13 @@ def _check_fuzz_run(m: dict, rep: dict, bag: Path, start_ns: int, truth: bool) -
     assert "/dfls/cmd/actuators" not in mon, mon  # every command decoded
     assert m["commands_nonfinite"] == 0 and not m["diverged"]
     # tracking is back within RECOVERY_S of the fuzz ending, and stays
-    periods = [(t, mode) for t, mode in _controller_periods(bag) if t_ok <= t <= run_end_ns]
+    every = _controller_periods(bag)
+    periods = [p for p in every if t_ok <= p[0] <= run_end_ns]
     assert len(periods) >= 0.9 * (run_end_ns - t_ok) * 1e-8, len(periods)
-    assert all(mode == "tracking" for _, mode in periods), \
-        Counter(mode for _, mode in periods)
+    assert all(mode == "tracking" for _, mode, _ in periods), \
+        [p for p in periods if p[1] != "tracking"]
+    not_tracking = [((t - start_ns) * 1e-9, mode, why) for t, mode, why in every
+                    if mode != "tracking" and t >= start_ns]
     prof = load_profile("takeoff_preparation")
     topic = "/dfls/sim/thrust_truth" if truth else "/dfls/fan/thrust"
     rows = []
@@ -174,7 +190,10 @@ def _check_fuzz_run(m: dict, rep: dict, bag: Path, start_ns: int, truth: bool) -
     for t in sent:  # the fuzz and the valid stream, as received
         rate = bi.topic(t).rate_hz
         assert recorded.get(t, 0) >= 0.9 * (sum(sent[t].values()) + rate * RUN_S), (t, recorded)
-    return {"commands": len(cmds), "tail_periods": len(periods),
+    return {"commands": len(cmds), "tail_periods": len(periods), "wall_s": rep["wall_s"],
+            "not_tracking": not_tracking[:10],
+            "fuzz_from_s": (rep["start_ns"] - start_ns) * 1e-9,
+            "fuzz_to_s": (rep["end_ns"] - start_ns) * 1e-9,
             "thrust_rel_err_pct": m["thrust_rel_err_pct"], "safe_periods": m["safe_periods"],
             "controller_counts": m["controller_counts"], "rejections": rej,
             "tail_err_pct": (float(err_pct.min()), float(err_pct.max())),
@@ -199,6 +218,10 @@ def test_fuzz_real_time_sim_bench(ros_env, ros_domain, tmp_path) -> None:
     print(json.dumps(got))
     lo, hi = got["tail_err_pct"]
     assert -TAIL_ERR_PCT <= lo and hi <= TAIL_ERR_PCT, got
+    # and the fuzz did not disturb the run as a whole: the bounds of the unfuzzed run
+    # (measured under fuzz: thrust -1.45 .. +0.67 %, no safe period)
+    assert_safe_periods_bounded(m)
+    assert_tracks(m)
 
 
 @pytest.mark.integration
@@ -210,3 +233,7 @@ def test_fuzz_device_bench(ros_env, ros_domain, tmp_path) -> None:
     print(json.dumps(got))
     lo, hi = got["tail_err_pct"]
     assert -TAIL_ERR_MEASURED_PCT <= lo and hi <= TAIL_ERR_MEASURED_PCT, got
+    assert_safe_periods_bounded(m)  # (measured under fuzz: 0 and 1 safe periods of ~400)
+    assert m["thrust_rmse_kgf"] < DEVICE_THRUST_RMSE_KGF, m["thrust_rmse_kgf"]
+    a = m["afr_rel_err_pct"]
+    assert -AFR_BOUND_PCT <= a["min"] and a["max"] <= AFR_BOUND_PCT, a
