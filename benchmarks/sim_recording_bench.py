@@ -184,6 +184,10 @@ def main() -> int:
         "analysis_vs_summary_max_abs_diff": (max(diffs) if diffs and None not in diffs
                                              else None),
         "analysis_vs_summary_target": 1e-9,
+        # sim_clock advancing without an acknowledgement (ack_timeout_s) breaks the lockstep
+        # itself (the bench keeps the old command): such runs differ in the graph, not the bag
+        "ack_timeouts_total": sum(r.get("ack_timeouts", 0) for r in ok),
+        "repeated_ticks_total": sum(r.get("repeated_ticks", 0) for r in ok),
         "per_run": runs,
     }
     if ok and None in diffs:
