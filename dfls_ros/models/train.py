@@ -407,9 +407,12 @@ def _write_report(path: Path, ds: EngineDataset, cds: EngineDataset, results: di
                  f"AFR {c['afr_rel_err_pct'][0]:+.2f} .. {c['afr_rel_err_pct'][1]:+.2f} % "
                  f"(targets +/-2.0 / +/-1.5 %); the MPC on the plant's own Jacobian: "
                  f"{sl['thrust_rel_err_pct'][0]:+.2f} .. {sl['thrust_rel_err_pct'][1]:+.2f} / "
-                 f"{sl['afr_rel_err_pct'][0]:+.2f} .. {sl['afr_rel_err_pct'][1]:+.2f} %. The "
-                 "model now matches the plant's linearisation; the thrust miss is the cost's "
-                 "(section 'Closed loop').")
+                 f"{sl['afr_rel_err_pct'][0]:+.2f} .. {sl['afr_rel_err_pct'][1]:+.2f} %. "
+                 + ("Both targets met (section 'Closed loop')."
+                    if max(abs(v) for v in c["thrust_rel_err_pct"]) <= 2.0
+                    and max(abs(v) for v in c["afr_rel_err_pct"]) <= 1.5 else
+                    "The model matches the plant's linearisation; see section 'Closed loop' "
+                    "for the misses."))
     L.append("")
     L.append("## Data (Table 2)")
     L.append("")
