@@ -148,7 +148,7 @@ def test_networks_track_at_20db(noisy20) -> None:
 
 def test_rbf_prior_helps_at_5db(noisy) -> None:
     """At the paper's 5 dB the persistence prior + GCV ridge beats the pure eq. (15) net by far
-    on the speed (measured 0.31 % vs 2.08 %). Against 'no change' see
+    on the speed (measured 0.27 % vs 2.08 %). Against 'no change' see
     test_learned_speed_beats_persistence."""
     r = RBFModel.fit(noisy.z_train, noisy.y_train, noisy.in_scaler, noisy.out_scaler)
     r0 = RBFModel.fit(noisy.z_train, noisy.y_train, noisy.in_scaler, noisy.out_scaler,

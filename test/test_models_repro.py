@@ -140,7 +140,7 @@ def discrete_outcomes(m: EngineModel) -> dict[str, Any]:
     tr = m.meta["training"]
     out = {}
     for name in DISCRETE[m.kind]:
-        if name == "ridge_index":   # grid (0, logspace(-9, 0, 28)): 3 values per decade
+        if name == "ridge_index":   # grid _optim.RIDGE_GRID (0, 1e-9 .. 1e3): 3 per decade
             out[name] = [0 if r == 0 else 1 + round(3 * (math.log10(r) + 9)) for r in tr["ridge"]]
         else:
             out[name] = tr[name]
