@@ -210,6 +210,7 @@ def h_op() -> np.ndarray:
     return take_off_points()
 
 
+@pytest.mark.slow  # ~30 s of retraining: in `make test`, not in `make test-fast`
 @pytest.mark.timeout(300)
 def test_retraining_reproduces_committed_models(committed, datasets, h_op) -> None:
     retrained = {role: retrain(committed[role], datasets[role]) for role in ROLES}
