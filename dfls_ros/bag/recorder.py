@@ -550,7 +550,7 @@ class McapRecorder(Node):
         d('publish_time_source', 'middleware')
         d('lockstep', False)
         d('lockstep_nodes', [''], sa)
-        d('lockstep_timeout', 2.0, ParameterDescriptor(description='wall s per tick'))
+        d('lockstep_timeout', 10.0, ParameterDescriptor(description='wall s per tick'))
         p = self.get_parameter
         self._include = {self._full(t) for t in p('topics').value if t}
         self._regex = re.compile(p('regex').value) if p('regex').value else None

@@ -46,7 +46,10 @@ def main(args: list[str] | None = None) -> int:
             clock = SimClock()
             nodes.append(clock)
             executor.add_node(clock)
-            clock.run(executor)
+            try:
+                clock.run(executor)
+            finally:
+                clock.write_status()
         else:
             executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

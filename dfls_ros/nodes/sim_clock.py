@@ -24,9 +24,12 @@ See docs/graph.md, "Recording".
 
 from __future__ import annotations
 
+import json
+import os
 import sys
 import time
 from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -59,10 +62,13 @@ PARAMS = {
     "speed": (0.0, "wall-clock pacing: sim seconds per wall second (0 = as fast as possible)"),
     "duration_s": (0.0, "stop advancing after this much sim time (0 = run until stopped)"),
     "participants": (["engine_sim"], "nodes whose /dfls/sim/ready acknowledgements are awaited"),
-    "ack_timeout_s": (2.0, "wall-clock bound on waiting for an acknowledgement [s]"),
+    "ack_timeout_s": (10.0, "wall-clock bound on waiting for an acknowledgement [s] (a tick "
+                      "advanced without every acknowledgement makes the run unrepeatable)"),
     "retry_s": (0.25, "repeat an unacknowledged tick after this long (wall) [s]"),
     "start_timeout_s": (30.0, "wall-clock bound on waiting for participants to appear [s]"),
     "autostart": (True, "start when the participants are up (else on the ~/start service)"),
+    "status_file": ("", "write the lockstep counters (JSON: ticks, repeated_ticks, "
+                    "ack_timeouts) here when the run ends and at shutdown ('' = none)"),
 }
 
 
@@ -170,6 +176,7 @@ class SimClock(DflsNode):
         self.step_ns = int(round(p["step_s"] * 1e9))
         self.timeouts = 0
         self.retries = 0
+        self.ticks = 0
         self.finished = False
         self.t_ns = 0
         self.started = bool(p["autostart"])
@@ -198,6 +205,25 @@ class SimClock(DflsNode):
         ready = {i.node_name for i in self.get_publishers_info_by_topic(READY_TOPIC)}
         return [n for n in self.p["participants"] if n not in clock or n not in ready]
 
+    def status(self) -> dict[str, Any]:
+        """The lockstep counters: ticks published, ticks repeated, ticks advanced on a
+        timeout (each one breaks repeatability), the sim time reached [s]."""
+        return {"ticks": self.ticks, "repeated_ticks": self.retries,
+                "ack_timeouts": self.timeouts, "sim_time_s": self.t_ns * 1e-9,
+                "finished": self.finished}
+
+    def write_status(self) -> None:
+        """The counters to ``status_file`` (strict JSON, replaced atomically)."""
+        if not self.p["status_file"]:
+            return
+        path = Path(self.p["status_file"])
+        try:
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_text(json.dumps(self.status(), allow_nan=False) + "\n")
+            os.replace(tmp, path)
+        except OSError as exc:
+            self.get_logger().error(f"cannot write status_file {path}: {exc}")
+
     def run(self, executor: SingleThreadedExecutor) -> None:
         deadline = time.monotonic() + self.p["start_timeout_s"]
         while not self.started or self.missing_participants():
@@ -217,9 +243,11 @@ class SimClock(DflsNode):
                         f"lockstep done: {self.t_ns * 1e-9:.2f} s of sim time in "
                         f"{time.monotonic() - wall0:.2f} s wall, {self.retries} repeated "
                         f"ticks, {self.timeouts} acknowledgement timeouts")
+                    self.write_status()
                 executor.spin_once(timeout_sec=0.1)
                 continue
             self.publish_clock()
+            self.ticks += 1
             wait_until = time.monotonic() + self.p["ack_timeout_s"]
             retry_at = time.monotonic() + self.p["retry_s"]
             while not self.acked():
@@ -259,6 +287,8 @@ def main(args: list[str] | None = None) -> int:
         print(f"[sim_clock] error: {exc}", file=sys.stderr, flush=True)
         code = 2
     finally:
+        if node is not None:
+            node.write_status()
         executor.shutdown()
         if node is not None:
             node.destroy_node()
