@@ -10,7 +10,13 @@ message would not be fuzz: a plausible but wrong value is indistinguishable from
 
 Usage::
 
-    python test/fuzz_pub.py --seed 0 --rate 50 --duration 30 [--report PATH]
+    python test/fuzz_pub.py --seed 0 --rate 50 --duration 30 [--report PATH] [--on-profile-start]
+
+``--on-profile-start``: join the graph at once but send the first message only when the
+profile starts (the latched ``/dfls/sim/profile_start``), bounded by ``--wait-timeout``. The
+fuzzer's own DDS discovery then happens while the graph starts up, not in the middle of the
+run (a participant joining a running graph stalls the real-time bench here for 0.2-0.4 s,
+fuzz or not: a separate matter from bad messages).
 
 Prints ``fuzz_pub start <ns>`` at its first message and ``fuzz_pub end <ns>`` after its last
 (ROS time, the wall clock), then writes the report (strict JSON: what it sent per topic and
@@ -131,6 +137,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=50.0, help="messages per second per topic")
     ap.add_argument("--duration", type=float, default=30.0, help="seconds of fuzz")
     ap.add_argument("--report", type=Path, help="write the strict-JSON report here")
+    ap.add_argument("--on-profile-start", action="store_true",
+                    help="start fuzzing when /dfls/sim/profile_start arrives")
+    ap.add_argument("--wait-timeout", type=float, default=120.0,
+                    help="with --on-profile-start: give up after this many seconds (exit 1)")
     args = ap.parse_args(argv)
     if not (args.rate > 0 and args.duration > 0):
         print("fuzz_pub: --rate and --duration must be > 0", file=sys.stderr)
@@ -138,16 +148,33 @@ def main(argv: list[str] | None = None) -> int:
 
     import rclpy
     from rclpy.executors import ExternalShutdownException
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Header
 
     fz = Fuzzer(args.seed)
     rclpy.init()
     node = rclpy.create_node("fuzz_pub")
     pubs = {t: node.create_publisher(fz.bi.msg_type(t), t, fz.bi.qos(t)) for t in fz.topics}
-    state: dict[str, Any] = {"start_ns": None, "end_ns": None, "ticks": 0}
+    state: dict[str, Any] = {"start_ns": None, "end_ns": None, "ticks": 0,
+                             "go": not args.on_profile_start}
     period_ns = int(1e9 / args.rate)
+
+    def on_start(_msg: Header) -> None:
+        state["go"] = True
+
+    if args.on_profile_start:
+        node.create_subscription(Header, "/dfls/sim/profile_start", on_start,
+                                 QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    t_wait_end = node.get_clock().now().nanoseconds + int(args.wait_timeout * 1e9)
 
     def tick() -> None:
         now = node.get_clock().now().nanoseconds
+        if not state["go"]:
+            if now > t_wait_end:
+                state["end_ns"] = state["last_ns"] = now
+                state["timed_out"] = True
+            return
         if state["start_ns"] is None:
             state["start_ns"] = now
             print(f"fuzz_pub start {now}", flush=True)
@@ -176,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
             args.report.write_text(json.dumps(report, indent=1, allow_nan=False))
         node.destroy_node()
         rclpy.try_shutdown()
+    if state.get("timed_out"):
+        print("fuzz_pub: no profile start within --wait-timeout", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -23,8 +23,8 @@ from fuzz_pub import Fuzzer
 from graph_helpers import Probe
 from proc_utils import output, start_process, stop_process, wait_for
 from test_graph import (
-    AFR_BOUND_PCT,
     DEVICE_THRUST_RMSE_KGF,
+    REGRESSION_AFR_PCT,
     assert_safe_periods_bounded,
     assert_tracks,
 )
@@ -34,7 +34,7 @@ from dfls_ros.interface import Rejection, load_interface, stamp_to_ns
 HERE = Path(__file__).resolve().parent
 FUZZ_S = 30.0          # the fuzz length
 FUZZ_HZ = 50.0         # per topic
-RUN_S = 37.0           # profile time: the fuzz starts ~1 s in (measured 0.75 s), ends by ~32 s
+RUN_S = 35.0           # profile time: the fuzz starts with the profile, ends at ~30 s
 RECOVERY_S = 1.0       # tracking must be back this long after the last fuzz message
 MIN_TAIL_S = 2.5       # at least this much of the run after RECOVERY_S (else inconclusive)
 CMD_LIMITS = ((0.05, 0.90), (0.0011, 0.0055))  # throttle fraction, fuel kg/s (the contract)
@@ -102,8 +102,13 @@ def _fuzz_run(ros_env: dict, ros_domain: int, tmp: Path, extra: list[str]) -> tu
                            "--profile", "takeoff_preparation", "--duration", str(RUN_S),
                            "--out", str(tmp / "run"), "--json", str(tmp / "m.json"), *extra],
                           env=ros_env)
-    fuzz = None
     wall = {"start": time.monotonic()}
+    # the fuzzer (and the probe) join while the graph starts up and fuzz from the profile
+    # start: no participant discovery in the middle of the run (fuzz_pub.py's docstring)
+    fuzz = start_process([sys.executable, str(HERE / "fuzz_pub.py"), "--seed", "0",
+                          "--rate", str(FUZZ_HZ), "--duration", str(FUZZ_S),
+                          "--on-profile-start", "--report", str(tmp / "fuzz.json")],
+                         env=ros_env)
     probe = Probe(ros_domain)
     try:
         probe.subscribe(PROFILE_START_TOPIC, Header,
@@ -112,18 +117,14 @@ def _fuzz_run(ros_env: dict, ros_domain: int, tmp: Path, extra: list[str]) -> tu
         wait_for(lambda: probe.get(PROFILE_START_TOPIC) or bench.poll() is not None, 120.0, 0.1)
         assert bench.poll() is None, output(bench)
         wall["profile_start"] = time.monotonic() - wall["start"]
-        fuzz = start_process([sys.executable, str(HERE / "fuzz_pub.py"), "--seed", "0",
-                              "--rate", str(FUZZ_HZ), "--duration", str(FUZZ_S),
-                              "--report", str(tmp / "fuzz.json")], env=ros_env)
-        assert fuzz.wait(timeout=FUZZ_S + 60.0) == 0, output(fuzz)
+        assert fuzz.wait(timeout=FUZZ_S + 120.0) == 0, output(fuzz)
         wall["fuzz_end"] = time.monotonic() - wall["start"]
         assert bench.wait(timeout=RUN_S + 120.0) == 0, output(bench)
         wall["bench_exit"] = time.monotonic() - wall["start"]
     finally:
         probe.close()
         for p in (fuzz, bench):
-            if p is not None:
-                stop_process(p)
+            stop_process(p)
     stdout = output(bench)[0]
     assert "== dfls-bench:" in stdout and "rejected messages (dropped)" in stdout, stdout
     start_ns = stamp_to_ns(probe.get(PROFILE_START_TOPIC)[-1][1].stamp)
@@ -219,7 +220,8 @@ def test_fuzz_real_time_sim_bench(ros_env, ros_domain, tmp_path) -> None:
     lo, hi = got["tail_err_pct"]
     assert -TAIL_ERR_PCT <= lo and hi <= TAIL_ERR_PCT, got
     # and the fuzz did not disturb the run as a whole: the bounds of the unfuzzed run
-    # (measured under fuzz: thrust -1.45 .. +0.67 %, no safe period)
+    # (measured under fuzz, fuzzer discovered before the profile start: thrust -1.6 .. +1.1 %,
+    # no safe period in 3 runs)
     assert_safe_periods_bounded(m)
     assert_tracks(m)
 
@@ -233,7 +235,10 @@ def test_fuzz_device_bench(ros_env, ros_domain, tmp_path) -> None:
     print(json.dumps(got))
     lo, hi = got["tail_err_pct"]
     assert -TAIL_ERR_MEASURED_PCT <= lo and hi <= TAIL_ERR_MEASURED_PCT, got
-    assert_safe_periods_bounded(m)  # (measured under fuzz: 0 and 1 safe periods of ~400)
+    # the whole run as an unfuzzed one: 35 s device runs without fuzz measured thrust RMSE
+    # 0.40-0.43 kgf and AFR -1.8 .. +0.8 % (measured lambda, through the lambda step at 15 s);
+    # under fuzz 0.39-0.43 kgf and down to -1.7 %
+    assert_safe_periods_bounded(m)
     assert m["thrust_rmse_kgf"] < DEVICE_THRUST_RMSE_KGF, m["thrust_rmse_kgf"]
     a = m["afr_rel_err_pct"]
-    assert -AFR_BOUND_PCT <= a["min"] and a["max"] <= AFR_BOUND_PCT, a
+    assert REGRESSION_AFR_PCT[0] <= a["min"] and a["max"] <= REGRESSION_AFR_PCT[1], a
