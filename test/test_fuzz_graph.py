@@ -78,6 +78,55 @@ def test_every_fuzz_message_is_rejected_for_its_defect() -> None:
                                                 max_future_ns=10**8), Rejection), topic
 
 
+def test_reject_counter_counts_by_reason_and_logs_at_a_bounded_rate() -> None:
+    from dfls_ros.interface import RejectCounter
+
+    now = [0.0]
+    lines: list[str] = []
+    rc = RejectCounter(lines.append, interval_s=5.0, clock=lambda: now[0])
+    for k in range(100):
+        now[0] = 0.01 * k  # 100 rejections in 1 s: one line
+        rc.add(Rejection("/a", "nonfinite" if k % 2 else "stale", "x"))
+    rc.add(Rejection("/b", "empty", "no points"))  # another topic: its own line
+    assert len(lines) == 2 and "/a" in lines[0] and "/b" in lines[1]
+    now[0] = 5.0
+    rc.add(Rejection("/a", "stale", "x"))
+    assert len(lines) == 3 and "(99 more since the last report)" in lines[2], lines
+    assert rc.total == 102 and rc.count("/a") == 101 and rc.count(reason="stale") == 51
+    d = rc.diagnostics()
+    assert d["rejected_messages"] == 102
+    assert json.loads(d["rejections"]) == {"/a": {"nonfinite": 50, "stale": 51},
+                                           "/b": {"empty": 1}}
+
+
+def test_input_guard_orders_stamps_and_checks_them_against_its_clock() -> None:
+    from dfls_ros.interface import InputGuard
+
+    bi = load_interface()
+    topic = "/dfls/engine/lambda"
+    now = [10_000_000_000]
+    g = InputGuard(bi, clock_ns=lambda: now[0], max_age_s=1.0, max_future_s=0.1)
+
+    def send(stamp_ns: int, value: float = 0.9):
+        return g.decode(topic, bi.encode(topic, {"lambda": value}, stamp_ns))
+
+    assert send(now[0]).signals == {"lambda": 0.9}
+    assert send(now[0]) is not None  # the same stamp again (a repeated lockstep tick)
+    assert send(now[0] - 1) is None  # older than the newest accepted
+    assert send(now[0] + 200_000_000) is None  # 0.2 s in the future
+    assert send(now[0] + 50_000_000) is not None  # within the tolerance
+    now[0] += 3_000_000_000
+    assert send(now[0] - 1_500_000_000) is None  # 1.5 s old
+    assert send(now[0] + 10_000_000, value=float("nan")) is None  # rejected: newest stays
+    assert send(now[0]) is not None
+    assert g.rejects.by_topic == {topic: {"out_of_order": 1, "future": 1, "stale": 1,
+                                          "nonfinite": 1}}
+    # no clock (sim time, bags): only the order is checked
+    g2 = InputGuard(bi, clock_ns=None)
+    assert g2.decode(topic, bi.encode(topic, {"lambda": 0.9}, 5)) is not None
+    assert g2.decode(topic, bi.encode(topic, {"lambda": 0.9}, 4)) is None
+
+
 def _controller_periods(bag: Path) -> list[tuple[int, str, str]]:
     """(control instant [ns], mode, reason) of every period, from the controller's
     /diagnostics."""
