@@ -52,6 +52,7 @@ setup(
             # command-line tools
             'dfls-bench = dfls_ros.launch:main',
             'dfls-sim = dfls_ros.sim:main',
+            'dfls-sweep = dfls_ros.sweep.cli:main',
             'dfls-train = dfls_ros.models.train:main',
             'dfls-analyze = dfls_ros.analysis.cli:main',
             'dfls-bag = dfls_ros.bag.tools:main',

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -99,6 +100,8 @@ def run_closed_loop(
     noise: bool = True,
     controller_obj: Any = None,
     extra_noise: dict[str, float] | None = None,
+    plant_factory: Callable[[dict | None], Any] | None = None,
+    fan: Any = None,
 ) -> SimResult:
     """Run one closed loop and compute its metrics.
 
@@ -115,6 +118,10 @@ def run_closed_loop(
     controller_obj : an already built controller (its ``reset`` is called), overrides the name
     extra_noise : optional sensor noise std on the channels the issue leaves exact,
         ``{"engine_speed": rad/s, "engine_torque": N.m}`` (as the ROS engine_sim adds)
+    plant_factory : builds the simulated plant from its overrides (default
+        ``DFLSPlant(load_plant_params(overrides=...))``); it may return a kept plant, since
+        the run resets it (``dfls-sweep`` workers keep theirs between runs)
+    fan : the controller's already built nominal ``DuctedFan`` (avoids rebuilding its maps)
     """
     from dfls_ros.control.ampc import AMPCConfig, load_ampc_config
     from dfls_ros.control.baselines import make_controller, steady_state_inputs
@@ -128,7 +135,10 @@ def run_closed_loop(
     T_end = float(duration if duration is not None else prof.duration_s)
     n_steps = int(round(T_end / dt))
     overrides = _load_overrides(plant_params)
-    plant = DFLSPlant(load_plant_params(overrides=overrides))
+    if plant_factory is None:
+        def plant_factory(ov: dict | None) -> Any:
+            return DFLSPlant(load_plant_params(overrides=ov))
+    plant = plant_factory(overrides)
     thrust0, lam0 = prof.value(0.0)
     u0 = steady_state_inputs(plant, thrust0, lam0)
     out = plant.reset(tuple(u0))
@@ -136,7 +146,8 @@ def run_closed_loop(
     if controller_obj is not None:
         ctl = controller_obj
     else:
-        ctl = make_controller(controller, cfg, x0=x0, u0=u0, engine_model=engine_model)
+        ctl = make_controller(controller, cfg, x0=x0, u0=u0, engine_model=engine_model,
+                              fan=fan)
     ctl.reset(u0)
     sy = np.asarray(cfg.mpc.scale_y, dtype=float)
     sigma = NOISE_SIGMA_NORMALISED * 0.5 * (sy[:, 1] - sy[:, 0]) if noise else np.zeros(2)
@@ -165,7 +176,7 @@ def run_closed_loop(
             if d.kind == "plant_param" and d.t_s <= tk and params_active.get(d.name) != d.value:
                 overrides = _with_param(overrides, d.name, d.value)
                 snap = plant.get_state()
-                plant = DFLSPlant(load_plant_params(overrides=overrides))
+                plant = plant_factory(overrides)
                 plant.set_state(snap)
                 out = plant.output()
                 params_active[d.name] = d.value

@@ -349,6 +349,7 @@ def make_controller(
     u0: np.ndarray | None = None,
     engine_model: Any = None,
     plant_overrides: Mapping[str, Any] | None = None,
+    fan: Any = None,
 ) -> Any:
     """A controller by name (see the module docstring for the names).
 
@@ -364,12 +365,13 @@ def make_controller(
 
     cfg = config if config is not None else load_ampc_config()
     if name in VARIANTS:
-        return build_ampc(variant_config(cfg, VARIANTS[name]), engine_model=engine_model)
+        return build_ampc(variant_config(cfg, VARIANTS[name]), engine_model=engine_model,
+                          fan=fan)
     if name in ("linear-mpc", "linear-mpc-paper"):
         if x0 is None or u0 is None:
             raise ValueError("linear-mpc needs the operating point x0, u0")
         c = cfg if name == "linear-mpc" else variant_config(cfg, PAPER_SETTING)
-        return build_ampc(c, engine_model=engine_model, frozen_at=(x0, u0))
+        return build_ampc(c, engine_model=engine_model, fan=fan, frozen_at=(x0, u0))
     if name == "sl-mpc":
         from dfls_ros.plant import DFLSPlant, load_plant_params
 

@@ -1,0 +1,217 @@
+"""Campaign spec (YAML and/or flags) -> the list of runs, each a JSON-able dict with a stable key.
+
+Spec keys (all optional; flags of ``dfls-sweep`` override them)::
+
+    name: robustness
+    profiles: [takeoff_preparation]       # names in config/profiles or YAML paths
+    duration_s: null                      # [s], default each profile's
+    controllers: [ampc, linear-mpc]
+    scenarios: {nominal: null, hot_day: config/sweeps/plant_hot_day.yaml}  # --plant-params
+    seeds: 10                             # n -> 0 .. n-1, or a list
+    noise: true
+    ampc_config: null                     # base AMPC settings file (default config/ampc.yaml)
+    settings:                             # controller settings design (dotted AMPC keys)
+      design: grid                        # grid: every combination of the lists
+      params: {mpc.nc: [3, 5, 8], mpc.xi: [0.1, 0.25, 0.5]}
+    # or: {design: random, n: 20, seed: 0,
+    #      params: {mpc.xi: {uniform: [0.1, 1.0]}, mpc.nc: {integers: [3, 8]},
+    #               mpc.epsilon: {loguniform: [0.2, 2.0]}, mpc.n2: {choice: [8, 10]}}}
+
+Every file the runs need (profile, plant-params, base AMPC config) is read here, once, into
+``resources`` (sha256 -> text): workers get the text, so a remote cluster needs no shared
+files, and the run key changes when a file's content changes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+__all__ = ["Campaign", "build_campaign", "canonical", "load_spec", "sha"]
+
+
+def canonical(obj: Any) -> str:
+    """Canonical JSON (sorted keys, no spaces): the text every hash is taken of."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def sha(text: str) -> str:
+    """sha256 hex digest of a text."""
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+@dataclass
+class Campaign:
+    """The expanded campaign: runs (settings dicts with ``run_key``) and the file texts."""
+
+    name: str
+    runs: list[dict[str, Any]]
+    resources: dict[str, str | None]
+    design_params: list[str] = field(default_factory=list)
+    design: str = "none"
+
+
+def load_spec(path: str | Path | None) -> dict[str, Any]:
+    """The spec mapping from YAML (``{}`` for None); keeps the file's folder for its paths."""
+    if path is None:
+        return {}
+    p = Path(path)
+    data = yaml.safe_load(p.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{p}: a sweep spec must be a mapping")
+    known = {"name", "profiles", "duration_s", "controllers", "scenarios", "seeds", "noise",
+             "ampc_config", "settings"}
+    unknown = set(data) - known
+    if unknown:
+        raise ValueError(f"{p}: unknown sweep spec keys {sorted(unknown)}; known {sorted(known)}")
+    data["_dir"] = str(p.resolve().parent)
+    return data
+
+
+def _resolve(ref: str, spec_dir: str | None) -> Path:
+    """A path as written: relative to the working directory if it exists, else the spec's."""
+    p = Path(ref)
+    if p.is_absolute() or p.exists() or spec_dir is None:
+        return p
+    q = Path(spec_dir) / p
+    return q if q.exists() else p
+
+
+def _read(path: Path) -> str | None:
+    try:
+        return path.read_text()
+    except OSError:
+        return None  # the run records the error (file not found) and the sweep goes on
+
+
+def _profile_text(ref: str, spec_dir: str | None) -> str:
+    from dfls_ros.profiles import profiles_dir
+
+    p = _resolve(ref, spec_dir)
+    if p.is_file():
+        return p.read_text()
+    cand = profiles_dir() / f"{ref}.yaml"
+    if cand.is_file():
+        return cand.read_text()
+    from dfls_ros.profiles import list_profiles
+
+    raise FileNotFoundError(f"profile {ref!r} is neither a file nor one of {list_profiles()}")
+
+
+def _design(settings: dict[str, Any] | None) -> tuple[str, list[str], list[dict[str, Any]]]:
+    """(design, parameter names, points): each point a flat {dotted key: value}."""
+    if not settings:
+        return "none", [], [{}]
+    design = str(settings.get("design", "grid"))
+    params = dict(settings.get("params") or {})
+    names = list(params)
+    if design == "grid":
+        lists = []
+        for k in names:
+            v = params[k]
+            lists.append(list(v) if isinstance(v, (list, tuple)) else [v])
+        combos = itertools.product(*lists)
+        return design, names, [dict(zip(names, c, strict=True)) for c in combos]
+    if design == "random":
+        n = int(settings.get("n", 10))
+        rng = np.random.default_rng(int(settings.get("seed", 0)))
+        points: list[dict[str, Any]] = [{} for _ in range(n)]
+        for k in names:  # one parameter at a time, in spec order: a seeded, stable design
+            dist = params[k]
+            if not isinstance(dist, dict) or len(dist) != 1:
+                raise ValueError(f"random design: {k} needs one of uniform/loguniform/integers/"
+                                 f"choice, got {dist!r}")
+            (kind, arg), = dist.items()
+            if kind == "uniform":
+                vals = [float(x) for x in rng.uniform(float(arg[0]), float(arg[1]), n)]
+            elif kind == "loguniform":
+                lo, hi = np.log(float(arg[0])), np.log(float(arg[1]))
+                vals = [float(x) for x in np.exp(rng.uniform(lo, hi, n))]
+            elif kind == "integers":
+                vals = [int(x) for x in rng.integers(int(arg[0]), int(arg[1]) + 1, n)]
+            elif kind == "choice":
+                vals = [arg[int(i)] for i in rng.integers(0, len(arg), n)]
+            else:
+                raise ValueError(f"random design: unknown distribution {kind!r} for {k}")
+            for p, v in zip(points, vals, strict=True):
+                p[k] = v
+        return design, names, points
+    raise ValueError(f"settings.design must be 'grid' or 'random', got {design!r}")
+
+
+def _nested(flat: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in flat.items():
+        d = out
+        *head, last = k.split(".")
+        for h in head:
+            d = d.setdefault(h, {})
+        d[last] = v
+    return out
+
+
+def build_campaign(spec: dict[str, Any]) -> Campaign:
+    """Expand a spec (see the module docstring) into its runs, in a fixed order."""
+    from dfls_ros.control.baselines import CONTROLLERS
+    from dfls_ros.paths import config_file
+
+    spec_dir = spec.get("_dir")
+    resources: dict[str, str | None] = {}
+
+    def add(text: str | None) -> str:
+        key = sha(text) if text is not None else "missing"
+        resources[key] = text
+        return key
+
+    profiles = spec.get("profiles") or ["takeoff_preparation"]
+    controllers = spec.get("controllers") or ["ampc"]
+    for c in controllers:
+        if c not in CONTROLLERS:
+            raise ValueError(f"unknown controller {c!r}; known: {sorted(CONTROLLERS)}")
+    scenarios = spec.get("scenarios") or {"nominal": None}
+    if isinstance(scenarios, list):  # a list of files: named by their stems
+        scenarios = {Path(s).stem if s else "nominal": s for s in scenarios}
+    seeds = spec.get("seeds", 1)
+    seeds = list(range(int(seeds))) if isinstance(seeds, int) else [int(s) for s in seeds]
+    duration = spec.get("duration_s")
+    duration = None if duration is None else float(duration)
+    noise = bool(spec.get("noise", True))
+    base_ref = spec.get("ampc_config")
+    base_path = _resolve(base_ref, spec_dir) if base_ref else config_file("ampc.yaml")
+    base_sha = add(base_path.read_text())
+    design, names, points = _design(spec.get("settings"))
+
+    prof_sha = {p: add(_profile_text(p, spec_dir)) for p in profiles}
+    scen: dict[str, tuple[str | None, str | None]] = {}
+    for name, ref in scenarios.items():
+        if ref is None:
+            scen[str(name)] = (None, None)
+        else:
+            path = _resolve(str(ref), spec_dir)
+            scen[str(name)] = (str(path), add(_read(path)))
+
+    runs = []
+    for prof, ctl, (sname, (ppath, psha)), (ip, point), seed in itertools.product(
+            profiles, controllers, scen.items(), enumerate(points), seeds):
+        setting = {
+            "controller": ctl, "profile": prof, "profile_sha": prof_sha[prof],
+            "scenario": sname, "plant_params": ppath, "plant_params_sha": psha,
+            "duration_s": duration, "noise": noise,
+            "ampc_base": str(base_ref) if base_ref else None, "ampc_base_sha": base_sha,
+            "ampc": _nested(point), "point": ip, "design": {k: point[k] for k in names},
+        }
+        settings_hash = sha(canonical(setting))[:16]
+        run = dict(setting, seed=int(seed), settings_hash=settings_hash)
+        run["run_key"] = sha(canonical(run))[:16]
+        runs.append(run)
+    keys = [r["run_key"] for r in runs]
+    if len(set(keys)) != len(keys):
+        raise ValueError("the spec lists the same run twice (repeated controller, seed, ...)")
+    return Campaign(str(spec.get("name", "sweep")), runs, resources, names, design)
