@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import math
 import os
 import signal
@@ -312,7 +313,16 @@ def print_summary(m: dict[str, Any], args: argparse.Namespace, run_dir: Path | N
         d = m["period_start_delay_ms"]
         lines.append(f"period start after its instant  p50 {d['p50']:.2f} ms  "
                      f"p99 {d['p99']:.2f} ms")
-    lines.append(f"errors computed on the {m.get('outputs', 'true plant output')}")
+    lines.append(f"errors computed on the {m.get('outputs', 'true plant output')}"
+                 + (" (from the bag)" if m.get("summary_source") == "bag" else ""))
+    ls = m.get("lockstep")
+    if ls:
+        lines.append(
+            f"lockstep: {ls['error']}" if "error" in ls else
+            f"lockstep: {ls['ticks']} ticks, {ls['repeated_ticks']} repeated, "
+            f"{ls['ack_timeouts']} acknowledgement timeouts" + (
+                "" if ls["repeatable"] else
+                " (ticks advanced without every acknowledgement: NOT repeatable)"))
     rej = {k: v["total"] for k, v in m.get("rejections", {}).items() if v.get("total")}
     if rej:
         lines.append("rejected messages (dropped): " + ", ".join(
@@ -467,6 +477,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         composed = args.compose and sim and args.bench == "sim"
         if args.compose and not composed:
             raise LaunchError("--compose needs --sim-time and the simulated bench")
+        clock_status = run_dir / "logs" / "sim_clock_status.json"
         participants = ["engine_sim", "reference_profile"] + (
             [] if args.no_record else ["mcap_recorder"])
         files_of = {}
@@ -484,7 +495,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if composed:
             clock = _write_params(pdir / "sim_clock.yaml", "sim_clock", {
                 "speed": 0.0 if args.max_speed else float(args.speed), "duration_s": duration,
-                "participants": participants,
+                "participants": participants, "status_file": str(clock_status),
                 "start_timeout_s": args.startup_timeout + 30.0, "autostart": False})
             files = [f for name in GRAPH_NODES for f in files_of[name]]
             files += [config_dir() / "sim_clock.yaml", clock]
@@ -498,7 +509,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if sim and not composed:
             clock = _write_params(pdir / "sim_clock.yaml", "sim_clock", {
                 "speed": 0.0 if args.max_speed else float(args.speed),
-                "duration_s": duration, "participants": participants})
+                "duration_s": duration, "participants": participants,
+                "status_file": str(clock_status)})
             children.append(start_child("sim_clock", node_argv(
                 "dfls_ros.nodes.sim_clock", [config_dir() / "sim_clock.yaml", clock]), env,
                 run_dir / "logs"))
@@ -538,16 +550,27 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for c in failed:
         print(f"dfls-bench: {c.name} exited with {c.proc.returncode}; log {c.log}",
               file=sys.stderr)
-    metrics = summarise(data, profile, duration_s=duration, sim_time=sim)
+    analysis, report = (None, {}) if args.no_record else _analyse_bag(run_dir)
+    if sim and analysis is not None and "outputs" in analysis.metrics:
+        # sim time: the bag is the lossless record (the recorder is in the lockstep; the
+        # monitor is not and can miss messages at --max-speed), so the summary is its run
+        # block: what dfls-analyze reports for this bag, by construction
+        metrics = {k: v for k, v in analysis.metrics.items() if k != "measured"}
+        metrics["summary_source"] = "bag"
+    else:
+        metrics = summarise(data, profile, duration_s=duration, sim_time=sim)
+        metrics["summary_source"] = "monitor"
     metrics.update(profile=profile.name, controller=args.controller, seed=args.seed,
                    duration_s=duration, mode="sim_time" if sim else "real_time",
                    scheduling=scheduling,
                    wall_s=data.wall_run_s, run_dir=str(run_dir))
     metrics["rejections"] = {"dfls_bench_monitor": data.monitor_rejects.as_dict(),
                              **data.node_rejections}
+    if sim:
+        metrics["lockstep"] = _read_clock_status(clock_status)
     if not args.no_record:
         metrics["bag"] = str(run_dir / "bag")
-        metrics.update(_analyse_bag(run_dir))
+        metrics.update(report)
     (run_dir / "summary.json").write_text(dumps_strict(metrics) + "\n")
     np.savez(run_dir / "signals.npz", truth=np.array(data.truth, dtype=float),
              commands=np.array([c[1:] for c in data.commands], dtype=float),
@@ -555,17 +578,30 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return metrics
 
 
-def _analyse_bag(run_dir: Path) -> dict[str, Any]:
-    """Figures and a report from the recorded bag (dfls-analyze); problems are reported."""
+def _analyse_bag(run_dir: Path) -> tuple[Any, dict[str, Any]]:
+    """(the bag's dfls-analyze Analysis or None, {figures and report | analysis_error}):
+    problems are reported, never raised (the run's own summary must not be lost)."""
+    analysis = None
     try:
         from dfls_ros.analysis.report import analyze, write_report
 
         analysis = analyze(run_dir / "bag")
         written = write_report([analysis], run_dir / "analysis")
-        return {"analysis": str(run_dir / "analysis"),
-                "figures": {k: str(v) for k, v in written.items()}}
-    except Exception as exc:  # the run's own summary must not be lost to a plotting problem
-        return {"analysis_error": f"{type(exc).__name__}: {exc}"}
+        return analysis, {"analysis": str(run_dir / "analysis"),
+                          "figures": {k: str(v) for k, v in written.items()}}
+    except Exception as exc:  # noqa: BLE001 - a plotting or bag problem is reported
+        return analysis, {"analysis_error": f"{type(exc).__name__}: {exc}"}
+
+
+def _read_clock_status(path: Path) -> dict[str, Any]:
+    """sim_clock's lockstep counters (its ``status_file``); ``ack_timeouts`` > 0 means ticks
+    advanced without every acknowledgement, so the run is not repeatable."""
+    try:
+        status = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        return {"error": f"no lockstep status from sim_clock ({path}): {exc}"}
+    status["repeatable"] = status.get("ack_timeouts", 1) == 0
+    return status
 
 
 def _version() -> str:

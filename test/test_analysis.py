@@ -537,7 +537,10 @@ def test_log_times_shuffled_or_delayed_analyse_the_same(truth_bag, tmp_path):
         order = [(m.topic, m.data) for m in r.messages()]
         logs = [m.log_time_ns for m in r.messages()]
     rng = np.random.default_rng(7)
-    perm = rng.permutation(len(logs))
+    # shuffled: the log times permuted among messages logged within 0.25 s of each other (the
+    # analysis uses log times only as receive times for stamp sanity, bounds 0.5 s / 5 s)
+    perm = np.argsort(np.asarray(logs) + rng.integers(0, 250_000_000, size=len(logs)),
+                      kind="stable")
     delay = rng.integers(0, 400_000_000, size=len(logs))   # up to 0.4 s, per message
     shuffled = _rewrite(path, tmp_path / "shuffled", lambda i, lt: logs[perm[i]])
     delayed = _rewrite(path, tmp_path / "delayed", lambda i, lt: lt + delay[i])
@@ -546,6 +549,37 @@ def test_log_times_shuffled_or_delayed_analyse_the_same(truth_bag, tmp_path):
     for bag in (shuffled, delayed):
         an = analyze(bag)
         assert dumps_strict(an.metrics) == base, bag.name
+
+
+def test_forged_stale_and_future_stamps_are_rejected(truth_bag, tmp_path):
+    """A fuzzer's valid-looking samples with forged stamps (as test/fuzz_pub.py sends: 1.5-30 s
+    stale, 1-30 s in the future, zero) are counted and skipped, not scored: the analysis
+    equals that of the clean bag (measured block included)."""
+    from dfls_ros.bag.reader import BagReader
+    from dfls_ros.interface import load_interface
+    from dfls_ros.metrics import dumps_strict
+
+    path, _ = truth_bag
+    bi = load_interface()
+    base = dumps_strict(analyze(path).metrics)
+    with BagReader(path) as r:
+        logs = [m.log_time_ns for m in r.messages(["/dfls/fan/thrust"])]
+    rng = np.random.default_rng(3)
+    forged = []
+    for lt in logs[::3]:
+        stamp = int(rng.choice([lt - int(rng.uniform(1.5, 30.0) * 1e9),
+                                lt + int(rng.uniform(1.0, 30.0) * 1e9), 0]))
+        forged.append((lt + 1, bi.encode("/dfls/fan/thrust", {"thrust": 700.0},
+                                         max(stamp, 0))))
+
+    def add(w: BagWriter) -> None:
+        for lt, msg in forged:
+            w.write_message("/dfls/fan/thrust", msg, lt)
+
+    fuzzed = _rewrite(path, tmp_path / "fuzzed", lambda i, lt: lt, extra=add)
+    an = analyze(fuzzed)
+    assert dumps_strict(an.metrics) == base
+    assert an.signals.topics["/dfls/fan/thrust"].decode_errors == len(forged)
 
 
 def test_profile_from_the_run_metadata_not_the_received_previews(truth_bag, tmp_path):
@@ -660,6 +694,11 @@ def test_dfls_bench_sim_time_run_and_its_bag_agree(ros_env, tmp_path):
     summary = json.loads((run_dir / "summary.json").read_text(), parse_constant=reject)
     assert not set(WALL_CLOCK_KEYS) & set(summary)
     assert summary["n_samples"] > 50 and "analysis_error" not in summary
+    # the sim-time summary is the lossless bag's (the monitor is outside the lockstep), and
+    # every tick was acknowledged (else the run would not be repeatable)
+    assert summary["summary_source"] == "bag"
+    assert summary["lockstep"]["ack_timeouts"] == 0 and summary["lockstep"]["repeatable"]
+    assert summary["lockstep"]["ticks"] >= 50
     got = json.loads(dumps_strict(analyze(run_dir / "bag").metrics))
     got.pop("measured")
     assert got["outputs"] == "true plant output"

@@ -31,7 +31,13 @@ Time alignment
 * The run block (:attr:`BagSignals.run`, a :class:`dfls_ros.metrics.RunRecord`) holds the
   truth, the measurements and the controller's periods keyed by stamp, for
   :func:`dfls_ros.metrics.run_metrics`, the function behind ``dfls-bench``'s summary.
-* Malformed messages are counted per topic (``TopicStats.decode_errors``) and skipped.
+* Malformed messages are counted per topic (``TopicStats.decode_errors``) and skipped: the
+  contract's guarded decode (:meth:`BenchInterface.decode_checked`), with the recorder's log
+  time as the receive time for stamp sanity only (never for placing a sample): a stamp more
+  than :data:`MAX_AGE_S` older or :data:`MAX_FUTURE_S` newer than its log time, or more than
+  :data:`MAX_REORDER_S` older than the newest stamp accepted on its topic, is a forged or
+  stale message, as the launcher's monitor judges it at receive time. Log times shuffled or
+  delayed within those bounds analyse the same.
 """
 
 from __future__ import annotations
@@ -47,6 +53,12 @@ import numpy as np
 
 from dfls_ros.interface import BenchInterface, Rejection, load_interface, stamp_to_ns
 from dfls_ros.metrics import TRUTH_FIELDS, PeriodRecord, RunRecord, parse_period
+
+#: stamp sanity against the log time (receive time; sim time: the tick of publication) [s]
+MAX_AGE_S = 5.0
+MAX_FUTURE_S = 0.5
+#: how far a stamp may fall behind the newest accepted on its topic (reordering in transit) [s]
+MAX_REORDER_S = 0.5
 
 __all__ = [
     "AnalysisError",
@@ -424,6 +436,7 @@ def extract_bag(
         times_of: dict[str, list[int]] = {n: [] for n in wanted}
         first_error: dict[str, str] = {}
         cmd_name = itf.topic_of("throttle_cmd").name
+        newest: dict[str, int] = {}
         try:
             for m in reader.messages(wanted):
                 st = stats[m.topic]
@@ -461,9 +474,16 @@ def extract_bag(
                             if u is not None:
                                 commands.append((per[0], u))
                     else:  # the contract's guarded decode, as every subscriber uses it
-                        dec = itf.decode_checked(m.topic, msg)
+                        dec = itf.decode_checked(
+                            m.topic, msg, now_ns=m.log_time_ns,
+                            newest_ns=newest.get(m.topic, -1 << 62) - int(MAX_REORDER_S * 1e9),
+                            max_age_ns=int(MAX_AGE_S * 1e9),
+                            max_future_ns=int(MAX_FUTURE_S * 1e9))
                         if isinstance(dec, Rejection):
                             raise ValueError(f"rejected ({dec.reason}): {dec.detail}")
+                        if dec.stamp_ns is not None:
+                            newest[m.topic] = max(newest.get(m.topic, dec.stamp_ns),
+                                                  dec.stamp_ns)
                         if contract[m.topic].is_trajectory:
                             previews[m.topic].append(Preview(dec.stamp_ns, dec.times,
                                                              dec.values))
