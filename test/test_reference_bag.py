@@ -62,7 +62,9 @@ def test_analysis_of_the_reference_bag_is_its_summary() -> None:
     _close(m, {k: summary[k] for k in m})
     # what the summary has beyond the analysis: the run's own facts, none a bag holds
     assert set(summary) - set(m) <= {"scheduling", "wall_s", "run_dir", "bag", "analysis",
-                                     "figures", "rejections", "analysis_error"}
+                                     "figures", "rejections", "analysis_error",
+                                     "summary_source", "lockstep"}
+    assert summary["summary_source"] == "bag" and summary["lockstep"]["repeatable"]
     assert not {"sensor_to_command_ms", "control_period_jitter_ms"} & set(summary)
     # the measured (force meter, lambda sensor) errors of the same run, pinned
     _close({k: measured[k] for k in ("thrust_rel_err_pct", "afr_rel_err_pct",
