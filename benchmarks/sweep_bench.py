@@ -8,6 +8,9 @@ Campaign: 200 runs of the take-off profile (AMPC, seeds 0..199), batched as dfls
   workers warmed first (their one-off start-up, imports + fan maps, is reported apart);
 - ``overhead_pct``: 1 worker's campaign wall time over ``n x closed_loop_s``, minus 100 %
   (targets: speed-up >= 1.8, overhead <= 5 %);
+- ``in_worker_pct``: the runs' own wall times (measured in the workers) over the campaign's
+  wall time x workers: the share of the workers' time spent in runs, measured in the same
+  period (robust to other load on the machine, unlike the two separate timings above);
 - ``scheduler_ms_per_task``: wall time per no-op task over 400 tasks on the 2-worker cluster.
 
 Prints one strict JSON document; ``--smoke``: 6 runs of 2 s, a few seconds.
@@ -49,10 +52,14 @@ def _on_cluster(campaign, workers: int, out: Path, n_noop: int) -> dict:
         started = time.perf_counter() - t0
         warm = client.run(_warm, campaign)
         summary = run_campaign(campaign, out, client, progress=False)
+        from dfls_ros.sweep.store import read_table
+
+        in_runs = sum(w for w in read_table(out).column("wall_s").to_pylist() if w)
         res = {"cluster_start_s": started, "worker_warmup_s": max(warm.values()),
                "wall_s": summary["wall_s"], "tasks": summary["tasks"],
                "batch_size": summary["batch_size"], "failed": summary["failed"],
-               "ran": summary["ran"]}
+               "ran": summary["ran"],
+               "in_worker_pct": 100.0 * in_runs / (summary["wall_s"] * workers)}
         if n_noop:
             client.gather(client.map(_noop, range(20)))  # warm the path
             t1 = time.perf_counter()

@@ -193,7 +193,8 @@ def test_remote_scheduler_worker_killed(campaign: Path, reference: list[dict]) -
         for i in range(2):
             procs.append(subprocess.Popen(
                 [sys.executable, "-m", "dask", "worker", addr, "--nthreads", "1",
-                 "--no-dashboard", "--name", f"w{i}"], cwd=campaign, env=_env(),
+                 "--no-dashboard", "--name", f"w{i}", "--local-directory",
+                 str(campaign / "scratch")], cwd=campaign, env=_env(),
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
         client = Client(addr, timeout="30s")
         client.wait_for_workers(2, timeout=60)

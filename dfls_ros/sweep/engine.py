@@ -17,6 +17,8 @@ import contextlib
 import logging
 import math
 import os
+import shutil
+import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -43,11 +45,15 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
             client.close()
         return
     n = int(workers or os.cpu_count() or 1)
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
-            Client(cluster) as client:
-        client.wait_for_workers(n, timeout=120)
-        yield client
+    scratch = tempfile.mkdtemp(prefix="dfls-sweep-")  # the workers' scratch space, removed
+    try:
+        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                          dashboard_address=None, silence_logs=logging.ERROR,
+                          local_directory=scratch) as cluster, Client(cluster) as client:
+            client.wait_for_workers(n, timeout=120)
+            yield client
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 def batches(runs: list[dict[str, Any]], size: int) -> list[list[dict[str, Any]]]:
