@@ -788,7 +788,13 @@ def _run_until(monitor, executor, children, data: RunData, duration: float, sim:
         end_ns = (data.profile_start_ns or 0) + int((duration - 0.06) * 1e9)
         t_end = time.monotonic() + 10.0
 
-        while time.monotonic() < t_end and data.newest_sample_ns < end_ns:
+        def behind() -> bool:  # every stream the summary reads has reached the end
+            streams = [max(data.thrust_meas, default=0), max(data.lambda_meas, default=0)]
+            if data.truth:  # the simulated bench's truth (none from a device bench)
+                streams.append(data.truth[-1][0])
+            return min(streams) < end_ns
+
+        while time.monotonic() < t_end and behind():
             executor.spin_once(timeout_sec=0.05)
         t_tail = time.monotonic() + 0.3
         while time.monotonic() < t_tail:

@@ -106,7 +106,9 @@ def test_recorded_live_graph_decodes_with_rosbags_and_matches_metadata(live_bag)
     topic = meta.topic(SENSOR)
     assert topic.offered_qos_profiles[0]['reliability'] == 'best_effort'
     assert meta.topic(LATCHED).offered_qos_profiles[0]['durability'] == 'transient_local'
-    assert meta.custom_data == {'profile': 'paper', 'seed': '11'}
+    # the user's custom data, plus the recorder's loss report (nothing lost here)
+    assert meta.custom_data == {'profile': 'paper', 'seed': '11', 'recorder_lost_messages': '0',
+                                'recorder_lost_by_topic': '{}'}
     r = BagReader(out)
     assert not r.report.damaged
     assert r.run_metadata['git_revision'] and r.run_metadata['profile'] == 'paper'
