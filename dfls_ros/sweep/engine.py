@@ -34,6 +34,7 @@ __all__ = ["batches", "dask_client", "run_campaign"]
 @contextlib.contextmanager
 def dask_client(scheduler: str | None = None, workers: int | None = None) -> Iterator[Any]:
     """A Dask client: on ``scheduler`` (``tcp://host:8786``) or on an embedded LocalCluster."""
+    import dask
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -47,9 +48,10 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
     n = int(workers or os.cpu_count() or 1)
     scratch = tempfile.mkdtemp(prefix="dfls-sweep-")  # the workers' scratch space, removed
     try:
-        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                          dashboard_address=None, silence_logs=logging.ERROR,
-                          local_directory=scratch) as cluster, Client(cluster) as client:
+        with dask.config.set({"temporary-directory": scratch}), \
+                LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                             dashboard_address=None, silence_logs=logging.ERROR,
+                             local_directory=scratch) as cluster, Client(cluster) as client:
             client.wait_for_workers(n, timeout=120)
             yield client
     finally:
