@@ -360,7 +360,9 @@ class _Lockstep:
         seq = info.get('publication_sequence_number') or 0
         if name not in self.owner and st.owner not in self.ledger_tick or st.publishers != 1 \
                 or not seq:
-            self._write(st, data, self.tick, pub, seq)   # not counted by any ledger
+            # not counted by any ledger (or its publisher not known yet): logged at the
+            # newest tick, a resend of an identical payload in that tick recorded once
+            self._place(st, seq, data, pub, self.tick)
             return
         if seq <= self.got[name]:
             self.duplicates += 1                          # delivered twice (never expected)
