@@ -358,8 +358,11 @@ class _Lockstep:
             self._place(st, 0, data, pub, t)
             return
         seq = info.get('publication_sequence_number') or 0
-        if name not in self.owner and st.owner not in self.ledger_tick or st.publishers != 1 \
-                or not seq:
+        # counted unless known not to be: a publisher not yet discovered (no owner, or the
+        # middleware's placeholder name) waits in ``pending`` for its node's ledger
+        other = bool(st.owner) and st.owner not in self.ledger_tick \
+            and not st.owner.startswith('_NODE_NAME_UNKNOWN')
+        if name not in self.owner and other or st.publishers > 1 or not seq:
             # not counted by any ledger (or its publisher not known yet): logged at the
             # newest tick, a resend of an identical payload in that tick recorded once
             self._place(st, seq, data, pub, self.tick)
