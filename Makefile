@@ -22,7 +22,8 @@ bench: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q test
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not integration" test
+	$(BIN)/python -m pytest -q -m integration test
 
 # The edit-test loop: lint + unit tests only (no child processes, no DDS, nothing slow), < 1 min.
 test-fast: $(STAMP)

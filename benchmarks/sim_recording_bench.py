@@ -15,7 +15,7 @@ two CPU hogs (``python -c 'while True: pass'``) run beside them. Reported:
 * wall time of each run's lockstep phase (``wall_s``) and sim_clock's repeated ticks.
 
 Usage: ``python benchmarks/sim_recording_bench.py [--runs N] [--seeds K] [--profile P]
-[--duration S] [--smoke]`` (``--smoke``: two 2 s runs of one seed; numbers mean nothing).
+[--duration S] [--smoke]`` (``--smoke``: two 2 s runs of one seed, no hogs; numbers mean nothing).
 """
 
 from __future__ import annotations
@@ -145,7 +145,7 @@ def main() -> int:
     ap.add_argument("--smoke", action="store_true")
     a = ap.parse_args()
     if a.smoke:
-        a.runs, a.seeds, a.duration, a.profile = 2, 1, 2.0, "hover_hold"
+        a.runs, a.seeds, a.duration, a.profile, a.hogs = 2, 1, 2.0, "hover_hold", 0
     lock = None
     env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
     if a.domain is None:

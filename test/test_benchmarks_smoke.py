@@ -45,19 +45,60 @@ def test_benchmarks_are_found():
     assert {"plant_bench.py", "recorder_bench.py", "graph_bench.py"} <= names, names
 
 
-@pytest.mark.timeout(240)
-@pytest.mark.parametrize("bench", BENCHMARKS, ids=[p.stem for p in BENCHMARKS])
-def test_benchmark_smoke_run_prints_strict_json(bench: Path, ros_env: dict[str, str],
-                                                tmp_path: Path) -> None:
-    env = dict(ros_env, MPLBACKEND="Agg", TMPDIR=str(tmp_path))
-    proc = subprocess.run([sys.executable, str(bench), "--smoke"], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=220)
-    assert proc.returncode == 0, f"{bench.name} exited {proc.returncode}:\n{proc.stderr[-3000:]}"
+@pytest.fixture(scope="module")
+def smoke_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[int, str, str, Path]]:
+    """Every benchmark's ``--smoke`` run, all at once (their numbers are not checked, so the
+    load they put on each other does not matter; one at a time took 73 s, mostly process
+    start-up), each in its own ROS domain and temp directory: {name: (rc, stdout, stderr,
+    dir)}."""
+    from domain_lock import acquire_domain
+
+    runs, locks = {}, []
     try:
-        doc = json.loads(proc.stdout, parse_constant=_reject_constant)
+        for bench in BENCHMARKS:
+            lock = acquire_domain()
+            locks.append(lock)
+            tmp = tmp_path_factory.mktemp(bench.stem)
+            env = dict(os.environ, MPLBACKEND="Agg", TMPDIR=str(tmp), PYTHONUNBUFFERED="1",
+                       ROS_DOMAIN_ID=str(lock.domain_id),
+                       ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+            out, err = open(tmp.parent / f"{bench.stem}.out", "w+"), \
+                open(tmp.parent / f"{bench.stem}.err", "w+")
+            runs[bench.name] = (subprocess.Popen(  # (a --domain benchmark locks its own)
+                [sys.executable, str(bench), "--smoke"], cwd=tmp, env=env, stdout=out,
+                stderr=err), out, err, tmp)
+        done = {}
+        for name, (proc, out, err, tmp) in runs.items():
+            try:
+                rc = proc.wait(timeout=280)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                rc = proc.wait(timeout=10)
+            out.seek(0)
+            err.seek(0)
+            done[name] = (rc, out.read(), err.read(), tmp)
+        return done
+    finally:
+        for proc, out, err, _ in runs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+            out.close()
+            err.close()
+        for lock in locks:
+            lock.release()
+
+
+@pytest.mark.timeout(320)
+@pytest.mark.parametrize("bench", BENCHMARKS, ids=[p.stem for p in BENCHMARKS])
+def test_benchmark_smoke_run_prints_strict_json(bench: Path, smoke_runs) -> None:
+    rc, stdout, stderr, tmp_path = smoke_runs[bench.name]
+    assert rc == 0, f"{bench.name} exited {rc}:\n{stderr[-3000:]}"
+    try:
+        doc = json.loads(stdout, parse_constant=_reject_constant)
     except ValueError as exc:
         pytest.fail(f"{bench.name} did not print one strict JSON document ({exc}):\n"
-                    f"{proc.stdout[-2000:]}")
+                    f"{stdout[-2000:]}")
     assert isinstance(doc, dict) and doc, doc
     assert not _errors(doc), _errors(doc)
     assert not os.listdir(tmp_path), f"{bench.name} left files: {os.listdir(tmp_path)}"
