@@ -454,7 +454,9 @@ def test_driver_lifecycle_transitions(ros_env, probe, sup_config):
     drv = start_driver(ros_env, dport, local, "autostart:=false")
     try:
         def get_state() -> int:
-            return probe.call(GetState, "/bench_driver/get_state").current_state.id
+            # idempotent: retried (a lost first response of a fresh service, the DDS race)
+            return probe.call(GetState, "/bench_driver/get_state", timeout=30.0,
+                              attempts=3).current_state.id
 
         def change(tid: int) -> bool:
             req = ChangeState.Request()
