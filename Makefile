@@ -28,7 +28,7 @@ test: $(STAMP)
 # The edit-test loop: lint + unit tests only (no child processes, no DDS, nothing slow), < 1 min.
 test-fast: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "not integration and not slow" test
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not integration and not slow" test
 
 install: $(STAMP)
 
