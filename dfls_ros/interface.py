@@ -3,9 +3,9 @@
 The only module that knows topic names, message types, fields and units. Nodes, the recorder's
 analysis and a real bench driver go through :class:`BenchInterface`:
 
-* :meth:`BenchInterface.encode` / :meth:`BenchInterface.decode`: signals (SI floats, by the
-  names in the contract) <-> a message of the contract's type, using the field paths
-  (``velocity[0]``, ``wrench.force.z``, ``data[1]``) of the file;
+* :meth:`BenchInterface.encode`: signals (SI floats, by the names in the contract) -> a
+  message of the contract's type, using the field paths (``velocity[0]``, ``wrench.force.z``,
+  ``data[1]``) of the file; the way back is only the guarded decode below;
 * :meth:`BenchInterface.encode_trajectory` / :meth:`BenchInterface.decode_trajectory`: the
   preview topics (``trajectory_msgs/JointTrajectory``, one point per future time);
 * :meth:`BenchInterface.decode_checked`: the guarded decode every subscriber uses (a
@@ -249,21 +249,6 @@ class BenchInterface:
         for field, arr in arrays.items():
             setattr(msg, field, arr)
         return msg
-
-    def decode(self, name: str, msg: Any) -> dict[str, float]:
-        """Signals of topic ``name`` from a message (InterfaceError if a field is absent)."""
-        topic = self.topic(name)
-        out = {}
-        for sig in topic.signals:
-            obj = msg
-            for field, idx in _parse_path(sig.field):
-                obj = getattr(obj, field)
-                if idx is not None:
-                    if idx >= len(obj):
-                        raise InterfaceError(f"{name}: field {sig.field} missing in message")
-                    obj = obj[idx]
-            out[sig.name] = float(obj)
-        return out
 
     def decode_checked(self, name: str, msg: Any, now_ns: int | None = None,
                        newest_ns: int | None = None, max_age_ns: int | None = None,

@@ -793,7 +793,7 @@ def test_driver_messages_follow_the_contract():
     got = {}
     for topic, msg in msgs.items():
         assert isinstance(msg, bi.msg_type(topic))
-        got.update(bi.decode(topic, msg))
+        got.update(bi.decode_checked(topic, msg).signals)
     assert got == {"engine_speed": 612.5, "engine_torque": 41.25, "lambda": 0.82,
                    "thrust": 784.5, "manifold_pressure": 65000.0, "throttle_actual": 0.355,
                    "fuel_flow_actual": 0.0031}
