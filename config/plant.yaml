@@ -2,6 +2,9 @@
 # Every parameter: value, unit, one-line meaning. SI units. Paper: section 2, eqs. (1)-(7).
 # Calibration notes: docs/plant.md. Override any value with `load_plant_params(overrides=...)`
 # or a YAML file of the same shape holding only the keys to change (`--plant-params FILE`).
+# The last four groups (weather, wear, actuator_error, sensor_error) are the drift and faults of
+# a real bench, neutral here; a scenario file (config/scenarios/) may also move them during a
+# run with a `schedule` (dfls_ros/plant/drift.py, docs/plant.md "Drift and scenarios").
 
 ambient:
   p_amb: {value: 101325.0, unit: Pa, meaning: ambient (upstream of throttle) pressure}
@@ -85,3 +88,25 @@ actuators:
 
 integration:
   h_max: {value: 0.0033, unit: s, meaning: "largest internal step (RK4 for the slow states, exponential Euler for the manifold, Strang splitting)"}
+
+# -- drift and faults of a real bench (neutral: the nominal plant); may follow a schedule ----
+weather:
+  p_amb_factor: {value: 1.0, unit: "1", meaning: "ambient pressure / ambient.p_amb (weather, altitude); acts on the engine's intake and the fan's air density"}
+  T_amb_offset: {value: 0.0, unit: K, meaning: "ambient temperature - ambient.T_amb; warms the intake (T_amb and T_m) and thins the fan's air (rho ~ p / T)"}
+
+wear:
+  eta_factor: {value: 1.0, unit: "1", meaning: "indicated thermal efficiency / nominal (ring and cylinder wear, deposits, spark)"}
+  friction_factor: {value: 1.0, unit: "1", meaning: "friction mean effective pressure (fmep_0, fmep_2) / nominal (bearings, piston)"}
+  delivery_factor: {value: 1.0, unit: "1", meaning: "delivery ratio eta_del / nominal (crankcase compression: seals, reed valves)"}
+
+actuator_error:
+  injector_gain: {value: 1.0, unit: "1", meaning: "fuel injected / fuel commanded (injector flow drift); the ECU reports the command"}
+  injector_offset: {value: 0.0, unit: kg/s, meaning: "fuel injected - gain x commanded (dead-time error), injected fuel >= 0"}
+  throttle_offset: {value: 0.0, unit: "%", meaning: "throttle plate - commanded TPS (linkage or TPS calibration), plate in [0, 100] %"}
+  throttle_tau: {value: 0.0, unit: s, meaning: "first-order lag of the throttle plate behind the command (0 = none)"}
+
+sensor_error:
+  thrust_gain: {value: 1.0, unit: "1", meaning: "force meter reading / true thrust (load-cell calibration)"}
+  thrust_bias: {value: 0.0, unit: N, meaning: "force meter reading at zero thrust (zero drift)"}
+  lambda_gain: {value: 1.0, unit: "1", meaning: "lambda sensor reading / true lambda (sensor ageing)"}
+  lambda_bias: {value: 0.0, unit: "1", meaning: "lambda sensor offset (reading - gain x true lambda)"}

@@ -20,7 +20,12 @@ The plant starts at the equilibrium whose thrust and lambda equal the profile's 
 disturbances: ``thrust_output`` adds a force to the true thrust (what the force meter and the
 metrics see), ``plant_param`` swaps in a plant with that parameter changed, state carried over.
 ``--plant-params`` changes the simulated plant only: the controller keeps its trained model and
-its nominal fan/plant parameters (a model-mismatch test).
+its nominal fan/plant parameters (a model-mismatch test). It takes an override file or a
+scenario (a file, or a name of ``config/scenarios``: drift and faults, possibly scheduled during
+the run, :mod:`dfls_ros.plant.drift`). The scenario clock is the profile's (t = 0 at its start).
+With sensor errors (force meter, lambda sensor) the controller gets the erroneous reading and
+the metrics stay on the true output; ``metrics["measured_view"]`` then holds the errors of the
+noise-free reading against the reference (what the controller tracks).
 """
 
 from __future__ import annotations
@@ -74,7 +79,12 @@ class SimResult:
 def _load_overrides(plant_params: str | Path | dict | None) -> dict | None:
     if plant_params is None or isinstance(plant_params, dict):
         return plant_params
-    data = yaml.safe_load(Path(plant_params).read_text()) or {}
+    from dfls_ros.plant import load_plant_params
+    from dfls_ros.plant.drift import resolve_scenario
+
+    path = resolve_scenario(plant_params)
+    load_plant_params(overrides=path)  # validated here, so that errors name the file
+    data = yaml.safe_load(path.read_text()) or {}
     if not isinstance(data, dict):
         raise ValueError(f"{plant_params}: plant parameter overrides must be a mapping")
     return data
@@ -84,7 +94,7 @@ def _with_param(overrides: dict | None, dotted: str, value: float) -> dict:
     group, _, key = dotted.partition(".")
     if not key:
         raise ValueError(f"plant_param disturbance name must be 'group.key', got {dotted!r}")
-    out = {g: dict(v) for g, v in (overrides or {}).items()}
+    out = {g: dict(v) if isinstance(v, dict) else v for g, v in (overrides or {}).items()}
     out.setdefault(group, {})[key] = value
     return out
 
@@ -139,6 +149,7 @@ def run_closed_loop(
         def plant_factory(ov: dict | None) -> Any:
             return DFLSPlant(load_plant_params(overrides=ov))
     plant = plant_factory(overrides)
+    plant.t = 0.0  # a kept plant (dfls-sweep): the trim below sees the scenario's start
     thrust0, lam0 = prof.value(0.0)
     u0 = steady_state_inputs(plant, thrust0, lam0)
     out = plant.reset(tuple(u0))
@@ -159,11 +170,14 @@ def run_closed_loop(
     n2 = cfg.mpc.n2
     needs_state = getattr(ctl, "needs_plant_state", False)
     params_active: dict[str, float] = {}
+    drifting = getattr(plant, "drift", None) is not None
+    sensor_error = drifting and plant.drift.has_sensor_error
 
     t = np.arange(n_steps) * dt
     ref = prof.values(t)
     y = np.full((n_steps, 2), np.nan)
     ym = np.full((n_steps, 2), np.nan)
+    yr = np.full((n_steps, 2), np.nan)  # noise-free sensor readings (with sensor errors)
     u = np.full((n_steps, 2), np.nan)
     eng = np.full((n_steps, 2), np.nan)
     step_s = np.full(n_steps, np.nan)
@@ -182,7 +196,12 @@ def run_closed_loop(
                 params_active[d.name] = d.value
         d_thrust = prof.disturbance_value("thrust_output", tk) or 0.0
         true_y = np.array([out.thrust + d_thrust, out.lambda_])
-        noisy = true_y + sigma * rng.standard_normal(2)
+        if drifting:  # the sensors' view of the truth (force meter, lambda sensor errors)
+            read_y = np.array(plant.measure(float(true_y[0]), float(true_y[1])))
+            yr[k] = read_y
+            noisy = read_y + sigma * rng.standard_normal(2)
+        else:
+            noisy = true_y + sigma * rng.standard_normal(2)
         meas = {"engine_torque": out.engine_torque, "engine_speed": out.engine_speed,
                 "lambda_": noisy[1], "thrust": noisy[0]}
         if extra_noise:
@@ -206,6 +225,10 @@ def run_closed_loop(
     from dfls_ros.metrics import percentiles_ms
 
     metrics["step_cpu_ms"] = percentiles_ms(step_cpu)
+    if sensor_error:  # item 3 of issue 12: what the controller tracks, against the reference
+        seen = tracking_metrics(t, ref, yr, u)
+        metrics["measured_view"] = {k: seen[k] for k in (
+            "thrust_rel_err_pct", "afr_rel_err_pct", "thrust_rmse_kgf", "afr_rmse") if k in seen}
     metrics.update(profile=prof.name, controller=controller, seed=int(seed),
                    duration_s=T_end, controller_stats=stats)
     return SimResult(prof.name, controller, int(seed), t, ref, y, ym, u, eng, step_s, step_cpu,
@@ -285,7 +308,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="[s], default the profile's")
     ap.add_argument("--json", default=None, help="write the metrics JSON here ('-' = stdout)")
     ap.add_argument("--plant-params", default=None,
-                    help="YAML of plant parameter overrides (simulated plant only)")
+                    help="YAML of plant parameter overrides or a scenario (file, or a name of "
+                         "config/scenarios) of the simulated plant only")
+    ap.add_argument("--list-scenarios", action="store_true",
+                    help="list the scenarios of config/scenarios with their descriptions")
     ap.add_argument("--ampc-config", default=None, help="AMPC settings (default config/ampc.yaml)")
     ap.add_argument("--plot", default=None, help="write a figure (PNG) here")
     ap.add_argument("--no-noise", action="store_true", help="noise-free measurements")
@@ -294,6 +320,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--noise-torque", type=float, default=0.0,
                     help="extra sensor noise std on the engine torque [N.m] (default 0)")
     a = ap.parse_args(argv)
+    if a.list_scenarios:
+        from dfls_ros.plant.drift import list_scenarios, resolve_scenario, scenario_description
+
+        for name in list_scenarios():
+            print(f"{name:28s} {scenario_description(resolve_scenario(name))}")
+        return 0
     from dfls_ros.control.ampc import load_ampc_config
 
     try:

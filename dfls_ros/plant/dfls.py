@@ -9,6 +9,12 @@ ducted-fan thrust at the fan speed (eqs. 4, 7).
 State ``x = [p_m, m_ff, m_d1, m_d2, m_d3, omega]`` (Pa, kg, kg/s x3, rad/s); inputs held
 constant over a call to :meth:`DFLSPlant.step` (zero-order hold, as a real actuator between
 commands); fixed-step RK4 with substeps of at most ``integration.h_max``.
+
+Drift and faults (:mod:`dfls_ros.plant.drift`; the groups ``weather``, ``wear``,
+``actuator_error``, ``sensor_error`` of the parameters, with their optional ``schedule``) are
+evaluated at the start of each :meth:`DFLSPlant.step` at the scenario time ``t -
+scenario_t0`` and held over the step. With all of them neutral and no schedule the plant runs
+the exact code path of the nominal model (no drift evaluation at all).
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.optimize import brentq
 
+from dfls_ros.plant.drift import NEUTRAL, DriftValues
 from dfls_ros.plant.engine import TwoStrokeMVEM
 from dfls_ros.plant.fan import DuctedFan
 from dfls_ros.plant.params import PlantParams, load_plant_params
@@ -41,11 +48,13 @@ class PlantOutput:
     thrust: float             # N, ducted fan thrust T_DF, eq. (7)
     manifold_pressure: float  # Pa
     air_flow: float           # kg/s, delivered air m_as
-    fuel_flow: float          # kg/s, injection actually applied (after clamp)
-    throttle: float           # %, TPS actually applied (after clamp)
+    fuel_flow: float          # kg/s, injection command accepted (after clamp; ECU's view)
+    throttle: float           # %, TPS command accepted (after clamp; ECU's view)
     fan_speed: float          # rad/s
     fuel_film: float          # kg, wall-film mass
     clamped: bool             # the requested input was outside the actuator limits
+    fuel_injected: float = math.nan  # kg/s, fuel really injected (actuator_error drift)
+    throttle_plate: float = math.nan  # %, real throttle plate position (offset and lag)
 
     @property
     def brake_power(self) -> float:
@@ -85,6 +94,53 @@ class DFLSPlant:
         self._u = (a.tps_min, a.fuel_min)
         self._clamped = False
         self._fuel_cache: dict[float, tuple[tuple, ...]] = {}
+        # drift: None = the nominal plant (no drift code runs at all)
+        sched = p.drift_schedule()
+        self.drift = None if sched.neutral else sched
+        self.scenario_t0 = 0.0  # plant time at which the scenario clock starts [s]
+        self._rho_f = 1.0  # fan air density / nominal
+        self._dv = NEUTRAL  # drift values applied to the model
+        self._plate: float | None = None  # throttle plate [%] (None: settled at its target)
+        self._u_true = self._u
+
+    # -- drift ---------------------------------------------------------------------------
+    def drift_values(self, t: float | None = None) -> DriftValues:
+        """Drift parameters in force at plant time t (default: now)."""
+        if self.drift is None:
+            return NEUTRAL
+        return self.drift.at((self.t if t is None else t) - self.scenario_t0)
+
+    def _sync_drift(self) -> DriftValues:
+        """Apply the drift in force now to the model (engine constants, fan density)."""
+        dv = self.drift_values()
+        if dv != self._dv:
+            self.engine.set_drift(dv.p_amb_factor, dv.T_amb_offset, dv.eta_factor,
+                                  dv.friction_factor, dv.delivery_factor)
+            self._rho_f = dv.density_factor(self.params.ambient.T_amb)
+            self._dv = dv
+        return dv
+
+    def _true_input(self, u: tuple[float, float]) -> tuple[float, float]:
+        """(plate target %, injected fuel kg/s) the actuators make of the accepted command."""
+        dv = self._dv
+        if dv is NEUTRAL:
+            return u
+        plate = min(max(u[0] + dv.throttle_offset, 0.0), 100.0)
+        return plate, max(dv.injector_gain * u[1] + dv.injector_offset, 0.0)
+
+    def _command_for(self, plate: float, fuel: float) -> tuple[float, float]:
+        """Inverse of :meth:`_true_input` (unclamped)."""
+        dv = self._dv
+        if dv is NEUTRAL:
+            return plate, fuel
+        return plate - dv.throttle_offset, (fuel - dv.injector_offset) / dv.injector_gain
+
+    def measure(self, thrust: float, lam: float) -> tuple[float, float]:
+        """What the force meter and the lambda sensor read now (no noise) for true values."""
+        if self.drift is None:
+            return thrust, lam
+        dv = self.drift_values()
+        return dv.measured_thrust(thrust), dv.measured_lambda(lam)
 
     # -- inputs --------------------------------------------------------------------------
     def clamp(self, u: Sequence[float]) -> tuple[tuple[float, float], bool]:
@@ -115,7 +171,7 @@ class DFLSPlant:
         evaporation = m_ff / e.tau_film
         m_fc = (1.0 - e.x_film) * fuel + evaporation
         rate = e.delay_rate
-        p_load = self.fan.power_at_speed(omega / self._gear)
+        p_load = self.fan.power_at_speed(omega / self._gear) * self._rho_f
         domega = (p_ind - p_fric - p_load) / (self._inertia * w)  # eq. (1)
         if omega <= self._omega_min and domega < 0.0:
             domega = 0.0  # stalled: the model does not run the engine backwards
@@ -142,7 +198,7 @@ class DFLSPlant:
         """domega/dt [rad/s^2] of eq. (1) for the coupled shaft."""
         w = omega if omega > self._omega_min else self._omega_min
         _, _, p_ind, p_fric = self.engine.shaft_terms(p_m, m_fd, w)
-        domega = (p_ind - p_fric - self.fan.power_at_speed(omega / self._gear)) / (
+        domega = (p_ind - p_fric - self.fan.power_at_speed(omega / self._gear) * self._rho_f) / (
             self._inertia * w)
         return 0.0 if omega <= self._omega_min and domega < 0.0 else domega
 
@@ -172,12 +228,15 @@ class DFLSPlant:
             self._fuel_cache[h] = cached
         return cached
 
-    def _integrate(self, x: list[float], area: float, fuel: float, dt: float) -> list[float]:
+    def _integrate(self, x: list[float], area: float, fuel: float, dt: float,
+                   plate: tuple[float, float, float] | None = None) -> list[float]:
         """Advance the state dt seconds with the inputs held.
 
         Per substep h (Strang splitting): manifold half step (exponential Euler), then the
         fuel path exactly (linear) and the shaft speed by RK4 using the exact fuel path at the
-        RK4 stage times, then the second manifold half step.
+        RK4 stage times, then the second manifold half step. ``plate = (start %, target %,
+        tau s)``: a throttle lag, the plate's exact first-order path evaluated at the middle
+        of each manifold half step (``area`` is then unused).
         """
         n_sub = max(1, math.ceil(dt / self._h_max - 1e-9))
         h = dt / n_sub
@@ -185,10 +244,14 @@ class DFLSPlant:
         z0, z1, z2, z3 = x[1:5]
         p_m, omega = x[0], x[5]
         accel = self._shaft_accel
+        e_area = self.engine.throttle_area
         r3 = e_half[3]
         q0, q1, q2, q3 = e_full
         gh3, (g0, g1, g2, g3) = g_half[3] * fuel, g_full
-        for _ in range(n_sub):
+        for i in range(n_sub):
+            if plate is not None:
+                p0, target, tau = plate
+                area = e_area(target + (p0 - target) * math.exp(-(i + 0.25) * h / tau))
             p_m = self._manifold_step(p_m, area, omega, 0.5 * h)
             d3_0 = z3
             d3_half = r3[0] * z0 + r3[1] * z1 + r3[2] * z2 + r3[3] * z3 + gh3
@@ -206,18 +269,22 @@ class DFLSPlant:
             omega += h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
             if omega < self._omega_min:
                 omega = self._omega_min
+            if plate is not None:
+                area = e_area(target + (p0 - target) * math.exp(-(i + 0.75) * h / tau))
             p_m = self._manifold_step(p_m, area, omega, 0.5 * h)
         return [p_m, z0, z1, z2, z3, omega]
 
-    def _output(self, x: Sequence[float], u: tuple[float, float], clamped: bool) -> PlantOutput:
+    def _output(self, x: Sequence[float], u: tuple[float, float], clamped: bool,
+                u_true: tuple[float, float] | None = None) -> PlantOutput:
         p_m, omega = x[0], x[5]
+        plate, fuel_in = u if u_true is None else u_true
         w, m_as, lam, p_ind, p_fric = self._powers(p_m, x[4], omega)
         return PlantOutput(
             t=self.t,
             engine_speed=omega,
             engine_torque=(p_ind - p_fric) / w,  # eq. (2)
             lambda_=lam,
-            thrust=self.fan.thrust_at_speed(omega / self._gear),
+            thrust=self.fan.thrust_at_speed(omega / self._gear) * self._rho_f,
             manifold_pressure=p_m,
             air_flow=m_as,
             fuel_flow=u[1],
@@ -225,6 +292,8 @@ class DFLSPlant:
             fan_speed=omega / self._gear,
             fuel_film=x[1],
             clamped=clamped,
+            fuel_injected=fuel_in,
+            throttle_plate=plate,
         )
 
     # -- public API ----------------------------------------------------------------------
@@ -233,15 +302,30 @@ class DFLSPlant:
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"plant step dt must be a positive finite time, got {dt!r}")
         (tps, fuel), clamped = self.clamp(u)
-        self._x = self._integrate(self._x, self.engine.throttle_area(tps), fuel, dt)
+        if self.drift is None:
+            self._x = self._integrate(self._x, self.engine.throttle_area(tps), fuel, dt)
+            self._u_true = (tps, fuel)
+        else:
+            dv = self._sync_drift()
+            target, fuel_in = self._true_input((tps, fuel))
+            p0 = target if self._plate is None else self._plate
+            if dv.throttle_tau > 0.0 and p0 != target:
+                self._x = self._integrate(self._x, 0.0, fuel_in, dt,
+                                          plate=(p0, target, dv.throttle_tau))
+                self._plate = target + (p0 - target) * math.exp(-dt / dv.throttle_tau)
+            else:
+                self._x = self._integrate(self._x, self.engine.throttle_area(target), fuel_in,
+                                          dt)
+                self._plate = target
+            self._u_true = (self._plate, fuel_in)
         self._u = (tps, fuel)
         self._clamped = clamped
         self.t += dt
-        return self._output(self._x, self._u, clamped)
+        return self._output(self._x, self._u, clamped, self._u_true)
 
     def output(self) -> PlantOutput:
         """Outputs at the current state and last applied input (no time advance)."""
-        return self._output(self._x, self._u, self._clamped)
+        return self._output(self._x, self._u, self._clamped, self._u_true)
 
     def _manifold_equilibrium(self, area: float, omega: float) -> float:
         """p_m [Pa] where throttle flow equals the engine's delivered air at speed omega."""
@@ -253,6 +337,7 @@ class DFLSPlant:
         return brentq(balance, 1.0, e.p_amb, xtol=1e-7, rtol=1e-13)
 
     def _equilibrium_state(self, u: tuple[float, float]) -> list[float]:
+        """Equilibrium state at the true (plate %, injected fuel) input u."""
         tps, fuel = u
         p = self.params
         area = self.engine.throttle_area(tps)
@@ -281,24 +366,31 @@ class DFLSPlant:
     def steady_state(self, u: Sequence[float]) -> PlantOutput:
         """Equilibrium outputs for constant input u (no change to the plant's state)."""
         (tps, fuel), clamped = self.clamp(u)
-        x = self._equilibrium_state((tps, fuel))
-        return self._output(x, (tps, fuel), clamped)
+        if self.drift is not None:
+            self._sync_drift()
+        u_true = self._true_input((tps, fuel))
+        x = self._equilibrium_state(u_true)
+        return self._output(x, (tps, fuel), clamped, u_true)
 
     def operating_point(self, thrust: float, lam: float) -> tuple[float, float]:
         """Inputs (TPS %, fuel kg/s) whose equilibrium gives ``thrust`` [N] at ``lam``.
 
         Inverse of :meth:`steady_state`: the fan fixes the speed for the thrust, lambda fixes
         fuel per air, and the power balance fixes the manifold pressure, hence the throttle
-        area. Raises ValueError if the point is outside the actuator box.
+        area. With actuator errors in force, the command whose true input that is. Raises
+        ValueError if the point is outside the actuator box.
         """
         if not (math.isfinite(thrust) and math.isfinite(lam) and thrust > 0.0 and lam > 0.0):
             raise ValueError(f"operating point needs finite thrust > 0 and lambda > 0, "
                              f"got {thrust!r}, {lam!r}")
         e, fan = self.engine, self.fan
         top = 5.0 * float(fan.speed_grid[-1])
-        fan_speed = brentq(lambda w: fan.thrust_at_speed(w) - thrust, 1.0, top)
+        if self.drift is not None:
+            self._sync_drift()
+        rho_f = self._rho_f
+        fan_speed = brentq(lambda w: fan.thrust_at_speed(w) * rho_f - thrust, 1.0, top)
         omega = fan_speed * self._gear
-        p_load = fan.power_at_speed(fan_speed)
+        p_load = fan.power_at_speed(fan_speed) * rho_f
 
         def net(p_m: float) -> float:
             air = e.delivered_air(p_m, omega)
@@ -321,6 +413,7 @@ class DFLSPlant:
             raise ValueError(f"thrust {thrust:.1f} N at lambda {lam:.3f} needs a throttle area "
                              "outside the throttle's range")
         tps = e.tps_closed + (100.0 - e.tps_closed) * math.acos(1.0 - opening) / (0.5 * math.pi)
+        tps, fuel = self._command_for(tps, fuel)
         (tps_c, fuel_c), clamped = self.clamp((tps, fuel))
         if clamped:
             raise ValueError(f"thrust {thrust:.1f} N at lambda {lam:.3f} needs TPS {tps:.1f} % "
@@ -330,14 +423,21 @@ class DFLSPlant:
     def reset(self, u: Sequence[float] | None = None, t: float = 0.0) -> PlantOutput:
         """Put the plant at the equilibrium of u (default: idle, minimum inputs); time = t."""
         (tps, fuel), clamped = self.clamp(u if u is not None else self.u_min)
-        self._x = self._equilibrium_state((tps, fuel))
+        self.t = t
+        if self.drift is not None:
+            self._sync_drift()
+        self._u_true = self._true_input((tps, fuel))
+        self._plate = None  # settled
+        self._x = self._equilibrium_state(self._u_true)
         self._u = (tps, fuel)
         self._clamped = clamped
-        self.t = t
         return self.output()
 
     def get_state(self) -> np.ndarray:
-        """Copy of the state vector (see :data:`STATE_NAMES`), plus time and last input."""
+        """Copy of the state vector (see :data:`STATE_NAMES`), plus time and last input.
+
+        The throttle plate of a lagging throttle is not in it: a restored snapshot has the
+        plate settled at its target."""
         return np.array([*self._x, self.t, *self._u], dtype=float)
 
     def set_state(self, snapshot: np.ndarray) -> None:
@@ -348,3 +448,7 @@ class DFLSPlant:
         self._x = [float(v) for v in snap[: len(STATE_NAMES)]]
         self.t = float(snap[len(STATE_NAMES)])
         self._u = (float(snap[-2]), float(snap[-1]))
+        self._plate = None
+        if self.drift is not None:
+            self._sync_drift()
+        self._u_true = self._true_input(self._u)

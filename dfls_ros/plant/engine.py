@@ -76,6 +76,28 @@ class TwoStrokeMVEM:
         x_best = (-a1 - math.sqrt(a1 * a1 - 4.0 * a2 * a0)) / (2.0 * a2)
         self.lambda_best = x_best
         self.lambda_norm = x_best * (1.0 - k * (x_best - lp) ** 2)
+        self._nominal = (amb.p_amb, amb.T_amb, man.T_m, amb.R_air, thr.c_discharge, man.V_m,
+                         sc.eta_del, sc.V_d, cmb.eta_max, fr.fmep_0, fr.fmep_2)
+
+    def set_drift(self, p_amb_factor: float = 1.0, T_amb_offset: float = 0.0,
+                  eta_factor: float = 1.0, friction_factor: float = 1.0,
+                  delivery_factor: float = 1.0) -> None:
+        """Weather and wear relative to the parameters the model was built with.
+
+        The ambient pressure scales by ``p_amb_factor``; the ambient and manifold temperatures
+        shift by ``T_amb_offset`` (the intake air is the ambient air); the indicated
+        efficiency, the friction mean effective pressure and the delivery ratio scale by their
+        factors. All neutral: the constants of ``__init__`` exactly.
+        """
+        p0, t0, tm0, r, c_d, v_m, eta_del, v_d, eta_max, fmep_0, fmep_2 = self._nominal
+        p_amb, t_amb, t_m = p0 * p_amb_factor, t0 + T_amb_offset, tm0 + T_amb_offset
+        self.p_amb = p_amb
+        self.flow_coeff = c_d * p_amb / math.sqrt(r * t_amb)
+        self.k_manifold = r * t_m / v_m
+        self.k_port = eta_del * delivery_factor * v_d / (TWO_PI * r * t_m)
+        self.rho_amb_vd = p_amb / (r * t_amb) * v_d / TWO_PI
+        self.eta_max = eta_max * eta_factor
+        self.fmep_0, self.fmep_2 = fmep_0 * friction_factor, fmep_2 * friction_factor
 
     # -- unit 1: intake manifold ---------------------------------------------------------
     def _psi_isentropic(self, pr: float) -> float:

@@ -2,7 +2,9 @@
 
 The default YAML file is the schema: every parameter has a ``value``, a ``unit`` and a
 ``meaning``; an override (dict or YAML file of the same nesting) may change values of existing
-keys only, so a typo fails loudly instead of being ignored.
+keys only, so a typo fails loudly instead of being ignored. An override given as a mapping
+(``{value: 0.9, unit: "1"}``) must carry the schema's unit. A scenario file is an override file
+with the optional top-level ``description`` and ``schedule`` (:mod:`dfls_ros.plant.drift`).
 """
 
 from __future__ import annotations
@@ -16,6 +18,15 @@ from typing import Any
 import yaml
 
 from dfls_ros.paths import config_file
+from dfls_ros.plant.drift import (
+    DRIFT_GROUPS,
+    SCENARIO_KEYS,
+    DriftEvent,
+    DriftSchedule,
+    DriftValues,
+    check_range,
+    parse_schedule,
+)
 
 DEFAULT_FILE = "plant.yaml"
 
@@ -49,8 +60,11 @@ class Section:
 class PlantParams:
     """All plant parameters, one :class:`Section` per YAML group (``params.fan.R_tip``)."""
 
-    def __init__(self, tree: Mapping[str, Mapping[str, Mapping[str, Any]]], source: str) -> None:
+    def __init__(self, tree: Mapping[str, Mapping[str, Mapping[str, Any]]], source: str,
+                 schedule: tuple[DriftEvent, ...] = (), description: str = "") -> None:
         self.source = source
+        self.schedule = tuple(schedule)
+        self.description = description
         self._sections: dict[str, Section] = {}
         for sec_name, entries in tree.items():
             values = {k: float(v["value"]) for k, v in entries.items()}
@@ -68,6 +82,12 @@ class PlantParams:
         """Plain nested {group: {name: value}} (for metadata and hashing)."""
         return {name: sec.as_dict() for name, sec in self._sections.items()}
 
+    def drift_schedule(self) -> DriftSchedule:
+        """The drift parameters over scenario time (static values + ``schedule``)."""
+        vals = {k: getattr(self, g).as_dict()[k] for g, keys in DRIFT_GROUPS.items()
+                for k in keys if g in self._sections}
+        return DriftSchedule(DriftValues(**vals), self.schedule)
+
 
 def _read_yaml(path: Path) -> Any:
     try:
@@ -81,15 +101,30 @@ def _read_yaml(path: Path) -> Any:
 
 def _apply_overrides(tree: dict, overrides: Mapping[str, Any], origin: str) -> None:
     for group, entries in overrides.items():
+        if group in SCENARIO_KEYS:
+            continue
         if group not in tree:
-            raise ValueError(f"{origin}: unknown plant parameter group '{group}'")
+            raise ValueError(f"{origin}: unknown plant parameter group '{group}' (known: "
+                             f"{', '.join(tree)}; scenario keys: {', '.join(SCENARIO_KEYS)})")
         if not isinstance(entries, Mapping):
             raise ValueError(f"{origin}: group '{group}' must be a mapping of parameters")
         for key, val in entries.items():
             if key not in tree[group]:
-                raise ValueError(f"{origin}: unknown plant parameter '{group}.{key}'")
+                raise ValueError(f"{origin}: unknown plant parameter '{group}.{key}' (known: "
+                                 f"{', '.join(tree[group])})")
             if isinstance(val, Mapping):
-                val = val.get("value")
+                extra = set(val) - {"value", "unit", "meaning"}
+                if extra or "value" not in val:
+                    raise ValueError(f"{origin}: '{group}.{key}' as a mapping needs 'value' "
+                                     f"(and optionally unit, meaning), got keys {sorted(val)}")
+                unit = tree[group][key].get("unit")
+                if "unit" in val and str(val["unit"]) != str(unit):
+                    raise ValueError(f"{origin}: '{group}.{key}' is in {unit!r}, the override "
+                                     f"says {val['unit']!r}")
+                val = val["value"]
+            elif isinstance(val, (list, tuple)):
+                raise ValueError(f"{origin}: '{group}.{key}' = {val!r} must be one number "
+                                 f"in {tree[group][key].get('unit')!r}")
             tree[group][key]["value"] = val
 
 
@@ -136,6 +171,9 @@ def load_plant_params(
     tree = _read_yaml(base)
     _validate(tree, str(base))
     source = str(base)
+    schedule: tuple[DriftEvent, ...] = ()
+    description = ""
+    origin = source
     if overrides is not None:
         if isinstance(overrides, (str, Path)):
             origin = str(overrides)
@@ -148,9 +186,17 @@ def load_plant_params(
             origin, over = "overrides", overrides
         _apply_overrides(tree, over, origin)
         _validate(tree, origin)
+        schedule = parse_schedule(over.get("schedule"), origin)
+        desc = over.get("description", "")
+        if not isinstance(desc, str):
+            raise ValueError(f"{origin}: 'description' must be a text, got {desc!r}")
+        description = desc.strip()
         source += f" + {origin}"
-    params = PlantParams(tree, source)
-    check_physical(params)
+    params = PlantParams(tree, source, schedule, description)
+    try:
+        check_physical(params)
+    except ValueError as exc:
+        raise ValueError(f"{origin}: {exc}") from None
     return params
 
 
@@ -178,3 +224,6 @@ def check_physical(p: PlantParams) -> None:
         raise ValueError("actuator limits need 0 < fuel_min < fuel_max")
     if p.ambient.gamma <= 1.0:
         raise ValueError("plant parameter 'ambient.gamma' must be > 1")
+    for group, keys in DRIFT_GROUPS.items():
+        for key in keys:
+            check_range(key, getattr(getattr(p, group), key), f"plant parameter '{group}.{key}'")
