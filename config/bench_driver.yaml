@@ -13,3 +13,7 @@ bench_driver:
     request_retries: 2          # extra attempts when no ACK arrives
     diagnostics_period: 1.0     # s, /diagnostics publication period (steady clock)
     autostart: true             # configure + activate at start (false: wait for a lifecycle manager)
+    key_file: ""                # link key file ('<id> <hex>' lines, mode 0600, docs/bench_protocol.md); "" = none:
+                                #   arming and set-points refused (dfls-bench --bench device makes one per run)
+    insecure_loopback: false    # without key_file: arm and forward anyway (loopback addresses only)
+    handshake_interval: 1.0     # s: new session handshake after this long without a valid frame (and retry period)

@@ -375,6 +375,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--driver-port", type=int, default=0,
                     help="--bench device: bench_driver's UDP port for telemetry (default: a "
                          "free port)")
+    ap.add_argument("--link-proxy", default=None, metavar="DRIVER_SIDE:DEVICE_SIDE",
+                    help="--bench device, tests: route the link through a proxy on loopback "
+                         "(test/fault_proxy.py): the driver sends to port DRIVER_SIDE, the "
+                         "device to port DEVICE_SIDE; the proxy forwards to --device-port and "
+                         "--driver-port")
+    ap.add_argument("--no-sensor-noise", action="store_true",
+                    help="--bench device: the emulated electronics add no sensor noise "
+                         "(measured = true output, so tracking is scored on the plant)")
     ap.add_argument("--startup-timeout", type=float, default=60.0,
                     help="wall-clock bound on the graph coming up [s]")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -543,6 +551,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         order = {"sim_clock": 0, "ampc_controller": 1, "mcap_recorder": 3}
         for child in sorted(children, key=lambda c: order.get(c.name, 2)):
             stop_child(child)
+        (run_dir / LINK_KEY_FILE).unlink(missing_ok=True)  # --bench device: the run's key
         executor.shutdown()
         monitor.destroy_node()
         rclpy.try_shutdown()
@@ -702,24 +711,46 @@ def _start_device(args, env, run_dir: Path, plant_file: str, pdir: Path, u0) -> 
             "ros__parameters"]
 
     eng, fan = sensor_noise("engine_sim"), sensor_noise("fan_sim")
-    device = [sys.executable, "-m", "dfls_ros.drivers.bench_device", "--seed", str(args.seed),
-              "--noise-thrust", str(fan["noise_thrust_n"]),
-              "--noise-lambda", str(eng["noise_lambda"]),
-              "--noise-speed", str(eng["noise_speed_rad_s"]),
-              "--noise-torque", str(eng["noise_torque_nm"]),
-              "--noise-pressure", str(eng["noise_pressure_pa"])]
+    device = [sys.executable, "-m", "dfls_ros.drivers.bench_device", "--seed", str(args.seed)]
+    if not args.no_sensor_noise:
+        device += ["--noise-thrust", str(fan["noise_thrust_n"]),
+                   "--noise-lambda", str(eng["noise_lambda"]),
+                   "--noise-speed", str(eng["noise_speed_rad_s"]),
+                   "--noise-torque", str(eng["noise_torque_nm"]),
+                   "--noise-pressure", str(eng["noise_pressure_pa"])]
     if plant_file:
         device += ["--plant-params", plant_file]
     # free UDP ports unless named: a second run (or a test) on this host must not collide
     dev_port, drv_port = _udp_ports(args.device_port, args.driver_port)
-    device += ["--port", str(dev_port), "--peer", f"127.0.0.1:{drv_port}"]
+    to_device, to_driver = dev_port, drv_port
+    if args.link_proxy:
+        try:
+            to_device, to_driver = (int(x) for x in args.link_proxy.split(":"))
+        except ValueError:
+            raise LaunchError(f"--link-proxy must be DRIVER_SIDE:DEVICE_SIDE ports, got "
+                              f"{args.link_proxy!r}") from None
+    # the link key: a fresh random key per run in a private 0600 file, named to both sides
+    # (never on a command line, never in the bag; removed at the end of the run)
+    key_file = write_key_file(run_dir / LINK_KEY_FILE)
+    device += ["--port", str(dev_port), "--peer", f"127.0.0.1:{to_driver}",
+               "--key-file", str(key_file)]
     ports = _write_params(pdir / "bench_driver.yaml", "bench_driver", {
-        "device_host": "127.0.0.1", "device_port": dev_port, "local_host": "127.0.0.1",
-        "local_port": drv_port})
+        "device_host": "127.0.0.1", "device_port": to_device, "local_host": "127.0.0.1",
+        "local_port": drv_port, "key_file": str(key_file)})
     driver = node_argv("dfls_ros.drivers.bench_driver", [config_dir() / "bench_driver.yaml",
                                                          ports], args.log_level)
     return [start_child("bench_device", device, env, run_dir / "logs"),
             start_child("bench_driver", driver, env, run_dir / "logs")]
+
+
+LINK_KEY_FILE = "link.key"
+
+
+def write_key_file(path: Path) -> Path:
+    """A fresh random link key in a 0600 file (dfls_ros.drivers.link_auth)."""
+    from dfls_ros.drivers.link_auth import write_key_file as write
+
+    return write(path)
 
 
 def _udp_ports(*wanted: int) -> list[int]:

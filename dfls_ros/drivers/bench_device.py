@@ -7,10 +7,16 @@ SETPOINT and ARM/DISARM/ESTOP/CLEAR frames on ``--port`` (answering each request
 its sender) and applies to the actuators only what :class:`SafetySupervisor` lets through.
 Protocol: :mod:`dfls_ros.drivers.protocol`, docs/bench_protocol.md.
 
+The link is authenticated (:mod:`dfls_ros.drivers.link`): frames are sent and acted on only in
+a session opened by a host holding a key of ``--key-file`` (a 0600 file, re-read when it
+changes: key rotation without a restart). Without a key file the device serves telemetry but
+refuses set-points, ARM and CLEAR, unless ``--insecure-loopback`` (loopback addresses only).
+
 Usage::
 
-    bench_device --port 47810 --peer 127.0.0.1:47811 --rate 20 [--plant-params FILE]
-                 [--supervisor-config FILE] [--seed N] [--noise-lambda STD ...] [--duration S]
+    bench_device --port 47810 --peer 127.0.0.1:47811 --rate 20 --key-file FILE
+                 [--plant-params FILE] [--supervisor-config FILE] [--seed N]
+                 [--noise-lambda STD ...] [--duration S] [--insecure-loopback]
 
 Prints one line ``bench_device ready port=<udp port> ...`` on stdout once it is serving, and
 exits 0 on SIGINT/SIGTERM (actuators to the safe set-point first), 2 on bad arguments.
@@ -35,7 +41,9 @@ from typing import Any
 import yaml
 
 from dfls_ros.drivers import protocol as proto
-from dfls_ros.drivers.protocol import FrameType, Status
+from dfls_ros.drivers.link import HOST_TO_DEVICE, MOVING_TYPES, DeviceEndpoint
+from dfls_ros.drivers.link_auth import KeyFileError, KeyRing
+from dfls_ros.drivers.protocol import FrameType, Status, TripReason
 from dfls_ros.drivers.supervisor import SafetySupervisor, SupervisorConfig
 from dfls_ros.process import freeze_startup_heap
 
@@ -44,7 +52,7 @@ Address = tuple[str, int]
 
 #: measured channels that can get additive Gaussian sensor noise (std in SI units)
 NOISE_CHANNELS = ("engine_speed", "engine_torque", "lambda_", "thrust", "manifold_pressure")
-HOST_TO_DEVICE = (FrameType.SETPOINT, *sorted(proto.REQUEST_TYPES))
+__all__ = ["HOST_TO_DEVICE", "BenchDevice", "main"]
 MAX_CATCH_UP_STEPS = 5  # after a stall, at most this many plant steps are run at once
 
 
@@ -64,22 +72,28 @@ class BenchDevice:
         Telemetry / DIAG destination.
     rate
         Plant step and telemetry rate, Hz.
+    link
+        The authenticated link endpoint (:class:`DeviceEndpoint`); default: no key, monitor
+        only (telemetry to a session opened with the public key; nothing moves the engine).
     """
 
     def __init__(self, plant: Any, supervisor: SafetySupervisor,
                  send: Callable[[bytes, Address], None], peer: Address, rate: float,
                  now: float, clock_ns: Callable[[], int] = time.monotonic_ns,
                  noise: dict[str, float] | None = None, seed: int = 0,
-                 diag_period: float = 1.0, accept_from: str | None = None) -> None:
+                 diag_period: float = 1.0, accept_from: str | None = None,
+                 link: DeviceEndpoint | None = None) -> None:
         self.plant = plant
         self.sup = supervisor
         self._send = send
         self.peer = peer
         self.period = 1.0 / rate
-        self.decoder = proto.StreamDecoder(accept_types=HOST_TO_DEVICE)
-        self.encoder = proto.FrameEncoder(clock_ns=clock_ns)
+        self.link = link if link is not None else DeviceEndpoint(None, clock_ns=clock_ns)
+        self.decoder = self.link.decoder
         self.counters = {"overruns": 0, "tx_errors": 0, "plant_errors": 0, "steps": 0,
-                         "foreign_datagrams": 0}
+                         "foreign_datagrams": 0, "unauthenticated_commands": 0,
+                         "late_dropped": 0}
+        self._rejected_seen = 0
         self.accept_from = accept_from
         self._rng = random.Random(seed)
         self._noise = {k: float(v) for k, v in (noise or {}).items() if v}
@@ -95,18 +109,50 @@ class BenchDevice:
 
     # ----------------------------------------------------------------- link
     def _tx(self, ftype: FrameType, payload: proto.Payload, addr: Address) -> None:
-        _, data = self.encoder.encode(ftype, payload)
+        out = self.link.encode(ftype, payload)
+        if out is not None:
+            self._tx_raw(out[1], addr)
+
+    def _tx_raw(self, data: bytes, addr: Address) -> None:
         try:
             self._send(data, addr)
         except OSError:
             self.counters["tx_errors"] += 1
 
+    def _refuse(self, frame: proto.Frame, counter: str, reason: TripReason,
+                addr: Address) -> None:
+        self.counters[counter] += 1
+        if frame.type in proto.REQUEST_TYPES and counter == "unauthenticated_commands":
+            self._tx(FrameType.ACK, proto.Ack(frame.seq, int(frame.type), False, int(reason),
+                                              int(self.sup.state)), addr)
+
     def handle_datagram(self, data: bytes, addr: Address, now: float) -> None:
-        """Decode one received datagram and act on every valid frame in it."""
+        """Decode one received datagram (one validation path: CRC, session, tag, replay
+        window) and act on every valid frame in it. Set-points, ARM and CLEAR need an
+        authenticated session and are dropped when late (reordered); ESTOP and DISARM move to
+        the safe side and are acted on whenever they verify."""
         if self.accept_from is not None and addr[0] != self.accept_from:
             self.counters["foreign_datagrams"] += 1
             return
-        for frame in self.decoder.feed_datagram(data):
+        for frame in self.link.decoder.feed_datagram(data):
+            if frame.type == FrameType.HELLO:
+                challenge = self.link.answer_hello(frame.payload)
+                if challenge is not None:
+                    self._tx_raw(challenge, addr)
+                continue
+            if frame.type == FrameType.CONFIRM:
+                LOG.info("session %08x open (key %d%s)", frame.session,
+                         self.link.session.keys.key_id if self.link.session else -1,
+                         "" if self.link.trusted else ", not authenticated: monitor only")
+                continue
+            if frame.type in MOVING_TYPES:
+                if not self.link.trusted:
+                    self._refuse(frame, "unauthenticated_commands",
+                                 TripReason.NOT_AUTHENTICATED, addr)
+                    continue
+                if frame.late:  # an older command after a newer one: never applied
+                    self._refuse(frame, "late_dropped", TripReason.NONE, addr)
+                    continue
             if frame.type == FrameType.SETPOINT:
                 sp = frame.payload
                 self.sup.command(sp.throttle, sp.fuel_flow, now)
@@ -148,6 +194,9 @@ class BenchDevice:
         self.sup.observe(out.engine_speed, out.lambda_, now)
         self.sup.update(now)  # a trip found by observe() takes effect in this frame's status
         status = self.sup.status_bits()
+        if self.link.rejected != self._rejected_seen:
+            self._rejected_seen = self.link.rejected
+            status |= int(Status.LINK_REJECT)
         if self._overrun_flag:
             status |= int(Status.OVERRUN)
             self._overrun_flag = False
@@ -163,15 +212,26 @@ class BenchDevice:
         self._tx(FrameType.TELEMETRY, tel, self.peer)
         if now >= self._next_diag:
             self._next_diag = now + self._diag_period
+            self.poll_keys()
             self._tx(FrameType.DIAG, self.diag(), self.peer)
         return tel
 
+    def poll_keys(self) -> None:
+        """Re-read the key file if it changed (rotation without a restart)."""
+        had = self.link.session
+        if self.link.reload_keys():
+            LOG.info("key file reloaded: key ids %s", sorted(self.link.ring.keys))
+            if had is not None and self.link.session is None:
+                LOG.warning("session %08x closed: its key was withdrawn", had.sid)
+        elif self.link.last_key_error and self.link.counters["key_reload_errors"]:
+            LOG.debug("key file not reloaded: %s", self.link.last_key_error)
+
     def diag(self) -> proto.Diag:
         c: dict[str, int] = {}
-        c.update(self.decoder.stats.as_dict())
+        c.update(self.link.stats())
         c.update(self.sup.counters)
         c.update(self.counters)
-        c["tx_frames"] = self.encoder.frames_sent + 1  # this DIAG frame included
+        c["tx_frames"] = self.link.frames_sent + 1  # this DIAG frame included
         return proto.Diag(int(self.sup.state), int(self.sup.last_trip), c)
 
     def shutdown(self, now: float) -> None:
@@ -191,6 +251,10 @@ def parse_address(text: str, default_host: str = "127.0.0.1") -> Address:
         raise ValueError(f"port out of range: {port_i}")
     socket.inet_aton(host or default_host)
     return host or default_host, port_i
+
+
+def _is_loopback(host: str) -> bool:
+    return host.startswith("127.")
 
 
 def _make_plant(plant_params: str | None, seed: int) -> Any:
@@ -227,6 +291,12 @@ def build_arg_parser() -> argparse.ArgumentParser:
     ap.add_argument("--accept-from", default=None,
                     help="only this source address may send set-points/requests "
                          "(default: the --peer host; 'any' to accept all)")
+    ap.add_argument("--key-file", default=None,
+                    help="file of pre-shared link keys ('<id> <hex>' lines, mode 0600; the "
+                         "key itself never goes on a command line); re-read when it changes")
+    ap.add_argument("--insecure-loopback", action="store_true",
+                    help="without a key: accept set-points from unauthenticated sessions "
+                         "(only with loopback --bind, --peer and --accept-from)")
     ap.add_argument("--rate", type=float, default=20.0,
                     help="plant step and telemetry rate, Hz (default 20, the contract's rate)")
     ap.add_argument("--plant-params", default=None,
@@ -272,8 +342,18 @@ def main(argv: list[str] | None = None) -> int:
             accept_from = None
         else:
             socket.inet_aton(accept_from)
+        if args.insecure_loopback:
+            for what, host in (("--bind", args.bind), ("--peer", peer[0]),
+                               ("--accept-from", accept_from)):
+                if host is None or not _is_loopback(host):
+                    raise ValueError(f"--insecure-loopback needs loopback addresses; {what} is "
+                                     f"{host or 'any'}")
+        ring = KeyRing.load(args.key_file) if args.key_file else None
         sup_cfg = load_supervisor_config(args.supervisor_config)
         plant = _make_plant(args.plant_params, args.seed)
+    except KeyFileError as exc:
+        print(f"bench_device: error: {exc}", file=sys.stderr)
+        return 2
     except (ValueError, OSError, KeyError, TypeError, yaml.YAMLError) as exc:
         print(f"bench_device: error: {exc}", file=sys.stderr)
         return 2
@@ -305,10 +385,15 @@ def main(argv: list[str] | None = None) -> int:
     clock = time.monotonic
     t0 = clock()
     sup = SafetySupervisor(sup_cfg, now=t0)
+    link = DeviceEndpoint(ring, insecure_loopback=args.insecure_loopback)
     dev = BenchDevice(plant, sup, lambda d, a: sock.sendto(d, a), peer, args.rate, now=t0,
-                      noise=noise, seed=args.seed, accept_from=accept_from)
-    print(f"bench_device ready port={port} peer={peer[0]}:{peer[1]} rate={args.rate:g}",
-          flush=True)
+                      noise=noise, seed=args.seed, accept_from=accept_from, link=link)
+    mode = ("authenticated" if ring is not None else
+            "insecure-loopback" if args.insecure_loopback else "monitor-only")
+    print(f"bench_device ready port={port} peer={peer[0]}:{peer[1]} rate={args.rate:g} "
+          f"link={mode}", flush=True)
+    if ring is None and not args.insecure_loopback:
+        LOG.warning("no --key-file: set-points, ARM and CLEAR are refused (monitor only)")
     LOG.info("serving on udp %s:%d, telemetry to %s:%d at %g Hz", args.bind, port, *peer,
              args.rate)
     freeze_startup_heap()
@@ -348,9 +433,11 @@ def main(argv: list[str] | None = None) -> int:
         wake_r.close()
         wake_w.close()
         d = dev.diag().counters
-        LOG.info("stopped: state %s, %d steps, %d rx frames, %d crc errors, %d overruns",
+        LOG.info("stopped: state %s, %d steps, %d rx frames, %d crc errors, %d overruns, "
+                 "rejected: %d bad tag, %d old session, %d replayed, %d beyond window",
                  sup.state.name, dev.counters["steps"], d["rx_frames"], d["crc_errors"],
-                 d["overruns"])
+                 d["overruns"], d["bad_tag"], d["old_session"], d["replayed"],
+                 d["beyond_window"])
     return 0
 
 

@@ -13,8 +13,16 @@ supervisor (the authority on who may move the engine):
   service, then ``~/arm``). A latched ``True`` also e-stops a driver configured later
   (fail-safe): the e-stop's owner publishes ``False`` to release it before clearing;
 * ``/diagnostics`` (diagnostic_msgs/DiagnosticArray, every ``diagnostics_period``): link status
-  (CRC errors, sequence gaps, lost frames, telemetry timeouts, rejected commands...) and the
-  device's supervisor state and counters from its DIAG frames.
+  (session, CRC errors, every rejection class of the link security, sequence gaps, lost frames,
+  telemetry timeouts, rejected commands...) and the device's supervisor state and counters from
+  its DIAG frames.
+
+The link is authenticated (:mod:`dfls_ros.drivers.link`, docs/bench_protocol.md): the driver
+opens a session with the device (HELLO / CHALLENGE / CONFIRM, under a key of ``key_file``, a
+0600 file named in the parameters, never the key itself) at configure, again whenever nothing
+valid arrived for ``handshake_interval`` and when the key file's active key changes (rotation).
+Without ``key_file`` the driver refuses to arm or forward set-points unless
+``insecure_loopback`` (loopback addresses only).
 
 Lifecycle: configure (bind the UDP socket, start the receiver thread, create topics and
 services) -> activate (publish telemetry, forward commands, allow arming) -> deactivate (disarm
@@ -51,6 +59,8 @@ from std_msgs.msg import Bool, Float64MultiArray
 from std_srvs.srv import Trigger
 
 from dfls_ros.drivers import protocol as proto
+from dfls_ros.drivers.link import DEVICE_TO_HOST, HostEndpoint
+from dfls_ros.drivers.link_auth import REJECT_CLASSES, KeyRing
 from dfls_ros.drivers.protocol import DeviceState, FrameType, Status, TripReason
 from dfls_ros.interface import (
     BenchInterface,
@@ -62,7 +72,7 @@ from dfls_ros.interface import (
 from dfls_ros.process import freeze_startup_heap
 
 NODE_NAME = "bench_driver"
-DEVICE_TO_HOST = (FrameType.TELEMETRY, FrameType.DIAG, FrameType.ACK)
+__all__ = ["DEVICE_TO_HOST", "BenchDriver", "DeviceLink", "DriverParams", "main"]
 
 
 # --------------------------------------------------------------------------- contract
@@ -125,6 +135,9 @@ class DriverParams:
     request_retries: int = 2
     diagnostics_period: float = 1.0  # s
     autostart: bool = False
+    key_file: str = ""  # link key file (mode 0600); "" = no key
+    insecure_loopback: bool = False  # no key: still arm / forward (loopback addresses only)
+    handshake_interval: float = 1.0  # s: new handshake after this long without a valid frame
 
     def validate(self) -> DriverParams:
         errors = []
@@ -137,12 +150,17 @@ class DriverParams:
             errors.append(f"device_port must be 1..65535, got {self.device_port}")
         if not 0 <= self.local_port < 65536:
             errors.append(f"local_port must be 0..65535 (0: any), got {self.local_port}")
-        for name in ("telemetry_timeout", "request_timeout", "diagnostics_period"):
+        for name in ("telemetry_timeout", "request_timeout", "diagnostics_period",
+                     "handshake_interval"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 < v <= 60.0):
                 errors.append(f"{name} must be in (0, 60] s, got {v}")
         if not 0 <= self.request_retries <= 10:
             errors.append(f"request_retries must be 0..10, got {self.request_retries}")
+        if self.insecure_loopback and not (self.device_host.startswith("127.")
+                                           and self.local_host.startswith("127.")):
+            errors.append("insecure_loopback needs loopback device_host and local_host, got "
+                          f"{self.device_host} / {self.local_host}")
         if errors:
             raise ValueError("; ".join(errors))
         return self
@@ -173,17 +191,20 @@ class DeviceLink:
 
     def __init__(self, params: DriverParams,
                  on_telemetry: Callable[[proto.Frame], None],
-                 on_diag: Callable[[proto.Frame], None]) -> None:
+                 on_diag: Callable[[proto.Frame], None],
+                 ring: KeyRing | None = None) -> None:
         self.params = params
         self.device = (params.device_host, params.device_port)
         self._on_telemetry = on_telemetry
         self._on_diag = on_diag
-        self.decoder = proto.StreamDecoder(accept_types=DEVICE_TO_HOST)
-        self.encoder = proto.FrameEncoder()
+        self.endpoint = HostEndpoint(ring if ring is not None else KeyRing.insecure())
+        self.decoder = self.endpoint.decoder
         self.lock = threading.Lock()
-        self._acks: dict[int, proto.Ack] = {}
+        self._acks: dict[tuple[int, int], proto.Ack] = {}
         self._ack_cv = threading.Condition(self.lock)
         self.counters = {"foreign_datagrams": 0, "tx_errors": 0, "rx_datagrams": 0}
+        self._last_valid = -math.inf  # monotonic time of the last verified frame
+        self._last_hello = -math.inf
         self.last_latency_s = math.nan  # one-way, meaningful only on one host
         self.max_latency_s = 0.0
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -212,28 +233,56 @@ class DeviceLink:
         for s in (self.sock, self._stop_r, self._stop_w):
             s.close()
 
-    def send(self, ftype: FrameType, payload: proto.Payload | None = None) -> int:
-        with self.lock:
-            seq, data = self.encoder.encode(ftype, payload)
+    def _sendto(self, data: bytes) -> None:
         try:
             self.sock.sendto(data, self.device)
         except OSError:
             with self.lock:
                 self.counters["tx_errors"] += 1
-        return seq
+
+    def send(self, ftype: FrameType, payload: proto.Payload | None = None
+             ) -> tuple[int, int] | None:
+        """Send one frame in the current session: (session id, seq), or None (no session)."""
+        with self.lock:
+            out = self.endpoint.encode(ftype, payload)
+            sid = self.endpoint.session.sid if self.endpoint.session is not None else 0
+        if out is None:
+            return None
+        self._sendto(out[1])
+        return sid, out[0]
+
+    @property
+    def session_id(self) -> int | None:
+        s = self.endpoint.session
+        return s.sid if s is not None else None
+
+    def maintain(self, now: float | None = None) -> None:
+        """Key reload and handshakes (called periodically): a HELLO when there is no session,
+        when nothing valid arrived for ``handshake_interval`` or when the active key changed;
+        at most one per ``handshake_interval``."""
+        now = time.monotonic() if now is None else now
+        ivl = self.params.handshake_interval
+        with self.lock:
+            self.endpoint.reload_keys()
+            due = (self.endpoint.needs_new_session() or now - self._last_valid > ivl)
+            if not due or now - self._last_hello < ivl:
+                return
+            self._last_hello = now
+            data = self.endpoint.hello()
+        self._sendto(data)
 
     def request(self, ftype: FrameType) -> proto.Ack | None:
         """Send a request frame, wait for its ACK (retrying); None if the device is silent."""
         for _ in range(1 + self.params.request_retries):
-            seq = self.send(ftype)
+            key = self.send(ftype)
             deadline = time.monotonic() + self.params.request_timeout
             with self._ack_cv:
-                while seq not in self._acks:
+                while key not in self._acks:
                     left = deadline - time.monotonic()
                     if left <= 0:
                         break
                     self._ack_cv.wait(left)
-                ack = self._acks.pop(seq, None)
+                ack = self._acks.pop(key, None) if key is not None else None
             if ack is not None:
                 return ack
         return None
@@ -264,10 +313,20 @@ class DeviceLink:
                 self.counters["foreign_datagrams"] += 1
             return
         now_ns = time.monotonic_ns()
+        confirm = None
         with self.lock:
             self.counters["rx_datagrams"] += 1
             frames = self.decoder.feed_datagram(data)
+            if frames:
+                self._last_valid = now_ns * 1e-9
+            for f in frames:
+                if f.type == FrameType.CHALLENGE:
+                    confirm = self.endpoint.accept_challenge(f.payload)
+        if confirm is not None:
+            self._sendto(confirm)
         for f in frames:
+            if f.late and f.type in (FrameType.TELEMETRY, FrameType.DIAG):
+                continue  # older than what was published already (counted: late_frames)
             if f.type == FrameType.TELEMETRY:
                 lat = (now_ns - f.t_ns) * 1e-9
                 self.last_latency_s = lat
@@ -278,7 +337,7 @@ class DeviceLink:
                 self._on_diag(f)
             elif f.type == FrameType.ACK:
                 with self._ack_cv:
-                    self._acks[f.payload.acked_seq] = f.payload
+                    self._acks[(f.session, f.payload.acked_seq)] = f.payload
                     if len(self._acks) > 64:  # answers nobody waits for any more
                         for k in list(self._acks)[:-64]:
                             del self._acks[k]
@@ -296,6 +355,10 @@ class BenchDriver(LifecycleNode):
         for name in PARAM_NAMES:
             self.declare_parameter(name, getattr(defaults, name), dyn)
         self.params = _coerce_params({n: self.get_parameter(n).value for n in PARAM_NAMES})
+        # the key file is read here: a missing, open (group/world) or malformed file is a
+        # parameter error (exit 2 from main), not a late surprise at configure
+        self.ring = KeyRing.load(self.params.key_file) if self.params.key_file else None
+        self.may_move = self.ring is not None or self.params.insecure_loopback
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._contract = _ContractMessages()
         self._rejects = RejectCounter(self.get_logger().warning)
@@ -310,7 +373,8 @@ class BenchDriver(LifecycleNode):
         self.stats = {
             "telemetry_frames": 0, "telemetry_timeouts": 0, "telemetry_invalid": 0,
             "commands_forwarded": 0, "commands_rejected": 0, "commands_while_inactive": 0,
-            "estop_requests": 0, "requests_unanswered": 0,
+            "estop_requests": 0, "requests_unanswered": 0, "commands_unauthenticated": 0,
+            "commands_no_session": 0,
         }
         self._last_tel_steady: float | None = None
         self._tel_lost = True
@@ -327,7 +391,7 @@ class BenchDriver(LifecycleNode):
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         p = self.params
         try:
-            self._link = DeviceLink(p, self._on_telemetry, self._on_diag)
+            self._link = DeviceLink(p, self._on_telemetry, self._on_diag, self.ring)
         except OSError as exc:
             self.get_logger().error(
                 f"cannot bind UDP {p.local_host}:{p.local_port}: {exc}")
@@ -352,9 +416,13 @@ class BenchDriver(LifecycleNode):
             self.create_timer(p.diagnostics_period, self._publish_diagnostics,
                               clock=self.steady),
         ]
+        self._link.maintain()  # the first HELLO
+        mode = ("authenticated, key file " + p.key_file if self.ring is not None else
+                "NOT authenticated (insecure_loopback)" if p.insecure_loopback else
+                "NOT authenticated: no key_file, set-points and arming refused")
         self.get_logger().info(
             f"configured: udp {p.local_host}:{self._link.local_port} <-> device "
-            f"{p.device_host}:{p.device_port}")
+            f"{p.device_host}:{p.device_port}; link {mode}")
         return super().on_configure(state)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -459,9 +527,16 @@ class BenchDriver(LifecycleNode):
             if not self._active or self._link is None:
                 self.stats["commands_while_inactive"] += 1
                 return
-            self.stats["commands_forwarded"] += 1
+            if not self.may_move:
+                self.stats["commands_unauthenticated"] += 1
+                return
             link = self._link
-        link.send(FrameType.SETPOINT, proto.Setpoint(cmd[0], cmd[1]))
+        if link.send(FrameType.SETPOINT, proto.Setpoint(cmd[0], cmd[1])) is None:
+            with self._lock:
+                self.stats["commands_no_session"] += 1
+            return
+        with self._lock:
+            self.stats["commands_forwarded"] += 1
 
     def _on_estop_topic(self, msg: Bool) -> None:
         if not msg.data:
@@ -489,8 +564,17 @@ class BenchDriver(LifecycleNode):
             if ftype == FrameType.ARM and not self._active:
                 response.success, response.message = False, "driver not active: not arming"
                 return response
+            if ftype == FrameType.ARM and not self.may_move:
+                response.success, response.message = False, (
+                    "no key_file: the link is not authenticated, the bench refuses set-points "
+                    "(set key_file, or insecure_loopback on loopback)")
+                return response
             if ftype == FrameType.ARM and self._tel_lost:
                 response.success, response.message = False, "no telemetry: not arming"
+                return response
+            if link.session_id is None:
+                response.success, response.message = False, (
+                    f"{ftype.name}: no session with the device (handshake unanswered)")
                 return response
             if ftype == FrameType.ESTOP:
                 self.stats["estop_requests"] += 1
@@ -516,6 +600,9 @@ class BenchDriver(LifecycleNode):
 
     # ------------------------------------------------------------------ watchdog, diagnostics
     def _watchdog(self) -> None:
+        link = self._link
+        if link is not None:
+            link.maintain()
         with self._lock:
             last = self._last_tel_steady
             now = time.monotonic()
@@ -544,6 +631,8 @@ class BenchDriver(LifecycleNode):
         dev_state = _state_from_status(status)
         if link is None:
             st.level, st.message = DiagnosticStatus.STALE, "not configured"
+        elif link.session_id is None:
+            st.level, st.message = DiagnosticStatus.ERROR, "no session with the device"
         elif lost:
             st.level, st.message = DiagnosticStatus.ERROR, "telemetry lost"
         elif dev_state == DeviceState.FAULT:
@@ -557,6 +646,10 @@ class BenchDriver(LifecycleNode):
             "status_bits": _status_names(status), "telemetry_age_s": f"{age:.3f}",
             "latency_last_ms": f"{1e3 * link.last_latency_s:.3f}" if link else "nan",
             "latency_max_ms": f"{1e3 * link.max_latency_s:.3f}" if link else "nan",
+            "authenticated": self.ring is not None,
+            "key_id": (link.endpoint.session.keys.key_id
+                       if link is not None and link.endpoint.session is not None else "none"),
+            "session": f"{link.session_id:08x}" if link and link.session_id else "none",
         }
         values.update(stats)
         with self._lock:
@@ -564,9 +657,11 @@ class BenchDriver(LifecycleNode):
         values.update({k: dec[k] for k in ("rx_frames", "crc_errors", "bad_version",
                                            "bad_length", "unknown_type", "resyncs",
                                            "garbage_bytes", "truncated", "seq_gaps",
-                                           "frames_lost", "stale_frames", "seq_resets")
+                                           "frames_lost", *REJECT_CLASSES, "late_frames")
                        if k in dec})
         values.update(lnk)
+        if link is not None:
+            values.update({k: v for k, v in link.endpoint.counters.items()})
         st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         out = [st]
         if ddiag is not None:

@@ -25,21 +25,28 @@ Frame (all little-endian, packed, no padding)::
 
     offset size field
     0      2    sync        0xDF 0x1B
-    2      1    version     PROTOCOL_VERSION (1)
+    2      1    version     PROTOCOL_VERSION (2)
     3      1    type        FrameType
     4      2    length      payload length in bytes (must equal the size fixed for ``type``)
-    6      4    seq         u32 sequence number, +1 per frame sent on this link direction
-    10     8    t_ns        u64 sender CLOCK_MONOTONIC time, ns
-    18     n    payload     fixed struct per type (below)
-    18+n   4    crc         CRC-32 over bytes [0, 18+n) (sync .. end of payload)
+    6      4    session     u32 session id (0 in the HELLO / CHALLENGE handshake frames)
+    10     4    seq         u32 sequence number, from 0 per session and link direction
+    14     8    t_ns        u64 sender CLOCK_MONOTONIC time, ns
+    22     n    payload     fixed struct per type (below)
+    22+n   16   tag         HMAC-SHA256 over bytes [0, 22+n), truncated to 16 bytes
+    38+n   4    crc         CRC-32 over bytes [0, 38+n) (sync .. end of the tag)
+
+The CRC catches transit corruption cheaply (counted as malformed, before any HMAC is computed);
+the tag (:mod:`dfls_ros.drivers.link_auth`: session keys, handshake, replay window) is what
+makes a frame authentic: anyone can compute a CRC. Both ends validate frames on one path:
+:class:`StreamDecoder` with the endpoint's verifier (:mod:`dfls_ros.drivers.link`).
 
 Checksum: CRC-32/ISO-HDLC (the IEEE 802.3 / zlib CRC: poly 0x04C11DB7 reflected, init and
-xor-out 0xFFFFFFFF). Chosen over CRC-16/CCITT because for our frame lengths (<= 1264 bits) it has
-Hamming distance >= 5 (CRC-16/CCITT: 4), detects every burst up to 32 bits and lets only
-2^-32 of random corruptions through (CRC-16: 2^-16); it is in the Python standard library in C
-(``zlib.crc32``) and in the CRC unit of common bench microcontrollers (e.g. STM32), and four
-bytes per frame are nothing at 20 Hz. UDP's own 16-bit ones'-complement checksum is weaker and
-optional on loopback, so we do not rely on it.
+xor-out 0xFFFFFFFF). Chosen over CRC-16/CCITT because for our frame lengths (<= 1712 bits) it has
+Hamming distance >= 5 (up to 2974 data bits; CRC-16/CCITT: 4), detects every burst up to 32 bits
+and lets only 2^-32 of random corruptions through (CRC-16: 2^-16); it is in the Python standard
+library in C (``zlib.crc32``) and in the CRC unit of common bench microcontrollers (e.g. STM32).
+UDP's own 16-bit ones'-complement checksum is weaker and optional on loopback, so we do not rely
+on it.
 """
 
 from __future__ import annotations
@@ -52,11 +59,13 @@ import zlib
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
 
-PROTOCOL_VERSION = 1
+from dfls_ros.drivers.link_auth import INSECURE_KEY, TAG_SIZE, compute_tag
+
+PROTOCOL_VERSION = 2
 SYNC = b"\xdf\x1b"
-HEADER = struct.Struct("<2sBBHIQ")  # sync, version, type, length, seq, t_ns
+HEADER = struct.Struct("<2sBBHIIQ")  # sync, version, type, length, session, seq, t_ns
 CRC = struct.Struct("<I")
-HEADER_SIZE = HEADER.size  # 18
+HEADER_SIZE = HEADER.size  # 22
 CRC_SIZE = CRC.size  # 4
 U32_MASK = 0xFFFFFFFF
 DEFAULT_DEVICE_PORT = 47810
@@ -69,14 +78,18 @@ class FrameType(enum.IntEnum):
     TELEMETRY = 0x01  # device -> host, fixed rate
     DIAG = 0x02  # device -> host, 1 Hz, supervisor and link counters
     ACK = 0x03  # device -> host, answer to one request frame
+    CHALLENGE = 0x04  # device -> host, handshake: answer to HELLO (session 0)
     SETPOINT = 0x10  # host -> device, actuator set-point
     ARM = 0x11  # host -> device requests (empty payload, answered by ACK)
     DISARM = 0x12
     ESTOP = 0x13
     CLEAR = 0x14  # clear a latched e-stop or fault (-> DISARMED)
+    HELLO = 0x20  # host -> device, handshake: open a session (session 0)
+    CONFIRM = 0x21  # host -> device, first frame of a new session (empty payload)
 
 
 REQUEST_TYPES = frozenset({FrameType.ARM, FrameType.DISARM, FrameType.ESTOP, FrameType.CLEAR})
+HANDSHAKE_TYPES = frozenset({FrameType.HELLO, FrameType.CHALLENGE})  # session 0, long-term key
 
 
 class DeviceState(enum.IntEnum):
@@ -101,6 +114,7 @@ class TripReason(enum.IntEnum):
     CHECKS_FAILED = 7  # arm refused: a pre-arm check did not pass
     LATCHED = 8  # arm refused: e-stop / fault still latched
     CONDITION_PRESENT = 9  # clear refused: trip condition still present
+    NOT_AUTHENTICATED = 10  # refused: the session is not authenticated (no key, monitor only)
 
 
 class Status(enum.IntFlag):
@@ -117,6 +131,7 @@ class Status(enum.IntFlag):
     LAMBDA_RANGE = 1 << 8  # lambda outside its trip range now
     SENSOR_INVALID = 1 << 9  # a measurement is NaN/inf
     OVERRUN = 1 << 10  # device loop missed a period since the last telemetry frame
+    LINK_REJECT = 1 << 11  # the link rejected a frame (tag, replay, session) since the last one
 
 
 @dataclass(frozen=True)
@@ -195,6 +210,10 @@ DIAG_COUNTERS: tuple[str, ...] = (
     "estops", "arms", "arms_refused", "overruns", "tx_frames", "disarms", "clears",
     "clears_refused", "measurements_invalid", "plant_errors", "tx_errors",
     "foreign_datagrams",
+    # link security (protocol v2): rejection classes, then sessions
+    "bad_tag", "unknown_key", "no_session", "old_session", "replayed", "beyond_window",
+    "bad_handshake", "late_frames", "late_dropped", "unauthenticated_commands", "handshakes",
+    "sessions", "tx_no_session", "key_reloads", "key_reload_errors",
 )
 
 
@@ -218,8 +237,44 @@ class Diag:
         return cls(state, trip, dict(zip(DIAG_COUNTERS, vals, strict=True)))
 
 
+@dataclass(frozen=True)
+class Hello:
+    """HELLO payload (struct ``<B3x16s``, 20 bytes): the key id and the host's nonce."""
+
+    key_id: int
+    nonce_h: bytes
+
+    STRUCT = struct.Struct("<B3x16s")
+
+    def pack(self) -> bytes:
+        return self.STRUCT.pack(self.key_id, self.nonce_h)
+
+    @classmethod
+    def unpack(cls, data: bytes) -> Hello:
+        return cls(*cls.STRUCT.unpack(data))
+
+
+@dataclass(frozen=True)
+class Challenge:
+    """CHALLENGE payload (struct ``<B3x16s16s``, 36 bytes): key id, the host's nonce echoed,
+    the device's nonce."""
+
+    key_id: int
+    nonce_h: bytes
+    nonce_d: bytes
+
+    STRUCT = struct.Struct("<B3x16s16s")
+
+    def pack(self) -> bytes:
+        return self.STRUCT.pack(self.key_id, self.nonce_h, self.nonce_d)
+
+    @classmethod
+    def unpack(cls, data: bytes) -> Challenge:
+        return cls(*cls.STRUCT.unpack(data))
+
+
 class Empty:
-    """Payload of the request frames (length 0)."""
+    """Payload of the request frames and CONFIRM (length 0)."""
 
     STRUCT = struct.Struct("")
 
@@ -235,30 +290,35 @@ class Empty:
 
 
 EMPTY = Empty()
-Payload = Telemetry | Setpoint | Ack | Diag | Empty
+Payload = Telemetry | Setpoint | Ack | Diag | Hello | Challenge | Empty
 
 PAYLOAD_CLASS: dict[FrameType, type] = {
     FrameType.TELEMETRY: Telemetry,
     FrameType.DIAG: Diag,
     FrameType.ACK: Ack,
+    FrameType.CHALLENGE: Challenge,
     FrameType.SETPOINT: Setpoint,
     FrameType.ARM: Empty,
     FrameType.DISARM: Empty,
     FrameType.ESTOP: Empty,
     FrameType.CLEAR: Empty,
+    FrameType.HELLO: Hello,
+    FrameType.CONFIRM: Empty,
 }
 PAYLOAD_SIZE: dict[int, int] = {int(t): c.STRUCT.size for t, c in PAYLOAD_CLASS.items()}
-MAX_FRAME_SIZE = HEADER_SIZE + max(PAYLOAD_SIZE.values()) + CRC_SIZE
+TRAILER_SIZE = TAG_SIZE + CRC_SIZE  # 20
+MAX_FRAME_SIZE = HEADER_SIZE + max(PAYLOAD_SIZE.values()) + TRAILER_SIZE
 
 
 def frame_size(ftype: FrameType) -> int:
     """Total bytes of a frame of ``ftype`` on the wire."""
-    return HEADER_SIZE + PAYLOAD_SIZE[int(ftype)] + CRC_SIZE
+    return HEADER_SIZE + PAYLOAD_SIZE[int(ftype)] + TRAILER_SIZE
 
 
 @dataclass(frozen=True)
 class Frame:
-    """A decoded, CRC-checked frame."""
+    """A decoded frame: CRC-checked, and verified (tag, session, window) if the decoder has a
+    verifier."""
 
     type: FrameType
     seq: int
@@ -266,11 +326,14 @@ class Frame:
     payload: Payload
     lost_before: int = 0  # frames missing in the sequence just before this one
     version: int = PROTOCOL_VERSION
+    session: int = 0
+    late: bool = False  # older than a frame already accepted (reordered, inside the window)
 
 
 def encode_frame(ftype: FrameType, seq: int, t_ns: int, payload: Payload | None = None,
-                 version: int = PROTOCOL_VERSION) -> bytes:
-    """Serialise one frame (header + payload + CRC-32)."""
+                 version: int = PROTOCOL_VERSION, *, session: int = 0,
+                 key: bytes = INSECURE_KEY) -> bytes:
+    """Serialise one frame (header + payload + tag under ``key`` + CRC-32)."""
     ftype = FrameType(ftype)
     cls = PAYLOAD_CLASS[ftype]
     if payload is None:
@@ -278,18 +341,24 @@ def encode_frame(ftype: FrameType, seq: int, t_ns: int, payload: Payload | None 
     if not isinstance(payload, cls):
         raise TypeError(f"{ftype.name} frame needs a {cls.__name__} payload, got {payload!r}")
     body = payload.pack()
-    head = HEADER.pack(SYNC, version & 0xFF, int(ftype), len(body), seq & U32_MASK,
-                       int(t_ns) & 0xFFFFFFFFFFFFFFFF)
+    head = HEADER.pack(SYNC, version & 0xFF, int(ftype), len(body), session & U32_MASK,
+                       seq & U32_MASK, int(t_ns) & 0xFFFFFFFFFFFFFFFF)
     data = head + body
+    data += compute_tag(key, data)
     return data + CRC.pack(zlib.crc32(data) & U32_MASK)
 
 
 class FrameEncoder:
-    """Stamps frames of one link direction with a running sequence number and monotonic time."""
+    """Stamps frames of one link direction with a running sequence number and monotonic time
+    (one session and key; the link endpoints of :mod:`dfls_ros.drivers.link` keep one per
+    session)."""
 
-    def __init__(self, clock_ns: Callable[[], int] = time.monotonic_ns, first_seq: int = 0):
+    def __init__(self, clock_ns: Callable[[], int] = time.monotonic_ns, first_seq: int = 0,
+                 session: int = 0, key: bytes = INSECURE_KEY):
         self._clock_ns = clock_ns
         self._seq = first_seq & U32_MASK
+        self.session = session
+        self.key = key
         self.frames_sent = 0
 
     @property
@@ -299,7 +368,8 @@ class FrameEncoder:
     def encode(self, ftype: FrameType, payload: Payload | None = None) -> tuple[int, bytes]:
         """Return (seq used, frame bytes); the sequence advances by one."""
         seq = self._seq
-        data = encode_frame(ftype, seq, self._clock_ns(), payload)
+        data = encode_frame(ftype, seq, self._clock_ns(), payload, session=self.session,
+                            key=self.key)
         self._seq = (seq + 1) & U32_MASK
         self.frames_sent += 1
         return seq, data
@@ -320,8 +390,17 @@ class DecoderStats:
     truncated: int = 0  # partial frames discarded at the end of a datagram
     seq_gaps: int = 0  # gap events
     frames_lost: int = 0  # total missing sequence numbers
-    stale_frames: int = 0  # duplicate / reordered frames dropped
-    seq_resets: int = 0  # sender restarted its sequence
+    stale_frames: int = 0  # (no verifier) duplicate / reordered frames dropped
+    seq_resets: int = 0  # (no verifier) sender restarted its sequence or session
+    # with a verifier (link security): the rejection classes, then late accepted frames
+    bad_tag: int = 0  # tag does not verify (wrong key, forged, tampered with a valid CRC)
+    unknown_key: int = 0  # handshake names a key id this end does not hold
+    no_session: int = 0  # session frame while no session is established (session 0)
+    old_session: int = 0  # frame of another (previous or unknown) session
+    replayed: int = 0  # sequence number already accepted (duplicate or replay)
+    beyond_window: int = 0  # older than the replay window
+    bad_handshake: int = 0  # handshake frame that does not answer ours / wrong session field
+    late_frames: int = 0  # accepted out of order (inside the window)
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -333,14 +412,26 @@ class StreamDecoder:
     Never raises on input. Scans for the sync word, checks version, type and length before
     waiting for the rest of the frame (so a corrupt length cannot stall it), checks the CRC and
     on any failure drops one byte and rescans (so a real frame starting inside a corrupt one is
-    still found). Sequence numbers: a forward jump counts a gap and the missing frames; a
-    duplicate or a reordered older frame (back by at most ``reorder_window`` and not newer in
-    sender time) is dropped as stale; any other backward jump is a sender restart (accepted).
+    still found).
+
+    With a ``verifier`` (the link endpoints; :mod:`dfls_ros.drivers.link`) every CRC-valid
+    frame is then handed to ``verifier(type, session, seq, signed, tag, body)``, which checks
+    the session, the HMAC tag and the replay window and returns either the name of a
+    rejection counter (the frame is dropped and counted) or ``(frames lost before it, late)``.
+
+    Without a verifier (observers: sniffers, the fault proxy, tests) tags are not checked and
+    sequence numbers are tracked per session: a forward jump counts a gap and the missing
+    frames; a duplicate or a reordered older frame (back by at most ``reorder_window`` and not
+    newer in sender time) is dropped as stale; any other backward jump or a new session id is
+    a sender restart (accepted).
     """
 
     def __init__(self, accept_types: Iterable[FrameType] | None = None,
-                 reorder_window: int = 64):
+                 reorder_window: int = 64,
+                 verifier: Callable[..., str | tuple[int, bool]] | None = None):
         self.stats = DecoderStats()
+        self._verifier = verifier
+        self._last_session = 0
         self._buf = bytearray()
         self._accept = None if accept_types is None else frozenset(int(t) for t in accept_types)
         self._window = int(reorder_window)
@@ -349,6 +440,7 @@ class StreamDecoder:
 
     def reset_sequence(self) -> None:
         """Forget the sequence history (e.g. after reconnecting)."""
+        self._last_session = 0
         self._last_seq = None
         self._last_t_ns = 0
 
@@ -396,7 +488,7 @@ class StreamDecoder:
                 del buf[:idx]
             if len(buf) < HEADER_SIZE:
                 break
-            _sync, version, ftype, length, seq, t_ns = HEADER.unpack_from(buf, 0)
+            _sync, version, ftype, length, session, seq, t_ns = HEADER.unpack_from(buf, 0)
             if version != PROTOCOL_VERSION:
                 st.bad_version += 1
                 del buf[:1]
@@ -411,27 +503,50 @@ class StreamDecoder:
                 del buf[:1]
                 continue
             end = HEADER_SIZE + length
-            total = end + CRC_SIZE
+            signed_end = end + TAG_SIZE
+            total = signed_end + CRC_SIZE
             if len(buf) < total:
                 break
-            (crc,) = CRC.unpack_from(buf, end)
-            if zlib.crc32(memoryview(buf)[:end]) & U32_MASK != crc:
+            (crc,) = CRC.unpack_from(buf, signed_end)
+            if zlib.crc32(memoryview(buf)[:signed_end]) & U32_MASK != crc:
                 st.crc_errors += 1
                 del buf[:1]
                 continue
             ft = FrameType(ftype)
-            payload = PAYLOAD_CLASS[ft].unpack(bytes(buf[HEADER_SIZE:end]))
-            del buf[:total]
-            lost = self._track(seq, t_ns)
-            if lost < 0:
-                continue
+            body = bytes(buf[HEADER_SIZE:end])
+            late = False
+            if self._verifier is not None:
+                verdict = self._verifier(ft, session, seq, bytes(buf[:end]),
+                                         bytes(buf[end:signed_end]), body)
+                del buf[:total]  # a well-formed frame (valid CRC): skip it whole
+                if isinstance(verdict, str):
+                    setattr(st, verdict, getattr(st, verdict) + 1)
+                    continue
+                lost, late = verdict
+                if lost:
+                    st.seq_gaps += 1
+                    st.frames_lost += lost
+                if late:
+                    st.late_frames += 1
+            else:
+                del buf[:total]
+                lost = self._track(session, seq, t_ns)
+                if lost < 0:
+                    continue
+            payload = PAYLOAD_CLASS[ft].unpack(body)
             st.rx_frames += 1
-            out.append(Frame(ft, seq, t_ns, payload, lost, version))
+            out.append(Frame(ft, seq, t_ns, payload, lost, version, session, late))
         return out
 
-    def _track(self, seq: int, t_ns: int) -> int:
+    def _track(self, session: int, seq: int, t_ns: int) -> int:
         """Update the sequence state; return frames lost before ``seq``, or -1 to drop it."""
         st = self.stats
+        if session != self._last_session:
+            if self._last_seq is not None:
+                st.seq_resets += 1
+            self._last_session = session
+            self._last_seq, self._last_t_ns = seq, t_ns
+            return 0
         last = self._last_seq
         if last is None:
             self._last_seq, self._last_t_ns = seq, t_ns
