@@ -17,6 +17,11 @@ Lockstep (``lockstep: true`` with ``use_sim_time``; driven by ``sim_clock``): th
 every ``/clock`` tick, and at control instants the node acknowledges the tick on
 ``/dfls/sim/ready`` only after the controller's command for that instant has arrived (bounded
 wait in ``sim_clock``), so runs are bit-for-bit repeatable.
+
+Scenarios (``plant_params`` = a file of ``config/scenarios``, :mod:`dfls_ros.plant.drift`): the
+plant applies the drift itself; the scenario clock starts with the reference profile
+(``/dfls/sim/profile_start``), before it the static values hold. The lambda sensor's error is
+applied to the published ``lambda``; ``/dfls/sim/truth`` keeps the true value.
 """
 
 from __future__ import annotations
@@ -25,10 +30,10 @@ import math
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, Header
 
 from dfls_ros.interface import InputGuard, load_interface, stamp_to_ns
 from dfls_ros.nodes.common import (
@@ -45,8 +50,10 @@ from dfls_ros.nodes.common import (
     require_positive,
     run_node,
 )
+from dfls_ros.nodes.reference_profile import PROFILE_START_TOPIC
 from dfls_ros.nodes.sim_clock import LockstepParticipant
 from dfls_ros.plant import DFLSPlant, load_plant_params
+from dfls_ros.plant.drift import NEUTRAL
 
 FAN_SHAFT_TOPIC = "/dfls/sim/fan_shaft"
 READY_TOPIC = "/dfls/sim/ready"
@@ -91,7 +98,12 @@ class EngineSim(DflsNode):
         require(all(isinstance(v, float) and math.isfinite(v) for v in u0),
                 f"initial_tps_pct/initial_fuel_kg_s must be finite numbers, got {u0}")
         self.idle = self.plant.u_min
-        self.plant.reset(u0)
+        # plant time = the clock's t_ns * 1e-9 (so the scenario time t - t_start is computed
+        # exactly as fan_sim computes it); the scenario clock waits for the profile's start
+        self.plant.scenario_t0 = math.inf
+        self.t_ns = self.get_clock().now().nanoseconds // STEP_QUANTUM_NS * STEP_QUANTUM_NS
+        self.t0_ns = self.t_ns
+        self.plant.reset(u0, t=self.t_ns * 1e-9)
         self.u = self.plant.clamp(u0)[0]
         self.rng = np.random.default_rng(int(p["seed"]))
         self.bi = load_interface()
@@ -107,6 +119,11 @@ class EngineSim(DflsNode):
         self.create_subscription(Float64MultiArray, cmd, self.command_callback,
                                  self.bi.qos(cmd))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.profile_start_ns: int | None = None
+        if self.plant.drift is not None:
+            self.create_subscription(Header, PROFILE_START_TOPIC, self.start_callback,
+                                     QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                                durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.counts = {"commands": 0, "rejected_commands": 0, "clamped_commands": 0,
                        "watchdog_trips": 0, "lockstep_missed_commands": 0,
                        "sampling_alignments": 0}
@@ -115,8 +132,7 @@ class EngineSim(DflsNode):
         # plant time moves in whole STEP_QUANTUM_NS from a start on that grid, so the sample
         # taken when the timer fires at k / rate + delay is stamped exactly k / rate (a start
         # off the grid would stamp some samples just *before* their instant, and the
-        # controller would wait for the next one: a period 50 ms late)
-        self.t_ns = self.get_clock().now().nanoseconds // STEP_QUANTUM_NS * STEP_QUANTUM_NS
+        # controller would wait for the next one: a period 50 ms late): self.t_ns above
         self.dt_ns = int(round(1e9 / p["publish_rate_hz"]))
         self.awaiting_command = False
         self.ticks = 0
@@ -135,6 +151,11 @@ class EngineSim(DflsNode):
         self.get_logger().info(
             f"engine_sim up: {params.source}, start u={self.u}, "
             f"{'lockstep' if p['lockstep'] else 'free-running'} at {p['publish_rate_hz']} Hz")
+
+    def start_callback(self, msg: Header) -> None:
+        """The reference profile started: the scenario clock's zero."""
+        self.profile_start_ns = stamp_to_ns(msg.stamp)
+        self.plant.scenario_t0 = self.profile_start_ns * 1e-9
 
     # -- commands ------------------------------------------------------------------------
     def command_callback(self, msg: Float64MultiArray) -> None:
@@ -173,7 +194,7 @@ class EngineSim(DflsNode):
         u = self.applied_input()
         step_ns = (t_ns - self.t_ns) // STEP_QUANTUM_NS * STEP_QUANTUM_NS
         if step_ns > 0:
-            self.plant.step(u, step_ns * 1e-9)
+            self.plant.step(u, step_ns * 1e-9, t_end=(self.t_ns + step_ns) * 1e-9)
             self.t_ns += step_ns
 
     def _align_sampling(self, now_ns: int) -> None:
@@ -250,10 +271,11 @@ class EngineSim(DflsNode):
         self.sent = [(self.fan_pub, fan)]
         n = self.rng.standard_normal(4) * (self.p["noise_speed_rad_s"], self.p["noise_torque_nm"],
                                            self.p["noise_lambda"], self.p["noise_pressure_pa"])
+        lam_read = self.plant.measure(out.thrust, out.lambda_)[1]  # lambda sensor error
         values = {
             "/dfls/engine/shaft": {"engine_speed": out.engine_speed + n[0],
                                    "engine_torque": out.engine_torque + n[1]},
-            "/dfls/engine/lambda": {"lambda": out.lambda_ + n[2]},
+            "/dfls/engine/lambda": {"lambda": lam_read + n[2]},
             "/dfls/engine/actuators": {"throttle_actual": out.throttle / 100.0,
                                        "fuel_flow_actual": out.fuel_flow},
             # the controller does not read it: after the three topics it waits for
@@ -286,7 +308,15 @@ class EngineSim(DflsNode):
         values = dict(self.counts)
         values.update(self.guard.rejects.diagnostics())
         values.update(tps_pct=out.throttle, fuel_kg_s=out.fuel_flow, thrust_n=out.thrust,
-                      plant_time_s=out.t)
+                      plant_time_s=(self.t_ns - self.t0_ns) * 1e-9)
+        if self.plant.drift is not None:  # the scenario's drift in force (non-neutral ones)
+            started = self.profile_start_ns is not None
+            values["scenario_time_s"] = ((self.t_ns - self.profile_start_ns) * 1e-9 if started
+                                         else "not started")
+            dv = self.plant.drift_values()
+            for name, v in dv._asdict().items():
+                if v != NEUTRAL._asdict()[name]:
+                    values[f"drift.{name}"] = v
         self.diag_pub.publish(diag_array(self, [diag_status("engine_sim", level, msg, values)]))
 
 

@@ -6,6 +6,11 @@ fan are one shaft). This node is the force meter's view of it: from the fan shaf
 parameters), adds the force meter's own sensor model (optional first-order lag, Gaussian noise,
 calibration offset), any ``thrust_output`` disturbance of the running profile, and publishes
 ``/dfls/fan/thrust`` (geometry_msgs/WrenchStamped, force.z in N) with the shaft sample's stamp.
+
+Scenarios (:mod:`dfls_ros.plant.drift`): the fan's air density (weather) scales the thrust and
+the force meter's gain and bias (sensor_error) act on the reading, both at the scenario time
+``t - t_start`` of the profile's start computed as engine_sim's plant computes it (the same
+values at the same sample); ``/dfls/sim/thrust_truth`` stays the true thrust.
 """
 
 from __future__ import annotations
@@ -55,9 +60,13 @@ class FanSim(DflsNode):
         reject_unknown(self)
         require_nonneg(p, "noise_thrust_n", "lag_s")
         try:
-            self.fan = DuctedFan(load_plant_params(overrides=p["plant_params"] or None))
+            params = load_plant_params(overrides=p["plant_params"] or None)
         except ValueError as exc:
             raise ParameterError(f"plant_params: {exc}") from None
+        self.fan = DuctedFan(params)
+        sched = params.drift_schedule()
+        self.drift = None if sched.neutral else sched
+        self.T_amb = params.ambient.T_amb
         self.profile = None
         if p["profile"]:
             try:
@@ -98,6 +107,11 @@ class FanSim(DflsNode):
                 self.lockstep.progress(t_ns)
             return
         thrust = self.fan.thrust_at_speed(float(msg.velocity[0]))
+        dv = None
+        if self.drift is not None:  # as DFLSPlant: tau = t - t_start from the same floats
+            start = self.profile_start_ns
+            dv = self.drift.at(-math.inf if start is None else t_ns * 1e-9 - start * 1e-9)
+            thrust *= dv.density_factor(self.T_amb)
         if self.profile is not None and self.profile_start_ns is not None:
             d = self.profile.disturbance_value("thrust_output",
                                                (t_ns - self.profile_start_ns) * 1e-9)
@@ -109,7 +123,8 @@ class FanSim(DflsNode):
         else:
             self.filtered = thrust
         self.last_ns = t_ns
-        measured = self.filtered + self.p["offset_n"] + self.p["noise_thrust_n"] * float(
+        reading = self.filtered if dv is None else dv.measured_thrust(self.filtered)
+        measured = reading + self.p["offset_n"] + self.p["noise_thrust_n"] * float(
             self.rng.standard_normal())
         meas = self.bi.encode(THRUST_TOPIC, {"thrust": measured}, t_ns)
         self.pub.publish(meas)  # the controller waits for this one: the truth comes after

@@ -297,8 +297,13 @@ class DFLSPlant:
         )
 
     # -- public API ----------------------------------------------------------------------
-    def step(self, u: Sequence[float], dt: float) -> PlantOutput:
-        """Advance ``dt`` seconds with input u = (TPS %, fuel kg/s) held; return the outputs."""
+    def step(self, u: Sequence[float], dt: float, t_end: float | None = None) -> PlantOutput:
+        """Advance ``dt`` seconds with input u = (TPS %, fuel kg/s) held; return the outputs.
+
+        ``t_end``: the plant time after the step, for an owner that keeps time in integer
+        nanoseconds (default ``t + dt``); the drift is evaluated at the start of the step
+        (held over it) and again at ``t_end`` (the outputs' instant).
+        """
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"plant step dt must be a positive finite time, got {dt!r}")
         (tps, fuel), clamped = self.clamp(u)
@@ -320,7 +325,12 @@ class DFLSPlant:
             self._u_true = (self._plate, fuel_in)
         self._u = (tps, fuel)
         self._clamped = clamped
-        self.t += dt
+        if t_end is None:
+            self.t += dt
+        else:
+            self.t = float(t_end)
+        if self.drift is not None:
+            self._sync_drift()
         return self._output(self._x, self._u, clamped, self._u_true)
 
     def output(self) -> PlantOutput:
