@@ -7,6 +7,8 @@ Spec keys (all optional; flags of ``dfls-sweep`` override them)::
     duration_s: null                      # [s], default each profile's
     controllers: [ampc, linear-mpc]
     scenarios: {nominal: null, hot_day: config/sweeps/plant_hot_day.yaml}  # --plant-params
+    # a scenario may also be a name of config/scenarios (thin_air), and `scenarios: library`
+    # is nominal + every scenario of config/scenarios (drift and faults, dfls_ros.plant.drift)
     seeds: 10                             # n -> 0 .. n-1, or a list
     noise: true
     ampc_config: null                     # base AMPC settings file (default config/ampc.yaml)
@@ -176,8 +178,15 @@ def build_campaign(spec: dict[str, Any]) -> Campaign:
         if c not in CONTROLLERS:
             raise ValueError(f"unknown controller {c!r}; known: {sorted(CONTROLLERS)}")
     scenarios = spec.get("scenarios") or {"nominal": None}
+    if scenarios == "library":
+        from dfls_ros.plant.drift import list_scenarios
+
+        scenarios = {"nominal": None, **{n: n for n in list_scenarios()}}
     if isinstance(scenarios, list):  # a list of files: named by their stems
         scenarios = {Path(s).stem if s else "nominal": s for s in scenarios}
+    if not isinstance(scenarios, dict):
+        raise ValueError(f"scenarios must be a mapping name -> file, a list of files or "
+                         f"'library', got {scenarios!r}")
     seeds = spec.get("seeds", 1)
     seeds = list(range(int(seeds))) if isinstance(seeds, int) else [int(s) for s in seeds]
     duration = spec.get("duration_s")
@@ -195,6 +204,12 @@ def build_campaign(spec: dict[str, Any]) -> Campaign:
             scen[str(name)] = (None, None)
         else:
             path = _resolve(str(ref), spec_dir)
+            if not path.exists():  # a name of the scenario library (config/scenarios)?
+                from dfls_ros.plant.drift import scenarios_dir
+
+                lib = scenarios_dir() / f"{ref}.yaml"
+                if Path(str(ref)).suffix == "" and lib.is_file():
+                    path = lib
             scen[str(name)] = (str(path), add(_read(path)))
 
     runs = []
