@@ -29,7 +29,7 @@ from scipy.optimize import brentq
 
 from dfls_ros.plant.drift import NEUTRAL, DriftValues
 from dfls_ros.plant.engine import TwoStrokeMVEM
-from dfls_ros.plant.fan import DuctedFan
+from dfls_ros.plant.fan import DuctedFan, cached_fan
 from dfls_ros.plant.params import PlantParams, load_plant_params
 
 STATE_NAMES = ("manifold_pressure", "fuel_film", "fuel_delay_1", "fuel_delay_2",
@@ -80,7 +80,7 @@ class DFLSPlant:
     def __init__(self, params: PlantParams | None = None) -> None:
         self.params = params if params is not None else load_plant_params()
         p = self.params
-        self.fan = DuctedFan(p)
+        self.fan: DuctedFan = cached_fan(p)  # read-only maps, shared per fan group
         self.engine = TwoStrokeMVEM(p)
         self._gear = p.transmission.gear_ratio
         self._inertia = p.crankshaft.I_engine + p.fan.I_fan / self._gear**2

@@ -11,6 +11,7 @@ absorbed power: ``T_DF = 1.26 (S3/S2)^(1/3) T_UDF``.
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 
 import numpy as np
 
@@ -178,3 +179,22 @@ class DuctedFan:
         dpower_dw = dkq * w**3 + 3.0 * kq * w * w
         dthrust_dpower = dthrust_dw / dpower_dw
         return thrust, dthrust_dpower * engine_speed, dthrust_dpower * engine_torque
+
+
+_FAN_CACHE: OrderedDict[tuple, DuctedFan] = OrderedDict()
+_FAN_CACHE_SIZE = 8
+
+
+def cached_fan(params: PlantParams) -> DuctedFan:
+    """The :class:`DuctedFan` of ``params.fan``, shared by every plant with the same fan group
+    in this process (its maps take a second to build and are read-only afterwards)."""
+    key = tuple(sorted(params.fan.as_dict().items()))
+    fan = _FAN_CACHE.get(key)
+    if fan is None:
+        fan = DuctedFan(params)
+        _FAN_CACHE[key] = fan
+        if len(_FAN_CACHE) > _FAN_CACHE_SIZE:
+            _FAN_CACHE.popitem(last=False)
+    else:
+        _FAN_CACHE.move_to_end(key)
+    return fan

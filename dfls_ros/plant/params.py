@@ -89,10 +89,22 @@ class PlantParams:
         return DriftSchedule(DriftValues(**vals), self.schedule)
 
 
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml: ~20x faster
+_TREE_CACHE: dict[tuple[str, int, int], Any] = {}
+
+
 def _read_yaml(path: Path) -> Any:
     try:
+        st = path.stat()
+        key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+        if key in _TREE_CACHE:  # the base file, read once per process (and per change)
+            return copy.deepcopy(_TREE_CACHE[key])
         with open(path, encoding="utf-8") as fh:
-            return yaml.safe_load(fh)
+            data = yaml.load(fh, Loader=_SAFE_LOADER)
+        if len(_TREE_CACHE) >= 16:
+            _TREE_CACHE.clear()
+        _TREE_CACHE[key] = copy.deepcopy(data)
+        return data
     except FileNotFoundError:
         raise ValueError(f"plant parameter file not found: {path}") from None
     except yaml.YAMLError as exc:
