@@ -16,6 +16,7 @@ import socket
 import sys
 import threading
 import time
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -23,6 +24,8 @@ import pytest
 from proc_utils import output, start_process, stop_process, wait_for
 
 from dfls_ros.drivers import protocol as p
+from dfls_ros.drivers.link import HostEndpoint
+from dfls_ros.drivers.link_auth import KeyRing, write_key_file
 from dfls_ros.drivers.protocol import DeviceState, FrameType, Status
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,6 +43,12 @@ def free_udp_port() -> int:
 
 
 @pytest.fixture
+def link_key(tmp_path: Path) -> Path:
+    """A fresh 0600 link key file for device and host (what dfls-bench makes per run)."""
+    return write_key_file(tmp_path / "link.key")
+
+
+@pytest.fixture
 def sup_config(tmp_path: Path) -> Path:
     """Supervisor limits for these tests: the plant calibration must not trip lambda here."""
     f = tmp_path / "supervisor.yaml"
@@ -47,11 +56,11 @@ def sup_config(tmp_path: Path) -> Path:
     return f
 
 
-def start_device(env: dict[str, str] | None, peer_port: int, sup_cfg: Path,
+def start_device(env: dict[str, str] | None, peer_port: int, sup_cfg: Path, key: Path,
                  *extra: str):
     proc = start_process([PY, "-m", "dfls_ros.drivers.bench_device", "--port", "0",
                           "--peer", f"127.0.0.1:{peer_port}", "--supervisor-config",
-                          str(sup_cfg), *extra], env=env, cwd=ROOT)
+                          str(sup_cfg), "--key-file", str(key), *extra], env=env, cwd=ROOT)
 
     def ready() -> int | None:
         out, _ = output(proc)
@@ -66,16 +75,17 @@ def start_device(env: dict[str, str] | None, peer_port: int, sup_cfg: Path,
 
 
 class UdpHost:
-    """The test playing the host side of the protocol on its own socket."""
+    """The test playing the host side of the protocol on its own socket (the same
+    :class:`HostEndpoint` as bench_driver: handshake, tags, replay window)."""
 
-    def __init__(self, device_port: int, sock: socket.socket | None = None) -> None:
+    def __init__(self, device_port: int, key: Path, sock: socket.socket | None = None) -> None:
         self.sock = sock or socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         if sock is None:
             self.sock.bind(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
         self.device = ("127.0.0.1", device_port)
-        self.dec = p.StreamDecoder()
-        self.enc = p.FrameEncoder()
+        self.link = HostEndpoint(KeyRing.load(key))
+        self.dec = self.link.decoder
         self.telemetry: list[p.Frame] = []
         self.diag: list[p.Frame] = []
         self.acks: dict[int, p.Ack] = {}
@@ -83,10 +93,29 @@ class UdpHost:
     def close(self) -> None:
         self.sock.close()
 
+    def connect(self, timeout: float = 20.0) -> None:
+        """Open a session (HELLO, resent each second) and wait for its first telemetry."""
+        last = [-1.0]
+
+        def hello() -> None:
+            if time.monotonic() - last[0] >= 1.0:
+                last[0] = time.monotonic()
+                self.sock.sendto(self.link.hello(), self.device)
+
+        self.until(lambda: self.link.session is not None and any(
+            f.session == self.link.session.sid for f in self.telemetry), timeout,
+            "session and telemetry", each=hello)
+
     def send(self, ftype: FrameType, payload=None) -> tuple[int, float]:
-        seq, data = self.enc.encode(ftype, payload)
+        seq, data = self.link.encode(ftype, payload)
         self.sock.sendto(data, self.device)
         return seq, time.monotonic()
+
+    def valid_frame(self, ftype: FrameType, payload=None) -> bytes:
+        """A frame of the session with the next sequence number, without using it up."""
+        s = self.link.session
+        return p.encode_frame(ftype, s.tx_seq, time.monotonic_ns(), payload, session=s.sid,
+                              key=s.tx_key)
 
     def send_raw(self, data: bytes) -> None:
         self.sock.sendto(data, self.device)
@@ -96,7 +125,9 @@ class UdpHost:
         while ready:
             data, _ = self.sock.recvfrom(65535)
             for f in self.dec.feed_datagram(data):
-                if f.type == FrameType.TELEMETRY:
+                if f.type == FrameType.CHALLENGE:
+                    self.sock.sendto(self.link.accept_challenge(f.payload), self.device)
+                elif f.type == FrameType.TELEMETRY:
                     self.telemetry.append(f)
                 elif f.type == FrameType.DIAG:
                     self.diag.append(f)
@@ -144,8 +175,12 @@ def _state(status: int) -> DeviceState:
 def test_device_bad_arguments_exit_2(tmp_path: Path):
     bad_sup = tmp_path / "bad.yaml"
     bad_sup.write_text("comand_timeout: 0.5\n")
+    open_key = write_key_file(tmp_path / "open.key")
+    open_key.chmod(0o644)
     for args in (["--rate", "0"], ["--peer", "nohost:1"], ["--peer", "127.0.0.1:70000"],
-                 ["--supervisor-config", str(bad_sup)], ["--noise-thrust", "-1"]):
+                 ["--supervisor-config", str(bad_sup)], ["--noise-thrust", "-1"],
+                 ["--key-file", str(open_key)],
+                 ["--insecure-loopback", "--bind", "0.0.0.0"]):
         proc = start_process([PY, "-m", "dfls_ros.drivers.bench_device", "--port", "0",
                               *args], cwd=ROOT)
         try:
@@ -154,15 +189,20 @@ def test_device_bad_arguments_exit_2(tmp_path: Path):
             stop_process(proc)
         assert proc.returncode == 2, (args, output(proc))
         assert "error" in output(proc)[1]
+        if "--key-file" in args:
+            assert "group/others" in output(proc)[1]
+        if "--insecure-loopback" in args:
+            assert "needs loopback" in output(proc)[1]
 
 
 @pytest.mark.timeout(60)
 @pytest.mark.integration
-def test_device_arming_gate_estop_watchdog_over_udp(sup_config: Path):
-    host = UdpHost(0)
-    proc, port = start_device(None, host.port, sup_config)
+def test_device_arming_gate_estop_watchdog_over_udp(sup_config: Path, link_key: Path):
+    host = UdpHost(0, link_key)
+    proc, port = start_device(None, host.port, sup_config, link_key)
     host.device = ("127.0.0.1", port)
     try:
+        host.connect()
         # telemetry at a fixed rate, consecutive sequence numbers, safe and disarmed
         host.until(lambda: len(host.telemetry) >= 10, 10.0, "10 telemetry frames")
         # one sequence for all frame types (TELEMETRY and DIAG here): no gaps on loopback
@@ -237,23 +277,29 @@ def test_device_arming_gate_estop_watchdog_over_udp(sup_config: Path):
 
 @pytest.mark.timeout(60)
 @pytest.mark.integration
-def test_device_fuzz_never_yields_a_command(sup_config: Path):
-    """Corrupt, truncated, garbage and wrong-version set-point frames at full throttle while
-    ARMED: the actuators never leave the safe set-point and the device keeps serving."""
-    host = UdpHost(0)
-    proc, port = start_device(None, host.port, sup_config)
+def test_device_fuzz_never_yields_a_command(sup_config: Path, link_key: Path):
+    """Corrupt, truncated, garbage, wrong-version, forged (another key), replayed and
+    tampered (CRC fixed) set-point frames at full throttle while ARMED: the actuators never
+    leave the safe set-point, each class is counted, and the device keeps serving."""
+    host = UdpHost(0, link_key)
+    proc, port = start_device(None, host.port, sup_config, link_key)
     host.device = ("127.0.0.1", port)
     rng = random.Random(606)
     try:
+        host.connect()
         host.last()
         assert host.request(FrameType.ARM).accepted
         n0 = len(host.telemetry)
-        kinds = {"flip": 0, "trunc": 0, "garbage": 0, "version": 0, "crc": 0}
+        kinds = {"flip": 0, "trunc": 0, "garbage": 0, "version": 0, "crc": 0, "forged": 0,
+                 "replay": 0, "tamper": 0}
+        # a valid set-point of the session, captured before (the ARM used it up: a replay)
+        captured = p.encode_frame(FrameType.SETPOINT, 0, time.monotonic_ns(),
+                                  p.Setpoint(0.9, 0.0055), session=host.link.session.sid,
+                                  key=host.link.session.tx_key)
         t_end = time.monotonic() + 0.4  # inside the watchdog window: armed all along
         while time.monotonic() < t_end:
             for _ in range(50):
-                good = p.encode_frame(FrameType.SETPOINT, host.enc.next_seq, time.monotonic_ns(),
-                                      p.Setpoint(0.9, 0.0055))
+                good = host.valid_frame(FrameType.SETPOINT, p.Setpoint(0.9, 0.0055))
                 kind = rng.choice(list(kinds))
                 kinds[kind] += 1
                 if kind == "flip":
@@ -267,7 +313,19 @@ def test_device_fuzz_never_yields_a_command(sup_config: Path):
                     data = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 200)))
                 elif kind == "version":
                     data = p.encode_frame(FrameType.SETPOINT, 0, 0, p.Setpoint(0.9, 0.0055),
-                                          version=2)
+                                          version=1)
+                elif kind == "forged":
+                    s = host.link.session
+                    data = p.encode_frame(FrameType.SETPOINT, s.tx_seq + 5, time.monotonic_ns(),
+                                          p.Setpoint(0.9, 0.0055), session=s.sid,
+                                          key=bytes(32))
+                elif kind == "replay":
+                    data = captured
+                elif kind == "tamper":
+                    bad = bytearray(good)
+                    bad[p.HEADER_SIZE + rng.randrange(16)] ^= 1 << rng.randrange(8)
+                    bad[-4:] = zlib.crc32(bytes(bad[:-4])).to_bytes(4, "little")
+                    data = bytes(bad)
                 else:
                     data = good[:-1] + bytes([good[-1] ^ 0xFF])
                 host.send_raw(data)
@@ -279,9 +337,13 @@ def test_device_fuzz_never_yields_a_command(sup_config: Path):
         assert all(k > 20 for k in kinds.values()), kinds
         host.until(lambda: host.diag and host.diag[-1].t_ns * 1e-9 > t_end, 5.0, "DIAG")
         c = host.diag[-1].payload.counters
-        assert c["commands_accepted"] == 0 and c["rx_frames"] == 1  # only the ARM
+        # only HELLO, CONFIRM and the ARM were valid; every forged and tampered frame is a
+        # bad tag, every replay a replay (exactly: loopback loses nothing here)
+        assert c["commands_accepted"] == 0 and c["rx_frames"] == 3
         assert c["crc_errors"] >= kinds["crc"] and c["bad_version"] >= kinds["version"]
         assert c["truncated"] > 0 and c["garbage_bytes"] > 0
+        assert c["bad_tag"] == kinds["forged"] + kinds["tamper"], (c, kinds)
+        assert c["replayed"] == kinds["replay"], (c, kinds)
         # still alive and obeying valid frames
         host.request(FrameType.DISARM)
         assert host.request(FrameType.ARM).accepted
@@ -412,10 +474,12 @@ def probe(ros_domain: int):
     pr.close()
 
 
-def start_driver(env: dict[str, str], device_port: int, local_port: int, *params: str):
+def start_driver(env: dict[str, str], device_port: int, local_port: int, key: Path,
+                 *params: str):
     args = [PY, "-m", "dfls_ros.drivers.bench_driver", "--ros-args", "--params-file",
             str(ROOT / "config" / "bench_driver.yaml"), "-p", f"device_port:={device_port}",
-            "-p", f"local_port:={local_port}", "-p", "diagnostics_period:=0.2"]
+            "-p", f"local_port:={local_port}", "-p", "diagnostics_period:=0.2",
+            "-p", f"key_file:={key}"]
     for prm in params:
         args += ["-p", prm]
     return start_process(args, env=env, cwd=ROOT)
@@ -424,12 +488,19 @@ def start_driver(env: dict[str, str], device_port: int, local_port: int, *params
 def test_driver_bad_parameters_exit_2(ros_env: dict[str, str], tmp_path: Path):
     bad = tmp_path / "bad_driver.yaml"
     bad.write_text("bench_driver:\n  ros__parameters:\n    device_port: 99999\n"
-                   "    telemetry_timeout: -1.0\n")
+                   "    telemetry_timeout: -1.0\n    insecure_loopback: true\n"
+                   "    device_host: 10.1.2.3\n")
+    open_key = write_key_file(tmp_path / "open.key")
+    open_key.chmod(0o640)
+    key = tmp_path / "key_driver.yaml"
+    key.write_text(f"bench_driver:\n  ros__parameters:\n    key_file: {open_key}\n")
     typo = tmp_path / "typo_driver.yaml"
     typo.write_text("bench_driver:\n  ros__parameters:\n    telemetry_timout: 0.5\n")
     wrong_type = tmp_path / "type_driver.yaml"
     wrong_type.write_text("bench_driver:\n  ros__parameters:\n    device_port: '47810'\n")
-    expect = {bad: ["device_port must be 1..65535", "telemetry_timeout must be in (0, 60]"],
+    expect = {bad: ["device_port must be 1..65535", "telemetry_timeout must be in (0, 60]",
+                    "insecure_loopback needs loopback"],
+              key: ["key file", "accessible by group/others", "chmod 600"],
               typo: ["unknown parameter(s)", "telemetry_timout"],
               wrong_type: ["device_port must be a int"]}
     for f, texts in expect.items():
@@ -445,13 +516,13 @@ def test_driver_bad_parameters_exit_2(ros_env: dict[str, str], tmp_path: Path):
 
 
 @pytest.mark.timeout(90)
-def test_driver_lifecycle_transitions(ros_env, probe, sup_config):
+def test_driver_lifecycle_transitions(ros_env, probe, sup_config, link_key):
     from lifecycle_msgs.msg import State, Transition
     from lifecycle_msgs.srv import ChangeState, GetState
 
     local = free_udp_port()
-    dev, dport = start_device(ros_env, local, sup_config)
-    drv = start_driver(ros_env, dport, local, "autostart:=false")
+    dev, dport = start_device(ros_env, local, sup_config, link_key)
+    drv = start_driver(ros_env, dport, local, link_key, "autostart:=false")
     try:
         def get_state() -> int:
             # idempotent: retried (a lost first response of a fresh service, the DDS race)
@@ -517,10 +588,10 @@ def _can_bind(s: socket.socket, port: int) -> bool:
 
 
 @pytest.mark.timeout(90)
-def test_driver_arming_gate_and_estop_latch(ros_env, probe, sup_config):
+def test_driver_arming_gate_and_estop_latch(ros_env, probe, sup_config, link_key):
     local = free_udp_port()
-    dev, dport = start_device(ros_env, local, sup_config)
-    drv = start_driver(ros_env, dport, local)
+    dev, dport = start_device(ros_env, local, sup_config, link_key)
+    drv = start_driver(ros_env, dport, local, link_key)
     try:
         probe.until(lambda: len(probe.actuators) >= 3, 30.0,
                     lambda: f"telemetry on the contract topics: {output(drv)}")
@@ -624,14 +695,16 @@ class Proxy:
 
 
 @pytest.mark.timeout(90)
-def test_link_loss_puts_device_in_safe_state_within_watchdog(ros_env, probe, sup_config):
+def test_link_loss_puts_device_in_safe_state_within_watchdog(ros_env, probe, sup_config,
+                                                            link_key):
     local = free_udp_port()
     proxy = Proxy(local)
-    dev, dport = start_device(ros_env, proxy.b.getsockname()[1], sup_config)
+    dev, dport = start_device(ros_env, proxy.b.getsockname()[1], sup_config, link_key)
     proxy.device = ("127.0.0.1", dport)
     # use_sim_time with nobody publishing /clock: ROS time stands still at 0, so the driver's
     # telemetry watchdog and diagnostics only work because they run on the steady clock
-    drv = start_driver(ros_env, proxy.a.getsockname()[1], local, "use_sim_time:=true")
+    drv = start_driver(ros_env, proxy.a.getsockname()[1], local, link_key,
+                       "use_sim_time:=true")
     try:
         probe.until(lambda: len(probe.actuators) >= 3, 30.0,
                     lambda: f"telemetry through the proxy: {output(drv)}")
@@ -729,12 +802,31 @@ def _frames(sent, addr=None):
     return [f for d, a in sent if addr is None or a == addr for f in dec.feed_datagram(d)]
 
 
+class _Enc:
+    """The host end of a session opened with ``dev`` (in-process handshake)."""
+
+    def __init__(self, dev, addr=("127.0.0.1", 5555)) -> None:
+        from dfls_ros.drivers.link import DeviceEndpoint
+
+        ring = KeyRing({1: bytes(range(32))}, 1)
+        dev.link = DeviceEndpoint(ring)
+        self.host = HostEndpoint(ring)
+        dev.handle_datagram(self.host.hello(), addr, 0.0)
+        (ch,) = [f for f in self.host.decoder.feed_datagram(dev._last_tx)]
+        dev.handle_datagram(self.host.accept_challenge(ch.payload), addr, 0.0)
+
+    def encode(self, ftype, payload=None):
+        return self.host.encode(ftype, payload)
+
+
 def test_bench_device_logic_units_acks_and_foreign_senders():
     dev, plant, sent = _device(accept_from="127.0.0.1")
-    enc = p.FrameEncoder()
+    dev._send = lambda d, a: (sent.append((d, a)), setattr(dev, "_last_tx", d))
+    enc = _Enc(dev)
+    sent.clear()
     dev.handle_datagram(enc.encode(FrameType.ARM)[1], ("127.0.0.1", 5555), 0.01)
     (ack,) = [f for f in _frames(sent, ("127.0.0.1", 5555)) if f.type == FrameType.ACK]
-    assert ack.payload.accepted and ack.payload.acked_seq == 0
+    assert ack.payload.accepted and ack.payload.acked_seq == 1  # seq 0: the CONFIRM
     # a set-point from another host is ignored and counted
     dev.handle_datagram(enc.encode(FrameType.SETPOINT, p.Setpoint(0.5, 0.003))[1],
                         ("10.0.0.9", 5555), 0.02)

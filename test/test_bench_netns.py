@@ -31,6 +31,8 @@ from pathlib import Path
 import pytest
 from proc_utils import output, start_process, stop_process, wait_for
 
+from dfls_ros.drivers.link_auth import write_key_file
+
 ROOT = Path(__file__).resolve().parents[1]
 AGENT = Path(__file__).resolve().parent / "bench_netns_agent.py"
 PY = sys.executable
@@ -143,16 +145,18 @@ def test_two_namespaces_over_dds_link_cut_and_restore(netns: Netns, ros_env, tmp
     sup.write_text("supervisor:\n  lambda_min: 0.01\n  lambda_max: 100.0\n")
     profile = tmp_path / "netns_hover.yaml"
     profile.write_text(HOVER)
+    key = write_key_file(tmp_path / "link.key")  # the authenticated bench link
     bench, ctrl_ns = netns.exec(netns.bench), netns.exec(netns.ctrl)
     procs: list[subprocess.Popen[bytes]] = []
     try:
         dev = start_process([*bench, PY, "-m", "dfls_ros.drivers.bench_device", "--port",
                              "47810", "--peer", "127.0.0.1:47811", "--supervisor-config",
-                             str(sup)], env=env, cwd=ROOT)
+                             str(sup), "--key-file", str(key)], env=env, cwd=ROOT)
         procs.append(dev)
         drv = start_process([*bench, PY, "-m", "dfls_ros.drivers.bench_driver", "--ros-args",
                              "--params-file", str(ROOT / "config" / "bench_driver.yaml"),
-                             "-p", "diagnostics_period:=0.2"], env=env, cwd=ROOT)
+                             "-p", "diagnostics_period:=0.2", "-p", f"key_file:={key}"],
+                            env=env, cwd=ROOT)
         procs.append(drv)
         mon_p = start_process([*bench, PY, str(AGENT), "--mode", "monitor"], env=env, cwd=ROOT)
         procs.append(mon_p)

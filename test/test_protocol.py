@@ -1,4 +1,5 @@
-"""Wire protocol v1: layout, CRC, decoder errors, sequence tracking, resync, seeded fuzz."""
+"""Wire protocol v2 framing: layout, tag + CRC, decoder errors, sequence tracking (observer
+mode, no verifier), resync, seeded fuzz. Authentication: test_link_security.py."""
 
 from __future__ import annotations
 
@@ -20,7 +21,10 @@ def frames_of_every_type(seq0: int = 0) -> list[tuple[FT, object]]:
     diag = p.Diag(1, 2, {k: i * 3 for i, k in enumerate(p.DIAG_COUNTERS)})
     ack = p.Ack(17, int(FT.ARM), True, 0, int(p.DeviceState.ARMED))
     return [(FT.TELEMETRY, TELEM), (FT.SETPOINT, SETP), (FT.DIAG, diag), (FT.ACK, ack),
-            (FT.ARM, p.EMPTY), (FT.DISARM, p.EMPTY), (FT.ESTOP, p.EMPTY), (FT.CLEAR, p.EMPTY)]
+            (FT.ARM, p.EMPTY), (FT.DISARM, p.EMPTY), (FT.ESTOP, p.EMPTY), (FT.CLEAR, p.EMPTY),
+            (FT.HELLO, p.Hello(1, bytes(range(16)))),
+            (FT.CHALLENGE, p.Challenge(2, bytes(16), bytes(range(16, 32)))),
+            (FT.CONFIRM, p.EMPTY)]
 
 
 def test_crc_is_crc32_iso_hdlc():
@@ -29,19 +33,27 @@ def test_crc_is_crc32_iso_hdlc():
 
 
 def test_layout_and_sizes():
-    data = p.encode_frame(FT.SETPOINT, 0x01020304, 0x1122334455667788, SETP)
-    assert p.HEADER_SIZE == 18 and p.CRC_SIZE == 4
-    assert len(data) == 18 + 16 + 4 == p.frame_size(FT.SETPOINT)
+    import hmac
+
+    key = bytes(range(32))
+    data = p.encode_frame(FT.SETPOINT, 0x01020304, 0x1122334455667788, SETP,
+                          session=0xA1B2C3D4, key=key)
+    assert p.HEADER_SIZE == 22 and p.CRC_SIZE == 4 and p.TRAILER_SIZE == 20
+    assert len(data) == 22 + 16 + 16 + 4 == p.frame_size(FT.SETPOINT)
     assert data[0:2] == b"\xdf\x1b"
-    assert data[2] == p.PROTOCOL_VERSION == 1
+    assert data[2] == p.PROTOCOL_VERSION == 2
     assert data[3] == FT.SETPOINT == 0x10
     assert struct.unpack_from("<H", data, 4)[0] == 16
-    assert struct.unpack_from("<I", data, 6)[0] == 0x01020304
-    assert struct.unpack_from("<Q", data, 10)[0] == 0x1122334455667788
-    assert struct.unpack_from("<2d", data, 18) == (0.42, 0.0033)
-    assert struct.unpack_from("<I", data, 34)[0] == zlib.crc32(data[:34])
-    assert p.frame_size(FT.TELEMETRY) == 82
+    assert struct.unpack_from("<I", data, 6)[0] == 0xA1B2C3D4
+    assert struct.unpack_from("<I", data, 10)[0] == 0x01020304
+    assert struct.unpack_from("<Q", data, 14)[0] == 0x1122334455667788
+    assert struct.unpack_from("<2d", data, 22) == (0.42, 0.0033)
+    # tag: HMAC-SHA256 over header + payload, first 16 bytes (computed here independently)
+    assert data[38:54] == hmac.new(key, data[:38], "sha256").digest()[:16]
+    assert struct.unpack_from("<I", data, 54)[0] == zlib.crc32(data[:54])
+    assert p.frame_size(FT.TELEMETRY) == 22 + 60 + 20
     assert p.PAYLOAD_SIZE[FT.TELEMETRY] == 60 and p.PAYLOAD_SIZE[FT.ARM] == 0
+    assert p.PAYLOAD_SIZE[FT.HELLO] == 20 and p.PAYLOAD_SIZE[FT.CHALLENGE] == 36
     assert p.MAX_FRAME_SIZE == max(p.frame_size(t) for t in FT)
 
 
@@ -78,16 +90,17 @@ def test_bad_crc_rejected():
     assert dec.feed_datagram(bytes(data)) == []
     assert dec.stats.crc_errors == 1
     data = bytearray(p.encode_frame(FT.SETPOINT, 0, 0, SETP))
-    data[20] ^= 0x80  # payload bit
+    data[24] ^= 0x80  # payload bit
     assert dec.feed_datagram(bytes(data)) == []
     assert dec.stats.crc_errors == 2 and dec.stats.rx_frames == 0
 
 
 def test_unknown_version_rejected():
-    data = p.encode_frame(FT.SETPOINT, 0, 0, SETP, version=2)
     dec = p.StreamDecoder()
-    assert dec.feed_datagram(data) == []
-    assert dec.stats.bad_version == 1
+    for version in (1, 3):  # v1 (unauthenticated) frames are refused too
+        data = p.encode_frame(FT.SETPOINT, 0, 0, SETP, version=version)
+        assert dec.feed_datagram(data) == []
+    assert dec.stats.bad_version == 2
 
 
 def test_wrong_length_and_unknown_type_rejected():
@@ -139,7 +152,7 @@ def test_resync_after_garbage_and_split_frames():
     enc = p.FrameEncoder(clock_ns=lambda: 5)
     frames = [enc.encode(FT.SETPOINT, p.Setpoint(0.1 + i / 100, 0.002))[1] for i in range(20)]
     garbage = [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 40))) for _ in frames]
-    garbage[3] = b"\xdf\x1b\x01\x10\x10\x00"  # a fake header in the garbage
+    garbage[3] = b"\xdf\x1b\x02\x10\x10\x00"  # a fake header in the garbage
     garbage[4] = b"\xdf" * 5
     garbage[5] = b"\xdf\x1b" + frames[0][2:30]  # a truncated copy of a frame
     stream = b"".join(g + f for g, f in zip(garbage, frames, strict=True))
@@ -175,8 +188,8 @@ def test_stream_truncated_frame_followed_by_valid_frame():
     a = p.encode_frame(FT.TELEMETRY, 0, 1, TELEM)
     b = p.encode_frame(FT.SETPOINT, 1, 2, SETP)
     c = p.encode_frame(FT.SETPOINT, 2, 3, SETP)
-    # stream transport, no datagram boundary: the cut frame claims 82 bytes, so the decoder
-    # must see 82 before it can reject it; then it rescans and finds both following frames
+    # stream transport, no datagram boundary: the cut frame claims 102 bytes, so the decoder
+    # must see 102 before it can reject it; then it rescans and finds both following frames
     assert dec.feed(a[:40] + b) == []
     out = dec.feed(c)
     assert [f.seq for f in out] == [1, 2]
@@ -205,7 +218,7 @@ def test_fuzz_random_bytes_never_crash_never_frame():
     for _ in range(3000):
         blob = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 200)))
         if rng.random() < 0.3:  # sprinkle sync words and valid-looking headers
-            blob = b"\xdf\x1b\x01" + bytes([rng.choice(list(p.FrameType))]) + blob
+            blob = b"\xdf\x1b\x02" + bytes([rng.choice(list(p.FrameType))]) + blob
         if rng.random() < 0.5:
             n_frames += len(dec.feed_datagram(blob))
         else:

@@ -92,7 +92,7 @@ class KeyRing:
     keys: dict[int, bytes]
     active: int
     path: Path | None = None
-    stamp: tuple[int, int, int] | None = None  # (mtime_ns, size, inode) of the loaded file
+    stamp: tuple[int, ...] | None = None  # (mtime_ns, size, inode, mode) of the loaded file
 
     @classmethod
     def insecure(cls) -> KeyRing:
@@ -147,7 +147,7 @@ class KeyRing:
             order.append(kid)
         if not keys:
             raise KeyFileError(f"key file {path}: no key in it")
-        return cls(keys, order[0], path, (st.st_mtime_ns, st.st_size, st.st_ino))
+        return cls(keys, order[0], path, _stamp(st))
 
     def changed(self) -> bool:
         """Whether the file on disk differs from what was loaded (cheap ``stat``)."""
@@ -157,7 +157,11 @@ class KeyRing:
             st = self.path.stat()
         except OSError:
             return False
-        return (st.st_mtime_ns, st.st_size, st.st_ino) != self.stamp
+        return _stamp(st) != self.stamp
+
+
+def _stamp(st: os.stat_result) -> tuple[int, ...]:
+    return (st.st_mtime_ns, st.st_size, st.st_ino, st.st_mode)
 
 
 def write_key_file(path: str | os.PathLike[str], keys: dict[int, bytes] | None = None) -> Path:

@@ -1,0 +1,368 @@
+"""Bench link security, in-process (fast): key file rules, handshake, forged / replayed /
+old-session / tampered frames rejected and counted by class, the replay window, key rotation
+with two valid keys, unauthenticated sessions refused, and the device (BenchDevice with the
+real SafetySupervisor) never acting on a rejected frame. Real processes: test_link_proxy.py,
+test_bench_device_driver.py."""
+
+from __future__ import annotations
+
+import os
+import random
+import zlib
+from pathlib import Path
+
+import pytest
+
+from dfls_ros.drivers import protocol as p
+from dfls_ros.drivers.link import DeviceEndpoint, HostEndpoint
+from dfls_ros.drivers.link_auth import (
+    KeyFileError,
+    KeyRing,
+    ReplayWindow,
+    write_key_file,
+)
+from dfls_ros.drivers.protocol import DeviceState, FrameType
+
+FT = FrameType
+K1, K2 = bytes(range(32)), bytes(range(100, 132))
+
+
+def _nonces(seed: int):
+    rng = random.Random(seed)
+    return lambda n: bytes(rng.randrange(256) for _ in range(n))
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 1_000_000_000
+
+    def __call__(self) -> int:
+        self.t += 1_000_000
+        return self.t
+
+
+def pair(dev_ring=None, host_ring=None, insecure=False, seed=0):
+    clk = Clock()
+    dev = DeviceEndpoint(dev_ring if dev_ring is not None else KeyRing({1: K1}, 1),
+                         insecure_loopback=insecure, clock_ns=clk, nonce=_nonces(seed))
+    host = HostEndpoint(host_ring if host_ring is not None else KeyRing({1: K1}, 1),
+                        clock_ns=clk, nonce=_nonces(seed + 1))
+    return dev, host
+
+
+def handshake(dev: DeviceEndpoint, host: HostEndpoint) -> None:
+    (hello,) = dev.decoder.feed_datagram(host.hello())
+    (ch,) = host.decoder.feed_datagram(dev.answer_hello(hello.payload))
+    (conf,) = dev.decoder.feed_datagram(host.accept_challenge(ch.payload))
+    assert conf.type == FT.CONFIRM and dev.session.sid == host.session.sid
+
+
+def sp(host: HostEndpoint, thr: float = 0.3) -> bytes:
+    return host.encode(FT.SETPOINT, p.Setpoint(thr, 0.002))[1]
+
+
+def recrc(frame: bytearray) -> bytes:
+    """Fix the CRC after tampering: what an attacker does (the CRC is no protection)."""
+    frame[-4:] = zlib.crc32(bytes(frame[:-4])).to_bytes(4, "little")
+    return bytes(frame)
+
+
+# ---------------------------------------------------------------------------- key file
+def test_key_file_rules(tmp_path: Path):
+    f = write_key_file(tmp_path / "k", {3: K1, 1: K2})
+    assert (f.stat().st_mode & 0o777) == 0o600
+    ring = KeyRing.load(f)
+    assert ring.keys == {3: K1, 1: K2} and ring.active == 3 and ring.authenticated
+    os.chmod(f, 0o640)
+    with pytest.raises(KeyFileError, match="accessible by group/others.*chmod 600"):
+        KeyRing.load(f)
+    os.chmod(f, 0o604)
+    with pytest.raises(KeyFileError, match="group/others"):
+        KeyRing.load(f)
+    bad = {"0 " + K1.hex(): "key id must be 1..255", "1 abcd": "too short",
+           "1 zz": "hexadecimal", f"1 {K1.hex()}\n1 {K2.hex()}": "listed twice",
+           "# nothing\n": "no key", f"1 {K1.hex()} extra": "expected"}
+    for text, msg in bad.items():
+        g = tmp_path / "bad"
+        g.write_text(text + "\n")
+        os.chmod(g, 0o600)
+        with pytest.raises(KeyFileError, match=msg):
+            KeyRing.load(g)
+    with pytest.raises(KeyFileError, match="No such file"):
+        KeyRing.load(tmp_path / "missing")
+
+
+# ---------------------------------------------------------------------------- handshake
+def test_handshake_both_nonces_and_replayed_handshake_frames():
+    dev, host = pair()
+    hello_bytes = host.hello()
+    (hello,) = dev.decoder.feed_datagram(hello_bytes)
+    ch_bytes = dev.answer_hello(hello.payload)
+    (ch,) = host.decoder.feed_datagram(ch_bytes)
+    assert ch.payload.nonce_h == hello.payload.nonce_h  # the host's nonce echoed
+    conf = host.accept_challenge(ch.payload)
+    assert dev.session is None  # not before the host proved it holds the session key
+    dev.decoder.feed_datagram(conf)
+    sid = dev.session.sid
+    # the same HELLO replayed: answered (a new pending session), the running one untouched
+    (again,) = dev.decoder.feed_datagram(hello_bytes)
+    ch2 = dev.answer_hello(again.payload)
+    assert dev.session.sid == sid
+    # a different device nonce: a different session id and keys, so nothing carries over
+    assert ch2 != ch_bytes
+    # the replayed CHALLENGE (and the second one) is not an answer to an open HELLO
+    assert host.decoder.feed_datagram(ch_bytes) == []
+    assert host.decoder.feed_datagram(ch2) == []
+    assert host.decoder.stats.replayed == 2 and host.session.sid == sid
+    # the session works both ways
+    assert [f.payload.throttle for f in dev.decoder.feed_datagram(sp(host))] == [0.3]
+    tel = dev.encode(FT.TELEMETRY, p.Telemetry(1, 2, 1, 3, 4, 0.05, 0.001, 0))[1]
+    assert len(host.decoder.feed_datagram(tel)) == 1
+
+
+def test_unknown_key_and_insecure_key_refused_by_a_keyed_device():
+    dev, _ = pair()
+    _, other = pair(host_ring=KeyRing({7: K1}, 7))
+    assert dev.decoder.feed_datagram(other.hello()) == []
+    _, insecure = pair(host_ring=KeyRing.insecure())
+    assert dev.decoder.feed_datagram(insecure.hello()) == []
+    assert dev.decoder.stats.unknown_key == 2
+    # the right key id but another key: the HELLO's tag fails
+    _, wrong = pair(host_ring=KeyRing({1: K2}, 1))
+    assert dev.decoder.feed_datagram(wrong.hello()) == []
+    assert dev.decoder.stats.bad_tag == 1 and dev.session is None and not dev.pending
+
+
+# ---------------------------------------------------------------------------- rejections
+def test_forged_replayed_old_session_tampered_frames_rejected_by_class():
+    dev, host = pair()
+    handshake(dev, host)
+    st = dev.decoder.stats
+    good = sp(host)
+    assert len(dev.decoder.feed_datagram(good)) == 1
+    # replay of a captured frame
+    assert dev.decoder.feed_datagram(good) == [] and st.replayed == 1
+    # forged: the running session id and the next seq, tagged with another key
+    forged = p.encode_frame(FT.SETPOINT, 99, 1, p.Setpoint(0.9, 0.0055),
+                            session=dev.session.sid, key=K2)
+    assert dev.decoder.feed_datagram(forged) == [] and st.bad_tag == 1
+    # tampered: a payload bit flipped and the CRC recomputed
+    t = bytearray(sp(host))
+    t[p.HEADER_SIZE] ^= 0x01
+    assert dev.decoder.feed_datagram(recrc(t)) == [] and st.bad_tag == 2
+    # a transit bit flip (CRC not fixed): malformed, no HMAC computed
+    t = bytearray(sp(host))
+    t[p.HEADER_SIZE + 3] ^= 0x10
+    assert dev.decoder.feed_datagram(bytes(t)) == [] and st.crc_errors == 1
+    # re-labelled into another session: the tag covers the session field
+    t = bytearray(sp(host))
+    t[6] ^= 0x01
+    assert dev.decoder.feed_datagram(recrc(t)) == [] and st.old_session == 1
+    # session 0 is for the handshake only
+    assert dev.decoder.feed_datagram(p.encode_frame(FT.SETPOINT, 0, 1, p.Setpoint(0.9, 0.005))
+                                     ) == [] and st.no_session == 1
+    # a new session (host restarted): frames of the previous one are old-session frames
+    captured = [sp(host) for _ in range(3)]
+    dev2_host = HostEndpoint(KeyRing({1: K1}, 1), nonce=_nonces(9))
+    handshake(dev, dev2_host)
+    for c in captured:
+        assert dev.decoder.feed_datagram(c) == []
+    assert st.old_session == 4
+    # delivered: HELLO, CONFIRM, the first set-point, HELLO and CONFIRM of the new session
+    assert st.rx_frames == 5
+    assert len(dev.decoder.feed_datagram(sp(dev2_host))) == 1
+
+
+def test_replay_window_reorder_inside_accepted_once_beyond_rejected():
+    w = ReplayWindow(8)
+    assert w.check(0) == (0, False)
+    w.commit(0)
+    assert w.check(5) == (4, False)
+    w.commit(5)
+    assert w.check(3) == (0, True)  # late, inside the window
+    w.commit(3)
+    assert w.check(3) == "replayed" and w.check(5) == "replayed"
+    w.commit(20)
+    assert w.check(12) == "beyond_window" and w.check(13) == (0, True)
+    w.commit(100)  # a jump past the window clears the bitmap
+    assert w.check(100) == "replayed" and w.check(99) == (0, True)
+    # through the decoder: a reordered frame is delivered once, flagged late
+    dev, host = pair()
+    handshake(dev, host)
+    frames = [sp(host, 0.1 * k) for k in range(1, 80)]
+    (f,) = dev.decoder.feed_datagram(frames[5])
+    assert f.lost_before == 5 and not f.late
+    (f,) = dev.decoder.feed_datagram(frames[2])
+    assert f.late and dev.decoder.stats.late_frames == 1
+    assert dev.decoder.feed_datagram(frames[2]) == []
+    dev.decoder.feed_datagram(frames[78])
+    assert dev.decoder.feed_datagram(frames[3]) == []
+    assert dev.decoder.stats.beyond_window == 1 and dev.decoder.stats.replayed == 1
+
+
+def test_fuzz_tampering_never_yields_a_frame():
+    """Random bit flips in a valid session frame with the CRC recomputed (the attacker's
+    tampering): every one is rejected, none is delivered."""
+    rng = random.Random(77)
+    dev, host = pair()
+    handshake(dev, host)
+    for _ in range(2000):
+        t = bytearray(sp(host, rng.random()))
+        for bit in rng.sample(range(8 * (len(t) - 4)), rng.randint(1, 8)):
+            t[bit // 8] ^= 1 << (bit % 8)
+        assert dev.decoder.feed_datagram(recrc(t)) == []
+    st = dev.decoder.stats
+    assert st.rx_frames == 2  # HELLO and CONFIRM: no tampered frame
+    # flips in the header hit the framing checks (version, type, length, sync) or the
+    # session id; the rest the tag
+    assert st.bad_tag > 500 and st.old_session > 100 and st.bad_version + st.bad_length > 100
+
+
+# ---------------------------------------------------------------------------- rotation
+def test_key_rotation_two_keys_valid_during_the_switch_over(tmp_path: Path):
+    dkey, hkey = tmp_path / "device.key", tmp_path / "host.key"
+    write_key_file(dkey, {1: K1})
+    write_key_file(hkey, {1: K1})
+    dev, host = pair(KeyRing.load(dkey), KeyRing.load(hkey))
+    handshake(dev, host)
+    s1 = dev.session.sid
+    old_tel = dev.encode(FT.TELEMETRY, p.Telemetry(1, 2, 1, 3, 4, 0.05, 0.001, 0))[1]
+    # 1. the device learns key 2 (both valid); its session on key 1 goes on
+    write_key_file(dkey, {1: K1, 2: K2})
+    assert dev.reload_keys() and dev.session.sid == s1 and not dev.reload_keys()
+    # 2. the host switches to key 2: a new handshake, while frames of session 1 still count
+    write_key_file(hkey, {2: K2, 1: K1})
+    assert host.reload_keys() and host.needs_new_session()
+    (hello,) = dev.decoder.feed_datagram(host.hello())
+    assert hello.payload.key_id == 2
+    (ch,) = host.decoder.feed_datagram(dev.answer_hello(hello.payload))
+    conf = host.accept_challenge(ch.payload)
+    assert len(host.decoder.feed_datagram(old_tel)) == 1  # in flight: still accepted
+    dev.decoder.feed_datagram(conf)
+    assert dev.session.keys.key_id == 2 and dev.session.sid != s1
+    new_tel = dev.encode(FT.TELEMETRY, p.Telemetry(1, 2, 1, 3, 4, 0.05, 0.001, 0))[1]
+    assert len(host.decoder.feed_datagram(new_tel)) == 1
+    assert host.previous is None  # switch-over done: session 1 is over
+    assert host.decoder.feed_datagram(old_tel) == []
+    assert host.decoder.stats.old_session == 1
+    # 3. key 1 withdrawn from the device: session 2 unaffected; key 1 HELLOs now refused
+    write_key_file(dkey, {2: K2})
+    assert dev.reload_keys() and dev.session.keys.key_id == 2
+    _, old_host = pair(host_ring=KeyRing({1: K1}, 1))
+    assert dev.decoder.feed_datagram(old_host.hello()) == []
+    assert dev.decoder.stats.unknown_key == 1
+    # a bad edit of the key file keeps the keys in use (counted)
+    os.chmod(dkey, 0o644)
+    assert not dev.reload_keys() and dev.counters["key_reload_errors"] == 1
+    assert "group/others" in dev.last_key_error and dev.session.keys.key_id == 2
+    # withdrawing the session's own key ends the session
+    write_key_file(dkey, {3: K1})
+    assert dev.reload_keys() and dev.session is None
+
+
+# ---------------------------------------------------------------------------- the device
+class _Out:
+    engine_speed, engine_torque, lambda_, thrust, manifold_pressure = 300.0, 20.0, 0.9, 3e2, 9e4
+
+    def __init__(self, u):
+        self.throttle, self.fuel_flow = u
+
+
+class _Plant:
+    def reset(self, u):
+        return _Out(u)
+
+    def step(self, u, dt):
+        return _Out(u)
+
+
+def _device(link):
+    from dfls_ros.drivers.bench_device import BenchDevice
+    from dfls_ros.drivers.supervisor import SafetySupervisor
+
+    sent = []
+    dev = BenchDevice(_Plant(), SafetySupervisor(now=0.0), lambda d, a: sent.append((d, a)),
+                      ("127.0.0.1", 9), 20.0, now=0.0, link=link)
+    return dev, sent
+
+
+HOST = ("127.0.0.1", 5555)
+
+
+def test_device_acts_only_on_authentic_fresh_frames():
+    link, host = pair()
+    dev, sent = _device(link)
+
+    def deliver(data: bytes, now: float) -> None:
+        dev.handle_datagram(data, HOST, now)
+        for d, _ in sent:
+            for f in host.decoder.feed_datagram(d):
+                if f.type == FT.CHALLENGE:
+                    dev.handle_datagram(host.accept_challenge(f.payload), HOST, now)
+        sent.clear()
+
+    deliver(host.hello(), 0.0)
+    assert dev.link.trusted
+    # a forged ARM (another key) and a forged CLEAR: nothing happens, no ACK
+    for ftype in (FT.ARM, FT.CLEAR):
+        dev.handle_datagram(p.encode_frame(ftype, 50, 1, session=link.session.sid, key=K2),
+                            HOST, 0.01)
+    assert dev.sup.state == DeviceState.DISARMED and sent == []
+    assert dev.diag().counters["bad_tag"] == 2
+    # the real ARM
+    arm = host.encode(FT.ARM)[1]
+    dev.handle_datagram(arm, HOST, 0.02)
+    assert dev.sup.state == DeviceState.ARMED
+    setp = sp(host, 0.4)
+    dev.handle_datagram(setp, HOST, 0.03)
+    assert dev.sup.counters["commands_accepted"] == 1
+    # a DISARM, then the captured ARM and set-point replayed: not acted on, counted
+    dev.handle_datagram(host.encode(FT.DISARM)[1], HOST, 0.04)
+    dev.handle_datagram(arm, HOST, 0.05)
+    dev.handle_datagram(setp, HOST, 0.06)
+    assert dev.sup.state == DeviceState.DISARMED
+    assert dev.sup.counters["commands_accepted"] == 1
+    assert dev.diag().counters["replayed"] == 2
+    # a late (reordered) ARM, sent before a DISARM that overtook it: dropped, not acted on
+    assert host.encode(FT.ARM) is not None
+    late_arm = host.encode(FT.ARM)[1]
+    dev.handle_datagram(host.encode(FT.DISARM)[1], HOST, 0.07)
+    dev.handle_datagram(late_arm, HOST, 0.08)
+    assert dev.sup.state == DeviceState.DISARMED and dev.counters["late_dropped"] == 1
+    # a late ESTOP is still acted on (the safe side)
+    late_estop = host.encode(FT.ESTOP)[1]
+    dev.handle_datagram(host.encode(FT.DISARM)[1], HOST, 0.09)
+    dev.handle_datagram(late_estop, HOST, 0.10)
+    assert dev.sup.state == DeviceState.ESTOP
+    # the rejection shows in the next telemetry frame's status and in DIAG
+    tel = dev.tick(0.15)
+    assert tel.status & p.Status.LINK_REJECT
+    assert not dev.tick(0.2).status & p.Status.LINK_REJECT
+    d = p.Diag.unpack(dev.diag().pack()).counters  # over the wire format
+    assert d["bad_tag"] == 2 and d["replayed"] == 2 and d["late_dropped"] == 1
+    assert d["sessions"] == 1 and d["handshakes"] == 1
+
+
+@pytest.mark.parametrize("insecure", [False, True])
+def test_unkeyed_device_monitor_only_unless_insecure_loopback(insecure):
+    link, host = pair(dev_ring=None, host_ring=KeyRing.insecure(), insecure=insecure)
+    link = DeviceEndpoint(None, insecure_loopback=insecure, nonce=_nonces(3))
+    dev, sent = _device(link)
+    dev.handle_datagram(host.hello(), HOST, 0.0)
+    (ch,) = [f for d, _ in sent for f in host.decoder.feed_datagram(d)]
+    sent.clear()
+    dev.handle_datagram(host.accept_challenge(ch.payload), HOST, 0.0)
+    assert link.session is not None and link.trusted == insecure
+    seq, arm = host.encode(FT.ARM)
+    dev.handle_datagram(arm, HOST, 0.01)
+    (ack,) = [f for d, _ in sent for f in host.decoder.feed_datagram(d)]
+    assert ack.payload.acked_seq == seq and ack.payload.accepted == insecure
+    dev.handle_datagram(sp(host), HOST, 0.02)
+    if insecure:
+        assert dev.sup.state == DeviceState.ARMED
+        assert dev.sup.counters["commands_accepted"] == 1
+    else:
+        assert ack.payload.reason == p.TripReason.NOT_AUTHENTICATED
+        assert dev.sup.state == DeviceState.DISARMED
+        assert dev.counters["unauthenticated_commands"] == 2
+        assert dev.tick(0.05).throttle == pytest.approx(0.05)  # telemetry still flows
