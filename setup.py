@@ -51,6 +51,7 @@ setup(
             'bench_device = dfls_ros.drivers.bench_device:main',
             # command-line tools
             'dfls-bench = dfls_ros.launch:main',
+            'dfls-conformance = dfls_ros.conformance.runner:main',
             'dfls-sim = dfls_ros.sim:main',
             'dfls-sweep = dfls_ros.sweep.cli:main',
             'dfls-train = dfls_ros.models.train:main',

@@ -100,3 +100,41 @@ topics:
          meaning: "controller's predicted thrust over its horizon"}
       - {name: lambda_pred, field: "points[k].positions[1]", unit: "1",
          meaning: "controller's predicted lambda over its horizon"}
+
+# What every bench side (simulated, device, a real driver) does with the commands and how it
+# looks in operation; `dfls-conformance` checks it clause by clause (docs/bench_driver.md).
+# SI units; throttle as a fraction 0..1.
+bench_semantics:
+  command_topic: /dfls/cmd/actuators
+  feedback_topic: /dfls/engine/actuators  # the applied inputs: what the actuators really do
+  feedback: {throttle_cmd: throttle_actual, fuel_flow_cmd: fuel_flow_actual}
+  # actuator limits: a command outside is clamped to them (or rejected and counted)
+  limits: {throttle_cmd: [0.05, 0.90], fuel_flow_cmd: [0.0011, 0.0055]}
+  # the applied inputs without a valid command (start, watchdog, disarmed, e-stop)
+  idle: {throttle_cmd: 0.05, fuel_flow_cmd: 0.0011}
+  # the applied inputs follow a valid command within one control period (1 / command rate_hz)
+  # plus the time of slewing at these rates [1/s, kg/s per s] (a bench may rate-limit its
+  # actuators, no slower than this); idle (watchdog, disarm, e-stop) comes at once
+  slew_rates: {throttle_cmd: 1.0, fuel_flow_cmd: 0.01}
+  nonfinite_commands: ignore    # NaN/inf: rejected (counted); they do not feed the watchdog
+  command_timeout_s: 0.5        # no valid command for this long -> idle
+  # after a watchdog trip: a bench without arming follows the next valid command; a bench
+  # with arming stays idle until it is armed again (arming.arm)
+  resume_after_timeout: {without_arming: follow, with_arming: rearm}
+  # stamps vs the receiver's clock (the controller's staleness limit is 3 control periods);
+  # across two hosts this includes their clock offset (docs/bench_protocol.md, "Time")
+  max_stamp_age_s: 0.3
+  max_stamp_future_s: 0.1
+  # SI magnitudes of a bench from engine off to rated speed, inside the physical `range`:
+  # a reading outside is a unit/scale error (rpm reads ~10x, kPa 1000x off)
+  envelope:
+    engine_speed: [0.0, 800.0]              # rad/s (over-speed trip 750)
+    manifold_pressure: [10000.0, 120000.0]  # Pa, absolute
+  # optional: a bench with arming and e-stop offers exactly these (std_srvs/Trigger services;
+  # the e-stop topic std_msgs/Bool, reliable + transient_local)
+  arming:
+    arm: /bench_driver/arm
+    disarm: /bench_driver/disarm
+    estop: /bench_driver/estop
+    clear_estop: /bench_driver/clear_estop
+    estop_topic: /dfls/estop

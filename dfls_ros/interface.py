@@ -144,6 +144,12 @@ class BenchInterface:
             raise InterfaceError(f"{source}: expected a mapping with 'topics'")
         self.version = int(data.get("version", 0))
         self.namespace = str(data.get("namespace", "/dfls"))
+        #: the optional ``bench_semantics`` mapping (what a bench does with commands: limits,
+        #: idle, watchdog, arming names); its consumer, dfls_ros.conformance, validates it
+        semantics = data.get("bench_semantics") or {}
+        if not isinstance(semantics, Mapping):
+            raise InterfaceError(f"{source}: bench_semantics must be a mapping")
+        self.semantics: dict[str, Any] = dict(semantics)
         topics = {}
         for raw in data["topics"]:
             try:

@@ -1,0 +1,143 @@
+"""A bench side with deliberate contract violations, for test/test_conformance.py.
+
+One rclpy process that plays a bench like ``engine_sim`` + ``fan_sim`` do (the real plant,
+:class:`dfls_ros.plant.DFLSPlant`, stepped at 20 Hz on the wall clock; messages built by
+:meth:`BenchInterface.encode`; commands through the guarded decode, clamped, with a 0.5 s
+command watchdog), except for what ``--break`` names (comma-separated)::
+
+    wrong_type   /dfls/engine/manifold_pressure published as std_msgs/msg/Float64
+    unit_scale   engine_speed in rpm instead of rad/s
+    stale        /dfls/engine/lambda stamped 0.6 s in the past
+    nan_field    thrust (wrench.force.z) NaN in every message
+    half_rate    /dfls/engine/actuators at 10 Hz instead of 20
+    no_watchdog  the last command stays applied when commands stop
+    no_clamp     commands outside the actuator limits are applied (and reported) as sent
+
+``--break none``: a bench that follows the contract. Prints ``broken_bench ready`` once
+serving; ``watchdog: idle`` each time the watchdog trips; exits 0 on SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+import time
+
+BREAKS = ("wrong_type", "unit_scale", "stale", "nan_field", "half_rate", "no_watchdog",
+          "no_clamp")
+RATE_HZ = 20.0
+TIMEOUT_S = 0.5
+STALE_NS = 600_000_000
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--break", dest="breaks", default="none",
+                    help=f"comma-separated: {', '.join(BREAKS)} (or none)")
+    args = ap.parse_args(argv)
+    breaks = set() if args.breaks == "none" else set(args.breaks.split(","))
+    unknown = breaks - set(BREAKS)
+    if unknown:
+        ap.error(f"unknown break(s) {sorted(unknown)}; known: {', '.join(BREAKS)}")
+
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+    from std_msgs.msg import Float64
+
+    from dfls_ros.interface import InputGuard, load_interface
+    from dfls_ros.plant import DFLSPlant, load_plant_params
+
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    node = rclpy.create_node("broken_bench")
+    bi = load_interface()
+    plant = DFLSPlant(load_plant_params())
+    idle = plant.u_min  # (TPS %, fuel kg/s)
+    plant.reset(idle)
+    guard = InputGuard(bi, log=node.get_logger().warning)
+    state = {"u": idle, "last_cmd": None, "tripped": True, "tick": 0}
+
+    pubs = {}
+    for t in bi.by_direction("bench_to_controller"):
+        if t.name == "/dfls/engine/manifold_pressure" and "wrong_type" in breaks:
+            pubs[t.name] = node.create_publisher(Float64, t.name, bi.qos(t.name))
+        else:
+            pubs[t.name] = node.create_publisher(bi.msg_type(t.name), t.name, bi.qos(t.name))
+    diag_pub = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+    def on_command(msg) -> None:
+        d = guard.decode("/dfls/cmd/actuators", msg)
+        if d is None:
+            return  # NaN/inf, wrong length: counted by the guard, not applied
+        u = (100.0 * d.signals["throttle_cmd"], d.signals["fuel_flow_cmd"])
+        state["u"] = u if "no_clamp" in breaks else plant.clamp(u)[0]
+        state["last_cmd"] = time.monotonic()
+        state["tripped"] = False
+
+    node.create_subscription(bi.msg_type("/dfls/cmd/actuators"), "/dfls/cmd/actuators",
+                             on_command, bi.qos("/dfls/cmd/actuators"))
+
+    def applied() -> tuple[float, float]:
+        last = state["last_cmd"]
+        if (not state["tripped"] and "no_watchdog" not in breaks and last is not None
+                and time.monotonic() - last > TIMEOUT_S):
+            state["tripped"] = True
+            print("watchdog: idle", flush=True)
+        return idle if state["tripped"] else state["u"]
+
+    def tick() -> None:
+        u = applied()
+        out = plant.step(plant.clamp(u)[0], 1.0 / RATE_HZ)  # the physics stays in its limits
+        now = node.get_clock().now().nanoseconds
+        speed = out.engine_speed * (60.0 / (2 * math.pi) if "unit_scale" in breaks else 1.0)
+        values = {
+            "/dfls/engine/shaft": {"engine_speed": speed, "engine_torque": out.engine_torque},
+            "/dfls/engine/lambda": {"lambda": out.lambda_},
+            "/dfls/engine/actuators": {"throttle_actual": u[0] / 100.0,
+                                       "fuel_flow_actual": u[1]},
+            "/dfls/engine/manifold_pressure": {"manifold_pressure": out.manifold_pressure},
+            "/dfls/fan/thrust": {"thrust": math.nan if "nan_field" in breaks else out.thrust},
+        }
+        state["tick"] += 1
+        for topic, vals in values.items():
+            if topic == "/dfls/engine/actuators" and "half_rate" in breaks and state["tick"] % 2:
+                continue
+            if topic == "/dfls/engine/manifold_pressure" and "wrong_type" in breaks:
+                pubs[topic].publish(Float64(data=vals["manifold_pressure"]))
+                continue
+            stamp = now - STALE_NS if topic == "/dfls/engine/lambda" and "stale" in breaks \
+                else now
+            pubs[topic].publish(bi.encode(topic, vals, stamp))
+
+    def diagnostics() -> None:
+        arr = DiagnosticArray()
+        arr.header.stamp = node.get_clock().now().to_msg()
+        st = DiagnosticStatus(name="broken_bench", message=",".join(sorted(breaks)) or "ok")
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in guard.rejects.diagnostics().items()]
+        arr.status = [st]
+        diag_pub.publish(arr)
+
+    node.create_timer(1.0 / RATE_HZ, tick)
+    node.create_timer(1.0, diagnostics)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    print(f"broken_bench ready breaks={','.join(sorted(breaks)) or 'none'}", flush=True)
+    try:
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
