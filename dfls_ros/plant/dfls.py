@@ -100,8 +100,8 @@ class DFLSPlant:
         self.scenario_t0 = 0.0  # plant time at which the scenario clock starts [s]
         self._rho_f = 1.0  # fan air density / nominal
         self._dv = NEUTRAL  # drift values applied to the model
-        self._plate: float | None = None  # throttle plate [%] (None: settled at its target)
-        self._u_true = self._u
+        self._u_true = self._u  # (throttle plate %, injected fuel kg/s) in force
+        self._plate = self._u[0]  # throttle plate [%] (lags its target with throttle_tau)
 
     # -- drift ---------------------------------------------------------------------------
     def drift_values(self, t: float | None = None) -> DriftValues:
@@ -313,7 +313,7 @@ class DFLSPlant:
         else:
             dv = self._sync_drift()
             target, fuel_in = self._true_input((tps, fuel))
-            p0 = target if self._plate is None else self._plate
+            p0 = self._plate
             if dv.throttle_tau > 0.0 and p0 != target:
                 self._x = self._integrate(self._x, 0.0, fuel_in, dt,
                                           plate=(p0, target, dv.throttle_tau))
@@ -437,7 +437,7 @@ class DFLSPlant:
         if self.drift is not None:
             self._sync_drift()
         self._u_true = self._true_input((tps, fuel))
-        self._plate = None  # settled
+        self._plate = self._u_true[0]  # settled
         self._x = self._equilibrium_state(self._u_true)
         self._u = (tps, fuel)
         self._clamped = clamped
@@ -458,7 +458,7 @@ class DFLSPlant:
         self._x = [float(v) for v in snap[: len(STATE_NAMES)]]
         self.t = float(snap[len(STATE_NAMES)])
         self._u = (float(snap[-2]), float(snap[-1]))
-        self._plate = None
         if self.drift is not None:
             self._sync_drift()
         self._u_true = self._true_input(self._u)
+        self._plate = self._u_true[0]  # settled
