@@ -674,8 +674,8 @@ def _smoke(obs: Observation, bi: BenchInterface, phases: Mapping[str, Phase]) ->
         if pa is None or pb is None:
             out.append(_na(cid, topic, "the --max-throttle/--max-fuel limits leave no step"))
             continue
-        ma, sa, na = _segment_mean(obs, topic, signal, pa, 0.4)
-        mb, sb, nb = _segment_mean(obs, topic, signal, pb, 0.4)
+        ma, sa, na = _segment_mean(obs, topic, signal, pa, 0.5)
+        mb, sb, nb = _segment_mean(obs, topic, signal, pb, 0.5)
         delta = mb - ma
         noise = 3.0 * math.hypot(sa, sb)
         lim = f"{'>' if sign > 0 else '<'} 0, |delta| > 3 sigma"

@@ -108,6 +108,12 @@ class BenchProbe:
         with self.lock:
             return {k: list(v) for k, v in self.samples.items()}
 
+    def clear(self) -> None:
+        """Forget what was received so far (the warm-up)."""
+        with self.lock:
+            for v in self.samples.values():
+                v.clear()
+
     def latest_feedback(self) -> tuple[float, float, float] | None:
         """(receive time, throttle, fuel) of the newest valid applied-input message."""
         thr = self.sem.feedback["throttle_cmd"]
@@ -160,6 +166,18 @@ class BenchProbe:
         """Every bench topic has a publisher and the command topic a subscriber."""
         return (all(self.node.count_publishers(t) > 0 for t in self.bench_topics)
                 and self.node.count_subscribers(self.sem.command_topic) > 0)
+
+    def ready(self) -> bool:
+        """:meth:`discovered`, and two messages received on every topic whose publishers
+        have the declared type (a topic of another type never delivers)."""
+        if not self.discovered():
+            return False
+        for t in self.bench_topics:
+            want = self.bi.topic(t).type
+            types = {i.topic_type for i in self.node.get_publishers_info_by_topic(t)}
+            if types == {want} and self.count(t) < 2:
+                return False
+        return True
 
     # ------------------------------------------------------------------ commanding
     def publish_command(self, throttle: float, fuel: float) -> None:

@@ -127,7 +127,7 @@ class Sequencer:
         if step[0] - base[0] >= 0.02 and step[1] >= base[1]:
             self.hold("thrust_step", "follow", step, 1.2 * s, step)
             if fuel[1] - step[1] >= 1e-4:
-                self.hold("fuel_step", "follow", fuel, 0.6 * s, fuel)
+                self.hold("fuel_step", "follow", fuel, 0.8 * s, fuel)
         self.hold("back", "follow", base, 0.4 * s, base)
         self.log("C4.3: NaN/inf commands")
         nan = [(math.nan, base[1]), (base[0], math.inf), (-math.inf, math.nan)]
@@ -217,20 +217,20 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> tuple[dict[str,
     started = datetime.now(UTC).isoformat(timespec="seconds")
     t_start = time.monotonic()
     try:
+        # every topic published (and data flowing where the type is the declared one: a
+        # driver may advertise its topics before its link to the bench is up), bounded
         deadline = time.monotonic() + args.discovery_timeout
-        while not probe.discovered() and time.monotonic() < deadline:
+        while not probe.ready() and time.monotonic() < deadline:
             dead = check_alive(children)
             if dead:
                 raise ConformanceError(f"the launched bench died: {dead}")
             time.sleep(0.05)
-        # the first samples of every topic that has a publisher (matching takes a moment)
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline and not all(
-                probe.count(t) >= 2 for t in probe.bench_topics
-                if probe.node.count_publishers(t) > 0):
-            time.sleep(0.02)
-        graph = probe.graph()
         log(f"discovered in {time.monotonic() - t_start:.1f} s")
+        # a bench that has just started (or a kit whose subscriptions have just matched) may
+        # stall at first: what arrives in the warm-up is not judged
+        time.sleep(args.warmup)
+        probe.clear()
+        graph = probe.graph()
         arming = bool(sem.arming.get("arm")) and sem.arming["arm"] in graph.services
         estop_topic = bool(graph.subscribers.get(sem.arming.get("estop_topic", ""), []))
         blocked = ""
@@ -273,6 +273,7 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> tuple[dict[str,
         "duration_s": round(obs.duration_s, 3), "arming_exposed": arming,
         "settings": {"max_throttle": args.max_throttle, "max_fuel": args.max_fuel,
                      "phase_scale": args.phase_scale, "observe_s": args.observe,
+                     "warmup_s": args.warmup,
                      "rate_tol": st.rate_tol, "max_gap_s": st.max_gap_s,
                      "age_percentile": st.age_percentile, "tol_throttle": st.tol[0],
                      "tol_fuel": st.tol[1]},
@@ -344,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--phase-scale", type=float, default=1.0,
                     help="scale of the command sequence's phase durations (default 1; the "
                          "whole active sequence is about 8 s at 1)")
+    ap.add_argument("--warmup", type=float, default=1.0,
+                    help="after discovery, wait this long before judging anything [s] "
+                         "(default 1)")
     ap.add_argument("--discovery-timeout", type=float, default=15.0,
                     help="wait this long for the bench's topics to appear [s] (default 15)")
     ap.add_argument("--report", default="conformance_report", metavar="PREFIX",
@@ -380,6 +384,8 @@ def _check_args(args: argparse.Namespace, ap: argparse.ArgumentParser) -> None:
         positive(name)
     if args.max_gap is not None:
         positive("max_gap")
+    if not (math.isfinite(args.warmup) and 0 <= args.warmup <= 60):
+        ap.error(f"--warmup must be 0..60 s, got {args.warmup}")
     if args.phase_scale > 10:
         ap.error("--phase-scale must be <= 10")
     if args.passive:
