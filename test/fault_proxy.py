@@ -34,6 +34,7 @@ import argparse
 import heapq
 import itertools
 import json
+import os
 import random
 import secrets
 import select
@@ -86,7 +87,7 @@ class FaultProxy:
 
     def __init__(self, device: tuple[str, int], driver: tuple[str, int],
                  h2d: Faults | None = None, d2h: Faults | None = None, seed: int = 0,
-                 listen_a: int = 0, listen_b: int = 0) -> None:
+                 listen_a: int = 0, listen_b: int = 0, realtime: bool = True) -> None:
         self.a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.a.bind(("127.0.0.1", listen_a))
         self.b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -102,6 +103,8 @@ class FaultProxy:
         self._rng = {"h2d": random.Random(f"{seed}:h2d"), "d2h": random.Random(f"{seed}:d2h")}
         self.stats = {"h2d": DirStats(), "d2h": DirStats()}
         self.observed: dict[str, list[tuple[float, p.Frame]]] = {"h2d": [], "d2h": []}
+        #: (monotonic time, "forged" | "replayed") of every injected datagram, per direction
+        self.injected: dict[str, list[tuple[float, str]]] = {"h2d": [], "d2h": []}
         self._obs = {"h2d": p.StreamDecoder(), "d2h": p.StreamDecoder()}
         self._captured: dict[str, list[tuple[float, bytes]]] = {"h2d": [], "d2h": []}
         self._forge_key = secrets.token_bytes(32)
@@ -111,6 +114,9 @@ class FaultProxy:
         self._cut = False
         self._next_inject = {(d, k): 0.0 for d in ("h2d", "d2h") for k in ("forge", "replay")}
         self.lock = threading.Lock()
+        self.realtime = realtime
+        self.scheduling = "default"
+        self._last_sid = {"h2d": 0, "d2h": 0}
         self._stop_r, self._stop_w = socket.socketpair()
         self._thread = threading.Thread(target=self._run, name="fault_proxy", daemon=True)
         self._thread.start()
@@ -167,6 +173,8 @@ class FaultProxy:
         st = self.stats[direction]
         for f in self._obs[direction].feed_datagram(data):
             st.frames[f.type.name] = st.frames.get(f.type.name, 0) + 1
+            if f.session:
+                self._last_sid[direction] = f.session
             self.observed[direction].append((now, f))
 
     def _ingress(self, direction: str, data: bytes, now: float) -> None:
@@ -216,18 +224,20 @@ class FaultProxy:
                 self._next_inject[(direction, "forge")] = now + 1.0 / f.forge_hz
                 self._emit(direction, self._forged(direction, rng))
                 st.forged += 1
+                self.injected[direction].append((now, "forged"))
             if f.replay_hz > 0 and now >= self._next_inject[(direction, "replay")]:
                 old = [d for t, d in self._captured[direction] if now - t >= f.replay_after]
                 if old:
                     self._next_inject[(direction, "replay")] = now + 1.0 / f.replay_hz
                     self._emit(direction, old[rng.randrange(len(old))])
                     st.replayed += 1
+                    self.injected[direction].append((now, "replayed"))
 
     def _forged(self, direction: str, rng: random.Random) -> bytes:
         """A well-formed frame (valid CRC) of the current session id, tagged with a key the
         link does not hold: what an attacker on the segment can make."""
         obs = self.observed[direction]
-        sid = obs[-1][1].session if obs else 0
+        sid = self._last_sid[direction]  # the running session (0 before the first one)
         seq = (obs[-1][1].seq + 1) if obs else 0
         if direction == "h2d":
             kind = rng.choice([(FrameType.SETPOINT, p.Setpoint(0.9, 0.0055)),
@@ -238,6 +248,12 @@ class FaultProxy:
                               key=self._forge_key)
 
     def _run(self) -> None:
+        if self.realtime:  # like dfls-bench's nodes: a network does not stall with the host
+            try:
+                os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(20))  # this thread
+                self.scheduling = "SCHED_RR"
+            except (PermissionError, OSError, AttributeError):
+                pass
         while True:
             with self.lock:
                 wait = 0.01
