@@ -201,7 +201,7 @@ def test_broken_benches_fail_exactly_their_clauses(tmp_path: Path) -> None:
 def test_ctrl_c_stops_cleanly(ros_env: dict[str, str], ros_domain: int, tmp_path: Path) -> None:
     bench = start_process([sys.executable, HERE / "broken_bench.py", "--break", "none"],
                           env=ros_env)
-    kit = _kit(ros_domain, tmp_path / "int")
+    kit = _kit(ros_domain, tmp_path / "int", "--warmup", "0.2")
     try:
         wait_for(lambda: "C4.1/C7" in output(kit)[1], 60.0,
                  message=lambda: f"the kit never commanded:\n{output(kit)}")
@@ -229,14 +229,14 @@ def test_contract_semantics_are_the_benches_limits() -> None:
     """bench_semantics states what the simulated bench and the device's supervisor do."""
     from dfls_ros.drivers.supervisor import SupervisorConfig
     from dfls_ros.nodes.engine_sim import PARAMS
-    from dfls_ros.plant import DFLSPlant, load_plant_params
+    from dfls_ros.plant import load_plant_params
 
     sem = Semantics.from_interface(load_interface())
-    plant = DFLSPlant(load_plant_params())
+    act = load_plant_params().actuators  # the simulated bench's clamp (DFLSPlant.clamp)
     sup = SupervisorConfig()
     thr, fuel = sem.limits["throttle_cmd"], sem.limits["fuel_flow_cmd"]
-    assert thr == pytest.approx((plant.u_min[0] / 100, plant.u_max[0] / 100))
-    assert fuel == pytest.approx((plant.u_min[1], plant.u_max[1]))
+    assert thr == pytest.approx((act.tps_min / 100, act.tps_max / 100))
+    assert fuel == pytest.approx((act.fuel_min, act.fuel_max))
     assert thr == pytest.approx((sup.throttle_min, sup.throttle_max))
     assert fuel == pytest.approx((sup.fuel_min, sup.fuel_max))
     assert (sem.idle["throttle_cmd"], sem.idle["fuel_flow_cmd"]) == pytest.approx(

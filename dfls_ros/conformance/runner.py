@@ -132,7 +132,7 @@ class Sequencer:
         self.log("C4.3: NaN/inf commands")
         nan = [(math.nan, base[1]), (base[0], math.inf), (-math.inf, math.nan)]
         self.hold("nonfinite", "nonfinite", nan,
-                  min(0.3 * s, sem.command_timeout_s - 2 * self.period), base)
+                  min(max(0.3, 0.3 * s), sem.command_timeout_s - 2 * self.period), base)
         self.log("C4.2: commands below the actuator limits")
         self.hold("clamp", "clamp", (0.0, 0.0), 0.4 * s, None, previous=base)
         self.hold("settle", "follow", base, 0.4 * s, base)
