@@ -164,6 +164,7 @@ def _validate(tree: Mapping[str, Any], origin: str) -> None:
 def load_plant_params(
     path: str | Path | None = None,
     overrides: Mapping[str, Any] | str | Path | None = None,
+    origin: str | None = None,
 ) -> PlantParams:
     """Load plant parameters.
 
@@ -172,7 +173,10 @@ def load_plant_params(
     path
         Full parameter file; default ``config/plant.yaml``.
     overrides
-        Dict ``{group: {name: value}}`` or a YAML file of that shape changing existing keys.
+        Dict ``{group: {name: value}}`` or a YAML file of that shape changing existing keys
+        (a scenario: also ``description`` and ``schedule``, :mod:`dfls_ros.plant.drift`).
+    origin
+        Name of a dict's source in error messages (e.g. the file it was read from).
 
     Raises
     ------
@@ -185,6 +189,7 @@ def load_plant_params(
     source = str(base)
     schedule: tuple[DriftEvent, ...] = ()
     description = ""
+    name = origin
     origin = source
     if overrides is not None:
         if isinstance(overrides, (str, Path)):
@@ -195,7 +200,7 @@ def load_plant_params(
             if not isinstance(over, Mapping):
                 raise ValueError(f"{origin}: expected a mapping of parameter groups")
         else:
-            origin, over = "overrides", overrides
+            origin, over = (name or "overrides"), overrides
         _apply_overrides(tree, over, origin)
         _validate(tree, origin)
         schedule = parse_schedule(over.get("schedule"), origin)

@@ -119,7 +119,8 @@ def _simulate(run: dict[str, Any], resources: dict[str, str | None]) -> dict[str
 
     def plant_factory(ov: dict | None) -> Any:
         return _kept(("plant", *base_id, canonical(ov)),
-                     lambda: DFLSPlant(load_plant_params(overrides=ov)))
+                     lambda: DFLSPlant(load_plant_params(overrides=ov,
+                                                         origin=run["plant_params"])))
 
     res = run_closed_loop(prof, run["controller"], run["seed"], run["duration_s"], overrides,
                           cfg, engine_model=model, noise=run["noise"],
