@@ -15,7 +15,7 @@ the same fault pattern for the same traffic), it can:
   probability ``corrupt``);
 * inject forged datagrams (frames of the protocol tagged with a key the link does not hold) and
   replays of captured datagrams (sent again ``replay_after`` s or more later), each at
-  ``forge_hz`` / ``replay_hz``;
+  ``forge_hz`` / ``replay_hz``, once both directions have carried traffic (both ends listen);
 * black the link out (:meth:`FaultProxy.blackout`, :meth:`FaultProxy.cut`).
 
 Both directions' datagrams are also decoded without a key (an observer, as anyone on the
@@ -113,6 +113,7 @@ class FaultProxy:
         self._cut_until = 0.0
         self._cut = False
         self._next_inject = {(d, k): 0.0 for d in ("h2d", "d2h") for k in ("forge", "replay")}
+        self.send_errors: list[str] = []
         self.lock = threading.Lock()
         self.realtime = realtime
         self.scheduling = "default"
@@ -163,8 +164,8 @@ class FaultProxy:
         sock, dest = self._out(direction)
         try:
             sock.sendto(data, dest)
-        except OSError:
-            pass
+        except OSError as exc:
+            self.send_errors.append(repr(exc))
 
     def _schedule(self, at: float, direction: str, data: bytes) -> None:
         heapq.heappush(self._queue, (at, next(self._tie), direction, data))
@@ -216,6 +217,8 @@ class FaultProxy:
                 self._schedule(now + delay + 0.001 * k, direction, data)
 
     def _inject(self, now: float) -> None:
+        if not (self.stats["h2d"].datagrams and self.stats["d2h"].datagrams):
+            return  # the link is not up yet (an end may not even be listening)
         for direction in ("h2d", "d2h"):
             f = self.faults[direction]
             st = self.stats[direction]

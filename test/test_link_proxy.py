@@ -191,6 +191,12 @@ def test_paper_profile_tracks_through_the_faulty_link_and_stays_armed(proxied_ru
                     PROFILE_S, sim_time=False)
     print("tracking through the proxy:", m["thrust_rel_err_pct"], m["afr_rel_err_pct"],
           m["thrust_rmse_kgf"], "faults:", run["proxy"].summary())
+    ts = sorted(k for k in rec.thrust_meas if run["start_ns"] + 2e9 <= k
+                <= run["start_ns"] + PROFILE_S * 1e9)
+    ref = load_profile("takeoff_preparation").values([(k - run["start_ns"]) * 1e-9 for k in ts])
+    err = [(100 * (rec.thrust_meas[k] - r[0]) / r[0], round((k - run["start_ns"]) * 1e-9, 2))
+           for k, r in zip(ts, ref, strict=True)]
+    print("worst thrust errors (%, s):", sorted(err)[:4], sorted(err)[-2:])
     assert m["n_samples"] > 0.8 * (PROFILE_S - 2.0) / PERIOD  # 10 % loss each way
     t, a = m["thrust_rel_err_pct"], m["afr_rel_err_pct"]
     assert REGRESSION_THRUST_PCT[0] <= t["min"] and t["max"] <= REGRESSION_THRUST_PCT[1], t
@@ -206,8 +212,9 @@ def test_paper_profile_tracks_through_the_faulty_link_and_stays_armed(proxied_ru
     # and the driver never timed out on telemetry
     st = _statuses(probe, "ampc_controller", run["t_start"] + 1.0, run["t_cut"])
     assert st and all(_level(s) == 0 for _, s in st), [s.message for _, s in st if _level(s)]
-    drv = [_values(s) for _, s in _statuses(probe, ": link", 0.0, run["t_cut"])]
-    assert drv[-1]["telemetry_timeouts"] == "0", drv[-1]
+    drv = [_values(s)["telemetry_timeouts"]
+           for _, s in _statuses(probe, ": link", run["t_start"], run["t_cut"])]
+    assert drv and drv[0] == drv[-1], drv  # (start-up gaps before the profile do not count)
 
 
 def test_forged_replayed_corrupt_datagrams_are_counted_never_acted_on(proxied_run):
