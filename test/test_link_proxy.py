@@ -6,7 +6,7 @@ controller and reference nodes) with its link routed through test/fault_proxy.py
 forged (wrong key) and replayed datagrams injected at 2 Hz each way. The paper's profile
 (takeoff_preparation, 25 s) runs with the device's sensor noise off, so the measured outputs
 the controller sees are the plant's (scored exactly like dfls-bench scores a real bench). At
-25.5 s the proxy blacks the link out for 1 s; the test then re-arms the bench through the
+25.1 s the proxy blacks the link out for 1 s; the test then re-arms the bench through the
 driver's service. Measured on the device's own frames (the proxy decodes both directions as an
 observer), the driver's and the controller's /diagnostics.
 """
@@ -28,8 +28,8 @@ from dfls_ros.drivers.protocol import DeviceState, FrameType, Status
 pytestmark = [pytest.mark.integration, pytest.mark.realtime]
 
 PROFILE_S = 25.0
-BLACKOUT_AT, BLACKOUT_S = 25.5, 1.0
-RUN_S = 30.0
+BLACKOUT_AT, BLACKOUT_S = 25.1, 1.0
+RUN_S = 28.5
 WATCHDOG, PERIOD = 0.5, 0.05  # device command watchdog, telemetry period
 #: the bounds the graph must never leave (test_graph.py REGRESSION_*). The issue's target,
 #: +/-2 % thrust and +/-1.5 % AFR, is not met by this device bench in real time even without
@@ -235,11 +235,12 @@ def test_forged_replayed_corrupt_datagrams_are_counted_never_acted_on(proxied_ru
     assert n_forged("h2d", t_diag - 0.1) <= forged <= n_forged("h2d", t_diag + 0.1), (dev, fp)
     assert dev["replayed"] + dev["beyond_window"] + dev["old_session"] >= 10, dev
     assert dev["crc_errors"] > 0 and dev["frames_lost"] > 0
-    # none acted on: the supervisor took at most what the driver forwarded, and the only
-    # ARMs are the launcher's and the test's
+    # none acted on: the supervisor took at most what the driver forwarded, armed at most on
+    # the driver's ARMs (the launcher's and the test's, with the driver's retries when an
+    # ACK is lost) and never cleared (a third of the forged frames are ARM, a third CLEAR)
     drv = _values(_statuses(probe, ": link")[-1][1])
     assert dev["commands_accepted"] <= int(drv["commands_forwarded"]), (dev, drv)
-    assert dev["arms"] == 2 and dev["clears"] == 0, dev
+    assert 2 <= dev["arms"] <= fp["h2d"]["frames"]["ARM"] and dev["clears"] == 0, (dev, fp)
     # the driver's side: forged telemetry, replays, corruption counted in /diagnostics
     t_drv = _statuses(probe, ": link")[-1][0]
     forged = int(drv["bad_tag"]) + int(drv["no_session"])

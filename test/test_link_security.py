@@ -114,6 +114,14 @@ def test_handshake_both_nonces_and_replayed_handshake_frames():
     assert host.decoder.feed_datagram(ch_bytes) == []
     assert host.decoder.feed_datagram(ch2) == []
     assert host.decoder.stats.replayed == 2 and host.session.sid == sid
+    # while a new HELLO is open, an old CHALLENGE (answering another nonce) is refused
+    fresh = host.hello()
+    assert host.decoder.feed_datagram(ch_bytes) == [] and host.decoder.stats.replayed == 3
+    (h2,) = dev.decoder.feed_datagram(fresh)
+    (c2,) = host.decoder.feed_datagram(dev.answer_hello(h2.payload))
+    assert c2.payload.nonce_h == h2.payload.nonce_h
+    dev.decoder.feed_datagram(host.accept_challenge(c2.payload))
+    assert dev.session.sid == host.session.sid != sid
     # the session works both ways
     assert [f.payload.throttle for f in dev.decoder.feed_datagram(sp(host))] == [0.3]
     tel = dev.encode(FT.TELEMETRY, p.Telemetry(1, 2, 1, 3, 4, 0.05, 0.001, 0))[1]
