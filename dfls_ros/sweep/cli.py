@@ -3,6 +3,7 @@
     dfls-sweep SPEC.yaml [--out DIR] [--scheduler tcp://HOST:8786 | --workers N]
     dfls-sweep --controllers ampc,linear-mpc --plant-params nominal a.yaml --seeds 10 \\
                --grid mpc.nc=3,5,8 --grid mpc.xi=0.1,0.25,0.5 --duration 10
+    dfls-sweep SPEC.yaml --graph 8     # + 8 sampled runs through the ROS graph (sim time)
 
 Flags override the spec's keys (see :mod:`dfls_ros.sweep.spec`). The table is
 ``OUT/results.parquet`` (one row per run; while running, ``OUT/parts/``); the report
@@ -57,6 +58,16 @@ def _apply_flags(spec: dict[str, Any], a: argparse.Namespace) -> dict[str, Any]:
                 raise ValueError(f"--grid needs KEY=v1,v2,..., got {g!r}")
             params[key.strip()] = _grid_values(vals)
         spec["settings"] = {"design": "grid", "params": params}
+    if a.graph is not None or a.graph_seed is not None or a.graph_compose:
+        graph = spec.get("graph") or {}
+        graph = dict(graph) if isinstance(graph, dict) else {"runs": graph}
+        if a.graph is not None:
+            graph["runs"] = a.graph
+        if a.graph_seed is not None:
+            graph["seed"] = a.graph_seed
+        if a.graph_compose:
+            graph["compose"] = True
+        spec["graph"] = graph
     if a.random is not None:
         settings = dict(spec.get("settings") or {})
         settings.update(design="random", n=a.random, seed=a.design_seed)
@@ -82,6 +93,12 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--random", type=int, metavar="N",
                     help="N seeded random design points over the spec's settings.params")
     ap.add_argument("--design-seed", type=int, default=0, help="seed of the random design")
+    ap.add_argument("--graph", type=int, metavar="K",
+                    help="also run K seeded samples of the runs through the ROS graph in sim "
+                         "time (dfls-bench --sim-time --max-speed), mode 'graph' in the table")
+    ap.add_argument("--graph-seed", type=int, help="seed of the graph sample (default 0)")
+    ap.add_argument("--graph-compose", action="store_true",
+                    help="graph runs with dfls-bench --compose (the nodes in one process)")
     ap.add_argument("--scheduler", help="run on this Dask scheduler (tcp://HOST:8786)")
     ap.add_argument("--workers", type=int, help="LocalCluster worker processes (default cores)")
     ap.add_argument("--batch-size", type=int, help="runs per task (default ~4 tasks/worker)")
@@ -135,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     keys = {r["run_key"] for r in campaign.runs}
     rows = [r for r in table.to_pylist() if r["run_key"] in keys]
-    summary.update(rows=len(rows), failed_rows=sum(r["error"] is not None for r in rows))
+    summary.update(rows=len(rows), failed_rows=sum(r["error"] is not None for r in rows),
+                   graph_rows=sum(r.get("mode") == "graph" for r in rows))
     if not a.no_report:
         md = report.write_report(rows, a.report or out / "report.md",
                                  a.figures or out / "figures", out,

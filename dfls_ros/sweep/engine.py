@@ -9,6 +9,7 @@ Robustness comes from Dask and the store: a task whose worker dies is reschedule
 scheduler (the client writes a batch's rows only when its result arrives, so nothing is lost
 or written twice); a task that fails for good (e.g. ``KilledWorker``) becomes rows with that
 error; an interrupted campaign keeps its part files and a restart skips their run keys.
+Graph runs (``--graph``) are one run per task, submitted before the offline batches.
 """
 
 from __future__ import annotations
@@ -85,8 +86,12 @@ def run_campaign(campaign: Campaign, out: str | Path, client: Any, batch_size: i
     done = store.done_keys(out, retry_failed=retry_failed)
     todo = [r for r in campaign.runs if r["run_key"] not in done]
     n_workers = max(1, len(client.scheduler_info(n_workers=-1)["workers"]))
-    size = int(batch_size or auto_batch_size(len(todo), n_workers))
-    groups = batches(todo, size)
+    offline = [r for r in todo if r.get("mode", "offline") != "graph"]
+    graph = [r for r in todo if r.get("mode", "offline") == "graph"]
+    size = int(batch_size or auto_batch_size(len(offline), n_workers))
+    # a graph run (dfls-bench, seconds to a minute) is a task of its own, submitted first:
+    # the longest tasks start first and the offline batches fill the other workers
+    groups = [[g] for g in graph] + batches(offline, size)
     t0 = time.perf_counter()
     futures = {}
     for b in groups:
@@ -119,5 +124,6 @@ def run_campaign(campaign: Campaign, out: str | Path, client: Any, batch_size: i
     wall = time.perf_counter() - t0
     return {"campaign": campaign.name, "runs": len(campaign.runs),
             "skipped": len(campaign.runs) - len(todo),
-            "ran": n_done, "failed": n_failed, "tasks": len(groups), "batch_size": size,
+            "ran": n_done, "failed": n_failed, "graph_runs": len(graph),
+            "tasks": len(groups), "batch_size": size,
             "workers": n_workers, "wall_s": wall}

@@ -1,7 +1,8 @@
 """The campaign report: robustness table, box plots, tuning heat map, worst runs (Markdown).
 
 A run's score is its worst thrust relative error, ``max(|min|, |max|)`` over t >= 2 s (the
-metric ``dfls-sim`` reports); a diverged or failed run ranks worst.
+metric ``dfls-sim`` reports); a diverged or failed run ranks worst. Graph runs (``--graph``) are
+not in the robustness table: they have their own section beside their offline runs.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 
 from dfls_ros.sweep.repro import command
 
-__all__ = ["score", "write_report"]
+__all__ = ["GRAPH_METRICS", "graph_pairs", "score", "write_report"]
 
 
 def _abs_worst(row: dict[str, Any], key: str) -> float:
@@ -141,6 +142,70 @@ def _heatmap(rows: list[dict[str, Any]], params: list[str], path: Path) -> bool:
     return True
 
 
+#: (column, row key, format): the metrics graph mode compares
+GRAPH_METRICS = (("worst thrust [%]", "thrust_rel_err_pct", ".2f"),
+                 ("worst AFR [%]", "afr_rel_err_pct", ".2f"),
+                 ("thrust RMSE [kgf]", "thrust_rmse_kgf", ".3f"),
+                 ("AFR RMSE", "afr_rmse", ".4f"))
+
+
+def _metric(row: dict[str, Any], key: str) -> float:
+    if row.get("error") is not None:
+        return math.nan
+    if key.endswith("_pct"):
+        return _abs_worst(row, key)
+    v = row.get(key)
+    return math.nan if v is None else float(v)
+
+
+def graph_pairs(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each graph run beside its offline run: {key: (offline, graph, graph - offline)} for the
+    metrics of :data:`GRAPH_METRICS` (NaN where a run failed or its pair is missing)."""
+    by_key = {r["run_key"]: r for r in rows}
+    out = []
+    for g in sorted((r for r in rows if r.get("mode") == "graph"), key=lambda r: r["run_key"]):
+        off = by_key.get(g.get("offline_key"), {"error": "no offline run in the table"})
+        pair: dict[str, Any] = {"graph": g, "offline": off}
+        for _, key, _ in GRAPH_METRICS:
+            a, b = _metric(off, key), _metric(g, key)
+            pair[key] = (a, b, b - a)
+        out.append(pair)
+    return out
+
+
+def _graph_section(graph: list[dict[str, Any]], offline: list[dict[str, Any]],
+                   campaign_dir: str | Path) -> list[str]:
+    pairs = graph_pairs(graph + offline)
+    head = " | ".join(f"{c}: offline / graph / diff" for c, _, _ in GRAPH_METRICS)
+    lines = [f"## Graph vs offline ({len(graph)} sampled runs)", "",
+             "Each sampled run again through the ROS graph in sim time (`dfls-bench --sim-time "
+             "--max-speed`, every node its own process, the errors from the bag at 20 Hz) "
+             "beside its offline `dfls-sim` run; diff = graph - offline. Not bit-identical: "
+             "the graph's sensors sample at 20 Hz on their own noise streams (plus speed and "
+             "torque noise), so the runs differ by about one noise realisation.", "",
+             f"| scenario | controller | seed | {head} | lockstep | error |",
+             "|---|---|---|" + "---|" * len(GRAPH_METRICS) + "---|---|"]
+    for p in pairs:
+        g = p["graph"]
+        cells = [" / ".join(_fmt(x, f) if i < 2 else _fmt(x, "+" + f)
+                            for i, x in enumerate(p[key])) for _, key, f in GRAPH_METRICS]
+        ls = ("n/a" if g.get("lockstep.repeatable") is None else
+              "repeatable" if g["lockstep.repeatable"] else "NOT repeatable")
+        err = (g.get("error") or ("diverged" if g.get("diverged") else "")).replace("|", "/")
+        lines.append(f"| {g['scenario']} | {g['controller']} | {g['seed']} | "
+                     + " | ".join(cells) + f" | {ls} | {err[:200]} |")
+    ok = [p for p in pairs if all(math.isfinite(p[k][2]) for _, k, _ in GRAPH_METRICS)]
+    lines.append("")
+    if ok:
+        lines.append(f"Largest |diff| over the {len(ok)} runs with both results: " + ", ".join(
+            f"{c} {_fmt(max(abs(p[k][2]) for p in ok), f)}" for c, k, f in GRAPH_METRICS)
+            + ".")
+    lines += ["", "Reproduce a graph run: "
+              f"`{command(pairs[0]['graph']['settings_json'], campaign_dir)}` (the first row)."
+              if pairs else "", ""]
+    return lines
+
+
 def write_report(rows: list[dict[str, Any]], md_path: str | Path, fig_dir: str | Path,
                  campaign_dir: str | Path, params: list[str] | None = None,
                  title: str = "sweep", worst: int = 10, prefix: str = "sweep_",
@@ -153,13 +218,18 @@ def write_report(rows: list[dict[str, Any]], md_path: str | Path, fig_dir: str |
     def rel(p: Path) -> str:
         return os.path.relpath(p, md_path.parent)
 
+    graph = [r for r in rows if r.get("mode") == "graph"]
+    rows = [r for r in rows if r.get("mode") != "graph"]  # the offline runs
     n_fail = sum(r.get("error") is not None for r in rows)
     n_div = sum(bool(r.get("diverged")) for r in rows)
     walls = [r["wall_s"] for r in rows if r.get("wall_s") is not None]
     lines = [f"# {title}", "", preamble, "" if preamble else "",
              f"{len(rows)} runs, {n_fail} failed, {n_div} diverged; run wall time "
-             f"median {_fmt(float(np.median(walls)) if walls else None, '.3f')} s.", "",
-             "## Robustness table", "", *_summary(rows), ""]
+             f"median {_fmt(float(np.median(walls)) if walls else None, '.3f')} s."
+             + (f" {len(graph)} of them also through the ROS graph (below)." if graph else ""),
+             "", "## Robustness table", "", *_summary(rows), ""]
+    if graph:
+        lines += _graph_section(graph, rows, campaign_dir)
     box = fig_dir / f"{prefix}boxplots.png"
     _boxplots(rows, box)
     lines += ["## Spread per scenario and controller", "", f"![box plots]({rel(box)})", ""]

@@ -1,4 +1,5 @@
-"""The ``dfls-sim`` command line that reproduces one run of a campaign.
+"""The ``dfls-sim`` command line that reproduces one run of a campaign (``dfls-bench
+--sim-time`` for a graph run).
 
 A run with a design point (or a non-default base AMPC file) needs its AMPC settings as a file:
 :func:`write_configs` writes each distinct merged settings mapping once, as
@@ -47,8 +48,14 @@ def write_configs(campaign: Campaign, out: str | Path) -> int:
 
 
 def command(settings: dict[str, Any] | str, out: str | Path) -> str:
-    """``dfls-sim ... --json -`` for a run's settings (a dict or the row's ``settings_json``)."""
+    """``dfls-sim ... --json -`` for a run's settings (a dict or the row's ``settings_json``);
+    ``dfls-bench --sim-time --max-speed ... --json -`` for a graph run."""
     s = json.loads(settings) if isinstance(settings, str) else settings
+    if s.get("mode") == "graph":  # the ROS graph in sim time (dfls_ros.sweep.graph)
+        from dfls_ros.sweep.graph import bench_argv
+
+        return shlex.join(["dfls-bench", *bench_argv(s, s["profile"], s["plant_params"]),
+                           "--json", "-"])
     argv = ["dfls-sim", "--profile", s["profile"], "--controller", s["controller"],
             "--seed", str(s["seed"])]
     if s["duration_s"] is not None:

@@ -18,6 +18,9 @@ Spec keys (all optional; flags of ``dfls-sweep`` override them)::
     # or: {design: random, n: 20, seed: 0,
     #      params: {mpc.xi: {uniform: [0.1, 1.0]}, mpc.nc: {integers: [3, 8]},
     #               mpc.epsilon: {loguniform: [0.2, 2.0]}, mpc.n2: {choice: [8, 10]}}}
+    graph: {runs: 0, seed: 0, compose: false}  # --graph K: K seeded samples of the runs also
+                                          # through the ROS graph in sim time (dfls-bench);
+                                          # `graph: K` is short for {runs: K}
 
 Every file the runs need (profile, plant-params, base AMPC config) is read here, once, into
 ``resources`` (sha256 -> text): workers get the text, so a remote cluster needs no shared
@@ -69,7 +72,7 @@ def load_spec(path: str | Path | None) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ValueError(f"{p}: a sweep spec must be a mapping")
     known = {"name", "profiles", "duration_s", "controllers", "scenarios", "seeds", "noise",
-             "ampc_config", "settings"}
+             "ampc_config", "settings", "graph"}
     unknown = set(data) - known
     if unknown:
         raise ValueError(f"{p}: unknown sweep spec keys {sorted(unknown)}; known {sorted(known)}")
@@ -229,4 +232,15 @@ def build_campaign(spec: dict[str, Any]) -> Campaign:
     keys = [r["run_key"] for r in runs]
     if len(set(keys)) != len(keys):
         raise ValueError("the spec lists the same run twice (repeated controller, seed, ...)")
+    graph = spec.get("graph") or {}
+    if not isinstance(graph, dict):
+        graph = {"runs": graph}
+    unknown = set(graph) - {"runs", "seed", "compose"}
+    if unknown:
+        raise ValueError(f"graph: unknown keys {sorted(unknown)}; known runs, seed, compose")
+    if int(graph.get("runs") or 0):
+        from dfls_ros.sweep.graph import graph_runs
+
+        runs += graph_runs(runs, resources, int(graph["runs"]), int(graph.get("seed") or 0),
+                           bool(graph.get("compose", False)))
     return Campaign(str(spec.get("name", "sweep")), runs, resources, names, design)

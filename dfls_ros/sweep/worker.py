@@ -8,7 +8,8 @@ overrides; a kept plant is reset by the run). Only the controller is built per r
 keeps warm-start state (the dual solution, the adapted rho) that no ``reset`` clears, so a
 reused controller would not equal a fresh ``dfls-sim`` run.
 
-A run that raises is a row with its ``error`` (type, message, where) and no metrics.
+A run that raises is a row with its ``error`` (type, message, where) and no metrics. A graph
+run (``mode: graph``, :mod:`dfls_ros.sweep.graph`) is ``dfls-bench --sim-time`` instead.
 """
 
 from __future__ import annotations
@@ -144,13 +145,15 @@ def settings_columns(run: dict[str, Any]) -> dict[str, Any]:
            "profile_ref": run["profile"], "plant_params": run["plant_params"],
            "seed": int(run["seed"]), "noise": bool(run["noise"]),
            "duration_req_s": run["duration_s"], "point": int(run["point"]),
-           "ampc_base": run["ampc_base"], "settings_json": canonical(run)}
+           "ampc_base": run["ampc_base"], "mode": run.get("mode", "offline"),
+           "offline_key": run.get("offline_key"), "settings_json": canonical(run)}
     row.update({f"set.{k}": v for k, v in run["design"].items()})
     return row
 
 
 def run_one(run: dict[str, Any], resources: dict[str, str | None]) -> dict[str, Any]:
-    """One closed loop -> one table row (settings, metrics or error, wall time, worker)."""
+    """One closed loop (offline, or through the ROS graph for a graph run) -> one table row
+    (settings, metrics or error, wall time, worker)."""
     from dfls_ros.models._optim import blas_threads
 
     t0 = time.perf_counter()
@@ -158,8 +161,13 @@ def run_one(run: dict[str, Any], resources: dict[str, str | None]) -> dict[str, 
     error = None
     metrics: dict[str, Any] = {}
     try:
-        with blas_threads(1):
-            metrics = _simulate(run, resources)
+        if run.get("mode") == "graph":  # the ROS graph in sim time (dfls-bench, a subprocess)
+            from dfls_ros.sweep.graph import run_graph
+
+            metrics = run_graph(run, resources)
+        else:
+            with blas_threads(1):
+                metrics = _simulate(run, resources)
     except Exception as exc:  # a failing run is a row, the sweep goes on
         where = traceback.extract_tb(exc.__traceback__)[-1]
         error = f"{type(exc).__name__}: {exc} (at {Path(where.filename).name}:{where.lineno})"
