@@ -6,6 +6,12 @@
 # a real bench, neutral here; a scenario file (config/scenarios/) may also move them during a
 # run with a `schedule` (dfls_ros/plant/drift.py, docs/plant.md "Drift and scenarios").
 
+# Thrust relation (a model option, not a number): fan_speed = the BET thrust of the fan at the
+# shaft's speed (physically right in transients; the default) | absorbed_power = the paper's
+# section 2.3, the thrust of the fan absorbing the engine output power Q_eng * omega (equal at
+# every equilibrium). config/plant_paper.yaml selects the paper's. docs/plant.md "Thrust relation".
+thrust_model: fan_speed
+
 ambient:
   p_amb: {value: 101325.0, unit: Pa, meaning: ambient (upstream of throttle) pressure}
   T_amb: {value: 293.15, unit: K, meaning: ambient air temperature}

@@ -10,7 +10,8 @@ Controllers (all share ``reset(u0)``, ``step(measurement, reference_preview) -> 
 
 ``ampc``
     The RBF-LPV AMPC as configured in ``config/ampc.yaml``; ``ampc-paper`` is the paper's
-    exact setting (:data:`PAPER_SETTING`); ``ampc-power``, ``ampc-speed-network``,
+    exact setting (:data:`PAPER_SETTING`, complete: it inherits nothing of eq. 16 from the
+    YAML); ``ampc-power``, ``ampc-speed-network``,
     ``ampc-noest``, ``ampc-absolute``, ``ampc-equal-inputs`` change one design choice each
     (:data:`VARIANTS`).
 ``linear-mpc``
@@ -309,13 +310,48 @@ class PILookupController:
 
 
 # ------------------------------------------------------------------------------ registry
-#: The paper's exact AMPC setting (section 4): power-matched C, the network's own speed row,
-#: absolute thrust error, equal input weights, no disturbance estimator.
+#: The paper's exact AMPC setting, section 4: everything of eq. (16) as the paper gives it
+#: ("N1 = 1, N2 = 8, Nc = 3, epsilon = 0.8, xi = 0.5", equal weights on both outputs and both
+#: inputs, the absolute thrust error, the input held after Nc), the limits of section 4.3, the
+#: power-matched C of eq. (24) with the network's own speed row (eqs. 22-23), no disturbance
+#: estimator and no online adaptation. Complete: nothing is inherited from config/ampc.yaml
+#: except the solver's numerics (OSQP tolerances) and the measurement plausibility limits.
 PAPER_SETTING: dict[str, Any] = {
     "output_map": "power",
     "speed_row": "network",
-    "mpc": {"thrust_error": "absolute", "input_weights": (1.0, 1.0)},
+    "mpc": {
+        "dt": 0.1,
+        "n1": 1,
+        "n2": 8,
+        "nc": 3,
+        "epsilon": 0.8,
+        "xi": 0.5,
+        "output_weights": (1.0, 1.0),
+        "input_weights": (1.0, 1.0),
+        "thrust_error": "absolute",
+        "tail": "hold",
+        "move_steps": (),
+        "u_min": (5.0, 0.0011),
+        "u_max": (90.0, 0.0055),
+        "y_min": (0.0, 0.68),
+        "y_max": (150.0 * 9.80665, 1.26),
+        "scale_u": ((5.0, 90.0), (0.0011, 0.0055)),
+        "scale_y": ((0.0, 150.0 * 9.80665), (0.68, 1.26)),
+    },
     "estimator": {"enabled": False},
+    "adaptation": {"enabled": False},
+}
+
+#: The seven departures of the shipped setting (config/ampc.yaml) from the paper's, each as the
+#: override that reverts it alone (the ablation of benchmarks/paper_repro_bench.py).
+DEPARTURES: dict[str, dict[str, Any]] = {
+    "output map: speed -> paper's power": {"output_map": "power"},
+    "speed row: shaft -> paper's network": {"speed_row": "network"},
+    "Nc: 8 -> paper's 3": {"mpc": {"nc": 3}},
+    "xi: 0.25 -> paper's 0.5": {"mpc": {"xi": 0.5}},
+    "input weights: [1, 4] -> paper's [1, 1]": {"mpc": {"input_weights": (1.0, 1.0)}},
+    "thrust error: relative -> paper's absolute": {"mpc": {"thrust_error": "absolute"}},
+    "estimator: on -> paper's off": {"estimator": {"enabled": False}},
 }
 
 #: Controller variants: overrides of the AMPC config (``config/ampc.yaml``).
@@ -332,13 +368,19 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 
 def variant_config(cfg: AMPCConfig, overrides: Mapping[str, Any]) -> AMPCConfig:
-    """``cfg`` with nested overrides applied (``{"mpc": {...}, "estimator": {...}, ...}``)."""
+    """``cfg`` with nested overrides applied (``{"mpc": {...}, "estimator": {...}, ...}``: a
+    mapping given for a dataclass field replaces fields of that dataclass)."""
     import dataclasses
 
-    changes = dict(overrides)
-    mpc = dataclasses.replace(cfg.mpc, **changes.pop("mpc", {}))
-    est = dataclasses.replace(cfg.estimator, **changes.pop("estimator", {}))
-    return dataclasses.replace(cfg, mpc=mpc, estimator=est, **changes)
+    changes: dict[str, Any] = {}
+    for k, v in overrides.items():
+        cur = getattr(cfg, k)
+        if isinstance(v, Mapping) and dataclasses.is_dataclass(cur):
+            v = dataclasses.replace(cur, **dict(v))
+            if hasattr(v, "validate"):
+                v.validate()
+        changes[k] = v
+    return dataclasses.replace(cfg, **changes)
 
 
 def make_controller(
@@ -388,8 +430,9 @@ def make_controller(
 
 CONTROLLERS: dict[str, str] = {
     "ampc": "RBF-LPV AMPC as configured (config/ampc.yaml)",
-    "ampc-paper": "RBF-LPV AMPC in the paper's exact setting (power C, network speed row, "
-                  "absolute cost, no estimator)",
+    "ampc-paper": "RBF-LPV AMPC in the paper's exact setting (eq. 16: N1 1, N2 8, Nc 3, "
+                  "epsilon 0.8, xi 0.5, equal weights, absolute error; power C, network speed "
+                  "row, no estimator)",
     "ampc-power": "ampc with the paper's power-matched C and the network's speed row",
     "ampc-speed": "ampc with the speed-based C (the configured default; kept as a name)",
     "ampc-speed-network": "ampc with the speed-based C and the network's speed row",

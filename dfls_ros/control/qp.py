@@ -66,6 +66,7 @@ import scipy.sparse as sp
 from dfls_ros.units import KGF
 
 _OK_STATUS = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+_TIME_LIMIT = osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED
 
 __all__ = ["AffineModel", "CondensedQP", "MPCSettings", "QPResult", "prediction_matrices"]
 
@@ -146,9 +147,19 @@ class MPCSettings:
     adaptive_rho: bool = True
     """OSQP adaptive rho."""
     time_limit: float = 0.0
-    """OSQP time limit per solve [s] (0 = none)."""
+    """OSQP time limit per solve [s]; 0 = from the period budget, ``time_budget * dt``."""
+    time_budget: float = 0.5
+    """Fraction of the control period the solver may use when ``time_limit`` is 0 (0 = no
+    limit). A solve stopped by it (OSQP_TIME_LIMIT_REACHED) is not accepted: the controller
+    falls back to its shifted plan and counts it (``CondensedQP.time_limit_hits``). Measured
+    solves take 20-80 us against the 50 ms of the default budget."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Further OSQP settings passed through verbatim."""
+
+    @property
+    def solver_time_limit(self) -> float:
+        """The OSQP time limit in force [s] (0 = none)."""
+        return self.time_limit if self.time_limit > 0 else self.time_budget * self.dt
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> MPCSettings:
@@ -174,6 +185,9 @@ class MPCSettings:
             raise ValueError(f"need 1 <= n1 <= n2, got n1={self.n1}, n2={self.n2}")
         if not (1 <= self.nc <= self.n2):
             raise ValueError(f"need 1 <= nc <= n2, got nc={self.nc}")
+        if not (self.time_limit >= 0.0 and 0.0 <= self.time_budget <= 1.0):
+            raise ValueError(f"need time_limit >= 0 and 0 <= time_budget <= 1, got "
+                             f"{self.time_limit}, {self.time_budget}")
         if self.epsilon <= 0 or self.xi <= 0:
             raise ValueError("epsilon and xi must be > 0")
         for name in ("u_min", "u_max", "y_min", "y_max", "output_weights", "input_weights"):
@@ -280,6 +294,8 @@ class QPResult:
     status: str
     iterations: int
     solve_s: float
+    time_limited: bool = False
+    """The solve was stopped by the OSQP time limit (then ``ok`` is False)."""
 
 
 class CondensedQP:
@@ -402,8 +418,8 @@ class CondensedQP:
             check_termination=s.check_termination,
             verbose=False,
         )
-        if s.time_limit > 0:
-            opts["time_limit"] = s.time_limit
+        if s.solver_time_limit > 0:
+            opts["time_limit"] = s.solver_time_limit
         opts.update(s.extra)
         self.solver.setup(P0, self._q.copy(), A0, l0, u0, **opts)
         inf = float(self.solver.constant("OSQP_INFTY"))
@@ -426,6 +442,10 @@ class CondensedQP:
         self._free_cs = np.zeros((n2, ny, nx))
         self._csb = np.zeros((n2 + 1, ny, nu))  # last row stays zero (structural zeros of G)
         self._fail_next = 0  # test hook: number of upcoming solves to report as failed
+        self.solves = 0
+        """Solves attempted since construction."""
+        self.time_limit_hits = 0
+        """Solves stopped by the OSQP time limit since construction (not reset by reset())."""
 
     def _probe_extension(self) -> Any:
         """The osqp extension solver object if it has the calls we use, else None."""
@@ -512,6 +532,10 @@ class CondensedQP:
             z0 = np.zeros(self.nv)
             z0[: nuc - nu] = self._z_prev[nu:nuc]
         z, info = self._run_osqp(Px, Ax, z0)
+        self.solves += 1
+        timed_out = info.status_val == _TIME_LIMIT
+        if timed_out:
+            self.time_limit_hits += 1
         ok = info.status_val in _OK_STATUS and z is not None and math.isfinite(z.sum())
         status = "injected failure" if self._fail_next > 0 else str(info.status)
         if self._fail_next > 0:
@@ -521,7 +545,8 @@ class CondensedQP:
             self._z_prev = None
             nan = np.full((self.s.nc, nu), np.nan)
             return QPResult(False, nan, nan, np.full((self.s.n2, ny), np.nan),
-                            np.full(ny, np.nan), status, int(info.iter), float(info.run_time))
+                            np.full(ny, np.nan), status, int(info.iter), float(info.run_time),
+                            timed_out)
         self._z_prev = z
         zu = z[:nuc]
         du = (zu / self._ku_rep).reshape(self.s.nc, nu)

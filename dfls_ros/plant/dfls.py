@@ -4,7 +4,12 @@ Engine crankshaft and fan are one rigid drive train through the belt (ratio ``g 
 Omega``), so there is a single speed state and eq. (1) holds with the total inertia reflected
 to the crankshaft, ``I = I_engine + I_fan / g^2``, and the fan's absorbed power as the load
 ``P_b = P_UDF(omega / g)`` (eq. 6). The measured engine (brake) torque is eq. (2); thrust is the
-ducted-fan thrust at the fan speed (eqs. 4, 7).
+ducted-fan thrust at the fan speed (eqs. 4, 7) with ``thrust_model: fan_speed`` (the default),
+or, with ``thrust_model: absorbed_power`` (the paper's section 2.3, ``config/plant_paper.yaml``),
+the thrust of the fan absorbing the engine's output power ``Q_eng * omega`` (eqs. 2, 4-7: the
+same fan map inverted at that power). The two are equal at every equilibrium; in transients the
+second credits the fan with the power that is accelerating (or, decelerating, taken from) the
+shaft's inertia. The shaft dynamics are the same in both.
 
 State ``x = [p_m, m_ff, m_d1, m_d2, m_d3, omega]`` (Pa, kg, kg/s x3, rad/s); inputs held
 constant over a call to :meth:`DFLSPlant.step` (zero-order hold, as a real actuator between
@@ -85,6 +90,8 @@ class DFLSPlant:
         self._gear = p.transmission.gear_ratio
         self._inertia = p.crankshaft.I_engine + p.fan.I_fan / self._gear**2
         self._omega_min = p.crankshaft.omega_min
+        self.thrust_model = p.thrust_model
+        self._absorbed = p.thrust_model == "absorbed_power"
         self._h_max = p.integration.h_max
         a = p.actuators
         self.u_min = (a.tps_min, a.fuel_min)
@@ -279,12 +286,17 @@ class DFLSPlant:
         p_m, omega = x[0], x[5]
         plate, fuel_in = u if u_true is None else u_true
         w, m_as, lam, p_ind, p_fric = self._powers(p_m, x[4], omega)
+        torque = (p_ind - p_fric) / w  # eq. (2)
+        if self._absorbed:  # the paper: the fan absorbs the engine's output power
+            thrust = self.thrust_at_power(torque * omega)
+        else:
+            thrust = self.fan.thrust_at_speed(omega / self._gear) * self._rho_f
         return PlantOutput(
             t=self.t,
             engine_speed=omega,
-            engine_torque=(p_ind - p_fric) / w,  # eq. (2)
+            engine_torque=torque,
             lambda_=lam,
-            thrust=self.fan.thrust_at_speed(omega / self._gear) * self._rho_f,
+            thrust=thrust,
             manifold_pressure=p_m,
             air_flow=m_as,
             fuel_flow=u[1],
@@ -295,6 +307,14 @@ class DFLSPlant:
             fuel_injected=fuel_in,
             throttle_plate=plate,
         )
+
+    def thrust_at_power(self, power: float) -> float:
+        """Thrust [N] of the fan absorbing ``power`` [W] in the air in force (density factor
+        rho_f: it absorbs rho_f P_UDF(Omega) and gives rho_f T_DF(Omega)); 0 for power <= 0."""
+        if not power > 0.0:
+            return 0.0
+        rho_f = self._rho_f
+        return self.fan.thrust_at_speed(self.fan.speed_for_power(power / rho_f)) * rho_f
 
     # -- public API ----------------------------------------------------------------------
     def step(self, u: Sequence[float], dt: float, t_end: float | None = None) -> PlantOutput:

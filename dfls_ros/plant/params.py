@@ -30,6 +30,11 @@ from dfls_ros.plant.drift import (
 
 DEFAULT_FILE = "plant.yaml"
 
+#: Model options: top-level keys holding a name (not a number), with their allowed values and
+#: the default. ``thrust_model``: how the plant computes the ducted fan's thrust
+#: (:class:`dfls_ros.plant.dfls.DFLSPlant`, docs/plant.md "Thrust relation").
+MODEL_OPTIONS: dict[str, tuple[str, ...]] = {"thrust_model": ("fan_speed", "absorbed_power")}
+
 
 class Section:
     """One read-only group of parameters (attribute access, values in SI)."""
@@ -61,7 +66,14 @@ class PlantParams:
     """All plant parameters, one :class:`Section` per YAML group (``params.fan.R_tip``)."""
 
     def __init__(self, tree: Mapping[str, Mapping[str, Mapping[str, Any]]], source: str,
-                 schedule: tuple[DriftEvent, ...] = (), description: str = "") -> None:
+                 schedule: tuple[DriftEvent, ...] = (), description: str = "",
+                 thrust_model: str = "fan_speed") -> None:
+        if thrust_model not in MODEL_OPTIONS["thrust_model"]:
+            raise ValueError(f"thrust_model must be one of {MODEL_OPTIONS['thrust_model']}, "
+                             f"got {thrust_model!r}")
+        self.thrust_model = thrust_model
+        """'fan_speed' (default: BET thrust at the shaft's fan speed) or 'absorbed_power' (the
+        paper's section 2.3: the thrust of the fan absorbing the engine's output power)."""
         self.source = source
         self.schedule = tuple(schedule)
         self.description = description
@@ -111,9 +123,20 @@ def _read_yaml(path: Path) -> Any:
         raise ValueError(f"plant parameter file {path} is not valid YAML: {exc}") from None
 
 
+def _take_options(tree: dict, origin: str, options: dict[str, str]) -> None:
+    """Move the model options (:data:`MODEL_OPTIONS`) out of a tree into ``options``."""
+    for key, allowed in MODEL_OPTIONS.items():
+        if key in tree:
+            val = tree.pop(key)
+            if val not in allowed:
+                raise ValueError(f"{origin}: '{key}' must be one of {', '.join(allowed)}, "
+                                 f"got {val!r}")
+            options[key] = str(val)
+
+
 def _apply_overrides(tree: dict, overrides: Mapping[str, Any], origin: str) -> None:
     for group, entries in overrides.items():
-        if group in SCENARIO_KEYS:
+        if group in SCENARIO_KEYS or group in MODEL_OPTIONS:
             continue
         if group not in tree:
             raise ValueError(f"{origin}: unknown plant parameter group '{group}' (known: "
@@ -185,6 +208,9 @@ def load_plant_params(
     """
     base = Path(path) if path is not None else config_file(DEFAULT_FILE)
     tree = _read_yaml(base)
+    options: dict[str, str] = {}
+    if isinstance(tree, dict):
+        _take_options(tree, str(base), options)
     _validate(tree, str(base))
     source = str(base)
     schedule: tuple[DriftEvent, ...] = ()
@@ -201,6 +227,7 @@ def load_plant_params(
                 raise ValueError(f"{origin}: expected a mapping of parameter groups")
         else:
             origin, over = (name or "overrides"), overrides
+        _take_options(dict(over), origin, options)
         _apply_overrides(tree, over, origin)
         _validate(tree, origin)
         schedule = parse_schedule(over.get("schedule"), origin)
@@ -209,7 +236,7 @@ def load_plant_params(
             raise ValueError(f"{origin}: 'description' must be a text, got {desc!r}")
         description = desc.strip()
         source += f" + {origin}"
-    params = PlantParams(tree, source, schedule, description)
+    params = PlantParams(tree, source, schedule, description, **options)
     try:
         check_physical(params)
     except ValueError as exc:
