@@ -487,20 +487,18 @@ def start_driver(env: dict[str, str], device_port: int, local_port: int, key: Pa
 
 def test_driver_bad_parameters_exit_2(ros_env: dict[str, str], tmp_path: Path):
     bad = tmp_path / "bad_driver.yaml"
-    bad.write_text("bench_driver:\n  ros__parameters:\n    device_port: 99999\n"
-                   "    telemetry_timeout: -1.0\n    insecure_loopback: true\n"
-                   "    device_host: 10.1.2.3\n")
     open_key = write_key_file(tmp_path / "open.key")
     open_key.chmod(0o640)
-    key = tmp_path / "key_driver.yaml"
-    key.write_text(f"bench_driver:\n  ros__parameters:\n    key_file: {open_key}\n")
+    bad.write_text("bench_driver:\n  ros__parameters:\n    device_port: 99999\n"
+                   "    telemetry_timeout: -1.0\n    insecure_loopback: true\n"
+                   f"    device_host: 10.1.2.3\n    key_file: {open_key}\n")
     typo = tmp_path / "typo_driver.yaml"
     typo.write_text("bench_driver:\n  ros__parameters:\n    telemetry_timout: 0.5\n")
     wrong_type = tmp_path / "type_driver.yaml"
     wrong_type.write_text("bench_driver:\n  ros__parameters:\n    device_port: '47810'\n")
     expect = {bad: ["device_port must be 1..65535", "telemetry_timeout must be in (0, 60]",
-                    "insecure_loopback needs loopback"],
-              key: ["key file", "accessible by group/others", "chmod 600"],
+                    "insecure_loopback needs loopback", "accessible by group/others",
+                    "chmod 600"],
               typo: ["unknown parameter(s)", "telemetry_timout"],
               wrong_type: ["device_port must be a int"]}
     for f, texts in expect.items():

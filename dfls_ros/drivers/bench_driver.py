@@ -60,7 +60,7 @@ from std_srvs.srv import Trigger
 
 from dfls_ros.drivers import protocol as proto
 from dfls_ros.drivers.link import DEVICE_TO_HOST, HostEndpoint
-from dfls_ros.drivers.link_auth import REJECT_CLASSES, KeyRing
+from dfls_ros.drivers.link_auth import REJECT_CLASSES, KeyFileError, KeyRing
 from dfls_ros.drivers.protocol import DeviceState, FrameType, Status, TripReason
 from dfls_ros.interface import (
     BenchInterface,
@@ -157,6 +157,11 @@ class DriverParams:
                 errors.append(f"{name} must be in (0, 60] s, got {v}")
         if not 0 <= self.request_retries <= 10:
             errors.append(f"request_retries must be 0..10, got {self.request_retries}")
+        if self.key_file:
+            try:
+                KeyRing.load(self.key_file)
+            except KeyFileError as exc:
+                errors.append(str(exc))
         if self.insecure_loopback and not (self.device_host.startswith("127.")
                                            and self.local_host.startswith("127.")):
             errors.append("insecure_loopback needs loopback device_host and local_host, got "
@@ -355,10 +360,14 @@ class BenchDriver(LifecycleNode):
         for name in PARAM_NAMES:
             self.declare_parameter(name, getattr(defaults, name), dyn)
         self.params = _coerce_params({n: self.get_parameter(n).value for n in PARAM_NAMES})
-        # the key file is read here: a missing, open (group/world) or malformed file is a
-        # parameter error (exit 2 from main), not a late surprise at configure
-        self.ring = KeyRing.load(self.params.key_file) if self.params.key_file else None
-        self.may_move = self.ring is not None or self.params.insecure_loopback
+        # the key file is read here; a missing, open (group/world) or malformed one leaves no
+        # key (nothing moves) and is a parameter error in validate() (exit 2 from main)
+        try:
+            self.ring = KeyRing.load(self.params.key_file) if self.params.key_file else None
+        except KeyFileError:
+            self.ring = None
+        self.may_move = self.ring is not None or (self.params.insecure_loopback
+                                                  and not self.params.key_file)
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._contract = _ContractMessages()
         self._rejects = RejectCounter(self.get_logger().warning)
