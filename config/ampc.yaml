@@ -66,3 +66,42 @@ estimator:
                                      # 0.05: force-meter noise leaves ~0.06 kgf jitter
   max_state: [20.0, 50.0, 0.1]       # clip |d_x| [N.m, rad/s, -]
   max_output: [200.0, 0.1]           # clip |d_y| [N, -]
+
+adaptation:                          # online adaptation of the model (dfls_ros/control/
+                                     # adaptation.py, docs/control_report.md "Online adaptation")
+  enabled: false                     # false = the offline network as trained, re-linearised
+                                     # every period (the paper's mode; today's behaviour)
+  engine: true                       # RBF output weights of engine_rows (speed row = shaft eq.)
+  engine_rows: [torque, lambda]
+  row_terms: {torque: full, lambda: gain}   # full: all 30 output weights of the row (25
+                                     # Gaussians, bias, linear term); gain: the row's weight
+                                     # vector scaled + bias shifted (2 parameters). Measured:
+                                     # full on lambda learns idle data that are wrong in the
+                                     # ramp (AFR +/-5 % at 1000 m), gain does not
+  row_scale: {lambda: 0.3}           # lambda row: prior, per-step and total bounds x 0.3
+  fan_thrust: true                   # thrust gain g_T of the fan map (output map C, y1)
+  fan_load: true                     # load gain g_P of the fan power (shaft row)
+  forgetting: 0.995                  # per accepted update (memory ~200 updates = 20 s)
+  prior_std: 0.05                    # std of each network weight, normalised (P0 = std^2 I)
+  prior_std_fan: 0.1                 # std of each fan factor [-]
+  trace_max: 1.0                     # cap of trace(P), x trace(P0): never above the prior
+  trace_min: 0.02                    # floor of trace(P), x trace(P0): stays alert
+  noise:                             # sensor noise std: the unit of dead zones and monitor
+    torque: 0.2                      # N.m (ROS engine_sim; dfls-sim: exact)
+    speed: 0.5                       # rad/s (ROS engine_sim; dfls-sim: exact)
+    thrust: 3.68                     # N (0.375 kgf, the force meter of dfls-sim)
+    lambda: 0.00145                  # - (the lambda sensor of dfls-sim)
+  dead_zone: 3.0                     # information check: a-priori error filtered over
+  dead_zone_tau_s: 0.5               # 0.5 s must leave 3 stds of the filtered noise
+  max_step: 0.03                     # per-step weight change, 2-norm per row (normalised)
+  max_total: 0.6                     # total change against the offline weights, 2-norm per
+                                     # row (~10 % of a row's weight norm: 6.8 torque, 5.7 lambda)
+  fan_max_step: 0.02                 # per-step change of a fan factor [-]
+  fan_range: [0.75, 1.25]            # bounds of a fan factor (offline: 1)
+  input_margin: 0.1                  # frozen outside the network's training box + 0.1
+  monitor_tau_s: 3.0                 # one-step prediction error EWMAs, adapted vs offline
+  monitor_margin: 1.2                # fallback to offline when adapted > 1.2 x offline + 1
+  monitor_min_s: 2.0                 # (noise units^2) after 2 s of data
+  fallback_hold_s: 5.0               # a part that fell back stays frozen 5 s
+  reset_error: 8.0                   # covariance reset: 0.5 s EWMA error above 8 noise stds
+  reset_interval_s: 5.0              # (a plant change), at most once per 5 s

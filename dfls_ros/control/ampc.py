@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from dfls_ros.control.adaptation import AdaptationSettings, ModelAdaptation
 from dfls_ros.control.estimator import DisturbanceEstimator, EstimatorSettings
 from dfls_ros.control.lpv import Linearisation, LPVSource
 from dfls_ros.control.qp import AffineModel, CondensedQP, MPCSettings
@@ -116,6 +117,8 @@ class AMPCConfig:
     """Plausible range per measured signal; anything outside (or non-finite) is rejected."""
     mpc: MPCSettings = field(default_factory=MPCSettings)
     estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
+    adaptation: AdaptationSettings = field(default_factory=AdaptationSettings)
+    """Online adaptation of the model (:mod:`dfls_ros.control.adaptation`); off by default."""
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> AMPCConfig:
@@ -132,6 +135,8 @@ class AMPCConfig:
                 kw[k] = MPCSettings.from_dict(dict(v or {}))
             elif k == "estimator":
                 kw[k] = EstimatorSettings.from_dict(dict(v or {}))
+            elif k == "adaptation":
+                kw[k] = AdaptationSettings.from_dict(dict(v or {}))
             elif k == "measurement_limits":
                 lim = AMPCConfig().measurement_limits
                 for name, rng in dict(v).items():
@@ -197,6 +202,10 @@ class AMPC:
             config = AMPCConfig.from_dict(config)
         self.config = config
         self.lpv = lpv
+        # the adaptive model (ModelAdaptation) is an LPV source that also learns
+        self.adaptation: ModelAdaptation | None = (
+            lpv if isinstance(lpv, ModelAdaptation) else None)
+        self._after_fallback = False
         self.settings = config.mpc
         self.qp = CondensedQP(config.mpc, nx=lpv.nx)
         self.estimator = DisturbanceEstimator(config.estimator, nx=lpv.nx)
@@ -206,8 +215,11 @@ class AMPC:
         self.reset(config.u_init)
 
     # ---------------------------------------------------------------- state
-    def reset(self, u0: tuple[float, float] | np.ndarray | None = None) -> None:
-        """Forget plan, estimates and statistics; hold ``u0`` (default ``u_init``)."""
+    def reset(self, u0: tuple[float, float] | np.ndarray | None = None,
+              keep_model: bool = False) -> None:
+        """Forget plan, estimates and statistics; hold ``u0`` (default ``u_init``). The adapted
+        model goes back to the offline one unless ``keep_model`` (a restart after the safe
+        state: the bench has not changed; only the sample pair across the gap is dropped)."""
         u = np.asarray(u0 if u0 is not None else self.config.u_init, dtype=float)
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             raise ValueError(f"u0 must be 2 finite numbers [TPS %, fuel kg/s], got {u0!r}")
@@ -218,6 +230,12 @@ class AMPC:
         self._last: Linearisation | None = None
         self.qp.reset()
         self.estimator.reset()
+        if self.adaptation is not None:
+            if keep_model:
+                self.adaptation.forget_sample()
+            else:
+                self.adaptation.reset()
+        self._after_fallback = False
         self.stats = {"steps": 0, "fallbacks": 0, "rejected_measurements": 0,
                       "rejected_references": 0, "solver_failures": 0}
         self.last_result = None
@@ -291,12 +309,22 @@ class AMPC:
         x, y, why = self._state(measurement)
         if x is None:
             self.stats["rejected_measurements"] += 1
+            if self.adaptation is not None:
+                self.adaptation.freeze("invalid measurement")
             return self._fallback(why, t0)
         ref = self._reference(reference_preview)
         if ref is None:
             self.stats["rejected_references"] += 1
+            if self.adaptation is not None:
+                self.adaptation.freeze("invalid reference")
             return self._fallback("invalid reference preview", t0)
         u_prev = self.u_prev
+        if self.adaptation is not None:
+            if self._after_fallback:  # no sample pair across a fallback command
+                self.adaptation.freeze("after a controller fallback")
+                self._after_fallback = False
+            else:
+                self.adaptation.observe(x, y, u_prev)
         try:
             lin = self.lpv.linearise(x, u_prev)
         except (ValueError, FloatingPointError, ArithmeticError) as exc:
@@ -312,6 +340,10 @@ class AMPC:
                 d_x, d_y = self.estimator.initialise(x - lin.x1, np.zeros(2))
             else:
                 x_pred = prev.x1 + prev.B @ (u_prev - prev.u0)
+                if self.adaptation is not None:  # the model just changed: bumpless transfer
+                    ad = self.adaptation
+                    x_pred = x_pred + ad.delta_x
+                    self.estimator.shift(ad.delta_x, ad.delta_thrust)
                 d_x, d_y = self.estimator.update(x, x_pred, y, y_model)
         self._last = lin
         c = lin.x1 - x
@@ -341,6 +373,10 @@ class AMPC:
         """Shifted previous plan while one is left, else hold the last safe input."""
         self.stats["fallbacks"] += 1
         self.qp.reset()
+        if self.adaptation is not None:
+            self._after_fallback = True
+            if not self.adaptation.frozen_reason.startswith("invalid"):
+                self.adaptation.freeze("controller fallback")
         if self._plan is not None and self._plan_idx + 1 < self._plan.shape[0]:
             self._plan_idx += 1
             u = self._plan[self._plan_idx]
@@ -400,8 +436,10 @@ def build_ampc(
     if config.speed_row == "shaft":
         inertia = float(params.crankshaft.I_engine) + float(params.fan.I_fan) / gear**2
         shaft = ShaftRow(fan, gear, inertia, config.mpc.dt)
-    lpv: LPVSource = EngineLPV(engine_model, make_output_map(config.output_map, fan, 1.0 / gear),
-                               shaft)
+    output = make_output_map(config.output_map, fan, 1.0 / gear)
+    lpv: LPVSource = EngineLPV(engine_model, output, shaft)
+    if config.adaptation.enabled and frozen_at is None:
+        lpv = ModelAdaptation(engine_model, output, shaft, config.adaptation, config.mpc.dt)
     if frozen_at is not None:
         x, u = frozen_at
         lpv = FrozenLPV(lpv.linearise(np.asarray(x, float), np.asarray(u, float)))

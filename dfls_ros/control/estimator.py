@@ -29,6 +29,7 @@ QP's optimum has zero steady-state error.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -122,6 +123,26 @@ class DisturbanceEstimator:
         self.d_x = np.clip(np.asarray(d_x, dtype=float) * (self._lx > 0), -self._cx, self._cx)
         self.d_y = np.clip(np.asarray(d_y, dtype=float) * (self._ly > 0), -self._cy, self._cy)
         return self.d_x, self.d_y
+
+    def shift(self, dx: np.ndarray, dy0: float, full_state: bool = True) -> None:
+        """The model now explains ``dx`` of the state and ``dy0`` [N] of the thrust (an
+        online-adapted model): hand over what the disturbance estimates carried of it, so that
+        model and estimator do not both correct the same error. ``d_x`` is shifted by ``dx``
+        (bumpless; with ``full_state`` False only towards zero, as ``d_y``), ``d_y`` only
+        towards zero (never past: when the estimate holds nothing, the model's correction
+        acts at once)."""
+        if not self.s.enabled:
+            return
+        d = self.d_x
+        if full_state:
+            d -= dx * (self._lx > 0)
+        else:
+            take = np.where(d * dx > 0, np.sign(d) * np.minimum(np.abs(dx), np.abs(d)), 0.0)
+            d -= take * (self._lx > 0)
+        np.minimum(np.maximum(d, self._ncx, out=d), self._cx, out=d)
+        dy = float(self.d_y[0])
+        if self._ly[0] > 0 and dy * dy0 > 0:
+            self.d_y[0] = dy - math.copysign(min(abs(dy0), abs(dy)), dy)
 
     def update(
         self,

@@ -1,0 +1,624 @@
+r"""Online adaptation of the AMPC's prediction model (issue 12): the model learns the bench.
+
+Entry points: :class:`AdaptationSettings` (``adaptation:`` in ``config/ampc.yaml``),
+:class:`RLSBlock` (guarded recursive least squares on a linear-in-parameters model),
+:class:`ModelAdaptation` (the AMPC's adaptive LPV source: RBF network + fan factors).
+
+What is adapted (every part is linear in its parameters, so each is a least-squares problem):
+
+* **the RBF network's output weights** of the torque and lambda rows, in the network's own
+  normalised units: :math:`y_k = \theta_k^T \psi(z)` with :math:`\psi = [\phi(z), 1, z]`
+  (the Gaussians, the bias and the linear term of :mod:`dfls_ros.models.rbf`), from the bench's
+  one-step data ``h(t-1) = [u(t-1), n(t-1), lambda(t-1)] -> x(t)``. Centres and radii stay, so
+  the associated network's Jacobian stays analytic and the LPV model (A, B, x1) comes from the
+  adapted network. The speed row is the shaft equation (``speed_row: shaft``), not adapted;
+* **two fan factors** (the fan is the other half of the prediction model and the RBF network
+  never sees it): a thrust gain, ``T = g_T T_nom(r n)`` (output map C and y1), from the force
+  meter; a load gain, ``Q_load = g_P P_nom(n/g)/n`` (the shaft row), from the shaft equation
+  with the measured torque and speeds. Air density, temperature and blade pitch act here.
+
+Guards (each counted, and visible in :meth:`ModelAdaptation.diagnostics`):
+
+* dead zone / information check: a sample updates the estimate only if its a-priori error
+  leaves the dead zone (it carries information beyond the sensor noise); forgetting is applied
+  only on such updates, so a steady hover within the noise neither forgets nor winds up;
+* covariance bounded: trace capped at ``trace_max`` (rescaled), floored at ``trace_min``
+  (adaptation stays alert); reset to P0 on a detected plant change (a-priori error above
+  ``reset_error`` for ``reset_steps``) and after a monitor fallback;
+* the change of the parameters bounded per step (``max_step``) and in total against the offline
+  model (``max_total``: projection back onto the ball / box);
+* a monitor of the one-step prediction error of the adapted vs the offline parameters (EWMA of
+  squared normalised a-priori errors): when the adapted part predicts worse than the offline one
+  by ``monitor_margin``, that part falls back to its offline parameters (P reset) and stays
+  frozen for ``fallback_hold_s``;
+* frozen (no update at all) with invalid inputs, in a controller fallback, in the safe state
+  (the node says so), or outside the network's training range (extrapolation).
+
+No ROS imports; one instance per controller, not thread-safe (the AMPC's step thread).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from dfls_ros.control.lpv import EngineLPV, Linearisation, OutputMap, ShaftRow
+
+__all__ = ["AdaptationSettings", "ErrorMonitor", "ModelAdaptation", "RLSBlock"]
+
+ENGINE_ROWS = {"torque": 0, "lambda": 2}
+
+
+@dataclass
+class AdaptationSettings:
+    """Settings of the online adaptation (``adaptation:`` in ``config/ampc.yaml``)."""
+
+    enabled: bool = False
+    """False: the offline network as trained, re-linearised every period (the paper's mode)."""
+    engine: bool = True
+    """Adapt the RBF output weights of ``engine_rows``."""
+    engine_rows: tuple[str, ...] = ("torque", "lambda")
+    """Network rows adapted: torque, lambda (the speed row is the shaft equation)."""
+    row_terms: dict[str, str] | None = field(
+        default_factory=lambda: {"torque": "full", "lambda": "gain"})
+    """Per adapted row, which output weights move (default 'full'): 'full' = all (Gaussians,
+    bias, linear term; 30 parameters); 'local' = the Gaussians' weights only (a correction
+    learned at one operating point stays near it); 'gain' = the row's whole weight vector
+    scaled plus its bias shifted, theta = a theta0 + b e_bias (2 parameters: an output gain
+    and offset, as a change of air mass acts on torque and lambda)."""
+    row_scale: dict[str, float] | None = field(default_factory=lambda: {"lambda": 0.3})
+    """Per adapted row, a factor on ``prior_std``, ``max_step`` and ``max_total`` (default 1)."""
+    fan_thrust: bool = True
+    """Adapt the fan thrust gain g_T (output map)."""
+    fan_load: bool = True
+    """Adapt the fan load gain g_P (shaft row; needs ``speed_row: shaft``)."""
+    forgetting: float = 0.995
+    """lambda of the RLS, per accepted update (memory ~ 1/(1 - lambda) updates)."""
+    prior_std: float = 0.05
+    """Prior std of each network output weight (normalised units): P0 = prior_std^2 I."""
+    prior_std_fan: float = 0.1
+    """Prior std of each fan factor (-)."""
+    trace_max: float = 1.0
+    """Cap of trace(P) as a fraction of trace(P0): never less certain than the prior."""
+    trace_min: float = 0.02
+    """Floor of trace(P) as a fraction of trace(P0): the adaptation stays alert."""
+    noise: dict[str, float] | None = None
+    """Sensor noise std per channel (torque N.m, lambda -, thrust N, speed rad/s): the unit of
+    the dead zones and of the monitor."""
+    dead_zone: float = 3.0
+    """Dead zone of the information check: the a-priori error filtered over
+    ``dead_zone_tau_s`` must exceed this many stds of the filtered sensor noise."""
+    dead_zone_tau_s: float = 0.5
+    """Time constant of that filter [s]."""
+    max_step: float = 0.03
+    """Per-step bound of the network weight change, 2-norm per row (normalised units)."""
+    max_total: float = 0.6
+    """Bound of the network weight change against the offline model, 2-norm per row."""
+    fan_max_step: float = 0.02
+    """Per-step bound of a fan factor's change (-)."""
+    fan_range: tuple[float, float] = (0.75, 1.25)
+    """Bounds of each fan factor (offline model: 1)."""
+    input_margin: float = 0.1
+    """Frozen when the network input leaves its training box by more than this (normalised)."""
+    monitor_tau_s: float = 3.0
+    """Time constant of the prediction-error EWMAs [s]."""
+    monitor_margin: float = 1.2
+    """Fallback to offline when EWMA(adapted) > margin x EWMA(offline) + 1 (noise units^2)."""
+    monitor_min_s: float = 2.0
+    """The monitor judges only after this much data since the last (re)start [s]."""
+    fallback_hold_s: float = 5.0
+    """A part that fell back to its offline parameters stays frozen this long [s]."""
+    reset_error: float = 8.0
+    """Covariance reset when the EWMA (tau 0.5 s) a-priori error exceeds this [noise units]."""
+    reset_interval_s: float = 5.0
+    """At most one covariance reset per part in this interval [s]."""
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> AdaptationSettings:
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown adaptation settings {sorted(unknown)}")
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        if kw.get("row_terms") is not None:
+            kw["row_terms"] = {str(k): str(v) for k, v in dict(kw["row_terms"]).items()}
+        for key in ("noise", "row_scale"):
+            if kw.get(key) is not None:
+                kw[key] = {str(k): float(v) for k, v in dict(kw[key]).items()}
+        s = cls(**kw)
+        s.validate()
+        return s
+
+    def noise_of(self, channel: str) -> float:
+        return float((self.noise or {}).get(channel, DEFAULT_NOISE[channel]))
+
+    def validate(self) -> None:
+        if not 0.5 < float(self.forgetting) <= 1.0:
+            raise ValueError(f"forgetting must lie in (0.5, 1], got {self.forgetting}")
+        for name in ("prior_std", "prior_std_fan", "trace_max", "max_step", "fan_max_step",
+                     "dead_zone_tau_s", "monitor_tau_s", "monitor_margin"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v}")
+        for name in ("trace_min", "dead_zone", "max_total", "input_margin", "monitor_min_s",
+                     "fallback_hold_s", "reset_error", "reset_interval_s"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be >= 0, got {v}")
+        if not self.trace_min < self.trace_max:
+            raise ValueError("trace_min must be < trace_max")
+        lo, hi = (float(v) for v in self.fan_range)
+        if not 0 < lo <= 1.0 <= hi:
+            raise ValueError(f"fan_range must be [lo, hi] with 0 < lo <= 1 <= hi, got "
+                             f"{self.fan_range}")
+        terms = dict(self.row_terms or {})
+        if set(terms.values()) - {"full", "local", "gain"}:
+            raise ValueError(f"row_terms must be full | local | gain, got {terms}")
+        bad = (set(self.engine_rows) | set(terms)) - set(ENGINE_ROWS)
+        if bad or not self.engine_rows:
+            raise ValueError(f"engine_rows must be a non-empty subset of {sorted(ENGINE_ROWS)}")
+        for row, v in (self.row_scale or {}).items():
+            if row not in ENGINE_ROWS or not (math.isfinite(v) and v > 0):
+                raise ValueError(f"row_scale.{row} must name a row of {sorted(ENGINE_ROWS)} "
+                                 f"and be > 0, got {v}")
+        for ch, v in (self.noise or {}).items():
+            if ch not in DEFAULT_NOISE:
+                raise ValueError(f"unknown noise channel {ch!r}; known {sorted(DEFAULT_NOISE)}")
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"noise.{ch} must be > 0, got {v}")
+
+
+DEFAULT_NOISE = {"torque": 0.2, "lambda": 0.00145, "thrust": 3.68, "speed": 0.5}
+"""Sensor noise std (N.m, -, N, rad/s): the dfls-sim force meter and lambda sensor (0.375 kgf,
+0.00145) and the ROS engine_sim's torque and speed noise."""
+
+
+class RLSBlock:
+    r"""RLS with forgetting for ``y = theta^T psi``, m outputs sharing one regressor (p,).
+
+    ``theta`` (p, m) starts at ``theta0`` (the offline model), P = p0 I (prior covariance,
+    parameter units), measurement noise variance ``r_noise``. :meth:`update` with the a-priori
+    error e = y - theta^T psi: gain K = P psi / (lambda r_noise + psi^T P psi), the
+    change bounded per step (2-norm per output, ``max_step``) and in total against theta0
+    (``total``: projection onto the ball; ``box``: clip), then
+    P <- (P - K psi^T P) / lambda with trace(P) capped at ``trace_max`` (rescaled) and
+    floored at ``trace_min`` (a constant added to the diagonal).
+    """
+
+    def __init__(self, theta0: np.ndarray, p0: float, forgetting: float, max_step: float,
+                 trace_max: float, trace_min: float, total: float | None = None,
+                 box: tuple[np.ndarray, np.ndarray] | None = None, r_noise: float = 1.0
+                 ) -> None:
+        self.theta0 = np.array(theta0, dtype=float, copy=True)
+        if self.theta0.ndim == 1:
+            self.theta0 = self.theta0[:, None]
+        self.p, self.m = self.theta0.shape
+        self.p0, self.lam, self.r_noise = float(p0), float(forgetting), float(r_noise)
+        self.max_step, self.total, self.box = float(max_step), total, box
+        self.trace_max, self.trace_min = float(trace_max), float(trace_min)
+        self.reset()
+
+    def reset(self, theta: bool = True) -> None:
+        """P back to P0; with ``theta`` also the parameters back to the offline ones."""
+        if theta:
+            self.theta = self.theta0.copy()
+            self.updates = 0
+        self.P = np.eye(self.p) * self.p0
+
+    @property
+    def change_norm(self) -> float:
+        """Largest per-output 2-norm of theta - theta0."""
+        return float(np.sqrt(np.max(np.sum((self.theta - self.theta0) ** 2, axis=0))))
+
+    @property
+    def trace(self) -> float:
+        return float(np.trace(self.P))
+
+    def update(self, psi: np.ndarray, err: np.ndarray) -> str:
+        """One step with the a-priori error ``err`` (m,). Returns '' if used, else why not."""
+        e = np.asarray(err, dtype=float).reshape(self.m)
+        if not (np.all(np.isfinite(e)) and np.all(np.isfinite(psi))):
+            return "non-finite sample"
+        P = self.P
+        Ppsi = P @ psi
+        r = float(psi @ Ppsi)
+        K = Ppsi / (self.lam * self.r_noise + r)
+        d = np.outer(K, e)                                        # (p, m)
+        n = np.sqrt(np.sum(d * d, axis=0))
+        big = n > self.max_step
+        if np.any(big):
+            d[:, big] *= self.max_step / n[big]
+        th = self.theta + d
+        if self.total is not None:                                # ball around theta0
+            dev = th - self.theta0
+            dn = np.sqrt(np.sum(dev * dev, axis=0))
+            out = dn > self.total
+            if np.any(out):
+                th[:, out] = self.theta0[:, out] + dev[:, out] * (self.total / dn[out])
+        if self.box is not None:
+            np.clip(th, self.box[0], self.box[1], out=th)
+        self.theta = th
+        P = (P - np.outer(K, Ppsi)) / self.lam
+        P = 0.5 * (P + P.T)
+        tr = float(np.trace(P))
+        if tr > self.trace_max:
+            P *= self.trace_max / tr
+        elif tr < self.trace_min:
+            P += np.eye(self.p) * ((self.trace_min - tr) / self.p)
+        self.P = P
+        self.updates += 1
+        return ""
+
+
+class ErrorMonitor:
+    """EWMAs of squared a-priori errors (noise units) of the adapted and the offline model."""
+
+    def __init__(self, alpha: float, margin: float, min_samples: int) -> None:
+        self.alpha, self.margin, self.min_samples = alpha, margin, min_samples
+        self.reset()
+
+    def reset(self) -> None:
+        self.adapted = 0.0
+        self.offline = 0.0
+        self.n = 0
+
+    def add(self, e_adapted: float, e_offline: float) -> None:
+        a = self.alpha if self.n else 1.0
+        self.adapted += a * (e_adapted - self.adapted)
+        self.offline += a * (e_offline - self.offline)
+        self.n += 1
+
+    @property
+    def worse(self) -> bool:
+        """The adapted model predicts worse than the offline one (after enough samples)."""
+        return self.n >= self.min_samples and self.adapted > self.margin * self.offline + 1.0
+
+
+class _Part:
+    """One adapted part: RLS block, dead zone on the filtered a-priori error, monitor, change
+    detector (covariance reset) and the fallback hold."""
+
+    def __init__(self, name: str, block: RLSBlock, s: AdaptationSettings, dt: float,
+                 noise: np.ndarray) -> None:
+        self.name, self.block = name, block
+        self.noise = np.asarray(noise, dtype=float)
+        self.monitor = ErrorMonitor(1.0 - math.exp(-dt / s.monitor_tau_s), s.monitor_margin,
+                                    int(round(s.monitor_min_s / dt)))
+        # information check: the a-priori error filtered over dead_zone_tau_s must leave
+        # +/- dead_zone noise stds *of the filtered noise* (white noise through the EWMA)
+        self.alpha_dz = 1.0 - math.exp(-dt / s.dead_zone_tau_s)
+        self.zone = s.dead_zone * self.noise * math.sqrt(self.alpha_dz / (2.0 - self.alpha_dz))
+        self.alpha_change = 1.0 - math.exp(-dt / 0.5)
+        self.reset_error2 = float(s.reset_error) ** 2
+        self.reset_steps = int(round(s.reset_interval_s / dt))
+        self.hold_steps = int(round(s.fallback_hold_s / dt))
+        self.reset()
+
+    def reset(self) -> None:
+        self.block.reset()
+        self.monitor.reset()
+        self.e_filt = np.zeros(self.block.m)
+        self.n_filt = 0
+        self.change = 0.0
+        self.since_reset = 10 ** 9
+        self.hold = 0
+        self.fallbacks = 0
+        self.cov_resets = 0
+        self.dead_zone_steps = 0
+        self.last = "starting"
+        self.err_adapted = float("nan")
+        self.err_offline = float("nan")
+
+    def step(self, psi: np.ndarray, e_adapted: np.ndarray, e_offline: np.ndarray) -> None:
+        """Monitor, change detection, information check, then the update (unless held)."""
+        ea = float(np.mean((e_adapted / self.noise) ** 2))
+        eo = float(np.mean((e_offline / self.noise) ** 2))
+        self.err_adapted, self.err_offline = math.sqrt(ea), math.sqrt(eo)
+        self.since_reset += 1
+        if self.hold > 0:
+            self.hold -= 1
+            self.last = "frozen: monitor fallback hold"
+            return
+        self.monitor.add(ea, eo)
+        if self.monitor.worse:
+            self.block.reset()
+            self.monitor.reset()
+            self.e_filt[:] = 0.0
+            self.n_filt = 0
+            self.fallbacks += 1
+            self.hold = self.hold_steps
+            self.last = "fallback to offline (adapted predicted worse)"
+            return
+        self.change += self.alpha_change * (ea - self.change)
+        if self.change > self.reset_error2 and self.since_reset >= self.reset_steps:
+            self.block.reset(theta=False)   # a plant change: learn fast again
+            self.cov_resets += 1
+            self.since_reset = 0
+        a = self.alpha_dz if self.n_filt else 1.0
+        self.e_filt += a * (e_adapted - self.e_filt)
+        self.n_filt += 1
+        if not np.any(np.abs(self.e_filt) > self.zone):
+            self.dead_zone_steps += 1
+            self.last = "idle: dead zone"
+            return
+        why = self.block.update(psi, e_adapted)
+        self.last = "adapting" if not why else f"idle: {why}"
+
+
+class _GainOutput:
+    """An output map with the thrust row scaled by a gain (1.0 = the offline map, exactly)."""
+
+    def __init__(self, inner: OutputMap) -> None:
+        self.inner, self.name, self.gain = inner, inner.name, 1.0
+
+    def output_and_grad(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        y, C = self.inner.output_and_grad(x)
+        if self.gain != 1.0:
+            y = y.copy()
+            y[0] *= self.gain
+            C = C.copy()
+            C[0] *= self.gain
+        return y, C
+
+
+class _GainShaftRow(ShaftRow):
+    """The shaft row with the fan's load torque scaled by a gain (1.0 = offline, exactly)."""
+
+    def __init__(self, inner: ShaftRow) -> None:
+        super().__init__(inner.fan, inner.g, inner.inertia, inner.dt)
+        self.gain = 1.0
+
+    def load_torque(self, n: float) -> float:
+        q = super().load_torque(n)
+        return q * self.gain if self.gain != 1.0 else q
+
+
+class ModelAdaptation:
+    """The adaptive LPV source of the AMPC (``linearise`` as :class:`EngineLPV`) and its
+    learning step :meth:`observe` (see the module docstring).
+
+    Parameters
+    ----------
+    engine : the offline :class:`~dfls_ros.models.rbf.RBFModel` (not modified)
+    output : the output map (C) of the offline model
+    shaft : the shaft row, or None (``speed_row: network``: no load gain)
+    settings : AdaptationSettings
+    dt : control period [s]
+    thrust_scale : [N], the thrust unit of the thrust gain's regression (the cost scaling range)
+    """
+
+    nx = 3
+
+    def __init__(self, engine: Any, output: OutputMap, shaft: ShaftRow | None,
+                 settings: AdaptationSettings, dt: float, thrust_scale: float = 1470.9975
+                 ) -> None:
+        for attr in ("weights", "bias", "linear", "centres", "in_scaler", "out_scaler"):
+            if not hasattr(engine, attr):
+                raise ValueError("online adaptation needs an RBF network (output weights)")
+        self.s, self.dt = settings, float(dt)
+        self.offline = engine
+        self.model = copy.copy(engine)              # same centres/radii, own output arrays
+        self.output = _GainOutput(output)
+        self.shaft = _GainShaftRow(shaft) if shaft is not None else None
+        self.lpv = EngineLPV(self.model, self.output, self.shaft)
+        # (network row, part name) of the adapted rows
+        self._eng = [(ENGINE_ROWS[r], r) for r in settings.engine_rows] if settings.engine else []
+        self._oi = np.asarray(engine.out_scaler.inv_scale, dtype=float)
+        self._olo = np.asarray(engine.out_scaler.lo, dtype=float)
+        self._ins = np.asarray(engine.in_scaler.scale, dtype=float)
+        self._ino = np.asarray(engine.in_scaler.offset, dtype=float)
+        self._nis2 = -1.0 / np.asarray(engine.radii, dtype=float) ** 2
+        self._centres = np.ascontiguousarray(engine.centres)
+        theta0 = np.vstack([engine.weights.T, engine.bias[None, :], engine.linear.T])
+        self._theta0 = theta0
+        self._terms = {name: (settings.row_terms or {}).get(name, "full") for _, name in self._eng}
+        lo, hi = (float(v) for v in settings.fan_range)
+        # the fan factors' regressors in model units: thrust / its scale, load / torque scale
+        self._t_scale = float(thrust_scale)
+        self._q_scale = float(self._oi[0])
+        self.parts: dict[str, _Part] = {}
+        p_eng = theta0.shape[0]
+        for row, name in self._eng:
+            f = float((settings.row_scale or {}).get(name, 1.0))
+            p0 = (settings.prior_std * f) ** 2
+            # noise in the network's normalised units (y = (p - lo) / oi - 1)
+            noise = settings.noise_of(name) / self._oi[row]
+            self.parts[name] = _Part(name, RLSBlock(
+                self._part_theta0(row, name), p0, settings.forgetting, settings.max_step * f,
+                settings.trace_max * p0 * p_eng, settings.trace_min * p0 * p_eng,
+                total=float(settings.max_total) * f, r_noise=noise ** 2), settings, dt,
+                np.array([noise]))
+        noise_t = settings.noise_of("thrust") / self._t_scale
+        k = shaft.dt / shaft.inertia if shaft is not None else 1.0
+        # load target Q(t) - (n(t) - n(t-1)) / k: torque noise and two speed samples / k
+        noise_l = math.hypot(settings.noise_of("torque"),
+                             math.sqrt(2.0) * settings.noise_of("speed") / k) / self._q_scale
+        pf = settings.prior_std_fan ** 2
+        for name, on, noise in (("thrust", settings.fan_thrust, noise_t),
+                                ("load", settings.fan_load and shaft is not None, noise_l)):
+            if on:
+                self.parts[name] = _Part(name, RLSBlock(
+                    np.ones(1), pf, settings.forgetting, settings.fan_max_step,
+                    settings.trace_max * pf, settings.trace_min * pf,
+                    box=(np.array([lo]), np.array([hi])), r_noise=noise ** 2), settings, dt,
+                    np.array([noise]))
+        self._h = np.empty(4)
+        self.delta_x = np.zeros(3)
+        """Change of the one-step prediction of x(t) [Q, n, lambda] made by the last
+        :meth:`observe` (new minus old model at the sample): the estimator moves it from its
+        disturbance into the model (bumpless, no double counting)."""
+        self.delta_thrust = 0.0
+        """Change of the modelled thrust at x(t) [N] made by the last :meth:`observe`."""
+        self.reset()
+
+    def _part_theta0(self, row: int, name: str) -> np.ndarray:
+        if self._terms[name] == "gain":
+            return np.array([1.0, 0.0])
+        if self._terms[name] == "local":
+            return self._theta0[:self.offline.n_centres, row].copy()
+        return self._theta0[:, row].copy()
+
+    def _row_theta(self, row: int, name: str, th: np.ndarray) -> np.ndarray:
+        """The row's full weight vector [LW (J), b, W (4)] from the part's parameters."""
+        full = self._theta0[:, row].copy()
+        J = self.offline.n_centres
+        if self._terms[name] == "gain":
+            full *= th[0]
+            full[J] += th[1]
+        elif self._terms[name] == "local":
+            full[:J] = th
+        else:
+            full[:] = th
+        return full
+
+    def _regressor(self, row: int, name: str, psi: np.ndarray) -> tuple[np.ndarray, float]:
+        """(the part's regressor, the fixed terms' share of the prediction)."""
+        J = self.offline.n_centres
+        if self._terms[name] == "gain":
+            return np.array([float(psi @ self._theta0[:, row]), 1.0]), 0.0
+        if self._terms[name] == "local":
+            return psi[:J], float(psi[J:] @ self._theta0[J:, row])
+        return psi, 0.0
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Back to the offline model, P0, no previous sample."""
+        for part in self.parts.values():
+            part.reset()
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self.frozen_reason = "starting"
+        self.counts = {"samples": 0, "frozen": 0}
+        self._apply()
+
+    def freeze(self, reason: str) -> None:
+        """No update this period, and no sample pair across it (safe state, fallback, ...)."""
+        self._prev = None
+        self.delta_x[:] = 0.0
+        self.delta_thrust = 0.0
+        self.frozen_reason = reason
+        self.counts["frozen"] += 1
+
+    def forget_sample(self) -> None:
+        """Drop the stored previous sample (e.g. after a reset from the safe state)."""
+        self._prev = None
+
+    def _apply(self) -> None:
+        """Push the current parameters into the LPV model (the model's fast-path constants)."""
+        if self._eng:
+            J = self.offline.n_centres
+            w = self.offline.weights.copy()
+            b = self.offline.bias.copy()
+            lin = self.offline.linear.copy()
+            for r, name in self._eng:
+                th = self._row_theta(r, name, self.parts[name].block.theta[:, 0])
+                w[r] = th[:J]
+                b[r] = th[J]
+                lin[r] = th[J + 1:]
+            self.model.weights, self.model.bias, self.model.linear = w, b, lin
+            self.model._precompute()
+        if "thrust" in self.parts:
+            self.output.gain = float(self.parts["thrust"].block.theta[0, 0])
+        if "load" in self.parts and self.shaft is not None:
+            self.shaft.gain = float(self.parts["load"].block.theta[0, 0])
+
+    # ------------------------------------------------------------------ LPV
+    def linearise(self, x: np.ndarray, u: np.ndarray) -> Linearisation:
+        return self.lpv.linearise(x, u)
+
+    # ------------------------------------------------------------------ learning
+    def observe(self, x: np.ndarray, y: np.ndarray, u_applied: np.ndarray) -> None:
+        """One period's data: measured state x(t) = [Q, n, lambda], output y(t) = [T, lambda]
+        and the input applied over the last period u(t-1). Uses the pair (x(t-1), u(t-1)) ->
+        x(t) for the network and the load gain, y(t) vs x(t) for the thrust gain."""
+        prev = self._prev
+        self._prev = (x.copy(), y.copy())
+        self.counts["samples"] += 1
+        changed = False
+        dx = self.delta_x
+        dx[:] = 0.0
+        self.delta_thrust = 0.0
+        th = self.parts.get("thrust")
+        if th is not None:
+            t_nom, _ = self.output.inner.output_and_grad(x)
+            psi = np.array([t_nom[0] / self._t_scale])
+            y_n = y[0] / self._t_scale
+            g0 = th.block.theta[0, 0]
+            th.step(psi, np.array([y_n - g0 * psi[0]]), np.array([y_n - psi[0]]))
+            self.delta_thrust = (th.block.theta[0, 0] - g0) * float(t_nom[0])
+            changed = True
+        if prev is None:
+            self.frozen_reason = "no previous sample"
+            if changed:
+                self._apply()
+            return
+        x0 = prev[0]
+        h = self._h
+        h[0], h[1], h[2], h[3] = u_applied[0], u_applied[1], x0[1], x0[2]
+        z = h * self._ins + self._ino
+        self.frozen_reason = ""
+        if self._eng:
+            if np.max(np.abs(z)) > 1.0 + self.s.input_margin:
+                self.frozen_reason = "outside the training range"
+                for _, name in self._eng:
+                    self.parts[name].last = "frozen: outside the training range"
+            else:
+                d = z - self._centres
+                phi = np.exp(np.einsum("ij,ij->i", d, d) * self._nis2)
+                psi = np.concatenate((phi, [1.0], z))
+                for r, name in self._eng:
+                    part = self.parts[name]
+                    target = (x[r] - self._olo[r]) / self._oi[r] - 1.0
+                    ps, fixed = self._regressor(r, name, psi)
+                    th0 = part.block.theta[:, 0]
+                    part.step(ps, target - fixed - ps @ th0,
+                              target - fixed - ps @ part.block.theta0[:, 0])
+                    dx[r] = self._oi[r] * float(ps @ (part.block.theta[:, 0] - th0))
+                changed = True
+        ld = self.parts.get("load")
+        if ld is not None and self.shaft is not None:
+            n0 = float(x0[1])
+            load = ShaftRow.load_torque(self.shaft, n0) / self._q_scale   # nominal load
+            target = (float(x[0]) - (float(x[1]) - n0) / self.shaft._k) / self._q_scale
+            g = ld.block.theta[0, 0]
+            ld.step(np.array([load]), np.array([target - g * load]), np.array([target - load]))
+            dg = ld.block.theta[0, 0] - g
+            dx[1] = self.shaft._k * (dx[0] - dg * load * self._q_scale)
+            changed = True
+        elif self.shaft is not None:
+            dx[1] = self.shaft._k * dx[0]
+        if changed:
+            self._apply()
+
+    # ------------------------------------------------------------------ reporting
+    @property
+    def active(self) -> bool:
+        """True if any part differs from the offline model now."""
+        return any(p.block.change_norm > 0.0 for p in self.parts.values())
+
+    def diagnostics(self) -> dict[str, Any]:
+        """Flat values for ``/diagnostics`` (strict JSON friendly: None for NaN)."""
+        def f(v: float) -> float | None:
+            return float(v) if math.isfinite(v) else None
+
+        out: dict[str, Any] = {"adapt_frozen": bool(self.frozen_reason),
+                               "adapt_frozen_reason": self.frozen_reason,
+                               "adapt_samples": self.counts["samples"],
+                               "adapt_frozen_periods": self.counts["frozen"]}
+        for name, p in self.parts.items():
+            out[f"adapt_{name}_state"] = p.last
+            out[f"adapt_{name}_change"] = p.block.change_norm
+            out[f"adapt_{name}_cov_trace"] = p.block.trace
+            out[f"adapt_{name}_err_adapted"] = f(p.err_adapted)
+            out[f"adapt_{name}_err_offline"] = f(p.err_offline)
+            out[f"adapt_{name}_updates"] = p.block.updates
+            out[f"adapt_{name}_fallbacks"] = p.fallbacks
+            out[f"adapt_{name}_cov_resets"] = p.cov_resets
+        if "thrust" in self.parts:
+            out["adapt_thrust_gain"] = self.output.gain
+        if "load" in self.parts and self.shaft is not None:
+            out["adapt_load_gain"] = self.shaft.gain
+        return out
