@@ -421,10 +421,11 @@ def make_controller(
         return SuccessiveLinearisationMPC(cfg, model_plant)
     if name == "pi-lut":
         return PILookupController(cfg, plant_overrides)
-    if name == "nmpc":
+    if name in ("nmpc", "nmpc-fair"):
         from dfls_ros.control.nmpc import build_nmpc
 
-        return build_nmpc(cfg, engine_model=engine_model)
+        return build_nmpc(cfg, engine_model=engine_model,
+                          peer="fair" if name == "nmpc-fair" else "reference")
     raise ValueError(f"unknown controller {name!r}; known: {sorted(CONTROLLERS)}")
 
 
@@ -443,7 +444,10 @@ CONTROLLERS: dict[str, str] = {
     "linear-mpc-paper": "linear MPC in the paper's exact setting (the paper's comparison)",
     "sl-mpc": "successive-linearisation MPC on the plant equations (finite differences)",
     "pi-lut": "PI + inverse steady-state look-up table",
-    "nmpc": "CasADi/IPOPT NMPC on the same nonlinear model, cost and limits (benchmark only)",
+    "nmpc": "CasADi/IPOPT NMPC on the same nonlinear model, cost and limits (benchmark only; "
+            "IPOPT tol 1e-8, the reference optimum)",
+    "nmpc-fair": "the NMPC as a speed peer: IPOPT at OSQP's tolerance, warm start in primal "
+                 "and multipliers, NLP functions JIT-compiled (benchmark only)",
 }
 
 ControllerFactory = Callable[..., Any]

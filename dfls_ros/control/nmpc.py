@@ -14,6 +14,12 @@ with :math:`f_{RBF}` the network's forward map (eq. 15, with its scaling and lin
 (the same map as the AMPC's C row; ``output_map: speed`` uses the thrust at the fan speed).
 Decision variables, cost (eq. 16 on the same scaled signals) and limits are those of
 :mod:`dfls_ros.control.qp`: Nc scaled input moves, two output slacks.
+
+Two peers (``build_nmpc(peer=...)``): ``reference`` (IPOPT tol 1e-8, exact Hessian, CasADi's
+virtual machine: a yardstick of what the nonlinear optimum is) and ``fair`` (the speed peer:
+IPOPT at the OSQP tolerance ``mpc.eps_abs``, warm-started in primal and both multipliers with
+small bound pushes, and the NLP's functions compiled to C by CasADi's JIT with the system
+compiler when one works here, else the virtual machine; ``NMPC.compiled`` tells which).
 """
 
 from __future__ import annotations
@@ -77,7 +83,8 @@ class NMPC:
 
     def __init__(self, config: AMPCConfig, engine_model: Any, fan: Any,
                  ratio: float | None = None, ipopt_options: Mapping[str, Any] | None = None,
-                 inertia: float | None = None):
+                 inertia: float | None = None, peer: str = "reference",
+                 jit: bool | None = None):
         import casadi as ca
 
         self.config = cfg = config
@@ -144,12 +151,36 @@ class NMPC:
             cons += [ys - sl, ys + sl]
             lbg += [[-np.inf, -np.inf], ymin_s]
             ubg += [ymax_s, [np.inf, np.inf]]
-        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-8,
-                "ipopt.max_iter": 100, "ipopt.sb": "yes",
-                "ipopt.warm_start_init_point": "yes"}
+        if peer not in ("reference", "fair"):
+            raise ValueError(f"peer must be 'reference' or 'fair', got {peer!r}")
+        self.peer = peer
+        opts: dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-8,
+                                "ipopt.max_iter": 100, "ipopt.sb": "yes",
+                                "ipopt.warm_start_init_point": "yes"}
+        if peer == "fair":
+            tol = float(s.eps_abs)
+            opts.update({"ipopt.tol": tol, "ipopt.acceptable_tol": 10 * tol,
+                         "ipopt.constr_viol_tol": tol, "ipopt.dual_inf_tol": tol,
+                         "ipopt.compl_inf_tol": tol,
+                         "ipopt.warm_start_bound_push": 1e-6,
+                         "ipopt.warm_start_mult_bound_push": 1e-6,
+                         "ipopt.warm_start_slack_bound_push": 1e-6,
+                         "ipopt.mu_init": 1e-3})
         opts.update(ipopt_options or {})
         nlp = {"x": ca.vertcat(dz, sl), "f": cost, "g": ca.vertcat(*cons), "p": P}
-        self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        self.compiled = False
+        want_jit = (peer == "fair") if jit is None else bool(jit)
+        self.solver = None
+        if want_jit:
+            try:
+                jopts = dict(opts, jit=True, compiler="shell",
+                             jit_options={"flags": ["-O1"], "verbose": False})
+                self.solver = ca.nlpsol("nmpc", "ipopt", nlp, jopts)
+                self.compiled = True
+            except RuntimeError:  # no working compiler: the virtual machine
+                self.solver = None
+        if self.solver is None:
+            self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
         self._lbg = np.concatenate([np.ravel(v) for v in lbg])
         self._ubg = np.concatenate([np.ravel(v) for v in ubg])
         self._lbx = np.concatenate([np.full(2 * nc, -np.inf), np.zeros(2)])
@@ -165,6 +196,7 @@ class NMPC:
         self.u_safe = self.u_prev.copy()
         self._z = np.zeros(2 * self.config.mpc.nc + 2)
         self._lam = None
+        self._lam_x = None
         self._x_prev: np.ndarray | None = None
         self.estimator.reset()
         self.stats = {"steps": 0, "fallbacks": 0, "rejected_measurements": 0,
@@ -207,6 +239,8 @@ class NMPC:
               "ubg": self._ubg}
         if self._lam is not None:
             kw["lam_g0"] = self._lam
+            if self.peer == "fair" and self._lam_x is not None:
+                kw["lam_x0"] = self._lam_x
         sol = self.solver(**kw)
         ok = self.solver.stats().get("success", False)
         z = np.asarray(sol["x"]).reshape(-1)
@@ -214,12 +248,16 @@ class NMPC:
             self.stats["solver_failures"] += 1
             self.stats["fallbacks"] += 1
             self._lam = None
+            self._lam_x = None
             u = self.u_safe
             self.u_prev = u
             return Command(float(u[0]), float(u[1]), True, "IPOPT failed -> hold", nan,
                            time.perf_counter() - t0, time.thread_time() - c0)
         self._z = z
         self._lam = np.asarray(sol["lam_g"]).reshape(-1)
+        self._lam_x = np.asarray(sol["lam_x"]).reshape(-1)
+        self.stats["iterations"] = self.stats.get("iterations", 0) + int(
+            self.solver.stats().get("iter_count", 0))
         u = np.clip(self.u_prev + z[:2] / self._ku, self._umin, self._umax)
         # the model's one-step prediction of the next state (for the estimator's innovation)
         self._x_prev = self._predict(u, x)
@@ -243,8 +281,11 @@ class NMPC:
 
 
 def build_nmpc(config: AMPCConfig | Mapping[str, Any] | None = None,
-               engine_model: Any = None) -> NMPC:
-    """The NMPC peer from the AMPC's config (same model file, fan and settings)."""
+               engine_model: Any = None, peer: str = "reference",
+               jit: bool | None = None) -> NMPC:
+    """The NMPC peer from the AMPC's config (same model file, fan and settings); ``peer``:
+    'reference' (tol 1e-8, virtual machine) or 'fair' (OSQP's tolerance, warm start, JIT;
+    ``jit=False`` skips the compilation)."""
     from dfls_ros.control.ampc import load_ampc_config
     from dfls_ros.paths import config_dir
     from dfls_ros.plant import DuctedFan, load_plant_params
@@ -266,4 +307,4 @@ def build_nmpc(config: AMPCConfig | Mapping[str, Any] | None = None,
     fan = DuctedFan(params)
     gear = float(params.transmission.gear_ratio)
     inertia = float(params.crankshaft.I_engine) + float(params.fan.I_fan) / gear**2
-    return NMPC(cfg, engine_model, fan, 1.0 / gear, inertia=inertia)
+    return NMPC(cfg, engine_model, fan, 1.0 / gear, inertia=inertia, peer=peer, jit=jit)
