@@ -1,6 +1,7 @@
 """dfls-sweep with real processes: LocalCluster, a separate scheduler + workers, a worker killed
-with SIGKILL mid-campaign, an interrupted campaign resumed; every table equal to the
-LocalCluster one (modulo the wall-clock columns); one run equal to ``dfls-sim --json``.
+with SIGKILL mid-campaign, an interrupted campaign resumed (with two graph runs added); every
+table equal to the LocalCluster one (modulo the wall-clock columns); one run equal to
+``dfls-sim --json``; graph runs (the ROS graph in sim time) close to their offline runs.
 
 The campaign is 24 short runs (4 s of the take-off profile): 2 controllers x 3 scenarios (the
 nominal plant, a heavier fan, a bad plant-parameter file) x 2 tuning points x 2 seeds.
@@ -22,8 +23,6 @@ from typing import Any
 
 import pyarrow.parquet as pq
 import pytest
-
-pytestmark = pytest.mark.integration
 
 N_RUNS = 24
 SPEC = """\
@@ -82,7 +81,9 @@ def _results(out: Path) -> list[dict[str, Any]]:
 
 
 def _strip(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return sorted(({k: v for k, v in r.items() if k not in TIMING
+    """Rows without their wall-clock columns (and without empty cells: a table with graph runs
+    has their extra columns, empty in the offline rows)."""
+    return sorted(({k: v for k, v in r.items() if k not in TIMING and v is not None
                     and not k.startswith(TIMING_PREFIX)} for r in rows),
                   key=lambda r: r["run_key"])
 
@@ -114,6 +115,7 @@ def reference(campaign: Path) -> list[dict[str, Any]]:
     return _results(campaign / "ref")
 
 
+@pytest.mark.integration
 def test_local_cluster_table_and_report(campaign: Path, reference: list[dict]) -> None:
     rows = reference
     assert len(rows) == N_RUNS
@@ -149,17 +151,22 @@ def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def test_one_run_equals_dfls_sim(campaign: Path, reference: list[dict]) -> None:
+@pytest.mark.integration
+def test_one_run_equals_dfls_sim(campaign: Path, reference: list[dict], capsys,
+                                 monkeypatch) -> None:
+    """The row of a run equals ``dfls-sim --json`` of its reproduce command (dfls-sim's main,
+    run in this process: the same code as the console script, without a second start-up)."""
+    from dfls_ros.sim import main as dfls_sim
     from dfls_ros.sweep.repro import command
 
+    monkeypatch.chdir(campaign)  # the command's paths are as the spec wrote them
     row = next(r for r in reference if r["controller"] == "ampc" and r["error"] is None
                and r["scenario"] == "heavy_fan" and r["set.mpc.xi"] == 0.5 and r["seed"] == 1)
     argv = shlex.split(command(row["settings_json"], campaign / "ref"))
     assert argv[0] == "dfls-sim" and "--ampc-config" in argv and "--plant-params" in argv
-    proc = subprocess.run([sys.executable, "-m", "dfls_ros.sim", *argv[1:]], cwd=campaign,
-                          env=_env(), capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    sim = _flat(json.loads(proc.stdout))
+    capsys.readouterr()
+    assert dfls_sim(argv[1:]) == 0
+    sim = _flat(json.loads(capsys.readouterr().out))
     assert len(sim) > 20
     for k, v in sim.items():
         assert k in row, f"dfls-sim key {k} missing from the sweep row"
@@ -172,13 +179,12 @@ def test_one_run_equals_dfls_sim(campaign: Path, reference: list[dict]) -> None:
     # a failed run: dfls-sim fails on the same file with the same message
     bad = next(r for r in reference if r["error"] is not None)
     argv = shlex.split(command(bad["settings_json"], campaign / "ref"))
-    proc = subprocess.run([sys.executable, "-m", "dfls_ros.sim", *argv[1:]], cwd=campaign,
-                          env=_env(), capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2
-    message = proc.stderr.strip().removeprefix("dfls-sim: error: ")
+    assert dfls_sim(argv[1:]) == 2
+    message = capsys.readouterr().err.strip().removeprefix("dfls-sim: error: ")
     assert message and message in bad["error"], (message, bad["error"])
 
 
+@pytest.mark.integration
 def test_remote_scheduler_worker_killed(campaign: Path, reference: list[dict]) -> None:
     from distributed import Client
 
@@ -227,8 +233,18 @@ def test_remote_scheduler_worker_killed(campaign: Path, reference: list[dict]) -
             _stop(p)
 
 
-def test_interrupted_campaign_resumed_on_one_worker(campaign: Path,
-                                                    reference: list[dict]) -> None:
+#: the graph sample's seed: with it, --graph 2 picks one run that works and one on bad.yaml
+GRAPH_SEED = 11
+#: graph vs offline tolerances for these 4 s runs (errors over t = 2..4 s, 10-25 kgf):
+#: measured over NN graph/offline pairs of this campaign's settings (docs/sweep_report.md)
+TOL = {"thrust_rel_err_pct": 2.0, "afr_rel_err_pct": 0.6, "thrust_rmse_kgf": 0.1,
+       "afr_rmse": 0.002}
+
+
+@pytest.fixture(scope="module")
+def resumed(campaign: Path) -> dict[str, Any]:
+    """The campaign on one worker, interrupted after two batches, then restarted with two graph
+    runs added (``--graph 2``): the restart runs the rest offline and the graph runs."""
     out = campaign / "resumed"
     first = subprocess.Popen(_sweep_cmd("--out", "resumed", "--workers", "1", "--batch-size",
                                         "2", "--no-report"), cwd=campaign, env=_env(),
@@ -244,17 +260,99 @@ def test_interrupted_campaign_resumed_on_one_worker(campaign: Path,
     parts = _parts(out)
     assert not (out / "results.parquet").exists()
     before = {r["run_key"]: r for p in parts for r in pq.read_table(p).to_pylist()}
-    assert 4 <= len(before) < N_RUNS, len(before)
     proc = subprocess.run(_sweep_cmd("--out", "resumed", "--workers", "1", "--batch-size", "2",
-                                     "--no-report"), cwd=campaign, env=_env(),
-                          capture_output=True, text=True, timeout=120)
+                                     "--graph", "2", "--graph-seed", str(GRAPH_SEED),
+                                     "--graph-compose"), cwd=campaign, env=_env(),
+                          capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    summary = json.loads(proc.stdout)
+    return {"before": before, "summary": json.loads(proc.stdout), "rows": _results(out)}
+
+
+@pytest.mark.integration
+def test_interrupted_campaign_resumed_on_one_worker(resumed: dict[str, Any],
+                                                    reference: list[dict]) -> None:
+    before, summary = resumed["before"], resumed["summary"]
+    assert 4 <= len(before) < N_RUNS, len(before)
     assert summary["skipped"] == len(before), summary
-    assert summary["ran"] == N_RUNS - len(before), summary
-    rows = _results(out)
+    assert summary["ran"] == N_RUNS - len(before) + 2 and summary["graph_runs"] == 2, summary
+    rows = [r for r in resumed["rows"] if r["mode"] == "offline"]
     for r in rows:  # the runs done before the interruption were not run again
         if r["run_key"] in before:
             assert r["wall_s"] == before[r["run_key"]]["wall_s"]
             assert r["worker"] == before[r["run_key"]]["worker"]
     assert _strip(rows) == _strip(reference)
+
+
+@pytest.mark.integration
+def test_graph_runs_beside_offline(campaign: Path, resumed: dict[str, Any]) -> None:
+    """Two sampled runs through the ROS graph in sim time (dfls-bench --sim-time --max-speed
+    --compose) on a domain of their own: the one that works is close to its offline run, the
+    one on a bad plant file is a row with dfls-bench's error."""
+    rows = resumed["rows"]
+    graph = [r for r in rows if r["mode"] == "graph"]
+    assert len(graph) == 2 and len(rows) == N_RUNS + 2
+    by_key = {r["run_key"]: r for r in rows}
+    for g in graph:  # the offline run's settings, its own key
+        off = by_key[g["offline_key"]]
+        assert off["mode"] == "offline" and g["run_key"] != off["run_key"]
+        for k in ("settings_hash", "controller", "scenario", "seed", "plant_params", "noise"):
+            assert g[k] == off[k], k
+        assert off["set.mpc.xi"] == 0.25  # only the shipped AMPC setting is sampled
+    bad = [g for g in graph if g["scenario"] == "bad"]
+    ok = [g for g in graph if g["scenario"] != "bad"]
+    assert len(bad) == 1 and len(ok) == 1, [g["scenario"] for g in graph]
+    assert bad[0]["error"].startswith("RuntimeError: dfls-bench exited with 1"), bad[0]["error"]
+    assert "unknown plant parameter 'fan.no_such_parameter'" in bad[0]["error"]
+    g = ok[0]
+    off = by_key[g["offline_key"]]
+    assert g["error"] is None and off["error"] is None, g["error"]
+    # it went through the graph: lockstep sim time, 20 Hz samples from the bag, own domain
+    assert g["summary_source"] == "bag" and g["lockstep.repeatable"] is True
+    assert g["lockstep.ack_timeouts"] == 0 and g["duration_s"] == 4.0
+    assert g["n_samples"] == 41 and off["n_samples"] == 20
+    assert 1 <= g["domain_id"] <= 100 and g["domain_id"] != int(os.environ["ROS_DOMAIN_ID"])
+    assert not g["diverged"] and not off["diverged"]
+    for key, tol in TOL.items():  # close to the offline run, not bit-identical
+        if key.endswith("_pct"):
+            a = max(abs(off[f"{key}.min"]), abs(off[f"{key}.max"]))
+            b = max(abs(g[f"{key}.min"]), abs(g[f"{key}.max"]))
+        else:
+            a, b = off[key], g[key]
+        assert abs(b - a) <= tol, (key, a, b)
+    report = (campaign / "resumed" / "report.md").read_text()
+    assert "## Graph vs offline (2 sampled runs)" in report
+    assert "dfls-bench --sim-time --max-speed" in report and "--compose" in report
+
+
+def test_graph_sample_seeded_and_only_what_dfls_bench_takes() -> None:
+    """--graph K samples, seeded, from the runs dfls-bench can take (shipped AMPC settings,
+    noise on, a graph controller), leaves the offline runs' keys alone, and says why not."""
+    from dfls_ros.sweep.repro import command
+    from dfls_ros.sweep.spec import build_campaign
+
+    spec = {"controllers": ["ampc", "nmpc"], "seeds": 3, "duration_s": 2.0,
+            "settings": {"design": "grid", "params": {"mpc.xi": [0.25, 0.5]}}}
+    plain = build_campaign(spec)
+    camp = build_campaign(dict(spec, graph={"runs": 2, "seed": 5}))
+    graph = [r for r in camp.runs if r.get("mode") == "graph"]
+    assert [r["run_key"] for r in camp.runs[:len(plain.runs)]] == \
+        [r["run_key"] for r in plain.runs]
+    assert len(graph) == 2 and len(camp.runs) == len(plain.runs) + 2
+    offline = {r["run_key"]: r for r in plain.runs}
+    for g in graph:  # ampc at the shipped xi (0.25): nmpc and xi 0.5 are not graph runs
+        off = offline[g["offline_key"]]
+        assert g["controller"] == "ampc" and g["ampc"] == {"mpc": {"xi": 0.25}}
+        assert g["settings_hash"] == off["settings_hash"] and g["run_key"] not in offline
+        argv = shlex.split(command(g, "out"))
+        assert argv[:3] == ["dfls-bench", "--sim-time", "--max-speed"]
+        assert argv[argv.index("--seed") + 1] == str(g["seed"]) and "--compose" not in argv
+    again = build_campaign(dict(spec, graph={"runs": 2, "seed": 5}))
+    assert [r["run_key"] for r in again.runs] == [r["run_key"] for r in camp.runs]
+    other = build_campaign(dict(spec, graph={"runs": 2, "seed": 6}))
+    assert {r["offline_key"] for r in other.runs if r.get("mode") == "graph"} != \
+        {g["offline_key"] for g in graph}
+    with pytest.raises(ValueError, match="only 3 of the campaign's 12 runs") as exc:
+        build_campaign(dict(spec, graph=4))
+    assert "nmpc" in str(exc.value) and "AMPC settings differ" in str(exc.value)
+    with pytest.raises(ValueError, match="noise off"):
+        build_campaign(dict(spec, noise=False, graph=1))
