@@ -178,28 +178,27 @@ DEFAULT_NOISE = {"torque": 0.2, "lambda": 0.00145, "thrust": 3.68, "speed": 0.5}
 
 
 class RLSBlock:
-    r"""RLS with forgetting for ``y = theta^T psi``, m outputs sharing one regressor (p,).
+    r"""RLS with forgetting for a scalar output ``y = theta^T psi`` (p parameters).
 
-    ``theta`` (p, m) starts at ``theta0`` (the offline model), P = p0 I (prior covariance,
+    ``theta`` (p,) starts at ``theta0`` (the offline model), P = p0 I (prior covariance,
     parameter units), measurement noise variance ``r_noise``. :meth:`update` with the a-priori
-    error e = y - theta^T psi: gain K = P psi / (lambda r_noise + psi^T P psi), the
-    change bounded per step (2-norm per output, ``max_step``) and in total against theta0
-    (``total``: projection onto the ball; ``box``: clip), then
-    P <- (P - K psi^T P) / lambda with trace(P) capped at ``trace_max`` (rescaled) and
-    floored at ``trace_min`` (a constant added to the diagonal).
+    error e = y - theta^T psi: gain K = P psi / (lambda r_noise + psi^T P psi), the change
+    K e bounded per step (2-norm, ``max_step``) and in total against theta0 (``total``:
+    projection onto the ball; ``box``: clip), then P <- (P - K psi^T P) / lambda with
+    trace(P) capped at ``trace_max`` (rescaled) and floored at ``trace_min`` (a constant
+    added to the diagonal).
     """
 
     def __init__(self, theta0: np.ndarray, p0: float, forgetting: float, max_step: float,
                  trace_max: float, trace_min: float, total: float | None = None,
-                 box: tuple[np.ndarray, np.ndarray] | None = None, r_noise: float = 1.0
-                 ) -> None:
-        self.theta0 = np.array(theta0, dtype=float, copy=True)
-        if self.theta0.ndim == 1:
-            self.theta0 = self.theta0[:, None]
-        self.p, self.m = self.theta0.shape
+                 box: tuple[float, float] | None = None, r_noise: float = 1.0) -> None:
+        self.theta0 = np.array(theta0, dtype=float, copy=True).reshape(-1)
+        self.p = self.theta0.size
         self.p0, self.lam, self.r_noise = float(p0), float(forgetting), float(r_noise)
         self.max_step, self.total, self.box = float(max_step), total, box
         self.trace_max, self.trace_min = float(trace_max), float(trace_min)
+        self._eye = np.eye(self.p)
+        self.updates = 0
         self.reset()
 
     def reset(self, theta: bool = True) -> None:
@@ -207,49 +206,77 @@ class RLSBlock:
         if theta:
             self.theta = self.theta0.copy()
             self.updates = 0
-        self.P = np.eye(self.p) * self.p0
+        self.P = self._eye * self.p0
+        self.tr = self.p0 * self.p
 
     @property
     def change_norm(self) -> float:
-        """Largest per-output 2-norm of theta - theta0."""
-        return float(np.sqrt(np.max(np.sum((self.theta - self.theta0) ** 2, axis=0))))
+        """2-norm of theta - theta0."""
+        d = self.theta - self.theta0
+        return math.sqrt(float(d @ d))
 
     @property
     def trace(self) -> float:
-        return float(np.trace(self.P))
+        return float(self.tr)
 
-    def update(self, psi: np.ndarray, err: np.ndarray) -> str:
-        """One step with the a-priori error ``err`` (m,). Returns '' if used, else why not."""
-        e = np.asarray(err, dtype=float).reshape(self.m)
-        if not (np.all(np.isfinite(e)) and np.all(np.isfinite(psi))):
+    def update(self, psi: np.ndarray, err: float) -> str:
+        """One step with the a-priori error ``err``. Returns '' if used, else why not."""
+        e = float(err)
+        if self.p == 1:
+            return self._update_scalar(float(psi[0]), e)
+        if not (math.isfinite(e) and math.isfinite(float(psi @ psi))):
             return "non-finite sample"
         P = self.P
         Ppsi = P @ psi
-        r = float(psi @ Ppsi)
-        K = Ppsi / (self.lam * self.r_noise + r)
-        d = np.outer(K, e)                                        # (p, m)
-        n = np.sqrt(np.sum(d * d, axis=0))
-        big = n > self.max_step
-        if np.any(big):
-            d[:, big] *= self.max_step / n[big]
+        den = self.lam * self.r_noise + float(psi @ Ppsi)
+        K = Ppsi / den
+        d = K * e
+        n = math.sqrt(float(d @ d))
+        if n > self.max_step:
+            d *= self.max_step / n
         th = self.theta + d
         if self.total is not None:                                # ball around theta0
             dev = th - self.theta0
-            dn = np.sqrt(np.sum(dev * dev, axis=0))
-            out = dn > self.total
-            if np.any(out):
-                th[:, out] = self.theta0[:, out] + dev[:, out] * (self.total / dn[out])
+            dn = math.sqrt(float(dev @ dev))
+            if dn > self.total:
+                th = self.theta0 + dev * (self.total / dn)
         if self.box is not None:
             np.clip(th, self.box[0], self.box[1], out=th)
         self.theta = th
-        P = (P - np.outer(K, Ppsi)) / self.lam
-        P = 0.5 * (P + P.T)
-        tr = float(np.trace(P))
+        P = P - np.outer(K, Ppsi)
+        inv = 1.0 / self.lam
+        P *= inv
+        tr = (self.tr - float(Ppsi @ Ppsi) / den) * inv   # trace of the update, exactly
         if tr > self.trace_max:
             P *= self.trace_max / tr
+            tr = self.trace_max
         elif tr < self.trace_min:
-            P += np.eye(self.p) * ((self.trace_min - tr) / self.p)
-        self.P = P
+            P += self._eye * ((self.trace_min - tr) / self.p)
+            tr = self.trace_min
+        self.P, self.tr = P, tr
+        self.updates += 1
+        return ""
+
+    def _update_scalar(self, psi: float, e: float) -> str:
+        """The same for one parameter, in floats."""
+        if not (math.isfinite(e) and math.isfinite(psi)):
+            return "non-finite sample"
+        P = float(self.P[0, 0])
+        Ppsi = P * psi
+        den = self.lam * self.r_noise + psi * Ppsi
+        d = Ppsi / den * e
+        d = max(-self.max_step, min(self.max_step, d))
+        th0 = float(self.theta0[0])
+        th = float(self.theta[0]) + d
+        if self.total is not None:
+            th = th0 + max(-self.total, min(self.total, th - th0))
+        if self.box is not None:
+            th = max(self.box[0], min(self.box[1], th))
+        P = (P - Ppsi * Ppsi / den) / self.lam
+        P = max(self.trace_min, min(self.trace_max, P))
+        self.theta = np.array([th])
+        self.P = np.array([[P]])
+        self.tr = P
         self.updates += 1
         return ""
 
@@ -274,7 +301,8 @@ class ErrorMonitor:
 
     @property
     def worse(self) -> bool:
-        """The adapted model predicts worse than the offline one (after enough samples)."""
+        """The adapted model predicts worse than the offline one (after enough samples):
+        EWMA(adapted) > margin x EWMA(offline) + 1 (squared noise units: 1 = the noise)."""
         return self.n >= self.min_samples and self.adapted > self.margin * self.offline + 1.0
 
 
@@ -283,9 +311,9 @@ class _Part:
     detector (covariance reset) and the fallback hold."""
 
     def __init__(self, name: str, block: RLSBlock, s: AdaptationSettings, dt: float,
-                 noise: np.ndarray) -> None:
+                 noise: float) -> None:
         self.name, self.block = name, block
-        self.noise = np.asarray(noise, dtype=float)
+        self.noise = float(noise)
         self.monitor = ErrorMonitor(1.0 - math.exp(-dt / s.monitor_tau_s), s.monitor_margin,
                                     int(round(s.monitor_min_s / dt)))
         # information check: the a-priori error filtered over dead_zone_tau_s must leave
@@ -301,7 +329,7 @@ class _Part:
     def reset(self) -> None:
         self.block.reset()
         self.monitor.reset()
-        self.e_filt = np.zeros(self.block.m)
+        self.e_filt = 0.0
         self.n_filt = 0
         self.change = 0.0
         self.since_reset = 10 ** 9
@@ -313,26 +341,28 @@ class _Part:
         self.err_adapted = float("nan")
         self.err_offline = float("nan")
 
-    def step(self, psi: np.ndarray, e_adapted: np.ndarray, e_offline: np.ndarray) -> None:
-        """Monitor, change detection, information check, then the update (unless held)."""
-        ea = float(np.mean((e_adapted / self.noise) ** 2))
-        eo = float(np.mean((e_offline / self.noise) ** 2))
-        self.err_adapted, self.err_offline = math.sqrt(ea), math.sqrt(eo)
+    def step(self, psi: np.ndarray, e_adapted: float, e_offline: float) -> bool:
+        """Monitor, change detection, information check, then the update (unless held).
+        Returns True if the parameters changed (updated or fell back)."""
+        ea = e_adapted / self.noise
+        eo = e_offline / self.noise
+        self.err_adapted, self.err_offline = abs(ea), abs(eo)
+        ea, eo = ea * ea, eo * eo
         self.since_reset += 1
         if self.hold > 0:
             self.hold -= 1
             self.last = "frozen: monitor fallback hold"
-            return
+            return False
         self.monitor.add(ea, eo)
         if self.monitor.worse:
             self.block.reset()
             self.monitor.reset()
-            self.e_filt[:] = 0.0
+            self.e_filt = 0.0
             self.n_filt = 0
             self.fallbacks += 1
             self.hold = self.hold_steps
             self.last = "fallback to offline (adapted predicted worse)"
-            return
+            return True
         self.change += self.alpha_change * (ea - self.change)
         if self.change > self.reset_error2 and self.since_reset >= self.reset_steps:
             self.block.reset(theta=False)   # a plant change: learn fast again
@@ -341,12 +371,13 @@ class _Part:
         a = self.alpha_dz if self.n_filt else 1.0
         self.e_filt += a * (e_adapted - self.e_filt)
         self.n_filt += 1
-        if not np.any(np.abs(self.e_filt) > self.zone):
+        if abs(self.e_filt) <= self.zone:
             self.dead_zone_steps += 1
             self.last = "idle: dead zone"
-            return
+            return False
         why = self.block.update(psi, e_adapted)
         self.last = "adapting" if not why else f"idle: {why}"
+        return not why
 
 
 class _GainOutput:
@@ -421,17 +452,16 @@ class ModelAdaptation:
         self._t_scale = float(thrust_scale)
         self._q_scale = float(self._oi[0])
         self.parts: dict[str, _Part] = {}
-        p_eng = theta0.shape[0]
         for row, name in self._eng:
             f = float((settings.row_scale or {}).get(name, 1.0))
             p0 = (settings.prior_std * f) ** 2
+            p_eng = self._part_theta0(row, name).size
             # noise in the network's normalised units (y = (p - lo) / oi - 1)
             noise = settings.noise_of(name) / self._oi[row]
             self.parts[name] = _Part(name, RLSBlock(
                 self._part_theta0(row, name), p0, settings.forgetting, settings.max_step * f,
                 settings.trace_max * p0 * p_eng, settings.trace_min * p0 * p_eng,
-                total=float(settings.max_total) * f, r_noise=noise ** 2), settings, dt,
-                np.array([noise]))
+                total=float(settings.max_total) * f, r_noise=noise ** 2), settings, dt, noise)
         noise_t = settings.noise_of("thrust") / self._t_scale
         k = shaft.dt / shaft.inertia if shaft is not None else 1.0
         # load target Q(t) - (n(t) - n(t-1)) / k: torque noise and two speed samples / k
@@ -444,8 +474,7 @@ class ModelAdaptation:
                 self.parts[name] = _Part(name, RLSBlock(
                     np.ones(1), pf, settings.forgetting, settings.fan_max_step,
                     settings.trace_max * pf, settings.trace_min * pf,
-                    box=(np.array([lo]), np.array([hi])), r_noise=noise ** 2), settings, dt,
-                    np.array([noise]))
+                    box=(lo, hi), r_noise=noise ** 2), settings, dt, noise)
         self._h = np.empty(4)
         self.delta_x = np.zeros(3)
         """Change of the one-step prediction of x(t) [Q, n, lambda] made by the last
@@ -506,24 +535,25 @@ class ModelAdaptation:
         """Drop the stored previous sample (e.g. after a reset from the safe state)."""
         self._prev = None
 
-    def _apply(self) -> None:
-        """Push the current parameters into the LPV model (the model's fast-path constants)."""
-        if self._eng:
+    def _apply(self, engine: bool = True) -> None:
+        """Push the current parameters into the LPV model (the model's fast-path constants;
+        the network only if ``engine``)."""
+        if self._eng and engine:
             J = self.offline.n_centres
             w = self.offline.weights.copy()
             b = self.offline.bias.copy()
             lin = self.offline.linear.copy()
             for r, name in self._eng:
-                th = self._row_theta(r, name, self.parts[name].block.theta[:, 0])
+                th = self._row_theta(r, name, self.parts[name].block.theta)
                 w[r] = th[:J]
                 b[r] = th[J]
                 lin[r] = th[J + 1:]
             self.model.weights, self.model.bias, self.model.linear = w, b, lin
             self.model._precompute()
         if "thrust" in self.parts:
-            self.output.gain = float(self.parts["thrust"].block.theta[0, 0])
+            self.output.gain = float(self.parts["thrust"].block.theta[0])
         if "load" in self.parts and self.shaft is not None:
-            self.shaft.gain = float(self.parts["load"].block.theta[0, 0])
+            self.shaft.gain = float(self.parts["load"].block.theta[0])
 
     # ------------------------------------------------------------------ LPV
     def linearise(self, x: np.ndarray, u: np.ndarray) -> Linearisation:
@@ -543,25 +573,26 @@ class ModelAdaptation:
         self.delta_thrust = 0.0
         th = self.parts.get("thrust")
         if th is not None:
-            t_nom, _ = self.output.inner.output_and_grad(x)
-            psi = np.array([t_nom[0] / self._t_scale])
-            y_n = y[0] / self._t_scale
-            g0 = th.block.theta[0, 0]
-            th.step(psi, np.array([y_n - g0 * psi[0]]), np.array([y_n - psi[0]]))
-            self.delta_thrust = (th.block.theta[0, 0] - g0) * float(t_nom[0])
-            changed = True
+            t_nom = self._thrust_nominal(x)
+            psi = np.array([t_nom / self._t_scale])
+            y_n = float(y[0]) / self._t_scale
+            g0 = float(th.block.theta[0])
+            if th.step(psi, y_n - g0 * psi[0], y_n - psi[0]):
+                self.delta_thrust = (float(th.block.theta[0]) - g0) * t_nom
+                changed = True
         if prev is None:
             self.frozen_reason = "no previous sample"
             if changed:
-                self._apply()
+                self._apply(engine=False)
             return
+        eng_changed = False
         x0 = prev[0]
         h = self._h
         h[0], h[1], h[2], h[3] = u_applied[0], u_applied[1], x0[1], x0[2]
         z = h * self._ins + self._ino
         self.frozen_reason = ""
         if self._eng:
-            if np.max(np.abs(z)) > 1.0 + self.s.input_margin:
+            if float(np.max(np.abs(z))) > 1.0 + self.s.input_margin:
                 self.frozen_reason = "outside the training range"
                 for _, name in self._eng:
                     self.parts[name].last = "frozen: outside the training range"
@@ -571,27 +602,35 @@ class ModelAdaptation:
                 psi = np.concatenate((phi, [1.0], z))
                 for r, name in self._eng:
                     part = self.parts[name]
-                    target = (x[r] - self._olo[r]) / self._oi[r] - 1.0
+                    target = (float(x[r]) - self._olo[r]) / self._oi[r] - 1.0
                     ps, fixed = self._regressor(r, name, psi)
-                    th0 = part.block.theta[:, 0]
-                    part.step(ps, target - fixed - ps @ th0,
-                              target - fixed - ps @ part.block.theta0[:, 0])
-                    dx[r] = self._oi[r] * float(ps @ (part.block.theta[:, 0] - th0))
-                changed = True
+                    th0 = part.block.theta
+                    if part.step(ps, target - fixed - float(ps @ th0),
+                                 target - fixed - float(ps @ part.block.theta0)):
+                        dx[r] = self._oi[r] * float(ps @ (part.block.theta - th0))
+                        eng_changed = True
         ld = self.parts.get("load")
         if ld is not None and self.shaft is not None:
             n0 = float(x0[1])
             load = ShaftRow.load_torque(self.shaft, n0) / self._q_scale   # nominal load
             target = (float(x[0]) - (float(x[1]) - n0) / self.shaft._k) / self._q_scale
-            g = ld.block.theta[0, 0]
-            ld.step(np.array([load]), np.array([target - g * load]), np.array([target - load]))
-            dg = ld.block.theta[0, 0] - g
+            g = float(ld.block.theta[0])
+            if ld.step(np.array([load]), target - g * load, target - load):
+                changed = True
+            dg = float(ld.block.theta[0]) - g
             dx[1] = self.shaft._k * (dx[0] - dg * load * self._q_scale)
-            changed = True
         elif self.shaft is not None:
             dx[1] = self.shaft._k * dx[0]
-        if changed:
-            self._apply()
+        if changed or eng_changed:
+            self._apply(engine=eng_changed)
+
+    def _thrust_nominal(self, x: np.ndarray) -> float:
+        """The offline output map's thrust at x [N] (without its gradient when it can)."""
+        inner = self.output.inner
+        fan, ratio = getattr(inner, "fan", None), getattr(inner, "ratio", None)
+        if ratio is not None and hasattr(fan, "thrust_at_speed"):
+            return float(fan.thrust_at_speed(ratio * float(x[1])))
+        return float(inner.output_and_grad(x)[0][0])
 
     # ------------------------------------------------------------------ reporting
     @property
