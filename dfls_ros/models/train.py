@@ -324,6 +324,59 @@ def _jac_table(lpv: dict) -> list[str]:
     return L
 
 
+def _case_rows(study: dict, prefix: str) -> list[dict]:
+    return [r for r in study.get("cases", []) if r["case"].startswith(prefix)]
+
+
+def _study_reading(study: dict) -> list[str]:
+    """The reading of the study table, every figure taken from ``study`` (stays true)."""
+    from dfls_ros.models.data import DataConfig
+
+    L = ["Reading (figures from the table above):", ""]
+    dt = DataConfig().dt
+    paper_sn = _case_rows(study, "paper data 1000, sensor noise")
+    if paper_sn:
+        a = paper_sn[0]["ampc"]
+        L.append(f"1. **Excitation.** The Table-2 data (staircases over the whole envelope) with "
+                 f"sensor-level noise instead of 5 dB give AFR {a['afr_rel_err_pct'][0]:+.1f} .. "
+                 f"{a['afr_rel_err_pct'][1]:+.1f} % and thrust "
+                 f"{a['thrust_rel_err_pct'][0]:+.1f} .. {a['thrust_rel_err_pct'][1]:+.1f} % "
+                 f"in the AMPC ({a['diverged']}/{a['seeds']} diverged), against the ramps rows "
+                 "below: the excitation of the operating region decides first.")
+    for i, (lbl, pre) in enumerate((("5 dB on the targets", "ramps 2000, 5 dB"),
+                                    ("20 dB on the targets", "ramps 2000, 20 dB on targets"),
+                                    ("20 dB on the inputs", "ramps 2000, 20 dB on inputs"),
+                                    ("noise-free", "ramps 2000, noise-free")), start=2):
+        rows = _case_rows(study, pre)
+        if not rows:
+            continue
+        a, net = rows[0]["ampc"], rows[0].get("ampc_network_speed_row")
+        txt = (f"; with the network's own speed row thrust {net['thrust_rel_err_pct'][0]:+.1f}"
+               f" .. {net['thrust_rel_err_pct'][1]:+.1f} % ({net['diverged']}/{net['seeds']} "
+               "diverged)") if net else ""
+        L.append(f"{i}. **Noise: ramps data, {lbl}.** AMPC thrust "
+                 f"{a['thrust_rel_err_pct'][0]:+.2f} .. {a['thrust_rel_err_pct'][1]:+.2f} %, AFR "
+                 f"{a['afr_rel_err_pct'][0]:+.2f} .. {a['afr_rel_err_pct'][1]:+.2f} % "
+                 f"({a['diverged']}/{a['seeds']} diverged){txt}.")
+    k = 6
+    for pre in ("ramps 1000, sensor", "ramps 2000, sensor noise 0.005 (controller)",
+                "ramps 3000, sensor"):
+        rows = _case_rows(study, pre)
+        if not rows:
+            continue
+        n = rows[0]["data"]["n_samples"]
+        miss = [r for r in rows if max(abs(v) for v in r["ampc"]["afr_rel_err_pct"]) > 1.5]
+        worst_g = max(r["G_err_speed"][1] for r in rows)
+        worst = max(rows, key=lambda r: max(abs(v) for v in r["ampc"]["afr_rel_err_pct"]))
+        L.append(f"{k}. **Samples: {n}** ({n * dt / 60.0:.1f} min of bench time), "
+                 f"{len(rows)} data seeds: {len(miss)} miss the +/-1.5 % AFR bound (worst: "
+                 f"data seed {worst['data_seed']}, AFR {worst['ampc']['afr_rel_err_pct'][0]:+.2f}"
+                 f" .. {worst['ampc']['afr_rel_err_pct'][1]:+.2f} %); worst step-response "
+                 f"error along the loop {worst_g:.2f}.")
+        k += 1
+    return L
+
+
 def _study_lines(study: dict) -> list[str]:
     L = []
     cfg = study.get("ampc_config", {})
@@ -721,43 +774,16 @@ def _write_report(path: Path, ds: EngineDataset, cds: EngineDataset, results: di
                     "**misses the +/-2 % target**, by as much as the MPC on the plant's own "
                     f"Jacobian (`sl-mpc`, {sl['thrust_rel_err_pct'][0]:+.2f} .. "
                     f"{sl['thrust_rel_err_pct'][1]:+.2f} %): the peak at the ramp start "
-                    "(10-13 kgf, t = 2.3-2.8 s) and the dip when lambda starts to move "
-                    "(t = 15.2 s) are there with the exact Jacobian too, so they are not the "
-                    "model's; they come from the cost with the paper's Nc = 3 (input held "
-                    "after 3 moves while the reference accelerates; docs/control_report.md). "
-                    "The horizon departures in the variants table below narrow it for both "
-                    "alike."))
+                    "errors of the same size appear with the exact Jacobian too, so they are "
+                    "not the network's alone; docs/control_report.md (ablation) measures "
+                    "what each departure of the cost and horizons from the paper changes."))
         L.append("")
     if study is not None:
         L.append("### What made the difference (measured)")
         L.append("")
         L += _study_lines(study)
         L.append("")
-        L.append("Reading:")
-        L.append("")
-        L.append("1. **Excitation first.** The Table-2 data (staircases over the whole envelope "
-                 "with an envelope guard) never reach the idle end of the take-off (n 173 "
-                 "rad/s, TPS 8 %; they start at 230 rad/s, 14 %): with sensor-level noise "
-                 "instead of 5 dB the same 1000 samples still give a poor model (AFR -25 %, it "
-                 "extrapolates at idle). The ramps excitation of the operating region is what "
-                 "makes the Jacobian right.")
-        L.append("2. **Noise second.** With the ramps data, 5 dB on the targets still leaves the "
-                 "speed row at persistence (the AMPC with the network's own speed row fails, "
-                 "last column; the shaft row of `config/ampc.yaml` masks it), 20 dB is "
-                 "usable, sensor-level noise (0.005 or 0.02) is as good as noise-free. Noise "
-                 "on the regressors at a set SNR (20 dB on the inputs) makes the AMPC diverge: "
-                 "errors in variables bias the least-squares gains.")
-        L.append("3. **Samples third.** With 1000 samples (the paper's number) one data seed "
-                 "of five misses the AFR bound (seed 1, -1.88 %) and two have step-response "
-                 "errors of 0.44 and 0.28 somewhere along the loop: not reliable. 2000 samples "
-                 "are consistent over all 5 data seeds (max error <= 0.09, AFR within "
-                 "+/-0.9 %), 3000 add nothing: the controller's file uses 2000 (3.3 min of "
-                 "bench time).")
-        L.append("4. With the controller's RBF the paper's own structure for the speed row works "
-                 "(`ampc-speed-network` = `ampc`), and the AMPC without the disturbance "
-                 "estimator has no model bias left to remove (`ampc-noest`). The paper's "
-                 "power-matched C diverges with either network (`ampc-power`, `ampc-paper`): "
-                 "that is the output map, not the engine model.")
+        L += _study_reading(study)
         L.append("")
     L.append("## Networks and trainers")
     L.append("")
