@@ -128,6 +128,9 @@ def main(argv: list[str] | None = None) -> int:
     node.create_timer(1.0, diagnostics)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
+    # the first rclpy log call costs ~0.1 s (lazy set-up): made here, not at the first
+    # rejected command, where it would stall the 20 Hz samples (as for engine_sim's start line)
+    node.get_logger().info(f"breaks: {','.join(sorted(breaks)) or 'none'}")
     print(f"broken_bench ready breaks={','.join(sorted(breaks)) or 'none'}", flush=True)
     try:
         while not stop.is_set() and rclpy.ok():

@@ -271,11 +271,12 @@ def evaluate(obs: Observation, bi: BenchInterface, sem: Semantics,
         out += _timing(t, samples, block, sem, st)
         out += _values(t, samples, block, sem, st)
     out += _active(obs, bi, sem, st)
-    return out
+    order = list(CLAUSES)
+    return sorted(out, key=lambda r: order.index(r.clause))  # stable: topics keep their order
 
 
 def _blocked(cid: str, subject: str, by: str, limit: str = "") -> Result:
-    return Result(cid, subject, "blocked", "no data", limit, None, f"blocked by {by}")
+    return Result(cid, subject, "blocked", "-", limit, None, f"blocked by {by}")
 
 
 def _na(cid: str, subject: str, why: str) -> Result:
@@ -581,7 +582,7 @@ def _active(obs: Observation, bi: BenchInterface, sem: Semantics,
             d, lim_p = follow(p2) if p2 is not None else (None, 0.0)
             ok = n > 0 and off == 0 and d is not None and d <= lim_p
             out.append(Result("C5.2", fb, "pass" if ok else "fail",
-                              f"idle until re-armed ({off} of {n} moved); followed "
+                              f"{off} of {n} samples moved before ~/arm; followed "
                               + (f"{1e3 * d:.0f} ms after ~/arm" if d is not None else "never"),
                               f"idle until ~/arm, then {lim_follow}", d))
     # C6 arming and e-stop
