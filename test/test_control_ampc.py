@@ -223,3 +223,78 @@ def test_applied_input_feedback_prevents_windup_at_arming():
     assert 0.68 <= out[40:, 2].min() and out[40:, 2].max() <= 1.26
     cmds, out = arm_after_idle(track=False)
     assert cmds[:40, 0].max() > 60.0 and out[40:, 3].max() / KGF > 85.0
+
+
+def test_adaptation_off_is_todays_controller_bit_for_bit():
+    """Online adaptation off (the shipped setting, or no ``adaptation`` key at all) is the
+    controller as it was before adaptation existed (the plain EngineLPV), bit for bit in this
+    process; so is adaptation *on* while it cannot learn (an infinite dead zone, or no part
+    enabled): the adaptive model at its offline parameters, the gain wrappers at 1 and the
+    estimator hand-over of zero changes add no rounding. Closed loop on a drifted plant, so
+    the estimator works and the data would be informative."""
+    import dataclasses
+
+    from dfls_ros.control.ampc import build_ampc, load_ampc_config
+    from dfls_ros.control.lpv import ShaftRow, make_output_map
+    from dfls_ros.models.rbf import RBFModel
+    from dfls_ros.paths import config_dir
+    from dfls_ros.plant import DFLSPlant, DuctedFan, load_plant_params
+    from dfls_ros.plant.drift import resolve_scenario
+
+    cfg = load_ampc_config()
+    assert not cfg.adaptation.enabled
+    # no OSQP wall-clock time limit: a solve preempted for 50 ms on a loaded host would
+    # fall back, and the runs would differ for a reason that is not the one tested here
+    cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, time_budget=0.0))
+    model = RBFModel.load(config_dir() / cfg.model_file)
+    params = load_plant_params(config_dir() / cfg.plant_file)
+    fan = DuctedFan(params)
+    gear = float(params.transmission.gear_ratio)
+    shaft = ShaftRow(fan, gear, float(params.crankshaft.I_engine)
+                     + float(params.fan.I_fan) / gear ** 2, cfg.mpc.dt)
+    by_hand = AMPC(cfg, EngineLPV(model, make_output_map(cfg.output_map, fan, 1.0 / gear),
+                                  shaft))
+    no_key = AMPCConfig.from_dict({**{k: v for k, v in load_yaml_config().items()
+                                      if k != "adaptation"}, "mpc.time_budget": 0.0})
+
+    def on(**kw):
+        return dataclasses.replace(cfg, adaptation=dataclasses.replace(
+            cfg.adaptation, enabled=True, **kw))
+
+    ctls = {"by_hand": by_hand,
+            "shipped": build_ampc(cfg, engine_model=model, fan=fan),
+            "no_key": build_ampc(no_key, engine_model=model, fan=fan),
+            "on_no_learning": build_ampc(on(dead_zone=1e12), engine_model=model, fan=fan),
+            "on_no_parts": build_ampc(on(engine=False, fan_thrust=False, fan_load=False),
+                                      engine_model=model, fan=fan)}
+    assert ctls["shipped"].adaptation is None and ctls["no_key"].adaptation is None
+    assert ctls["on_no_learning"].adaptation is not None
+    runs = {}
+    for name, ctl in ctls.items():
+        plant = DFLSPlant(load_plant_params(overrides=resolve_scenario("thin_air")))
+        u0 = np.array([9.8, 0.00113])
+        o = plant.reset(tuple(u0))
+        ctl.reset(u0)
+        rng = np.random.default_rng(5)
+        seq = []
+        for k in range(60):
+            ref = np.tile([(10.0 + k) * KGF, 0.82], (8, 1))
+            m = {"engine_torque": o.engine_torque, "engine_speed": o.engine_speed,
+                 "lambda_": o.lambda_ + rng.normal(0, 0.00145),
+                 "thrust": o.thrust + rng.normal(0, 3.68)}
+            cmd = ctl.step(m, ref)
+            seq.append(np.concatenate(([cmd.tps, cmd.fuel], cmd.y_pred.ravel())))
+            o = plant.step((cmd.tps, cmd.fuel), 0.1)
+        runs[name] = np.array(seq)
+    for name, seq in runs.items():
+        np.testing.assert_array_equal(seq, runs["by_hand"], err_msg=name)
+    assert ctls["on_no_learning"].adaptation.counts["samples"] == 60
+    assert all(p.block.updates == 0 for p in ctls["on_no_learning"].adaptation.parts.values())
+
+
+def load_yaml_config() -> dict:
+    import yaml
+
+    from dfls_ros.paths import config_file
+
+    return yaml.safe_load(config_file("ampc.yaml").read_text())

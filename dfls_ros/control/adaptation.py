@@ -540,9 +540,9 @@ class ModelAdaptation:
         the network only if ``engine``)."""
         if self._eng and engine:
             J = self.offline.n_centres
-            w = self.offline.weights.copy()
-            b = self.offline.bias.copy()
-            lin = self.offline.linear.copy()
+            w = self.offline.weights.copy(order="K")   # same memory layout: same BLAS path
+            b = self.offline.bias.copy(order="K")
+            lin = self.offline.linear.copy(order="K")
             for r, name in self._eng:
                 th = self._row_theta(r, name, self.parts[name].block.theta)
                 w[r] = th[:J]

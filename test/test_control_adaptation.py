@@ -1,0 +1,231 @@
+"""Online adaptation of the AMPC model (dfls_ros.control.adaptation): the RLS and its guards on
+synthetic linear-in-parameters problems, the adaptive network on data of a drifted and of the
+nominal engine (dead zone, monitor fallback, bounds), freezing in the AMPC, and a short closed
+loop on a drifted plant."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from dfls_ros.control.adaptation import AdaptationSettings, ModelAdaptation, RLSBlock
+from dfls_ros.control.ampc import build_ampc, load_ampc_config
+from dfls_ros.metrics import dumps_strict
+
+
+# ----------------------------------------------------------------------------- RLS block
+def _block(**kw) -> RLSBlock:
+    args = dict(theta0=np.zeros(5), p0=1.0, forgetting=0.99, max_step=10.0, trace_max=5.0,
+                trace_min=1e-3, total=None, r_noise=0.01 ** 2)
+    args.update(kw)
+    return RLSBlock(**args)
+
+
+def test_rls_converges_on_linear_in_parameters_problem():
+    rng = np.random.default_rng(3)
+    true = np.array([0.5, -0.3, 0.2, 0.0, 0.8])
+    b = _block()
+    for _ in range(400):
+        psi = rng.normal(size=5)
+        y = true @ psi + 0.01 * rng.normal()
+        assert b.update(psi, y - b.theta @ psi) == ""
+    np.testing.assert_allclose(b.theta, true, atol=0.01)
+    assert b.updates == 400
+    assert b.trace < 0.1  # informed in every direction
+    assert math.isclose(b.trace, float(np.trace(b.P)), rel_tol=1e-9)  # bookkept exactly
+
+
+def test_rls_step_and_total_bounds():
+    b = _block(max_step=0.05, total=0.2)
+    psi = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
+    b.update(psi, 100.0)
+    assert np.linalg.norm(b.theta - b.theta0) == pytest.approx(0.05, rel=1e-12)
+    for _ in range(50):
+        b.update(psi, 100.0)
+    assert b.change_norm == pytest.approx(0.2, rel=1e-12)
+    s = _block(theta0=np.ones(1), max_step=0.01, box=(0.9, 1.1), trace_max=1.0)
+    for _ in range(100):
+        s.update(np.array([1.0]), -5.0)
+    assert float(s.theta[0]) == pytest.approx(0.9)
+
+
+def test_rls_covariance_bounded_without_excitation():
+    """The same regressor for ever (a steady hover with a real bias): forgetting inflates P in
+    the unexcited directions; the trace stays at most trace_max and at least trace_min."""
+    b = _block(forgetting=0.95, trace_max=2.0, trace_min=0.5)
+    psi = np.array([1.0, 1.0, 0.0, 0.0, 0.0])
+    traces = []
+    for _ in range(2000):
+        b.update(psi, 0.02)
+        traces.append(b.trace)
+    assert max(traces) <= 2.0 + 1e-12 and min(traces) >= 0.5 - 1e-12
+    ev = np.linalg.eigvalsh(0.5 * (b.P + b.P.T))
+    assert ev.min() > 0 and np.isfinite(ev).all()
+    assert b.update(psi, float("nan")) == "non-finite sample"
+
+
+# ----------------------------------------------------------------------------- network
+@pytest.fixture(scope="module")
+def parts():
+    """The shipped network and the controller's fan (loaded once)."""
+    from dfls_ros.models.rbf import RBFModel
+    from dfls_ros.paths import config_dir
+    from dfls_ros.plant import DuctedFan, load_plant_params
+
+    cfg = load_ampc_config()
+    return {"engine_model": RBFModel.load(config_dir() / cfg.model_file),
+            "fan": DuctedFan(load_plant_params(config_dir() / cfg.plant_file))}
+
+
+def _adaptive(parts, **kw):
+    cfg = load_ampc_config()
+    ad = dataclasses.replace(cfg.adaptation, enabled=True, **kw)
+    return build_ampc(dataclasses.replace(cfg, adaptation=ad), **parts)
+
+
+HOVER_U = np.array([36.3, 0.00296])
+
+
+def _data(ad: ModelAdaptation, n: int, torque_gain: float, seed: int, u=HOVER_U,
+          noise: float = 1.0):
+    """Feed n samples of an engine whose torque is ``torque_gain`` x the offline network's
+    (speed from the shaft equation with the nominal fan load), held at u from its settled
+    state, measured with the configured sensor noise x ``noise``."""
+    from dfls_ros.control.lpv import ShaftRow
+
+    rng = np.random.default_rng(seed)
+    s, k = ad.s, ad.shaft._k
+    x = np.array([30.0, 510.0, 1.0])
+    for i in range(n + 200):
+        p = ad.offline.predict(np.array([u[0], u[1], x[1], x[2]]))
+        q = p[0] * torque_gain
+        x = np.array([q, x[1] + k * (q - ShaftRow.load_torque(ad.shaft, x[1])), p[2]])
+        if i < 200:
+            continue                                     # settle first
+        meas = x + noise * rng.normal(0, [s.noise_of("torque"), s.noise_of("speed"),
+                                          s.noise_of("lambda")])
+        t = ad.output.inner.output_and_grad(meas)[0][0]
+        ad.observe(meas, np.array([t, meas[2]]), u)
+
+
+def test_steady_hover_on_the_trained_engine_does_not_adapt(parts):
+    """Data of the offline model itself plus sensor noise: the dead zone keeps the weights
+    (no wind-up, no drift) and P within its bounds over 5 simulated minutes."""
+    ad = _adaptive(parts).adaptation
+    _data(ad, 3000, 1.0, seed=1)
+    for name, p in ad.parts.items():
+        assert p.block.updates <= 30, (name, p.block.updates)   # <= 1 % of the samples
+        assert p.block.change_norm < 0.1 * (p.block.total or 1.0), name
+        assert p.block.trace <= p.block.trace_max + 1e-12
+    assert ad.parts["torque"].dead_zone_steps > 2900
+
+
+def test_biased_engine_is_learnt(parts):
+    ad = _adaptive(parts).adaptation
+    tq = ad.parts["torque"]
+    _data(ad, 100, 0.9, seed=2)
+    assert tq.block.updates > 10
+    assert tq.err_adapted < 0.3 * tq.err_offline          # the adapted one predicts better
+    assert ad.parts["lambda"].block.change_norm < 0.01    # lambda was right: left alone
+    assert tq.fallbacks == 0
+    assert not np.array_equal(ad.model.weights[0], ad.offline.weights[0])
+    np.testing.assert_array_equal(ad.model.weights[1], ad.offline.weights[1])  # speed row
+
+
+def test_monitor_falls_back_to_offline(parts):
+    """A bad adapted torque row (set by hand, learning too slow to repair it) on data of the
+    offline engine: the monitor sees it predict worse and falls back to the offline weights,
+    then holds them."""
+    ad = _adaptive(parts, max_step=1e-5).adaptation
+    tq = ad.parts["torque"]
+    tq.block.theta = tq.block.theta0 + 0.3 / math.sqrt(tq.block.p)
+    ad._apply()
+    _data(ad, 25, 1.0, seed=3)
+    assert tq.fallbacks == 1, tq.last
+    assert tq.block.change_norm == 0.0
+    assert tq.last == "frozen: monitor fallback hold"
+    np.testing.assert_array_equal(ad.model.weights[0], ad.offline.weights[0])
+    d = ad.diagnostics()
+    assert d["adapt_torque_fallbacks"] == 1
+    dumps_strict(d)  # strict JSON (None for a missing value)
+
+
+def test_outside_training_range_freezes(parts):
+    ad = _adaptive(parts).adaptation
+    _data(ad, 30, 0.9, seed=4, u=np.array([120.0, 0.02]))   # far outside the trained box
+    assert ad.frozen_reason == "outside the training range"
+    assert ad.parts["torque"].block.updates == 0
+
+
+def test_ampc_freezes_adaptation_on_invalid_input_and_fallback(parts):
+    ctl = _adaptive(parts)
+    ad = ctl.adaptation
+    meas = {"engine_torque": 30.0, "engine_speed": 510.0, "lambda_": 1.0, "thrust": 780.0}
+    ref = np.tile([784.5, 1.0], (8, 1))
+    ctl.reset(HOVER_U)
+    ctl.step(meas, ref)
+    assert ad.counts["samples"] == 1
+    cmd = ctl.step({**meas, "engine_speed": float("nan")}, ref)
+    assert cmd.fallback and ad.frozen_reason == "invalid measurement"
+    ctl.step(meas, ref)
+    assert ad.frozen_reason == "after a controller fallback"
+    ctl.qp.inject_failures(1)
+    cmd = ctl.step(meas, ref)
+    assert cmd.fallback and ad.frozen_reason == "controller fallback"
+    assert ad.counts["samples"] == 2 and ad.counts["frozen"] == 3
+    ctl.step(meas, ref)
+    assert ad.frozen_reason == "after a controller fallback"
+    ctl.step(meas, ref)
+    assert ad.frozen_reason == "no previous sample"      # a pair needs two clean periods
+    ctl.step(meas, ref)
+    assert ad.frozen_reason == ""
+
+
+def test_settings_validation():
+    with pytest.raises(ValueError, match="unknown adaptation settings"):
+        AdaptationSettings.from_dict({"forgeting": 0.99})
+    with pytest.raises(ValueError, match="forgetting"):
+        AdaptationSettings.from_dict({"forgetting": 1.5})
+    with pytest.raises(ValueError, match="row_terms"):
+        AdaptationSettings.from_dict({"row_terms": {"torque": "all"}})
+    with pytest.raises(ValueError, match="noise"):
+        AdaptationSettings.from_dict({"noise": {"torque": -1.0}})
+    cfg = load_ampc_config()
+    assert cfg.adaptation.enabled is False   # shipped: off (the paper's mode, today's AMPC)
+
+
+# ----------------------------------------------------------------------------- closed loop
+@pytest.fixture(scope="module")
+def thin_air_runs(parts):
+    """A drifted plant (air 10 % thinner), 12 s of the take-off profile, seed 0: the shipped
+    AMPC (estimator) and the adaptive one (estimator + adaptation)."""
+    from dfls_ros.sim import run_closed_loop
+
+    out = {}
+    for name, on in (("estimator", False), ("both", True)):
+        cfg = load_ampc_config()
+        cfg = dataclasses.replace(cfg, adaptation=dataclasses.replace(cfg.adaptation,
+                                                                       enabled=on))
+        ctl = build_ampc(cfg, **parts)
+        res = run_closed_loop("takeoff_preparation", "ampc", 0, 12.0, "thin_air", cfg,
+                              controller_obj=ctl)
+        out[name] = (res, ctl)
+    return out
+
+
+def test_drifted_plant_adaptation_tracks_better(thin_air_runs):
+    est, _ = thin_air_runs["estimator"]
+    both, ctl = thin_air_runs["both"]
+    worst = {k: max(abs(v) for v in r.metrics["thrust_rel_err_pct"].values())
+             for k, r in (("estimator", est), ("both", both))}
+    # measured: estimator only -5.5 %, adaptive -1.2 % (seed 0)
+    assert worst["estimator"] > 4.0
+    assert worst["both"] < 2.0
+    assert not both.metrics["diverged"] and both.metrics["fallbacks"] == 0
+    d = ctl.adaptation.diagnostics()
+    # the fan is in 10 % thinner air: the thrust gain learnt ~0.9
+    assert 0.85 < d["adapt_thrust_gain"] < 0.95
+    assert all(d[f"adapt_{p}_fallbacks"] == 0 for p in ("torque", "lambda", "thrust", "load"))
