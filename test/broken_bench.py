@@ -14,7 +14,8 @@ command watchdog), except for what ``--break`` names (comma-separated)::
     no_clamp     commands outside the actuator limits are applied (and reported) as sent
 
 ``--break none``: a bench that follows the contract. Prints ``broken_bench ready`` once
-serving; ``watchdog: idle`` each time the watchdog trips; exits 0 on SIGINT/SIGTERM.
+serving, ``first command`` at the first valid command, ``watchdog: idle`` each time the
+watchdog trips; exits 0 on SIGINT/SIGTERM.
 """
 
 from __future__ import annotations
@@ -78,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
             return  # NaN/inf, wrong length: counted by the guard, not applied
         u = (100.0 * d.signals["throttle_cmd"], d.signals["fuel_flow_cmd"])
         state["u"] = u if "no_clamp" in breaks else plant.clamp(u)[0]
+        if state["last_cmd"] is None:
+            print("first command", flush=True)
         state["last_cmd"] = time.monotonic()
         state["tripped"] = False
 

@@ -203,7 +203,7 @@ def test_ctrl_c_stops_cleanly(ros_env: dict[str, str], ros_domain: int, tmp_path
                           env=ros_env)
     kit = _kit(ros_domain, tmp_path / "int", "--warmup", "0.2")
     try:
-        wait_for(lambda: "C4.1/C7" in output(kit)[1], 60.0,
+        wait_for(lambda: "first command" in output(bench)[0], 60.0,
                  message=lambda: f"the kit never commanded:\n{output(kit)}")
         assert "watchdog: idle" not in output(bench)[0]  # commanded, not idle yet
         kit.send_signal(signal.SIGINT)
