@@ -100,8 +100,9 @@ adaptation:                          # online adaptation of the model (dfls_ros/
   fan_range: [0.75, 1.25]            # bounds of a fan factor (offline: 1)
   input_margin: 0.1                  # frozen outside the network's training box + 0.1
   monitor_tau_s: 3.0                 # one-step prediction error EWMAs, adapted vs offline
-  monitor_margin: 1.2                # fallback to offline when adapted > 1.2 x offline + 1
-  monitor_min_s: 2.0                 # (noise units^2) after 2 s of data
-  fallback_hold_s: 5.0               # a part that fell back stays frozen 5 s
+  monitor_margin: 1.2                # fallback to offline when adapted > 1.2 x offline + 4
+  monitor_floor: 4.0                 # (squared noise stds; 1: false alarms in a ramp)
+  monitor_min_s: 2.0                 # judged after 2 s of data
+  fallback_hold_s: 2.0               # a part that fell back stays frozen 2 s
   reset_error: 8.0                   # covariance reset: 0.5 s EWMA error above 8 noise stds
   reset_interval_s: 5.0              # (a plant change), at most once per 5 s

@@ -107,10 +107,12 @@ class AdaptationSettings:
     monitor_tau_s: float = 3.0
     """Time constant of the prediction-error EWMAs [s]."""
     monitor_margin: float = 1.2
-    """Fallback to offline when EWMA(adapted) > margin x EWMA(offline) + 1 (noise units^2)."""
+    """Fallback to offline when EWMA(adapted) > margin x EWMA(offline) + ``monitor_floor``."""
+    monitor_floor: float = 4.0
+    """Absolute margin of the monitor [squared noise stds]: both within the noise is a tie."""
     monitor_min_s: float = 2.0
     """The monitor judges only after this much data since the last (re)start [s]."""
-    fallback_hold_s: float = 5.0
+    fallback_hold_s: float = 2.0
     """A part that fell back to its offline parameters stays frozen this long [s]."""
     reset_error: float = 8.0
     """Covariance reset when the EWMA (tau 0.5 s) a-priori error exceeds this [noise units]."""
@@ -144,7 +146,8 @@ class AdaptationSettings:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
-        for name in ("trace_min", "dead_zone", "max_total", "input_margin", "monitor_min_s",
+        for name in ("trace_min", "dead_zone", "monitor_floor", "max_total", "input_margin",
+                     "monitor_min_s",
                      "fallback_hold_s", "reset_error", "reset_interval_s"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0):
@@ -284,8 +287,10 @@ class RLSBlock:
 class ErrorMonitor:
     """EWMAs of squared a-priori errors (noise units) of the adapted and the offline model."""
 
-    def __init__(self, alpha: float, margin: float, min_samples: int) -> None:
-        self.alpha, self.margin, self.min_samples = alpha, margin, min_samples
+    def __init__(self, alpha: float, margin: float, min_samples: int, floor: float = 1.0
+                 ) -> None:
+        self.alpha, self.margin, self.min_samples, self.floor = (alpha, margin, min_samples,
+                                                                 floor)
         self.reset()
 
     def reset(self) -> None:
@@ -302,8 +307,9 @@ class ErrorMonitor:
     @property
     def worse(self) -> bool:
         """The adapted model predicts worse than the offline one (after enough samples):
-        EWMA(adapted) > margin x EWMA(offline) + 1 (squared noise units: 1 = the noise)."""
-        return self.n >= self.min_samples and self.adapted > self.margin * self.offline + 1.0
+        EWMA(adapted) > margin x EWMA(offline) + floor (squared noise units: 1 = the noise)."""
+        return (self.n >= self.min_samples
+                and self.adapted > self.margin * self.offline + self.floor)
 
 
 class _Part:
@@ -315,7 +321,7 @@ class _Part:
         self.name, self.block = name, block
         self.noise = float(noise)
         self.monitor = ErrorMonitor(1.0 - math.exp(-dt / s.monitor_tau_s), s.monitor_margin,
-                                    int(round(s.monitor_min_s / dt)))
+                                    int(round(s.monitor_min_s / dt)), float(s.monitor_floor))
         # information check: the a-priori error filtered over dead_zone_tau_s must leave
         # +/- dead_zone noise stds *of the filtered noise* (white noise through the EWMA)
         self.alpha_dz = 1.0 - math.exp(-dt / s.dead_zone_tau_s)
