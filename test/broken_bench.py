@@ -13,6 +13,9 @@ command watchdog), except for what ``--break`` names (comma-separated)::
     no_watchdog  the last command stays applied when commands stop
     no_clamp     commands outside the actuator limits are applied (and reported) as sent
 
+``--reject-limits`` (not a break: the contract's alternative to clamping): a command outside
+the limits is not applied but rejected and counted in ``/diagnostics``.
+
 ``--break none``: a bench that follows the contract. Prints ``broken_bench ready`` once
 serving, ``first command`` at the first valid command, ``watchdog: idle`` each time the
 watchdog trips; exits 0 on SIGINT/SIGTERM.
@@ -38,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--break", dest="breaks", default="none",
                     help=f"comma-separated: {', '.join(BREAKS)} (or none)")
+    ap.add_argument("--reject-limits", action="store_true",
+                    help="reject (count) out-of-limit commands instead of clamping them")
     args = ap.parse_args(argv)
     breaks = set() if args.breaks == "none" else set(args.breaks.split(","))
     unknown = breaks - set(BREAKS)
@@ -78,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
         if d is None:
             return  # NaN/inf, wrong length: counted by the guard, not applied
         u = (100.0 * d.signals["throttle_cmd"], d.signals["fuel_flow_cmd"])
+        if args.reject_limits and plant.clamp(u)[1]:
+            guard.reject("/dfls/cmd/actuators", "out_of_range", f"command {u} outside limits")
+            return
         state["u"] = u if "no_clamp" in breaks else plant.clamp(u)[0]
         if state["last_cmd"] is None:
             print("first command", flush=True)

@@ -241,7 +241,7 @@ class Observation:
     arming: bool = False            # the contract's arming services are on the graph
     estop_topic: bool = False       # the bench subscribes to the e-stop topic
     calls: dict[str, tuple[bool, str]] = field(default_factory=dict)  # service results
-    rejected_diag: list[tuple[float, int]] = field(default_factory=list)  # (t, bench total)
+    diag_log: list[tuple[float, int]] = field(default_factory=list)  # (t, bench rejections)
     blocked_active: str = ""        # why the command sequence did not run (a clause id...)
     duration_s: float = 0.0
 
@@ -532,7 +532,8 @@ def _active(obs: Observation, bi: BenchInterface, sem: Semantics,
         t_set = p.t0 + lim_p
         n, off, first = _held(t, u, t_set, p.t1, lo, tol)
         n2, off2, _ = _held(t, u, p.t0, p.t1, prev, tol)
-        counted = _diag_increase(obs, p.t0, p.t1 + 1.5)
+        nxt = phases.get("nonfinite")
+        counted = _diag_increase(obs, p.t0, p.t1, nxt.t0 if nxt is not None else math.inf)
         if d is not None and d <= lim_p and n and not off:
             out.append(Result("C4.2", fb, "pass", f"clamped {_fmt(lo)} after {1e3 * d:.0f} ms",
                               lim, d))
@@ -592,13 +593,15 @@ def _active(obs: Observation, bi: BenchInterface, sem: Semantics,
     return out
 
 
-def _diag_increase(obs: Observation, t0: float, t1: float) -> int:
-    """How much the bench's own rejection counters (/diagnostics) grew across [t0, t1]."""
-    before = [n for t, n in obs.rejected_diag if t <= t0]
-    after = [n for t, n in obs.rejected_diag if t <= t1]
-    if not after:
+def _diag_increase(obs: Observation, t0: float, t1: float, t_end: float) -> int:
+    """How much the bench's rejection count (/diagnostics ``rejected_messages``) grew from the
+    last report before ``t0`` to the first after ``t1``, before ``t_end`` (the sequence waits
+    for it, and sends nothing else invalid until ``t_end``)."""
+    before = [n for t, n in obs.diag_log if t <= t0]
+    after = [n for t, n in obs.diag_log if t1 < t <= t_end]
+    if not before or not after:
         return 0
-    return max(0, after[-1] - (before[-1] if before else 0))
+    return max(0, after[0] - before[-1])
 
 
 def _arming(obs: Observation, t: np.ndarray, u: np.ndarray, phases: Mapping[str, Phase],

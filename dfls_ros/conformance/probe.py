@@ -47,7 +47,7 @@ class BenchProbe:
         self.samples: dict[str, list[Sample]] = {}
         self.recording = True
         self.callback_errors = 0
-        self.rejected_diag: list[tuple[float, int]] = []
+        self.diag_log: list[tuple[float, int]] = []
         self._diag_totals: dict[str, int] = {}
         self.bench_topics = [t.name for t in bi.by_direction("bench_to_controller")]
         for name in self.bench_topics:
@@ -87,19 +87,18 @@ class BenchProbe:
             self.callback_errors += 1
 
     def _on_diag(self, msg: Any) -> None:
+        """Every /diagnostics message with ``rejected_messages`` (RejectCounter's key):
+        (receive time, the bench's total over every status seen so far)."""
         try:
-            changed = False
+            seen = False
             for st in msg.status:
                 for kv in st.values:
                     if kv.key == "rejected_messages":
-                        n = int(kv.value)
-                        if self._diag_totals.get(st.name) != n:
-                            self._diag_totals[st.name] = n
-                            changed = True
-            if changed:
+                        self._diag_totals[st.name] = int(kv.value)
+                        seen = True
+            if seen:
                 with self.lock:
-                    self.rejected_diag.append((time.monotonic(),
-                                               sum(self._diag_totals.values())))
+                    self.diag_log.append((time.monotonic(), sum(self._diag_totals.values())))
         except (ValueError, TypeError, AttributeError):
             self.callback_errors += 1
 

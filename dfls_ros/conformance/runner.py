@@ -129,13 +129,19 @@ class Sequencer:
             if fuel[1] - step[1] >= 1e-4:
                 self.hold("fuel_step", "follow", fuel, 0.8 * s, fuel)
         self.hold("back", "follow", base, 0.4 * s, base)
+        self.log("C4.2: commands below the actuator limits")
+        lo = (sem.limits["throttle_cmd"][0], sem.limits["fuel_flow_cmd"][0])
+        clamp = self.hold("clamp", "clamp", (0.0, 0.0), 0.4 * s, None, previous=base)
+        if not self.at(lo):  # not clamped: rejected? the bench's next /diagnostics counts it
+            n0 = len(self.p.diag_log)
+            self.hold("count_wait", "hold", base, 1.2,
+                      until=lambda: any(t > clamp.t1 for t, _ in self.p.diag_log[n0:]))
+        self.hold("settle", "follow", base, 0.4 * s, base)
         self.log("C4.3: NaN/inf commands")
         nan = [(math.nan, base[1]), (base[0], math.inf), (-math.inf, math.nan)]
         self.hold("nonfinite", "nonfinite", nan,
                   min(max(0.3, 0.3 * s), sem.command_timeout_s - 2 * self.period), base)
-        self.log("C4.2: commands below the actuator limits")
-        self.hold("clamp", "clamp", (0.0, 0.0), 0.4 * s, None, previous=base)
-        self.hold("settle", "follow", base, 0.4 * s, base)
+        self.hold("after_nonfinite", "hold", base, 0.2 * s, base)
         self.log("C5.1: commands stop")
         wd_lim = sem.command_timeout_s + self.period + self.fb_period
         t_last = self.last_cmd if self.last_cmd is not None else time.monotonic()
@@ -225,7 +231,10 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> tuple[dict[str,
             if dead:
                 raise ConformanceError(f"the launched bench died: {dead}")
             time.sleep(0.05)
-        log(f"discovered in {time.monotonic() - t_start:.1f} s")
+        if probe.ready():
+            log(f"discovered in {time.monotonic() - t_start:.1f} s")
+        else:
+            log(f"the bench side is incomplete after {args.discovery_timeout:g} s (see C1.x)")
         # a bench that has just started (or a kit whose subscriptions have just matched) may
         # stall at first: what arrives in the warm-up is not judged
         time.sleep(args.warmup)
@@ -255,7 +264,7 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> tuple[dict[str,
         graph_end = probe.graph()
         obs = Observation("passive" if args.passive else "active", probe.snapshot(), graph,
                           graph_end, seq.phases, arming, estop_topic, seq.calls,
-                          list(probe.rejected_diag), blocked,
+                          list(probe.diag_log), blocked,
                           time.monotonic() - t_obs)
     finally:
         seq.safe_stop()
