@@ -1,9 +1,10 @@
 """A bench side with deliberate contract violations, for test/test_conformance.py.
 
-One rclpy process that plays a bench like ``engine_sim`` + ``fan_sim`` do (the real plant,
-:class:`dfls_ros.plant.DFLSPlant`, stepped at 20 Hz on the wall clock; messages built by
-:meth:`BenchInterface.encode`; commands through the guarded decode, clamped, with a 0.5 s
-command watchdog), except for what ``--break`` names (comma-separated)::
+One rclpy process that plays a bench like ``engine_sim`` + ``fan_sim`` do: a small
+first-order engine and fan (:class:`ToyPlant`: the real plant's idle operating point and
+signs, none of its start-up cost) stepped at 20 Hz on the wall clock, messages built by
+:meth:`BenchInterface.encode`, commands through the guarded decode, clamped to the contract's
+limits, a 0.5 s command watchdog; except for what ``--break`` names (comma-separated)::
 
     wrong_type   /dfls/engine/manifold_pressure published as std_msgs/msg/Float64
     unit_scale   engine_speed in rpm instead of rad/s
@@ -35,6 +36,32 @@ BREAKS = ("wrong_type", "unit_scale", "stale", "nan_field", "half_rate", "no_wat
 RATE_HZ = 20.0
 TIMEOUT_S = 0.5
 STALE_NS = 600_000_000
+LIMITS = ((5.0, 90.0), (0.0011, 0.0055))  # TPS %, fuel kg/s (bench_semantics.limits)
+IDLE = (5.0, 0.0011)
+
+
+class ToyPlant:
+    """First-order engine + fan: speed follows the fuel (tau 0.5 s), thrust goes with the
+    square of the speed, lambda is the throttle's air over the fuel's (tau 0.1 s). At idle
+    it reads what the real plant does (154 rad/s, 77 N, lambda 0.79, 87 kPa)."""
+
+    def __init__(self) -> None:
+        self.speed, self.lam = 153.5, 0.79
+
+    def step(self, tps: float, fuel: float, dt: float) -> dict[str, float]:
+        speed_ss = 60.0 + 85000.0 * fuel
+        air = 0.01277 * (1.0 + 0.08 * (tps - 5.0))
+        lam_ss = air / (14.7 * fuel)
+        self.speed += (speed_ss - self.speed) * min(1.0, dt / 0.5)
+        self.lam += (lam_ss - self.lam) * min(1.0, dt / 0.1)
+        return {"engine_speed": self.speed, "engine_torque": 3.0 + 0.05 * (self.speed - 154.0),
+                "lambda": self.lam, "thrust": 77.0 * (self.speed / 154.0) ** 2,
+                "manifold_pressure": 87000.0 + 300.0 * (tps - 5.0)}
+
+
+def clamp(u: tuple[float, float]) -> tuple[tuple[float, float], bool]:
+    c = tuple(min(max(v, lo), hi) for v, (lo, hi) in zip(u, LIMITS, strict=True))
+    return (c[0], c[1]), c != tuple(u)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,7 +83,6 @@ def main(argv: list[str] | None = None) -> int:
     from std_msgs.msg import Float64
 
     from dfls_ros.interface import InputGuard, load_interface
-    from dfls_ros.plant import DFLSPlant, load_plant_params
 
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()
@@ -64,9 +90,8 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     node = rclpy.create_node("broken_bench")
     bi = load_interface()
-    plant = DFLSPlant(load_plant_params())
-    idle = plant.u_min  # (TPS %, fuel kg/s)
-    plant.reset(idle)
+    plant = ToyPlant()
+    idle = IDLE
     guard = InputGuard(bi, log=node.get_logger().warning)
     state = {"u": idle, "last_cmd": None, "tripped": True, "tick": 0}
 
@@ -83,10 +108,10 @@ def main(argv: list[str] | None = None) -> int:
         if d is None:
             return  # NaN/inf, wrong length: counted by the guard, not applied
         u = (100.0 * d.signals["throttle_cmd"], d.signals["fuel_flow_cmd"])
-        if args.reject_limits and plant.clamp(u)[1]:
+        if args.reject_limits and clamp(u)[1]:
             guard.reject("/dfls/cmd/actuators", "out_of_range", f"command {u} outside limits")
             return
-        state["u"] = u if "no_clamp" in breaks else plant.clamp(u)[0]
+        state["u"] = u if "no_clamp" in breaks else clamp(u)[0]
         if state["last_cmd"] is None:
             print("first command", flush=True)
         state["last_cmd"] = time.monotonic()
@@ -105,16 +130,17 @@ def main(argv: list[str] | None = None) -> int:
 
     def tick() -> None:
         u = applied()
-        out = plant.step(plant.clamp(u)[0], 1.0 / RATE_HZ)  # the physics stays in its limits
+        out = plant.step(*clamp(u)[0], 1.0 / RATE_HZ)  # the physics stays in its limits
         now = node.get_clock().now().nanoseconds
-        speed = out.engine_speed * (60.0 / (2 * math.pi) if "unit_scale" in breaks else 1.0)
+        speed = out["engine_speed"] * (60.0 / (2 * math.pi) if "unit_scale" in breaks else 1.0)
         values = {
-            "/dfls/engine/shaft": {"engine_speed": speed, "engine_torque": out.engine_torque},
-            "/dfls/engine/lambda": {"lambda": out.lambda_},
+            "/dfls/engine/shaft": {"engine_speed": speed, "engine_torque": out["engine_torque"]},
+            "/dfls/engine/lambda": {"lambda": out["lambda"]},
             "/dfls/engine/actuators": {"throttle_actual": u[0] / 100.0,
                                        "fuel_flow_actual": u[1]},
-            "/dfls/engine/manifold_pressure": {"manifold_pressure": out.manifold_pressure},
-            "/dfls/fan/thrust": {"thrust": math.nan if "nan_field" in breaks else out.thrust},
+            "/dfls/engine/manifold_pressure": {"manifold_pressure": out["manifold_pressure"]},
+            "/dfls/fan/thrust": {"thrust": math.nan if "nan_field" in breaks
+                                 else out["thrust"]},
         }
         state["tick"] += 1
         for topic, vals in values.items():

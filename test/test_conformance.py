@@ -7,7 +7,8 @@
   violates, and the report names it: one bench with five topic-level breaks on five different
   topics (wrong type, wrong unit scale, stale stamps, NaN on one field, half rate) checked
   passively, one with two behaviour breaks on different clauses (no watchdog, no clamping)
-  checked actively, both at once on their own domains;
+  checked actively, both at once on their own domains, beside a control (no break, rejecting
+  and counting out-of-limit commands instead of clamping: conforms);
 * Ctrl-C during the command sequence: exit 130, no traceback, the bench left to its watchdog;
 * without ROS: the contract's bench semantics are the benches' own limits, the CLI's help and
   argument errors, strict JSON.
@@ -152,17 +153,22 @@ BEHAVIOUR_FAILS = {"no_watchdog": ("C5.1", "/dfls/engine/actuators"),
 @pytest.mark.integration
 @pytest.mark.realtime
 def test_broken_benches_fail_exactly_their_clauses(tmp_path: Path) -> None:
-    locks = [acquire_domain(), acquire_domain()]
+    """Plus the control: the same bench without a break, rejecting (and counting) out-of-limit
+    commands instead of clamping them (the contract's alternative), conforms."""
+    locks = [acquire_domain(), acquire_domain(), acquire_domain()]
     benches, kits = [], {}
     try:
-        for lock, breaks in zip(locks, (TOPIC_BREAKS, BEHAVIOUR_BREAKS), strict=True):
-            benches.append(start_process([sys.executable, HERE / "broken_bench.py", "--break",
-                                          breaks], env=_env(lock.domain_id)))
+        for lock, argv in zip(locks, (["--break", TOPIC_BREAKS], ["--break", BEHAVIOUR_BREAKS],
+                                      ["--reject-limits"]), strict=True):
+            benches.append(start_process([sys.executable, HERE / "broken_bench.py", *argv],
+                                         env=_env(lock.domain_id)))
         kits["topic"] = (_kit(locks[0].domain_id, tmp_path / "topic", "--passive",
                               "--observe", "3"),
                          tmp_path / "topic")
         kits["behaviour"] = (_kit(locks[1].domain_id, tmp_path / "behaviour"),
                              tmp_path / "behaviour")
+        kits["control"] = (_kit(locks[2].domain_id, tmp_path / "control"),
+                           tmp_path / "control")
         runs = {k: _finish(p, prefix) for k, (p, prefix) in kits.items()}
     finally:
         for p in benches + [p for p, _ in kits.values()]:
@@ -194,6 +200,11 @@ def test_broken_benches_fail_exactly_their_clauses(tmp_path: Path) -> None:
     assert "applied (0.0000, 0.00000)" in c42["measured"], c42  # the command, unclamped
     md = (tmp_path / "behaviour.md").read_text()
     assert "| C4.2 |" in md and "**fail**" in md and "DOES NOT CONFORM" in md
+
+    control = runs["control"]
+    assert control["rc"] == 0 and control["doc"]["verdict"] == "pass", _why(control)
+    c42 = next(r for r in control["doc"]["results"] if r["clause"] == "C4.2")
+    assert c42["verdict"] == "pass" and c42["measured"].startswith("rejected ("), c42
 
 
 @pytest.mark.integration
