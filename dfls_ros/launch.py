@@ -352,6 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--plant-params", help="YAML overriding the simulated plant's parameters "
                                            "(the controller keeps its model)")
     ap.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    ap.add_argument("--adaptation", action="store_true",
+                    help="the AMPC adapts its model online (adaptation.enabled; issue 12)")
     ap.add_argument("--no-record", action="store_true", help="do not record a bag")
     ap.add_argument("--sim-time", action="store_true", help="lockstep simulated time (/clock)")
     speed = ap.add_mutually_exclusive_group()
@@ -445,7 +447,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                               "lockstep": sim},
         "ampc_controller": {**common, "controller": args.controller, "lockstep": sim,
                             "initial_tps_pct": float(u0[0]),
-                            "initial_fuel_kg_s": float(u0[1])},
+                            "initial_fuel_kg_s": float(u0[1]),
+                            **({"adaptation.enabled": "true"} if args.adaptation else {})},
     }
     env = _env(args)
     children: list[Child] = []

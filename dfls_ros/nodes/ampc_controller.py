@@ -79,6 +79,7 @@ PARAMS = {
     "mpc.n2": (0, "prediction horizon N2 (0 = from file)"),
     "mpc.nc": (0, "control horizon Nc (0 = from file)"),
     "estimator.enabled": ("", "'true'/'false' offset-free estimator ('' = from file)"),
+    "adaptation.enabled": ("", "'true'/'false' online model adaptation ('' = from file)"),
 }
 
 
@@ -144,7 +145,8 @@ class AmpcController(DflsNode):
             works_at=lambda t: t % self.period_ns == 0) if p["lockstep"] else None
         self.get_logger().info(f"ampc_controller up: controller={p['controller']}, "
                                f"N2={self.n2}, Nc={self.cfg.mpc.nc}, "
-                               f"estimator={'on' if self.cfg.estimator.enabled else 'off'}")
+                               f"estimator={'on' if self.cfg.estimator.enabled else 'off'}, "
+                               f"adaptation={'on' if self.cfg.adaptation.enabled else 'off'}")
 
     # -- configuration -------------------------------------------------------------------
     def _load_config(self):
@@ -169,6 +171,11 @@ class AmpcController(DflsNode):
         require(est in ("", "true", "false"), "estimator.enabled must be '', 'true' or 'false'")
         if est:
             flat["estimator.enabled"] = est == "true"
+        adapt = str(self.p["adaptation.enabled"]).lower()
+        require(adapt in ("", "true", "false"),
+                "adaptation.enabled must be '', 'true' or 'false'")
+        if adapt:
+            flat["adaptation.enabled"] = adapt == "true"
         try:
             data = {**data, **flat}
             return AMPCConfig.from_dict(data)
@@ -349,13 +356,21 @@ class AmpcController(DflsNode):
                     self.get_logger().error(f"safe state: {reason}")
                 self.mode = "safe"
                 self.counts["safe_periods"] += 1
+                ad = getattr(self.ctl, "adaptation", None)
+                if ad is not None:  # the learnt model is kept, nothing is learnt meanwhile
+                    ad.freeze("safe state")
         else:
             if self.mode != "tracking":
                 self.get_logger().info("valid inputs: tracking")
                 x0 = np.array([meas["engine_torque"], meas["engine_speed"], meas["lambda_"]])
                 if self.ctl is None:
                     self.ctl = self._make_controller(x0)
-                self.ctl.reset(self.u0 if self.mode == "starting" else self.idle)
+                u_start = self.u0 if self.mode == "starting" else self.idle
+                if getattr(self.ctl, "adaptation", None) is not None:
+                    # back from the safe state: the bench has not changed, keep what was learnt
+                    self.ctl.reset(u_start, keep_model=self.mode == "safe")
+                else:
+                    self.ctl.reset(u_start)
             self.mode = "tracking"
             if self.applied is not None and hasattr(self.ctl, "track_applied_input"):
                 self.ctl.track_applied_input(self.applied)
@@ -399,6 +414,9 @@ class AmpcController(DflsNode):
             "control_time_ns": t_ns, "period_start_ns": self.period_start_ns, **self.counts,
             **self.guard.rejects.diagnostics(),
         }
+        ad = getattr(self.ctl, "adaptation", None)
+        if ad is not None:
+            values.update(ad.diagnostics())
         for name in ("d_x", "d_y"):
             arr = getattr(est, name, None)
             if arr is not None:
