@@ -40,7 +40,7 @@ def start_bench(kind: str, env: dict[str, str], run_dir: Path, seed: int = 0
                      launch._write_params(pdir / f"{name}.yaml", name, overrides[name])]
             children.append(launch.start_child(
                 name, launch.node_argv(f"dfls_ros.nodes.{name}", files), env, logs))
-    except Exception:
+    except BaseException:  # Ctrl-C too: nothing started is left running
         stop_bench(children)
         raise
     return children

@@ -212,17 +212,17 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> tuple[dict[str,
     os.environ["ROS_DOMAIN_ID"] = str(domain)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     children: list[Any] = []
-    tmp = None
-    if args.launch:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        tmp = tempfile.TemporaryDirectory(prefix="dfls_conformance_")
-        log(f"starting the {args.launch} bench on ROS_DOMAIN_ID {domain}")
-        children = start_bench(args.launch, env, Path(tmp.name), seed=args.seed)
-    probe = BenchProbe(bi, sem, domain)
-    seq = Sequencer(probe, bi, sem, args, st, log)
-    started = datetime.now(UTC).isoformat(timespec="seconds")
-    t_start = time.monotonic()
+    tmp = probe = seq = None
     try:
+        if args.launch:
+            env = dict(os.environ, PYTHONUNBUFFERED="1")
+            tmp = tempfile.TemporaryDirectory(prefix="dfls_conformance_")
+            log(f"starting the {args.launch} bench on ROS_DOMAIN_ID {domain}")
+            children = start_bench(args.launch, env, Path(tmp.name), seed=args.seed)
+        probe = BenchProbe(bi, sem, domain)
+        seq = Sequencer(probe, bi, sem, args, st, log)
+        started = datetime.now(UTC).isoformat(timespec="seconds")
+        t_start = time.monotonic()
         # every topic published (and data flowing where the type is the declared one: a
         # driver may advertise its topics before its link to the bench is up), bounded
         deadline = time.monotonic() + args.discovery_timeout
@@ -266,9 +266,11 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> tuple[dict[str,
                           graph_end, seq.phases, arming, estop_topic, seq.calls,
                           list(probe.diag_log), blocked,
                           time.monotonic() - t_obs)
-    finally:
-        seq.safe_stop()
-        probe.close()
+    finally:  # also on Ctrl-C: stop commanding, release, disarm, stop what we started
+        if seq is not None:
+            seq.safe_stop()
+        if probe is not None:
+            probe.close()
         if children:
             stop_bench(children)
         if tmp is not None:
@@ -430,7 +432,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         doc, ok = run(args, log)
     except KeyboardInterrupt:
-        log("interrupted: commands stopped, the bench disarmed, no report written")
+        log("interrupted: commands stopped (what the kit armed is disarmed, its e-stop "
+            "released); no report written")
         return 130
     except (ConformanceError, InterfaceError) as exc:
         log(str(exc))
