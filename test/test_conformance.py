@@ -238,8 +238,10 @@ def test_ctrl_c_stops_cleanly(ros_env: dict[str, str], ros_domain: int, tmp_path
 # ------------------------------------------------------------------------ no ROS
 def test_contract_semantics_are_the_benches_limits() -> None:
     """bench_semantics states what the simulated bench and the device's supervisor do."""
+    import yaml
+
     from dfls_ros.drivers.supervisor import SupervisorConfig
-    from dfls_ros.nodes.engine_sim import PARAMS
+    from dfls_ros.paths import config_dir
     from dfls_ros.plant import load_plant_params
 
     sem = Semantics.from_interface(load_interface())
@@ -253,7 +255,9 @@ def test_contract_semantics_are_the_benches_limits() -> None:
     assert (sem.idle["throttle_cmd"], sem.idle["fuel_flow_cmd"]) == pytest.approx(
         (sup.throttle_safe, sup.fuel_safe))
     assert sem.command_timeout_s == pytest.approx(sup.command_timeout)
-    assert sem.command_timeout_s == pytest.approx(PARAMS["command_timeout_s"][0])
+    engine = yaml.safe_load((config_dir() / "engine_sim.yaml").read_text())
+    assert sem.command_timeout_s == pytest.approx(
+        engine["engine_sim"]["ros__parameters"]["command_timeout_s"])
     assert (sem.slew_rates["throttle_cmd"], sem.slew_rates["fuel_flow_cmd"]) == pytest.approx(
         (sup.throttle_rate_max, sup.fuel_rate_max))
     assert sem.resume == {"without_arming": "follow", "with_arming": "rearm"}
