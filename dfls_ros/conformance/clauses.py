@@ -363,9 +363,13 @@ def _timing(t: Any, samples: list[Sample], block: str, sem: Semantics,
     window = recv[-1] - recv[0]
     got = (n - 1) / window if window > 0 else math.inf
     ok = abs(got / rate - 1.0) <= st.rate_tol
-    out.append(Result("C2.1", name, "pass" if ok else "fail", f"{got:.2f} Hz ({n} in "
-                      f"{window:.2f} s)", lim_rate, got))
     stamps = [s.stamp_ns for s in samples]
+    # the stamps' own rate tells a slow bench (both low) from losses on the way (stamps fine)
+    span = ((max(stamps) - min(stamps)) * 1e-9 if all(x is not None for x in stamps)
+            else 0.0)
+    by_stamp = f", stamps {(n - 1) / span:.2f} Hz" if span > 0 else ""
+    out.append(Result("C2.1", name, "pass" if ok else "fail", f"{got:.2f} Hz ({n} in "
+                      f"{window:.2f} s{by_stamp})", lim_rate, got))
     if any(s is None for s in stamps):
         miss = Result("C2.2", name, "fail", "no header.stamp", lim_gap, None)
         return out + [miss, Result("C2.3", name, "fail", "no header.stamp", "increasing"),
