@@ -105,8 +105,9 @@ def campaign(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def reference(campaign: Path) -> list[dict[str, Any]]:
-    """The campaign on a LocalCluster of 2 workers, with its report."""
-    proc = subprocess.run(_sweep_cmd("--out", "ref", "--workers", "2", "--batch-size", "2"),
+    """The campaign on a LocalCluster of 2 workers (its report: the resumed campaign's)."""
+    proc = subprocess.run(_sweep_cmd("--out", "ref", "--workers", "2", "--batch-size", "2",
+                                     "--no-report"),
                           cwd=campaign, env=_env(), capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout)
@@ -116,7 +117,7 @@ def reference(campaign: Path) -> list[dict[str, Any]]:
 
 
 @pytest.mark.integration
-def test_local_cluster_table_and_report(campaign: Path, reference: list[dict]) -> None:
+def test_local_cluster_table(campaign: Path, reference: list[dict]) -> None:
     rows = reference
     assert len(rows) == N_RUNS
     failed = [r for r in rows if r["error"] is not None]
@@ -136,9 +137,6 @@ def test_local_cluster_table_and_report(campaign: Path, reference: list[dict]) -
     assert a != by[("ampc", "heavy_fan", 0.25, 0)]["thrust_rmse_kgf"]
     assert a != by[("ampc", "nominal", 0.5, 0)]["thrust_rmse_kgf"]
     assert a != by[("ampc", "nominal", 0.25, 1)]["thrust_rmse_kgf"]
-    report = (campaign / "ref" / "report.md").read_text()
-    assert "## Robustness table" in report and "--plant-params heavy_fan.yaml" in report
-    assert (campaign / "ref" / "figures" / "sweep_boxplots.png").stat().st_size > 1000
 
 
 def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
@@ -235,10 +233,13 @@ def test_remote_scheduler_worker_killed(campaign: Path, reference: list[dict]) -
 
 #: the graph sample's seed: with it, --graph 2 picks one run that works and one on bad.yaml
 GRAPH_SEED = 11
-#: graph vs offline tolerances for these 4 s runs (errors over t = 2..4 s, 10-25 kgf):
-#: measured over NN graph/offline pairs of this campaign's settings (docs/sweep_report.md)
-TOL = {"thrust_rel_err_pct": 2.0, "afr_rel_err_pct": 0.6, "thrust_rmse_kgf": 0.1,
-       "afr_rmse": 0.002}
+#: graph vs offline tolerance (|graph - offline|) for these 4 s runs (errors over t = 2..4 s,
+#: 10-25 kgf), about twice the largest difference measured over 16 graph/offline pairs of this
+#: campaign's settings (ampc and linear-mpc, nominal and heavy fan, 8 seeds): worst thrust
+#: 1.18 pp, worst AFR 0.57 pp, thrust RMSE 0.054 kgf (ampc; linear-mpc 0.27), AFR RMSE 0.0016
+#: (docs/sweep_report.md, "Graph mode")
+TOL = {"thrust_rel_err_pct": 2.0, "afr_rel_err_pct": 1.0, "thrust_rmse_kgf": 0.1,
+       "afr_rmse": 0.003}
 
 
 @pytest.fixture(scope="module")
@@ -320,8 +321,12 @@ def test_graph_runs_beside_offline(campaign: Path, resumed: dict[str, Any]) -> N
             a, b = off[key], g[key]
         assert abs(b - a) <= tol, (key, a, b)
     report = (campaign / "resumed" / "report.md").read_text()
-    assert "## Graph vs offline (2 sampled runs)" in report
-    assert "dfls-bench --sim-time --max-speed" in report and "--compose" in report
+    assert "## Robustness table" in report and "--plant-params heavy_fan.yaml" in report
+    assert (campaign / "resumed" / "figures" / "sweep_boxplots.png").stat().st_size > 1000
+    graph_part = report[report.index("## Graph vs offline (2 sampled runs)"):]
+    assert "dfls-bench --sim-time --max-speed" in graph_part and "--compose" in graph_part
+    assert "dfls-bench exited with 1" in graph_part  # the failed graph run is listed
+    assert f"| {g['scenario']} | {g['controller']} | {g['seed']} |" in graph_part
 
 
 def test_graph_sample_seeded_and_only_what_dfls_bench_takes() -> None:

@@ -163,7 +163,9 @@ def graph_pairs(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     metrics of :data:`GRAPH_METRICS` (NaN where a run failed or its pair is missing)."""
     by_key = {r["run_key"]: r for r in rows}
     out = []
-    for g in sorted((r for r in rows if r.get("mode") == "graph"), key=lambda r: r["run_key"]):
+    graph = [r for r in rows if r.get("mode") == "graph"]
+    for g in sorted(graph, key=lambda r: (str(r["scenario"]), str(r["controller"]),
+                                          int(r["seed"]), r["run_key"])):
         off = by_key.get(g.get("offline_key"), {"error": "no offline run in the table"})
         pair: dict[str, Any] = {"graph": g, "offline": off}
         for _, key, _ in GRAPH_METRICS:
