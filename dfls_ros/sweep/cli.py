@@ -152,6 +152,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     keys = {r["run_key"] for r in campaign.runs}
     rows = [r for r in table.to_pylist() if r["run_key"] in keys]
+    if not rows:  # e.g. --report-only after a file the runs read changed (new run keys)
+        print(f"dfls-sweep: error: none of this campaign's runs is in {out} (a file the runs "
+              f"read, e.g. config/ampc.yaml, changed since: the run keys hash its text)",
+              file=sys.stderr)
+        return 2
     summary.update(rows=len(rows), failed_rows=sum(r["error"] is not None for r in rows),
                    graph_rows=sum(r.get("mode") == "graph" for r in rows))
     if not a.no_report:

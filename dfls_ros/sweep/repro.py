@@ -47,6 +47,17 @@ def write_configs(campaign: Campaign, out: str | Path) -> int:
     return len(written)
 
 
+def _shown(path: str | Path) -> str:
+    """A path as a command shows it: relative to the working directory when inside it."""
+    p = Path(path)
+    if p.is_absolute():
+        try:
+            return str(p.relative_to(Path.cwd()))
+        except ValueError:
+            pass
+    return str(path)
+
+
 def command(settings: dict[str, Any] | str, out: str | Path) -> str:
     """``dfls-sim ... --json -`` for a run's settings (a dict or the row's ``settings_json``);
     ``dfls-bench --sim-time --max-speed ... --json -`` for a graph run."""
@@ -54,16 +65,17 @@ def command(settings: dict[str, Any] | str, out: str | Path) -> str:
     if s.get("mode") == "graph":  # the ROS graph in sim time (dfls_ros.sweep.graph)
         from dfls_ros.sweep.graph import bench_argv
 
-        return shlex.join(["dfls-bench", *bench_argv(s, s["profile"], s["plant_params"]),
+        plant = None if s["plant_params"] is None else _shown(s["plant_params"])
+        return shlex.join(["dfls-bench", *bench_argv(s, _shown(s["profile"]), plant),
                            "--json", "-"])
-    argv = ["dfls-sim", "--profile", s["profile"], "--controller", s["controller"],
+    argv = ["dfls-sim", "--profile", _shown(s["profile"]), "--controller", s["controller"],
             "--seed", str(s["seed"])]
     if s["duration_s"] is not None:
         argv += ["--duration", repr(float(s["duration_s"]))]
     if s["plant_params"] is not None:
-        argv += ["--plant-params", s["plant_params"]]
+        argv += ["--plant-params", _shown(s["plant_params"])]
     if _needs_file(s):
-        argv += ["--ampc-config", str(config_path(s, out))]
+        argv += ["--ampc-config", _shown(config_path(s, out))]
     if not s["noise"]:
         argv.append("--no-noise")
     return shlex.join(argv + ["--json", "-"])
