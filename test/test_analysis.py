@@ -671,22 +671,18 @@ def test_cli_json_is_strict(tmp_path):
     assert m["measured"]["step_ms"]["p99"] is None and m["step_ms"]["p50"] is None
 
 
-@pytest.mark.integration
-@pytest.mark.slow
-def test_dfls_bench_sim_time_run_and_its_bag_agree(ros_env, tmp_path):
-    """A real sim-time run: summary.json is strict JSON without wall-clock figures, and
-    dfls-analyze of its bag gives the summary's keys and values (1e-9)."""
-    import subprocess
-    import sys
+def test_dfls_bench_sim_time_run_and_its_bag_agree(sim_time_pair):
+    """A real sim-time run (the shared pair of test/shared_runs.py, each run): summary.json is
+    strict JSON without wall-clock figures, and dfls-analyze of its bag gives the summary's
+    keys and values (1e-9)."""
+    for run in sim_time_pair.values():
+        _check_sim_time_summary_against_bag(run.out, run.stdout)
 
+
+def _check_sim_time_summary_against_bag(run_dir: Path, stdout: str) -> None:
     from dfls_ros.metrics import WALL_CLOCK_KEYS, dumps_strict
 
-    run_dir = tmp_path / "run"
-    p = subprocess.run([sys.executable, "-m", "dfls_ros.launch", "--sim-time", "--max-speed",
-                        "--duration", "5", "--no-progress", "--out", str(run_dir)],
-                       env=ros_env, capture_output=True, text=True, timeout=240)
-    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
-    assert "n/a (sim time)" in p.stdout and "jitter  p50" not in p.stdout
+    assert "n/a (sim time)" in stdout and "jitter  p50" not in stdout
 
     def reject(name: str):
         raise ValueError(f"non-standard JSON constant {name}")

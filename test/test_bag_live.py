@@ -163,6 +163,7 @@ def test_record_play_record_gives_identical_payloads(live_bag, ros_env, tmp_path
     assert counts == {t.name: t.message_count for t in BagMetadata.load(out).topics}
 
 
+@pytest.mark.realtime
 def test_sigkill_loses_at_most_the_chunk_bound(ros_env, tmp_path):
     out = tmp_path / 'killed'
     rec = start_recorder(ros_env, out, regex='^/bagtest/')

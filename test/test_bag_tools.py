@@ -167,6 +167,7 @@ def _alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
+@pytest.mark.realtime
 @pytest.mark.integration
 @pytest.mark.slow
 def test_sigkilled_recorder_stops_the_run_and_the_bag_is_recovered(ros_env, tmp_path):

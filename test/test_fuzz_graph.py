@@ -260,6 +260,7 @@ TAIL_ERR_PCT = 2.0
 TAIL_ERR_MEASURED_PCT = 3.0
 
 
+@pytest.mark.realtime
 @pytest.mark.integration
 @pytest.mark.slow
 @pytest.mark.timeout(300)
@@ -279,6 +280,7 @@ def test_fuzz_real_time_sim_bench(ros_env, ros_domain, tmp_path) -> None:
     assert REGRESSION_AFR_PCT[0] <= a["min"] and a["max"] <= REGRESSION_AFR_PCT[1], a
 
 
+@pytest.mark.realtime
 @pytest.mark.integration
 @pytest.mark.slow
 @pytest.mark.timeout(300)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 import time
@@ -45,33 +44,12 @@ def _commands_ok(probe: Probe) -> list:
     return cmds
 
 
-@pytest.fixture(scope="module")
-def sim_time_runs(tmp_path_factory):
-    """The paper profile twice in lockstep sim time with the same seed: composed in one
-    process, then with a process per node (each on its own locked domain)."""
-    from domain_lock import acquire_domain
-
-    tmp = tmp_path_factory.mktemp("simtime")
-    lock = acquire_domain()
-    env = dict(os.environ, ROS_DOMAIN_ID=str(lock.domain_id),
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
-    runs = []
-    try:
-        for i, extra in enumerate((["--compose"], [])):
-            out = tmp / f"run{i}"
-            _bench(["--sim-time", "--max-speed", "--out", str(out), "--json",
-                    str(tmp / f"m{i}.json"), "--no-record", *extra], env)
-            runs.append((json.loads((tmp / f"m{i}.json").read_text()),
-                         np.load(out / "signals.npz")))
-    finally:
-        lock.release()
-    return runs
-
-
-def test_sim_time_runs_are_repeatable_and_track(sim_time_runs) -> None:
-    """Identical plant trajectories and commands in both runs, and the closed loop through
-    the graph stays within the regression bounds of docs/control_report.md."""
-    (m0, s0), (_, s1) = sim_time_runs
+def test_sim_time_runs_are_repeatable_and_track(sim_time_pair) -> None:
+    """Identical plant trajectories and commands with a process per node and composed (the
+    shared pair of test/shared_runs.py), and the closed loop through the graph stays within
+    the regression bounds of docs/control_report.md."""
+    m0 = sim_time_pair["a"].metrics
+    s0, s1 = (sim_time_pair[k].signals() for k in ("a", "composed"))
     n = 501  # 25 s at 20 Hz (a run may hold one more sample taken while stopping)
     assert s0["truth"].shape[0] >= n and s1["truth"].shape[0] >= n
     assert np.array_equal(s0["truth"][:n], s1["truth"][:n])
@@ -87,14 +65,16 @@ def test_sim_time_runs_are_repeatable_and_track(sim_time_runs) -> None:
     assert lo <= m0["afr_rel_err_pct"]["min"] and m0["afr_rel_err_pct"]["max"] <= hi
 
 
-def test_sim_time_run_meets_the_issue_target(sim_time_runs) -> None:
-    m0 = sim_time_runs[0][0]
-    assert abs(m0["thrust_rel_err_pct"]["min"]) <= THRUST_BOUND_PCT
-    assert abs(m0["thrust_rel_err_pct"]["max"]) <= THRUST_BOUND_PCT
-    assert abs(m0["afr_rel_err_pct"]["min"]) <= AFR_BOUND_PCT
-    assert abs(m0["afr_rel_err_pct"]["max"]) <= AFR_BOUND_PCT
+def test_sim_time_run_meets_the_issue_target(sim_time_pair) -> None:
+    for run in sim_time_pair.values():
+        m = run.metrics
+        assert abs(m["thrust_rel_err_pct"]["min"]) <= THRUST_BOUND_PCT, m["thrust_rel_err_pct"]
+        assert abs(m["thrust_rel_err_pct"]["max"]) <= THRUST_BOUND_PCT, m["thrust_rel_err_pct"]
+        assert abs(m["afr_rel_err_pct"]["min"]) <= AFR_BOUND_PCT, m["afr_rel_err_pct"]
+        assert abs(m["afr_rel_err_pct"]["max"]) <= AFR_BOUND_PCT, m["afr_rel_err_pct"]
 
 
+@pytest.mark.realtime
 def test_real_time_run_and_contract_matches_live_graph(ros_env, ros_domain, tmp_path) -> None:
     """A real-time bench run of a short profile; meanwhile the live graph is checked against
     config/bench_interface.yaml (every topic, its type, its publisher's QoS)."""
@@ -186,6 +166,7 @@ def assert_tracks(m: dict) -> None:
     assert afr[0] <= a["min"] and a["max"] <= afr[1], (m["scheduling"], a)
 
 
+@pytest.mark.realtime
 def test_controller_killed_bench_idles_then_restart_resumes(ros_env, ros_domain, tmp_path):
     """SIGKILL the controller: the bench is at idle within the 0.5 s command watchdog (plus one
     sensor period); a restarted controller takes over and the bench leaves idle again."""
@@ -229,6 +210,7 @@ def test_controller_killed_bench_idles_then_restart_resumes(ros_env, ros_domain,
             stop_process(p)
 
 
+@pytest.mark.realtime
 def test_garbage_on_every_sensor_never_gives_a_bad_command(ros_env, ros_domain, tmp_path):
     """The controller alone, fed NaN/inf/absurd values and stale stamps on every sensor topic:
     every command is finite and inside the actuator limits, and it is the safe state."""
@@ -304,6 +286,7 @@ def _diag_values(probe: Probe, name: str) -> tuple[float, dict[str, str]] | None
     return None
 
 
+@pytest.mark.realtime
 def test_garbage_commands_are_rejected_by_the_bench(ros_env, ros_domain, tmp_path) -> None:
     """engine_sim follows a valid command (the positive control), rejects NaN/inf/short/long
     commands (counted by reason; the applied input stays) and clamps an out-of-limit one to
@@ -368,6 +351,7 @@ def test_garbage_commands_are_rejected_by_the_bench(ros_env, ros_domain, tmp_pat
         stop_process(eng)
 
 
+@pytest.mark.realtime
 def test_device_bench_runs_the_graph(ros_env, tmp_path: Path) -> None:
     """The whole graph on the device transport: bench_device (UDP wire protocol, safety
     supervisor) behind the bench_driver lifecycle node, armed by the launcher. It takes free

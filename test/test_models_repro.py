@@ -40,8 +40,9 @@ Bit-exact comparisons remain only where both sides run on the same machine:
 runs on this machine, same kernels).
 
 Runtime (2 cores): data generation ~12 s (module fixture, shared), training ~2 s, the take-off
-closed loop ~4 s; the cross-core-type check (slow) runs its two workers (each regenerates its
-data and retrains every role, ~22 s) in parallel subprocesses: ~25 s more.
+closed loop ~4 s; the cross-core-type check (slow) compares the retraining of this process with
+one worker subprocess under another core type (it regenerates its data and retrains every
+role): ~22 s more.
 """
 
 from __future__ import annotations
@@ -89,6 +90,7 @@ CORE_TYPES: tuple[tuple[str, frozenset[str]], ...] = (
     ("Haswell", frozenset({"avx2", "fma"})),
     ("Sandybridge", frozenset({"avx"})),
     ("Nehalem", frozenset({"sse4_2"})),
+    ("Prescott", frozenset({"pni"})),
 )
 
 
@@ -210,10 +212,15 @@ def h_op() -> np.ndarray:
     return take_off_points()
 
 
+@pytest.fixture(scope="module")
+def retrained(committed, datasets) -> dict[str, EngineModel]:
+    """Every role retrained in this process (this machine's default kernels)."""
+    return {role: retrain(committed[role], datasets[role]) for role in ROLES}
+
+
 @pytest.mark.slow  # ~30 s of retraining: in `make test`, not in `make test-fast`
 @pytest.mark.timeout(300)
-def test_retraining_reproduces_committed_models(committed, datasets, h_op) -> None:
-    retrained = {role: retrain(committed[role], datasets[role]) for role in ROLES}
+def test_retraining_reproduces_committed_models(committed, retrained, datasets, h_op) -> None:
     failures, measured = compare(committed, retrained, datasets, h_op, "committed vs retrained")
     print(json.dumps(measured, indent=1))
     assert not failures, "\n".join(failures)
@@ -267,60 +274,54 @@ def _worker(out_dir: Path) -> None:
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_retraining_agrees_across_openblas_core_types(committed, datasets, h_op,
+def test_retraining_agrees_across_openblas_core_types(committed, retrained, datasets, h_op,
                                                       tmp_path) -> None:
-    """Two retrainings in parallel subprocesses under different OpenBLAS core types (the second
-    also without numpy's AVX2 SIMD paths) agree with each other and with the committed files
-    within ``TOL``; each worker confirms its core type took effect."""
+    """A retraining in a subprocess under another OpenBLAS core type than this process's (and,
+    where this process uses them, without numpy's AVX2 SIMD paths) agrees with this process's
+    retraining and with the committed files within ``TOL``; the worker confirms that its core
+    type took effect, and the two retrainings must differ bit-wise (else nothing was shown)."""
+    own = _blas_info()
+    if own["corename"] is None:
+        pytest.skip("numpy's OpenBLAS does not report its core type")
     flags = _cpu_flags()
-    usable = [name for name, need in CORE_TYPES if need <= flags]
-    if len(usable) < 2:
-        pytest.skip(f"need two of {[c for c, _ in CORE_TYPES]} on this CPU (x86-64 only)")
-    runs = usable[:2]
-    numpy_v3 = _blas_info()["numpy_x86_v3"]
-    procs = []
-    for k, core in enumerate(runs):
-        env = dict(os.environ, OPENBLAS_CORETYPE=core)
-        env.pop("NPY_DISABLE_CPU_FEATURES", None)
-        if k == 1 and numpy_v3:
-            env["NPY_DISABLE_CPU_FEATURES"] = "X86_V3"
-        out = tmp_path / core
-        out.mkdir()
-        log = open(tmp_path / f"{core}.log", "wb")
-        procs.append((core, out, log, subprocess.Popen(
-            [sys.executable, __file__, "--worker", str(out)], env=env, stdout=log,
-            stderr=subprocess.STDOUT, cwd=repo_root())))
-    results = {}
-    try:
-        for core, out, log, proc in procs:
+    other = next((name for name, need in CORE_TYPES
+                  if need <= flags and name.lower() != str(own["corename"]).lower()), None)
+    if other is None:
+        pytest.skip(f"no core type of {[c for c, _ in CORE_TYPES]} other than "
+                    f"{own['corename']} runs on this CPU (x86-64 only)")
+    env = dict(os.environ, OPENBLAS_CORETYPE=other)
+    env.pop("NPY_DISABLE_CPU_FEATURES", None)
+    if own["numpy_x86_v3"]:
+        env["NPY_DISABLE_CPU_FEATURES"] = "X86_V3"
+    out = tmp_path / other
+    out.mkdir()
+    log_path = tmp_path / f"{other}.log"
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen([sys.executable, __file__, "--worker", str(out)], env=env,
+                                stdout=log, stderr=subprocess.STDOUT, cwd=repo_root())
+        try:
             rc = proc.wait(timeout=240)
-            log.close()
-            text = (tmp_path / f"{core}.log").read_text(errors="replace")
-            assert rc == 0, f"{core} worker failed (rc {rc}):\n{text[-3000:]}"
-            info = json.loads((out / "info.json").read_text())
-            assert str(info["corename"]).lower() == core.lower(), (core, info)
-            results[core] = ({role: load_model(out / fname)
-                              for role, (_, fname) in MODEL_FILES.items()}, info)
-    finally:
-        for _, _, log, proc in procs:
+        finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(timeout=10)
-            log.close()
-    a, b = runs
-    if numpy_v3:                          # the second worker ran numpy's baseline SIMD paths
-        assert results[b][1]["numpy_x86_v3"] is False, results[b][1]
+    text = log_path.read_text(errors="replace")
+    assert rc == 0, f"{other} worker failed (rc {rc}):\n{text[-3000:]}"
+    info = json.loads((out / "info.json").read_text())
+    assert str(info["corename"]).lower() == other.lower(), (other, info)
+    if own["numpy_x86_v3"]:                  # the worker ran numpy's baseline SIMD paths
+        assert info["numpy_x86_v3"] is False, info
+    theirs = {role: load_model(out / fname) for role, (_, fname) in MODEL_FILES.items()}
+    here = str(own["corename"])
     # the core types must have changed the arithmetic, or this proves nothing
-    assert any(not np.array_equal(results[a][0][r].arrays()[k], v)
-               for r in ROLES for k, v in results[b][0][r].arrays().items()), \
-        f"{a} and {b} retrained bit-identical models: the kernels did not change"
-    failures, measured = compare(results[a][0], results[b][0], datasets, h_op, f"{a} vs {b}")
-    for core in runs:
-        f, m = compare(committed, results[core][0], datasets, h_op, f"committed vs {core}")
-        failures += f
-        measured[f"committed vs {core}"] = m
-    print(json.dumps({"measured": measured, "workers": {c: r[1] for c, r in results.items()}},
-                     indent=1))
+    assert any(not np.array_equal(retrained[r].arrays()[k], v)
+               for r in ROLES for k, v in theirs[r].arrays().items()), \
+        f"{here} and {other} retrained bit-identical models: the kernels did not change"
+    failures, measured = compare(retrained, theirs, datasets, h_op, f"{here} vs {other}")
+    f, m = compare(committed, theirs, datasets, h_op, f"committed vs {other}")
+    failures += f
+    measured[f"committed vs {other}"] = m
+    print(json.dumps({"measured": measured, "this process": own, "worker": info}, indent=1))
     assert not failures, "\n".join(failures)
 
 

@@ -2,8 +2,9 @@
 lockstep, so a sim-time bag holds every message of the run, each logged at the sim time (tick)
 at which it was published, whatever the load.
 
-Sim time: the same seed twice under two CPU hogs at ``--max-speed``, once with a process per
-node and once composed (``--compose``); the (topic, log time, payload) sequences of every
+Sim time: the same seed twice under a CPU hog at ``--max-speed``, once with a process per node
+and once composed (``--compose``): the shared pair of test/shared_runs.py, which ``make test``
+runs beside the other tests (more load). The (topic, log time, payload) sequences of every
 ``/dfls/`` topic must be identical (so each mode is repeatable, and both give the same bag).
 Bit-exact comparison is right here: the same machine and the same code, and in lockstep every
 payload is a deterministic function of the seed (the middleware's timing can reorder
@@ -22,10 +23,8 @@ import collections
 import json
 import os
 import signal
-import subprocess
 import sys
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -36,51 +35,12 @@ from dfls_ros.bag.recorder import recorded_sequence
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(400)]
 
-DURATION_S = 4.0
 STEP_NS = 100_000_000      # sim_clock step = control period
 SAMPLE_NS = 50_000_000     # engine_sim's 20 Hz samples (two per tick)
 SAMPLE_TOPICS = ("/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/engine/actuators",
                  "/dfls/engine/manifold_pressure", "/dfls/sim/fan_shaft", "/dfls/sim/truth",
                  "/dfls/fan/thrust", "/dfls/sim/thrust_truth")
 ACKING = ["engine_sim", "mcap_recorder", "reference_profile"]
-
-
-@contextmanager
-def cpu_hogs(n: int = 2):
-    """``n`` busy-looping Python processes (stopped on exit, whatever happens)."""
-    hogs = [start_process([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
-    try:
-        yield hogs
-    finally:
-        for h in hogs:
-            stop_process(h, timeout=5)
-
-
-def _bench(args: list[str], env: dict[str, str], timeout: float = 240.0) -> None:
-    proc = subprocess.run([sys.executable, "-m", "dfls_ros.launch", "--no-progress", *args],
-                          env=env, capture_output=True, text=True, timeout=timeout)
-    assert proc.returncode == 0, f"dfls-bench failed:\n{proc.stdout}\n{proc.stderr}"
-
-
-@pytest.fixture(scope="module")
-def sim_bags(tmp_path_factory):
-    """Two sim-time runs of one seed under two CPU hogs: a process per node, composed."""
-    from domain_lock import acquire_domain
-
-    tmp = tmp_path_factory.mktemp("simrec")
-    lock = acquire_domain()
-    env = dict(os.environ, ROS_DOMAIN_ID=str(lock.domain_id),
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
-    bags = {}
-    try:
-        with cpu_hogs():
-            for name, extra in (("a", []), ("composed", ["--compose"])):
-                _bench(["--sim-time", "--max-speed", "--profile", "hover_hold", "--duration",
-                        str(DURATION_S), "--seed", "7", "--out", str(tmp / name), *extra], env)
-                bags[name] = tmp / name / "bag"
-    finally:
-        lock.release()
-    return bags
 
 
 def _first_difference(x: list, y: list) -> str:
@@ -90,9 +50,10 @@ def _first_difference(x: list, y: list) -> str:
     return f"lengths {len(x)} vs {len(y)}"
 
 
-def test_same_seed_gives_identical_bags_with_or_without_compose(sim_bags) -> None:
-    seqs = {k: recorded_sequence(v) for k, v in sim_bags.items()}
-    assert len(seqs["a"]) > 800  # 41 ticks of ~22 messages
+def test_same_seed_gives_identical_bags_with_or_without_compose(sim_time_pair) -> None:
+    seqs = {k: recorded_sequence(v.bag) for k, v in sim_time_pair.items()}
+    ticks = sim_time_pair["a"].metrics["duration_s"] * 1e9 / STEP_NS
+    assert len(seqs["a"]) > 20 * ticks  # ~22 messages per tick
     assert seqs["composed"] == seqs["a"], _first_difference(seqs["a"], seqs["composed"])
 
 
@@ -108,15 +69,16 @@ def _frame_id(data: bytes) -> str:
 
 
 @pytest.mark.parametrize("run", ["a", "composed"])
-def test_every_tick_is_complete_and_logged_at_its_publication(sim_bags, run) -> None:
+def test_every_tick_is_complete_and_logged_at_its_publication(sim_time_pair, run) -> None:
     """Per tick t (log time t): both 20 Hz samples of (t - 0.1 s, t] on every sample topic, one
     reference preview stamped t, one command, the prediction for t once tracking, and the
     acknowledgements of t; nothing off the tick grid; the recorder reports no loss."""
     by = collections.defaultdict(list)
-    for topic, log, data in recorded_sequence(sim_bags[run]):
+    bag = sim_time_pair[run].bag
+    for topic, log, data in recorded_sequence(bag):
         assert log % STEP_NS == 0, f"{topic}: log time {log} off the tick grid"
         by[(topic, log)].append(data)
-    last = int(round(DURATION_S * 1e9))
+    last = int(round(sim_time_pair[run].metrics["duration_s"] * 1e9))
     predicting = False
     for t in range(0, last + 1, STEP_NS):
         want = [0] if t == 0 else [t - SAMPLE_NS, t]
@@ -135,7 +97,7 @@ def test_every_tick_is_complete_and_logged_at_its_publication(sim_bags, run) -> 
     assert len(by[("/dfls/sim/profile_start", 0)]) == 1
     beyond = [k for k in by if k[1] > last]
     assert not beyond, f"messages after the last tick: {beyond[:5]}"
-    custom = BagReader(sim_bags[run]).custom_data
+    custom = BagReader(bag).custom_data
     assert custom["recorder_lost_messages"] == "0", custom.get("recorder_lost_by_topic")
 
 
@@ -168,6 +130,7 @@ def _recorder_pid(run_dir: Path) -> int | None:
     return None
 
 
+@pytest.mark.realtime
 def test_real_time_recorder_stalled_for_1s_loses_nothing_and_counts_losses(
         ros_env, tmp_path) -> None:
     """dfls-bench in real time; once the controller tracks, its recorder and a second
