@@ -21,13 +21,13 @@ bench: $(STAMP)
 	$(BIN)/dfls-bench $(ARGS)
 
 # Every test at once on TEST_WORKERS pytest-xdist workers, a module per worker at a time
-# (test/conftest.py: groups, long modules first). More workers than cores: most integration
+# (test/conftest.py: long modules first). More workers than cores: most integration
 # tests wait on a real-time graph; `realtime` tests run at SCHED_RR where permitted.
 TEST_WORKERS ?= 3
 
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup test
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile test
 
 # The edit-test loop: lint + unit tests only (no child processes, no DDS, nothing slow), < 1 min.
 test-fast: $(STAMP)

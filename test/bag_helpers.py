@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+import pytest
 from proc_utils import output, start_process, wait_for
 
 HERE = Path(__file__).resolve().parent
@@ -83,3 +85,18 @@ def rosbags_decode(bag: Path) -> tuple[dict[str, list[Any]], dict[str, int], dic
         for conn, _t, raw in reader.messages():
             msgs[conn.topic].append(reader.deserialize(raw, conn.msgtype))
     return dict(msgs), counts, types
+
+
+def assert_close_tree(got: Any, want: Any, path: str = "") -> None:
+    """Same keys and values, floats to 1e-9 (None for NaN in strict JSON)."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and set(got) == set(want), (path, got, want)
+        for k in want:
+            assert_close_tree(got[k], want[k], f"{path}.{k}")
+    elif isinstance(want, float) and not isinstance(want, bool):
+        if math.isnan(want):
+            assert got is None or math.isnan(got), path
+        else:
+            assert got == pytest.approx(want, rel=1e-9, abs=1e-12), path
+    else:
+        assert got == want, path

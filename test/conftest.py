@@ -15,10 +15,10 @@ stray rclpy use outside the fixture is isolated as well.
 
 Markers (registered in pyproject.toml, ``--strict-markers``): ``integration`` (real processes,
 DDS), ``realtime`` (its verdict depends on wall-clock timing: it runs at SCHED_RR where
-permitted, see ``_realtime_scheduling``) and ``slow``. Every test that uses ``ros_domain``,
-``ros_env`` or ``sim_time_pair`` is marked ``integration`` here automatically; a test that
-starts a child with ``proc_utils.start_process`` without being marked fails with a message
-saying so. ``make test-fast`` runs the rest.
+permitted, see ``_realtime_scheduling``) and ``slow``. Every test that uses ``ros_domain`` or
+``ros_env`` is marked ``integration`` here automatically; a test that starts a child with
+``proc_utils.start_process`` without being marked fails with a message saying so.
+``make test-fast`` runs the rest.
 
 Children's output (``proc_utils.start_process``) goes to the running test's ``tmp_path``
 (outside a test: a session directory), so nothing is left in the system temp directory; with
@@ -38,7 +38,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import proc_utils  # noqa: E402
 from domain_lock import DomainLock, acquire_domain  # noqa: E402
-from shared_runs import sim_time_pair  # noqa: E402, F401  (a session fixture, see its module)
 
 DISCOVERY_RANGE = "LOCALHOST"
 
@@ -48,32 +47,25 @@ os.environ["ROS_DOMAIN_ID"] = str(_SESSION_DOMAIN.domain_id)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = DISCOVERY_RANGE
 os.environ.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy; would conflict
 
-#: fixtures that join a ROS domain or start a graph: their users are ``integration``
-ROS_FIXTURES = frozenset({"ros_domain", "ros_env", "sim_time_pair"})
+ROS_FIXTURES = frozenset({"ros_domain", "ros_env"})
 
 
-#: modules scheduled first (longest first), so that ``-n N --dist loadgroup`` does not end
-#: with one worker running a long module alone; the rest keep their (alphabetical) order
+#: modules scheduled first (longest first), so that ``-n N --dist loadfile`` does not end with
+#: one worker running a long module alone; the rest keep their (alphabetical) order
 LONG_MODULES = (
-    "test_fuzz_graph.py", "test_graph.py", "test_models_repro.py", "test_sim_recording.py",
-    "test_benchmarks_smoke.py", "test_sweep.py", "test_analysis.py", "test_replay.py",
-    "test_sim.py", "test_bench_device_driver.py", "test_bag_live.py", "test_models_learn.py",
+    "test_fuzz_graph.py", "test_models_repro.py", "test_graph_sim_time.py", "test_graph.py",
+    "test_benchmarks_smoke.py", "test_sweep.py", "test_replay.py", "test_sim_recording.py",
+    "test_analysis.py", "test_sim.py", "test_bench_device_driver.py", "test_bag_live.py",
+    "test_models_learn.py",
 )
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Mark every test that joins a ROS domain (``ros_domain``/``ros_env``) ``integration``;
-    give every test without one the xdist group of its module (``--dist loadgroup`` then keeps
-    a module, and its module-scoped fixtures, on one worker), or ``sim_time_pair`` for the users
-    of that session fixture; long modules first."""
+    long modules first (xdist's ``loadfile`` hands modules out in this order)."""
     for item in items:
         if ROS_FIXTURES.intersection(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.integration)
-        if item.get_closest_marker("xdist_group") is None:
-            # the users of a session-wide run share a worker: no other worker waits for it
-            shared = "sim_time_pair" in getattr(item, "fixturenames", ())
-            item.add_marker(pytest.mark.xdist_group("sim_time_pair" if shared
-                                                    else item.path.name))
     rank = {name: i for i, name in enumerate(LONG_MODULES)}
     items.sort(key=lambda it: rank.get(it.path.name, len(rank)))  # stable: order within kept
 

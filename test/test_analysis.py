@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from bag_helpers import assert_close_tree
 
 from dfls_ros.analysis import AnalysisError, analyze, extract_bag
 from dfls_ros.analysis.cli import main as analyze_main
@@ -222,11 +223,12 @@ def synth_bag(tmp_path_factory) -> tuple[Path, dict]:
 
 @pytest.fixture(scope="module")
 def sim_run():
-    """A 5 s closed loop of dfls-sim (PI + LUT: no trained model needed). A broken simulator
-    fails the tests that use it (it is part of this package, not an optional peer)."""
+    """A 5 s closed loop of dfls-sim (the shipped AMPC; the PI + LUT baseline would spend ~15 s
+    building its inverse LUT). A broken simulator fails the tests that use it (it is part of
+    this package, not an optional peer)."""
     from dfls_ros.sim import run_closed_loop
 
-    return run_closed_loop("takeoff_preparation", "pi-lut", seed=3, duration=5.0)
+    return run_closed_loop("takeoff_preparation", "ampc", seed=3, duration=5.0)
 
 
 # ------------------------------------------------------------------------ pieces
@@ -425,21 +427,6 @@ def test_profile_start_marker_sets_time_origin_after_idling(tmp_path):
 RUN_INFO_KEYS = ("profile", "controller", "seed", "duration_s", "mode")
 
 
-def _assert_close_tree(got, want, path="") -> None:
-    """Same keys and values, floats to 1e-9 (None for NaN in strict JSON)."""
-    if isinstance(want, dict):
-        assert isinstance(got, dict) and set(got) == set(want), (path, got, want)
-        for k in want:
-            _assert_close_tree(got[k], want[k], f"{path}.{k}")
-    elif isinstance(want, float) and not isinstance(want, bool):
-        if math.isnan(want):
-            assert got is None or math.isnan(got), path
-        else:
-            assert got == pytest.approx(want, rel=1e-9, abs=1e-12), path
-    else:
-        assert got == want, path
-
-
 def monitor_data(run: dict):
     """What dfls-bench's monitor collects of the run ``write_run_bag(truth=True)`` records."""
     from dfls_ros.launch import RunData
@@ -497,7 +484,7 @@ def test_truth_bag_analyses_to_the_run_summary(truth_bag, tmp_path, sim_time):
     info = {k: got.pop(k) for k in RUN_INFO_KEYS}
     assert info == {"profile": "takeoff_preparation", "controller": "pi-lut", "seed": 0,
                     "duration_s": 25.0, "mode": "sim_time" if sim_time else "real_time"}
-    _assert_close_tree(got, want)
+    assert_close_tree(got, want)
     # sim time: no wall-clock figure at all; real time: latency from the diagnostics
     assert all((k in got) != sim_time for k in WALL_CLOCK_KEYS)
     if not sim_time:
@@ -596,7 +583,7 @@ def test_profile_from_the_run_metadata_not_the_received_previews(truth_bag, tmp_
                              run_metadata={"controller": "pi-lut"})
     an = analyze(nameless)
     assert any("reference from the recorded previews" in w for w in an.signals.warnings)
-    _assert_close_tree(json.loads(dumps_strict(an.metrics["thrust_rel_err_pct"])),
+    assert_close_tree(json.loads(dumps_strict(an.metrics["thrust_rel_err_pct"])),
                        json.loads(dumps_strict(full.metrics["thrust_rel_err_pct"])))
 
 
@@ -671,36 +658,6 @@ def test_cli_json_is_strict(tmp_path):
     assert m["measured"]["step_ms"]["p99"] is None and m["step_ms"]["p50"] is None
 
 
-def test_dfls_bench_sim_time_run_and_its_bag_agree(sim_time_pair):
-    """A real sim-time run (the shared pair of test/shared_runs.py, each run): summary.json is
-    strict JSON without wall-clock figures, and dfls-analyze of its bag gives the summary's
-    keys and values (1e-9)."""
-    for run in sim_time_pair.values():
-        _check_sim_time_summary_against_bag(run.out, run.stdout)
-
-
-def _check_sim_time_summary_against_bag(run_dir: Path, stdout: str) -> None:
-    from dfls_ros.metrics import WALL_CLOCK_KEYS, dumps_strict
-
-    assert "n/a (sim time)" in stdout and "jitter  p50" not in stdout
-
-    def reject(name: str):
-        raise ValueError(f"non-standard JSON constant {name}")
-
-    summary = json.loads((run_dir / "summary.json").read_text(), parse_constant=reject)
-    assert not set(WALL_CLOCK_KEYS) & set(summary)
-    assert summary["n_samples"] > 50 and "analysis_error" not in summary
-    # the sim-time summary is the lossless bag's (the monitor is outside the lockstep), and
-    # every tick was acknowledged (else the run would not be repeatable)
-    assert summary["summary_source"] == "bag"
-    assert summary["lockstep"]["ack_timeouts"] == 0 and summary["lockstep"]["repeatable"]
-    assert summary["lockstep"]["ticks"] >= 50
-    got = json.loads(dumps_strict(analyze(run_dir / "bag").metrics))
-    got.pop("measured")
-    assert got["outputs"] == "true plant output"
-    _assert_close_tree(got, {k: summary[k] for k in got})
-
-
 def test_run_span_ends_at_the_run_duration(truth_bag, tmp_path):
     """Real time: the bag goes on after the run (the recorder stops last), the monitor stops
     listening ~0.3 s after the end; both score the run's span only, so they agree."""
@@ -719,4 +676,4 @@ def test_run_span_ends_at_the_run_duration(truth_bag, tmp_path):
     got = json.loads(dumps_strict(analyze(bag).metrics))
     assert got["n_samples"] == 31 and got["duration_s"] == 5.0   # 2.0 .. 5.0 s at 10 Hz
     assert got["controller_counts"]["periods"] == 51
-    _assert_close_tree({k: got[k] for k in want}, want)
+    assert_close_tree({k: got[k] for k in want}, want)

@@ -44,36 +44,6 @@ def _commands_ok(probe: Probe) -> list:
     return cmds
 
 
-def test_sim_time_runs_are_repeatable_and_track(sim_time_pair) -> None:
-    """Identical plant trajectories and commands with a process per node and composed (the
-    shared pair of test/shared_runs.py), and the closed loop through the graph stays within
-    the regression bounds of docs/control_report.md."""
-    m0 = sim_time_pair["a"].metrics
-    s0, s1 = (sim_time_pair[k].signals() for k in ("a", "composed"))
-    n = 501  # 25 s at 20 Hz (a run may hold one more sample taken while stopping)
-    assert s0["truth"].shape[0] >= n and s1["truth"].shape[0] >= n
-    assert np.array_equal(s0["truth"][:n], s1["truth"][:n])
-    # commands carry no stamp; a repeated lockstep tick may resend one: compare them with
-    # consecutive repeats collapsed (the same rule for both runs)
-    c0, c1 = (c[np.r_[True, np.any(np.diff(c, axis=0) != 0, axis=1)]]
-              for c in (s0["commands"], s1["commands"]))
-    assert len(c0) > 200 and np.array_equal(c0[:200], c1[:200])
-    assert m0["safe_periods"] == 0 and not m0["diverged"] and m0["fallbacks"] == 0
-    lo, hi = REGRESSION_THRUST_PCT
-    assert lo <= m0["thrust_rel_err_pct"]["min"] and m0["thrust_rel_err_pct"]["max"] <= hi
-    lo, hi = REGRESSION_AFR_PCT
-    assert lo <= m0["afr_rel_err_pct"]["min"] and m0["afr_rel_err_pct"]["max"] <= hi
-
-
-def test_sim_time_run_meets_the_issue_target(sim_time_pair) -> None:
-    for run in sim_time_pair.values():
-        m = run.metrics
-        assert abs(m["thrust_rel_err_pct"]["min"]) <= THRUST_BOUND_PCT, m["thrust_rel_err_pct"]
-        assert abs(m["thrust_rel_err_pct"]["max"]) <= THRUST_BOUND_PCT, m["thrust_rel_err_pct"]
-        assert abs(m["afr_rel_err_pct"]["min"]) <= AFR_BOUND_PCT, m["afr_rel_err_pct"]
-        assert abs(m["afr_rel_err_pct"]["max"]) <= AFR_BOUND_PCT, m["afr_rel_err_pct"]
-
-
 @pytest.mark.realtime
 def test_real_time_run_and_contract_matches_live_graph(ros_env, ros_domain, tmp_path) -> None:
     """A real-time bench run of a short profile; meanwhile the live graph is checked against

@@ -2,15 +2,8 @@
 lockstep, so a sim-time bag holds every message of the run, each logged at the sim time (tick)
 at which it was published, whatever the load.
 
-Sim time: the same seed twice under a CPU hog at ``--max-speed``, once with a process per node
-and once composed (``--compose``): the shared pair of test/shared_runs.py, which ``make test``
-runs beside the other tests (more load). The (topic, log time, payload) sequences of every
-``/dfls/`` topic must be identical (so each mode is repeatable, and both give the same bag).
-Bit-exact comparison is right here: the same machine and the same code, and in lockstep every
-payload is a deterministic function of the seed (the middleware's timing can reorder
-deliveries, never change what is computed). Completeness is checked independently of the
-recorder's own accounting: per tick, the samples, reference, command, prediction and
-acknowledgements the graph publishes in that tick.
+Sim time (test_graph_sim_time.py): a pair of runs of one seed, with a process per node and
+composed, give identical bags that hold every tick completely.
 
 Real time: a recorder process stopped (SIGSTOP) for 1 s loses nothing at the bench's rates; a
 recorder with a deliberately tiny queue stopped alongside loses messages, and counts exactly
@@ -31,7 +24,6 @@ import pytest
 from proc_utils import output, start_process, stop_process, wait_for
 
 from dfls_ros.bag import BagReader
-from dfls_ros.bag.recorder import recorded_sequence
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(400)]
 
@@ -41,64 +33,6 @@ SAMPLE_TOPICS = ("/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/engine/actu
                  "/dfls/engine/manifold_pressure", "/dfls/sim/fan_shaft", "/dfls/sim/truth",
                  "/dfls/fan/thrust", "/dfls/sim/thrust_truth")
 ACKING = ["engine_sim", "mcap_recorder", "reference_profile"]
-
-
-def _first_difference(x: list, y: list) -> str:
-    for i, (p, q) in enumerate(zip(x, y, strict=False)):
-        if p != q:
-            return f"message {i}: {p[:2]} vs {q[:2]}"
-    return f"lengths {len(x)} vs {len(y)}"
-
-
-def test_same_seed_gives_identical_bags_with_or_without_compose(sim_time_pair) -> None:
-    seqs = {k: recorded_sequence(v.bag) for k, v in sim_time_pair.items()}
-    ticks = sim_time_pair["a"].metrics["duration_s"] * 1e9 / STEP_NS
-    assert len(seqs["a"]) > 20 * ticks  # ~22 messages per tick
-    assert seqs["composed"] == seqs["a"], _first_difference(seqs["a"], seqs["composed"])
-
-
-def _stamp(data: bytes) -> int:
-    """header.stamp of a CDR message whose first field is a std_msgs/Header."""
-    return (int.from_bytes(data[4:8], "little", signed=True) * 1_000_000_000
-            + int.from_bytes(data[8:12], "little"))
-
-
-def _frame_id(data: bytes) -> str:
-    n = int.from_bytes(data[12:16], "little")
-    return data[16:16 + n - 1].decode()
-
-
-@pytest.mark.parametrize("run", ["a", "composed"])
-def test_every_tick_is_complete_and_logged_at_its_publication(sim_time_pair, run) -> None:
-    """Per tick t (log time t): both 20 Hz samples of (t - 0.1 s, t] on every sample topic, one
-    reference preview stamped t, one command, the prediction for t once tracking, and the
-    acknowledgements of t; nothing off the tick grid; the recorder reports no loss."""
-    by = collections.defaultdict(list)
-    bag = sim_time_pair[run].bag
-    for topic, log, data in recorded_sequence(bag):
-        assert log % STEP_NS == 0, f"{topic}: log time {log} off the tick grid"
-        by[(topic, log)].append(data)
-    last = int(round(sim_time_pair[run].metrics["duration_s"] * 1e9))
-    predicting = False
-    for t in range(0, last + 1, STEP_NS):
-        want = [0] if t == 0 else [t - SAMPLE_NS, t]
-        for topic in SAMPLE_TOPICS:
-            got = sorted(_stamp(d) for d in by[(topic, t)])
-            assert got == want, f"{topic} at tick {t}: stamps {got}"
-        assert [_stamp(d) for d in by[("/dfls/reference", t)]] == [t], f"reference at {t}"
-        assert len(by[("/dfls/cmd/actuators", t)]) == 1, f"command at tick {t}"
-        pred = [_stamp(d) for d in by[("/dfls/controller/prediction", t)]]
-        predicting = predicting or bool(pred)
-        assert pred == ([t] if predicting else []), f"prediction at tick {t}: {pred}"
-        acks = by[("/dfls/sim/ready", t)]
-        assert sorted(_frame_id(d) for d in acks) == ACKING, f"acks at tick {t}"
-        assert {_stamp(d) for d in acks} == {t}
-    assert predicting
-    assert len(by[("/dfls/sim/profile_start", 0)]) == 1
-    beyond = [k for k in by if k[1] > last]
-    assert not beyond, f"messages after the last tick: {beyond[:5]}"
-    custom = BagReader(bag).custom_data
-    assert custom["recorder_lost_messages"] == "0", custom.get("recorder_lost_by_topic")
 
 
 # ---------------------------------------------------------------------------- real time
