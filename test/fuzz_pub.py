@@ -168,29 +168,36 @@ def main(argv: list[str] | None = None) -> int:
                                             durability=DurabilityPolicy.TRANSIENT_LOCAL))
     t_wait_end = node.get_clock().now().nanoseconds + int(args.wait_timeout * 1e9)
 
-    def tick() -> None:
-        now = node.get_clock().now().nanoseconds
-        if not state["go"]:
-            if now > t_wait_end:
-                state["end_ns"] = state["last_ns"] = now
-                state["timed_out"] = True
-            return
-        if state["start_ns"] is None:
-            state["start_ns"] = now
-            print(f"fuzz_pub start {now}", flush=True)
-        elif now - state["start_ns"] >= args.duration * 1e9:
-            if state["end_ns"] is None:
-                state["end_ns"] = state["last_ns"]
-            return
+    def publish_tick(now: int) -> None:
         for topic in fz.topics:
             pubs[topic].publish(fz.message(topic, now)[1])
         state["last_ns"] = node.get_clock().now().nanoseconds
         state["ticks"] += 1
 
-    node.create_timer(period_ns * 1e-9, tick)
+    # ticks on an absolute schedule (start + k * period): a tick the host delayed is made up
+    # at once, so the run sends rate * duration ticks per topic even on a loaded machine
+    next_ns = 0
     try:
         while rclpy.ok() and state["end_ns"] is None:
-            rclpy.spin_once(node, timeout_sec=0.1)
+            now = node.get_clock().now().nanoseconds
+            if not state["go"]:
+                if now > t_wait_end:
+                    state["end_ns"] = state["last_ns"] = now
+                    state["timed_out"] = True
+                    break
+                rclpy.spin_once(node, timeout_sec=0.02)
+                continue
+            if state["start_ns"] is None:
+                state["start_ns"] = next_ns = now
+                print(f"fuzz_pub start {now}", flush=True)
+            if now - state["start_ns"] >= args.duration * 1e9:
+                state["end_ns"] = state["last_ns"]
+                break
+            if now >= next_ns:
+                publish_tick(now)
+                next_ns += period_ns
+                continue
+            rclpy.spin_once(node, timeout_sec=(next_ns - now) * 1e-9)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

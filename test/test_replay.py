@@ -14,7 +14,10 @@ from proc_utils import output, start_process, stop_process, wait_for
 from dfls_ros.bag import BagReader
 from dfls_ros.paths import config_dir
 
-pytestmark = [pytest.mark.timeout(300), pytest.mark.integration, pytest.mark.slow]
+# realtime: the player paces the bag on the wall clock; a controller the host delays misses
+# a period (the recording before it is in sim time)
+pytestmark = [pytest.mark.timeout(300), pytest.mark.integration, pytest.mark.slow,
+              pytest.mark.realtime]
 
 PLAYED = ["/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/fan/thrust",
           "/dfls/engine/actuators", "/dfls/reference"]
