@@ -54,9 +54,9 @@ ROS_FIXTURES = frozenset({"ros_domain", "ros_env"})
 #: one worker running a long module alone; the rest keep their (alphabetical) order
 LONG_MODULES = (
     "test_fuzz_graph.py", "test_models_repro.py", "test_graph_sim_time.py", "test_graph.py",
-    "test_benchmarks_smoke.py", "test_sweep.py", "test_replay.py", "test_sim_recording.py",
-    "test_analysis.py", "test_sim.py", "test_bench_device_driver.py", "test_bag_live.py",
-    "test_models_learn.py",
+    "test_benchmarks_smoke.py", "test_link_proxy.py", "test_conformance.py", "test_sweep.py",
+    "test_replay.py", "test_sim_recording.py", "test_bench_device_driver.py", "test_analysis.py",
+    "test_sim.py", "test_bag_live.py", "test_models_learn.py",
 )
 
 

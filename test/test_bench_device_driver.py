@@ -195,6 +195,7 @@ def test_device_bad_arguments_exit_2(tmp_path: Path):
             assert "needs loopback" in output(proc)[1]
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(60)
 @pytest.mark.integration
 def test_device_arming_gate_estop_watchdog_over_udp(sup_config: Path, link_key: Path):
@@ -275,6 +276,7 @@ def test_device_arming_gate_estop_watchdog_over_udp(sup_config: Path, link_key: 
     assert "stopped" in output(proc)[1]
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(60)
 @pytest.mark.integration
 def test_device_fuzz_never_yields_a_command(sup_config: Path, link_key: Path):
@@ -513,6 +515,7 @@ def test_driver_bad_parameters_exit_2(ros_env: dict[str, str], tmp_path: Path):
             assert text in output(proc)[1], output(proc)
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(90)
 def test_driver_lifecycle_transitions(ros_env, probe, sup_config, link_key):
     from lifecycle_msgs.msg import State, Transition
@@ -585,6 +588,7 @@ def _can_bind(s: socket.socket, port: int) -> bool:
         return False
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(90)
 def test_driver_arming_gate_and_estop_latch(ros_env, probe, sup_config, link_key):
     local = free_udp_port()
@@ -692,6 +696,7 @@ class Proxy:
         self.b.close()
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(90)
 def test_link_loss_puts_device_in_safe_state_within_watchdog(ros_env, probe, sup_config,
                                                             link_key):

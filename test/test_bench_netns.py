@@ -134,6 +134,7 @@ lambda:
 """
 
 
+@pytest.mark.realtime
 @pytest.mark.timeout(150)
 @pytest.mark.integration
 def test_two_namespaces_over_dds_link_cut_and_restore(netns: Netns, ros_env, tmp_path):
