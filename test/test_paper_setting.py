@@ -160,7 +160,7 @@ def test_time_limit_from_the_period_budget_and_its_counter(shipped, parts):
     assert ctl.qp.solves == 10 and ctl.qp.time_limit_hits == 10
     assert r.metrics["fallbacks"] == 10
     assert np.all(np.isfinite(r.inputs))
-    # the default budget: no hit (solves take ~0.1 ms of the 50 ms)
+    # the default budget: no hit (solves take ~0.1 ms of the 100 ms)
     ctl = make_controller("ampc", shipped, **parts)
     run_closed_loop("takeoff_preparation", seed=0, duration=1.0, ampc_config=shipped,
                     controller_obj=ctl)
