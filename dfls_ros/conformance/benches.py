@@ -8,7 +8,10 @@ so its link settings (ports, keys) stay the launcher's.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from dfls_ros import launch
 from dfls_ros.paths import config_dir
@@ -27,14 +30,18 @@ def start_bench(kind: str, env: dict[str, str], run_dir: Path, seed: int = 0
     logs, pdir = run_dir / "logs", run_dir / "params"
     logs.mkdir(parents=True, exist_ok=True)
     pdir.mkdir(parents=True, exist_ok=True)
-    if kind == "device":
-        return launch._start_device(args, env, run_dir, "", pdir, (5.0, 0.0011))
-    overrides = {
-        "engine_sim": {"use_sim_time": False, "lockstep": False, "seed": seed},
-        "fan_sim": {"use_sim_time": False, "lockstep": False, "seed": seed + 1000},
-    }
-    children = []
+    children: list[launch.Child] = []
     try:
+        if kind == "device":
+            # _start_device starts bench_device, then bench_driver, and returns both only at
+            # the end: each child is recorded as it starts, so a Ctrl-C (or an error) between
+            # the two does not leave bench_device running
+            with _recording(children):
+                return launch._start_device(args, env, run_dir, "", pdir, (5.0, 0.0011))
+        overrides = {
+            "engine_sim": {"use_sim_time": False, "lockstep": False, "seed": seed},
+            "fan_sim": {"use_sim_time": False, "lockstep": False, "seed": seed + 1000},
+        }
         for name in launch.BENCH_NODES:
             files = [config_dir() / f"{name}.yaml",
                      launch._write_params(pdir / f"{name}.yaml", name, overrides[name])]
@@ -44,6 +51,24 @@ def start_bench(kind: str, env: dict[str, str], run_dir: Path, seed: int = 0
         stop_bench(children)
         raise
     return children
+
+
+@contextmanager
+def _recording(into: list[launch.Child]) -> Iterator[None]:
+    """While active, every :func:`dfls_ros.launch.start_child` call (looked up in the launch
+    module by ``_start_device``) appends its child to ``into``."""
+    original = launch.start_child
+
+    def start_child(*a: Any, **kw: Any) -> launch.Child:
+        child = original(*a, **kw)
+        into.append(child)
+        return child
+
+    launch.start_child = start_child
+    try:
+        yield
+    finally:
+        launch.start_child = original
 
 
 def stop_bench(children: list[launch.Child]) -> list[int | None]:
