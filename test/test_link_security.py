@@ -104,9 +104,12 @@ def test_handshake_both_nonces_and_replayed_handshake_frames():
     assert dev.session is None  # not before the host proved it holds the session key
     dev.decoder.feed_datagram(conf)
     sid = dev.session.sid
-    # the same HELLO replayed: answered (a new pending session), the running one untouched
-    (again,) = dev.decoder.feed_datagram(hello_bytes)
-    ch2 = dev.answer_hello(again.payload)
+    # the same HELLO replayed: refused (its nonce was answered before), the running session
+    # and the pending handshakes untouched
+    assert dev.decoder.feed_datagram(hello_bytes) == [] and dev.decoder.stats.replayed == 1
+    assert dev.session.sid == sid and not dev.pending
+    # a second answer to the same HELLO (what a device that forgot the nonce would send)
+    ch2 = dev.answer_hello(hello.payload)
     assert dev.session.sid == sid
     # a different device nonce: a different session id and keys, so nothing carries over
     assert ch2 != ch_bytes
@@ -353,7 +356,7 @@ def test_device_acts_only_on_authentic_fresh_frames():
 
 @pytest.mark.parametrize("insecure", [False, True])
 def test_unkeyed_device_monitor_only_unless_insecure_loopback(insecure):
-    link, host = pair(dev_ring=None, host_ring=KeyRing.insecure(), insecure=insecure)
+    _, host = pair(host_ring=KeyRing.insecure())
     link = DeviceEndpoint(None, insecure_loopback=insecure, nonce=_nonces(3))
     dev, sent = _device(link)
     dev.handle_datagram(host.hello(), HOST, 0.0)
@@ -374,3 +377,81 @@ def test_unkeyed_device_monitor_only_unless_insecure_loopback(insecure):
         assert dev.sup.state == DeviceState.DISARMED
         assert dev.counters["unauthenticated_commands"] == 2
         assert dev.tick(0.05).throttle == pytest.approx(0.05)  # telemetry still flows
+
+
+# ---------------------------------------------------------------------------- review fixes
+def test_replayed_hellos_do_not_evict_the_live_handshake():
+    """An attacker replays old HELLOs (answered before) during a switch-over: refused as
+    replayed, so the host's pending handshake survives and its CONFIRM switches the device."""
+    dev, host = pair()
+    captured = []
+    for _ in range(4):  # HELLOs the device answered (their CHALLENGEs lost)
+        captured.append(host.hello())
+        (h,) = dev.decoder.feed_datagram(captured[-1])
+        dev.answer_hello(h.payload)
+    handshake(dev, host)
+    s1 = dev.session.sid
+    (h2,) = dev.decoder.feed_datagram(host.hello())  # switch-over: a new handshake
+    (c2,) = host.decoder.feed_datagram(dev.answer_hello(h2.payload))
+    confirm = host.accept_challenge(c2.payload)
+    for old in captured:  # replayed while the CONFIRM is in flight
+        assert dev.decoder.feed_datagram(old) == []
+    assert dev.decoder.stats.replayed == 4 and dev.session.sid == s1
+    assert len(dev.decoder.feed_datagram(confirm)) == 1
+    assert dev.session.sid == host.session.sid != s1
+    (arm,) = dev.decoder.feed_datagram(host.encode(FT.ARM)[1])  # commands reach the device
+    assert arm.type == FT.ARM
+
+
+def test_previous_session_ends_after_the_switch_over_time_and_is_not_liveness():
+    clk = Clock()
+    dev = DeviceEndpoint(KeyRing({1: K1}, 1), clock_ns=clk, nonce=_nonces(5))
+    host = HostEndpoint(KeyRing({1: K1}, 1), clock_ns=clk, nonce=_nonces(6), switch_over_s=0.5)
+    handshake(dev, host)
+
+    def tel() -> bytes:
+        return dev.encode(FT.TELEMETRY, p.Telemetry(1, 2, 1, 3, 4, 0.05, 0.001, 0))[1]
+
+    assert len(host.decoder.feed_datagram(tel())) == 1
+    alive = host.last_current_ns
+    assert alive is not None
+    (h2,) = dev.decoder.feed_datagram(host.hello())
+    (c2,) = host.decoder.feed_datagram(dev.answer_hello(h2.payload))
+    host.accept_challenge(c2.payload)  # its CONFIRM is lost: the device stays in S1
+    assert len(host.decoder.feed_datagram(tel())) == 1  # previous session, within 0.5 s
+    assert host.last_current_ns == alive  # ... but it does not keep the link alive
+    clk.t += 600_000_000
+    assert host.decoder.feed_datagram(tel()) == [] and host.previous is None
+    assert host.decoder.stats.old_session == 1
+
+
+def test_keyed_device_refuses_insecure_loopback_and_the_public_key(tmp_path, capsys):
+    from dfls_ros.drivers import bench_device
+
+    with pytest.raises(ValueError, match="exclude each other"):
+        DeviceEndpoint(KeyRing({1: K1}, 1), insecure_loopback=True)
+    dev, _ = pair()
+    dev.insecure_loopback = True  # even so, a keyed device never takes the public key
+    _, insecure = pair(host_ring=KeyRing.insecure())
+    assert dev.decoder.feed_datagram(insecure.hello()) == []
+    assert dev.decoder.stats.unknown_key == 1 and not dev.pending
+    key = write_key_file(tmp_path / "k")
+    rc = bench_device.main(["--port", "0", "--key-file", str(key), "--insecure-loopback",
+                            "--duration", "0.01"])
+    assert rc == 2 and "exclude each other" in capsys.readouterr().err
+
+
+def test_key_file_opened_once_no_symlink_no_foreign_owner(tmp_path: Path):
+    real = write_key_file(tmp_path / "real.key", {1: K1})
+    link = tmp_path / "link.key"
+    link.symlink_to(real)
+    with pytest.raises(KeyFileError, match="symbolic link"):
+        KeyRing.load(link)
+    fifo = tmp_path / "fifo.key"
+    os.mkfifo(fifo, 0o600)
+    with pytest.raises(KeyFileError, match="not a regular file"):
+        KeyRing.load(fifo)  # and does not block on open
+    if os.geteuid() == 0:  # root can give the file away: another user's key file is refused
+        os.chown(real, 65534, 65534)
+        with pytest.raises(KeyFileError, match="owned by uid 65534"):
+            KeyRing.load(real)

@@ -296,7 +296,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
                          "key itself never goes on a command line); re-read when it changes")
     ap.add_argument("--insecure-loopback", action="store_true",
                     help="without a key: accept set-points from unauthenticated sessions "
-                         "(only with loopback --bind, --peer and --accept-from)")
+                         "(only with loopback --bind, --peer and --accept-from; not with "
+                         "--key-file)")
     ap.add_argument("--rate", type=float, default=20.0,
                     help="plant step and telemetry rate, Hz (default 20, the contract's rate)")
     ap.add_argument("--plant-params", default=None,
@@ -342,6 +343,9 @@ def main(argv: list[str] | None = None) -> int:
             accept_from = None
         else:
             socket.inet_aton(accept_from)
+        if args.insecure_loopback and args.key_file:
+            raise ValueError("--insecure-loopback and --key-file exclude each other (a keyed "
+                             "device never accepts the public key): give one of them")
         if args.insecure_loopback:
             for what, host in (("--bind", args.bind), ("--peer", peer[0]),
                                ("--accept-from", accept_from)):

@@ -139,7 +139,10 @@ class DriverParams:
     insecure_loopback: bool = False  # no key: still arm / forward (loopback addresses only)
     handshake_interval: float = 1.0  # s: new handshake after this long without a valid frame
 
-    def validate(self) -> DriverParams:
+    def validate(self, key: KeyRing | KeyFileError | None = None) -> DriverParams:
+        """Check every value (ValueError naming all bad ones). ``key``: the result of loading
+        ``key_file`` already (the ring or its error), so that the file is read once; None:
+        load it here."""
         errors = []
         for name in ("device_host", "local_host"):
             try:
@@ -158,10 +161,13 @@ class DriverParams:
         if not 0 <= self.request_retries <= 10:
             errors.append(f"request_retries must be 0..10, got {self.request_retries}")
         if self.key_file:
-            try:
-                KeyRing.load(self.key_file)
-            except KeyFileError as exc:
-                errors.append(str(exc))
+            if key is None:
+                try:
+                    KeyRing.load(self.key_file)
+                except KeyFileError as exc:
+                    errors.append(str(exc))
+            elif isinstance(key, KeyFileError):
+                errors.append(str(key))
         if self.insecure_loopback and not (self.device_host.startswith("127.")
                                            and self.local_host.startswith("127.")):
             errors.append("insecure_loopback needs loopback device_host and local_host, got "
@@ -197,18 +203,20 @@ class DeviceLink:
     def __init__(self, params: DriverParams,
                  on_telemetry: Callable[[proto.Frame], None],
                  on_diag: Callable[[proto.Frame], None],
-                 ring: KeyRing | None = None) -> None:
+                 ring: KeyRing | None = None,
+                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         self.params = params
+        self.clock_ns = clock_ns  # the steady clock (injected in tests)
         self.device = (params.device_host, params.device_port)
         self._on_telemetry = on_telemetry
         self._on_diag = on_diag
-        self.endpoint = HostEndpoint(ring if ring is not None else KeyRing.insecure())
+        self.endpoint = HostEndpoint(ring if ring is not None else KeyRing.insecure(),
+                                     clock_ns=clock_ns, switch_over_s=params.handshake_interval)
         self.decoder = self.endpoint.decoder
         self.lock = threading.Lock()
         self._acks: dict[tuple[int, int], proto.Ack] = {}
         self._ack_cv = threading.Condition(self.lock)
         self.counters = {"foreign_datagrams": 0, "tx_errors": 0, "rx_datagrams": 0}
-        self._last_valid = -math.inf  # monotonic time of the last verified frame
         self._last_hello = -math.inf
         self.last_latency_s = math.nan  # one-way, meaningful only on one host
         self.max_latency_s = 0.0
@@ -263,13 +271,16 @@ class DeviceLink:
 
     def maintain(self, now: float | None = None) -> None:
         """Key reload and handshakes (called periodically): a HELLO when there is no session,
-        when nothing valid arrived for ``handshake_interval`` or when the active key changed;
-        at most one per ``handshake_interval``."""
-        now = time.monotonic() if now is None else now
+        when no valid frame of the current session arrived for ``handshake_interval`` (frames
+        of the previous one do not count: a new session the device never took up is
+        replaced) or when the active key changed; at most one per ``handshake_interval``."""
+        now = self.clock_ns() * 1e-9 if now is None else now
         ivl = self.params.handshake_interval
         with self.lock:
             self.endpoint.reload_keys()
-            due = (self.endpoint.needs_new_session() or now - self._last_valid > ivl)
+            last = self.endpoint.last_current_ns
+            alive = last is not None and now - last * 1e-9 <= ivl
+            due = self.endpoint.needs_new_session() or not alive
             if not due or now - self._last_hello < ivl:
                 return
             self._last_hello = now
@@ -277,9 +288,12 @@ class DeviceLink:
         self._sendto(data)
 
     def request(self, ftype: FrameType) -> proto.Ack | None:
-        """Send a request frame, wait for its ACK (retrying); None if the device is silent."""
+        """Send a request frame, wait for its ACK (retrying); None if the device is silent, and
+        at once if there is no session (nothing can be sent)."""
         for _ in range(1 + self.params.request_retries):
             key = self.send(ftype)
+            if key is None:
+                return None
             deadline = time.monotonic() + self.params.request_timeout
             with self._ack_cv:
                 while key not in self._acks:
@@ -317,13 +331,11 @@ class DeviceLink:
             with self.lock:
                 self.counters["foreign_datagrams"] += 1
             return
-        now_ns = time.monotonic_ns()
+        now_ns = self.clock_ns()
         confirm = None
         with self.lock:
             self.counters["rx_datagrams"] += 1
             frames = self.decoder.feed_datagram(data)
-            if frames:
-                self._last_valid = now_ns * 1e-9
             for f in frames:
                 if f.type == FrameType.CHALLENGE:
                     confirm = self.endpoint.accept_challenge(f.payload)
@@ -362,10 +374,11 @@ class BenchDriver(LifecycleNode):
         self.params = _coerce_params({n: self.get_parameter(n).value for n in PARAM_NAMES})
         # the key file is read here; a missing, open (group/world) or malformed one leaves no
         # key (nothing moves) and is a parameter error in validate() (exit 2 from main)
+        self.key_error: KeyFileError | None = None
         try:
             self.ring = KeyRing.load(self.params.key_file) if self.params.key_file else None
-        except KeyFileError:
-            self.ring = None
+        except KeyFileError as exc:
+            self.ring, self.key_error = None, exc
         self.may_move = self.ring is not None or (self.params.insecure_loopback
                                                   and not self.params.key_file)
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -383,8 +396,9 @@ class BenchDriver(LifecycleNode):
             "telemetry_frames": 0, "telemetry_timeouts": 0, "telemetry_invalid": 0,
             "commands_forwarded": 0, "commands_rejected": 0, "commands_while_inactive": 0,
             "estop_requests": 0, "requests_unanswered": 0, "commands_unauthenticated": 0,
-            "commands_no_session": 0,
+            "commands_no_session": 0, "estop_not_delivered": 0,
         }
+        self._estop_undelivered = False  # an e-stop found no session (cleared by an ESTOP ACK)
         self._last_tel_steady: float | None = None
         self._tel_lost = True
         self._last_status = 0
@@ -496,7 +510,7 @@ class BenchDriver(LifecycleNode):
             self.get_logger().warning(f"{why}: device did not acknowledge DISARM")
         else:
             self.get_logger().info(f"{why}: device disarmed "
-                                   f"(state {DeviceState(ack.state).name})")
+                                   f"(state {_code_name(DeviceState, ack.state)})")
 
     # ------------------------------------------------------------------ link callbacks
     def _on_telemetry(self, frame: proto.Frame) -> None:
@@ -553,14 +567,18 @@ class BenchDriver(LifecycleNode):
         self.stats["estop_requests"] += 1
         self.get_logger().warning(f"e-stop requested on {TOPIC_ESTOP}")
         link = self._link
-        if link is None:
+        if link is None or link.send(FrameType.ESTOP) is None:  # immediately, then confirmed
+            self._estop_not_delivered(f"{TOPIC_ESTOP}: " + (
+                "driver not configured" if link is None else "no session with the device"))
             return
-        link.send(FrameType.ESTOP)  # immediately, then confirmed in the background
 
         def confirm() -> None:
-            if link.request(FrameType.ESTOP) is None:
+            ack = link.request(FrameType.ESTOP)
+            if ack is None:
                 self.stats["requests_unanswered"] += 1
                 self.get_logger().error("device did not acknowledge ESTOP")
+            else:
+                self._estop_undelivered = False
 
         threading.Thread(target=confirm, name="estop_confirm", daemon=True).start()
 
@@ -584,6 +602,8 @@ class BenchDriver(LifecycleNode):
             if link.session_id is None:
                 response.success, response.message = False, (
                     f"{ftype.name}: no session with the device (handshake unanswered)")
+                if ftype == FrameType.ESTOP:
+                    self._estop_not_delivered(f"~/estop: {response.message}")
                 return response
             if ftype == FrameType.ESTOP:
                 self.stats["estop_requests"] += 1
@@ -595,9 +615,11 @@ class BenchDriver(LifecycleNode):
             else:
                 response.success = bool(ack.accepted)
                 response.message = (f"{ftype.name} {'accepted' if ack.accepted else 'refused'}"
-                                    f"; state {DeviceState(ack.state).name}")
+                                    f"; state {_code_name(DeviceState, ack.state)}")
                 if not ack.accepted:
-                    response.message += f"; reason {TripReason(ack.reason).name}"
+                    response.message += f"; reason {_code_name(TripReason, ack.reason)}"
+                if ftype == FrameType.ESTOP:
+                    self._estop_undelivered = False
             # (rclpy loggers need one severity per call site)
             if response.success:
                 self.get_logger().info(f"~/{ftype.name.lower()}: {response.message}")
@@ -606,6 +628,13 @@ class BenchDriver(LifecycleNode):
             return response
 
         return handler
+
+    def _estop_not_delivered(self, why: str) -> None:
+        """An e-stop that could not be sent: counted, logged, the link status ERROR until an
+        e-stop is acknowledged."""
+        self.stats["estop_not_delivered"] += 1
+        self._estop_undelivered = True
+        self.get_logger().error(f"e-stop NOT delivered to the bench: {why}")
 
     # ------------------------------------------------------------------ watchdog, diagnostics
     def _watchdog(self) -> None:
@@ -640,6 +669,8 @@ class BenchDriver(LifecycleNode):
         dev_state = _state_from_status(status)
         if link is None:
             st.level, st.message = DiagnosticStatus.STALE, "not configured"
+        elif self._estop_undelivered:
+            st.level, st.message = DiagnosticStatus.ERROR, "e-stop not delivered (no session)"
         elif link.session_id is None:
             st.level, st.message = DiagnosticStatus.ERROR, "no session with the device"
         elif lost:
@@ -709,6 +740,13 @@ def _state_from_status(status: int) -> DeviceState:
     return DeviceState.DISARMED
 
 
+def _code_name(enum: type[DeviceState] | type[TripReason], code: int) -> str:
+    """The name of a device state / trip reason code, ``unknown(<n>)`` for a code this driver
+    does not know (a newer device): never an exception in a service callback."""
+    member = enum._value2member_map_.get(code)
+    return member.name if member is not None else f"unknown({code})"
+
+
 def _status_names(status: int) -> str:
     return "|".join(f.name for f in Status if status & f) or "0"
 
@@ -730,7 +768,7 @@ def main(args: list[str] | None = None) -> int:
     try:
         try:
             node = BenchDriver()
-            node.params.validate()
+            node.params.validate(node.key_error or node.ring)
             unknown = node.unknown_parameter_overrides()
             if unknown:
                 raise ValueError(f"unknown parameter(s) for {NODE_NAME}: {', '.join(unknown)}"

@@ -29,6 +29,7 @@ from dfls_ros.drivers.link_auth import (
     INSECURE_KEY,
     INSECURE_KEY_ID,
     MAX_PENDING,
+    MAX_SEEN_HELLOS,
     MAX_SEQ,
     NONCE_SIZE,
     KeyFileError,
@@ -140,6 +141,19 @@ class _Endpoint:
                       body: bytes) -> str | tuple[int, bool]:
         raise NotImplementedError
 
+    def _check_handshake_frame(self, direction: str, sid: int, signed: bytes, tag: bytes,
+                               body: bytes) -> str | None:
+        """A HELLO (``h2d``) or CHALLENGE (``d2h``): session 0, a known key id (the body's
+        first byte), a valid handshake tag. The rejection class, or None if it verifies."""
+        if sid != 0:
+            return "bad_handshake"
+        hk = self._hs_key(body[0], direction)
+        if hk is None:
+            return "unknown_key"
+        if not tags_equal(compute_tag(hk, signed), tag):
+            return "bad_tag"
+        return None
+
     def stats(self) -> dict[str, int]:
         """Decoder counters (framing and rejection classes) and the session counters."""
         out = self.decoder.stats.as_dict()
@@ -152,22 +166,31 @@ class DeviceEndpoint(_Endpoint):
 
     ``ring`` None: no key file. Then only the public insecure key (id 0) opens sessions, and
     they are trusted only with ``insecure_loopback`` (else monitor only: telemetry flows,
-    set-points, ARM and CLEAR are refused). With a key file, key id 0 is refused unless
-    ``insecure_loopback`` (loopback only; the caller checks the addresses).
+    set-points, ARM and CLEAR are refused; the caller checks the addresses are loopback).
+    With a key file, key id 0 is always refused, and ``insecure_loopback`` is an error
+    (ValueError): the public key must never open a session on a keyed device.
+
+    A HELLO repeating a host nonce seen before (the last :data:`MAX_SEEN_HELLOS`) is refused
+    as ``replayed``: replayed HELLOs never push the host's live handshake out of the
+    :data:`MAX_PENDING` pending ones.
     """
 
     def __init__(self, ring: KeyRing | None, insecure_loopback: bool = False,
                  clock_ns: Callable[[], int] = time.monotonic_ns,
                  nonce: Callable[[int], bytes] = secrets.token_bytes) -> None:
         self.keyed = ring is not None
+        if self.keyed and insecure_loopback:
+            raise ValueError("insecure_loopback and a key file exclude each other: a keyed "
+                             "device never accepts the public key")
         self.insecure_loopback = bool(insecure_loopback)
         super().__init__(ring if ring is not None else KeyRing.insecure(), HOST_TO_DEVICE,
                          clock_ns, nonce)
         self.pending: OrderedDict[int, Session] = OrderedDict()
+        self._seen_hellos: OrderedDict[bytes, None] = OrderedDict()
 
     def _key(self, key_id: int) -> bytes | None:
         if key_id == INSECURE_KEY_ID:
-            return INSECURE_KEY if (not self.keyed or self.insecure_loopback) else None
+            return None if self.keyed else INSECURE_KEY
         return self.ring.keys.get(key_id) if self.keyed else None
 
     def _keys_changed(self) -> None:
@@ -182,13 +205,17 @@ class DeviceEndpoint(_Endpoint):
 
     def _verify_frame(self, ftype, sid, seq, signed, tag, body):
         if ftype == FrameType.HELLO:
-            if sid != 0:
-                return "bad_handshake"
-            hk = self._hs_key(body[0], "h2d")
-            if hk is None:
-                return "unknown_key"
-            if not tags_equal(compute_tag(hk, signed), tag):
-                return "bad_tag"
+            bad = self._check_handshake_frame("h2d", sid, signed, tag, body)
+            if bad is not None:
+                return bad
+            hello = proto.Hello.unpack(bytes(body))
+            seen = bytes([hello.key_id]) + hello.nonce_h
+            if seen in self._seen_hellos:
+                self._seen_hellos.move_to_end(seen)
+                return "replayed"  # authentic, but answered before
+            self._seen_hellos[seen] = None
+            while len(self._seen_hellos) > MAX_SEEN_HELLOS:
+                self._seen_hellos.popitem(last=False)
             return 0, False
         if sid == 0:
             return "no_session"
@@ -211,7 +238,7 @@ class DeviceEndpoint(_Endpoint):
             return None
         nonce_d = self.nonce(NONCE_SIZE)
         keys = derive_session(key, hello.key_id, hello.nonce_h, nonce_d)
-        trusted = hello.key_id != INSECURE_KEY_ID or self.insecure_loopback
+        trusted = hello.key_id != INSECURE_KEY_ID or (self.insecure_loopback and not self.keyed)
         self.pending[keys.sid] = Session(keys, trusted, tx_key=keys.d2h, rx_key=keys.h2d)
         while len(self.pending) > MAX_PENDING:
             self.pending.popitem(last=False)
@@ -225,13 +252,20 @@ class HostEndpoint(_Endpoint):
     """The host side: opens sessions (HELLO), finishes them on the CHALLENGE (CONFIRM).
 
     During a switch-over (a new handshake while a session runs, e.g. after a key rotation)
-    frames of the previous session are still accepted until the first frame of the new one.
+    frames of the previous session are still accepted until the first frame of the new one,
+    for at most ``switch_over_s`` (then they are ``old_session``). ``last_current_ns``: time
+    of the last verified frame of the *current* session, what tells that the link is alive
+    (frames of the previous session do not).
     """
 
     def __init__(self, ring: KeyRing, clock_ns: Callable[[], int] = time.monotonic_ns,
-                 nonce: Callable[[int], bytes] = secrets.token_bytes) -> None:
+                 nonce: Callable[[int], bytes] = secrets.token_bytes,
+                 switch_over_s: float = 1.0) -> None:
         super().__init__(ring, DEVICE_TO_HOST, clock_ns, nonce)
         self.previous: Session | None = None
+        self.previous_until_ns = 0
+        self.switch_over_ns = int(switch_over_s * 1e9)
+        self.last_current_ns: int | None = None
         self._hello: proto.Hello | None = None
 
     @property
@@ -257,13 +291,9 @@ class HostEndpoint(_Endpoint):
 
     def _verify_frame(self, ftype, sid, seq, signed, tag, body):
         if ftype == FrameType.CHALLENGE:
-            if sid != 0:
-                return "bad_handshake"
-            hk = self._hs_key(body[0], "d2h")
-            if hk is None:
-                return "unknown_key"
-            if not tags_equal(compute_tag(hk, signed), tag):
-                return "bad_tag"
+            bad = self._check_handshake_frame("d2h", sid, signed, tag, body)
+            if bad is not None:
+                return bad
             ch = proto.Challenge.unpack(body)
             if self._hello is None or ch.key_id != self._hello.key_id or \
                     ch.nonce_h != self._hello.nonce_h:
@@ -271,6 +301,9 @@ class HostEndpoint(_Endpoint):
             return 0, False
         if sid == 0:
             return "no_session"
+        now = self.clock_ns()
+        if self.previous is not None and now > self.previous_until_ns:
+            self.previous = None  # the switch-over took too long: the old session is over
         cur, prev = self.session, self.previous
         if cur is not None and cur.sid == sid:
             sess = cur
@@ -281,6 +314,7 @@ class HostEndpoint(_Endpoint):
         verdict = self._check_session_frame(sess, seq, signed, tag)
         if not isinstance(verdict, str) and sess is cur:
             self.previous = None  # the device has switched: the switch-over is over
+            self.last_current_ns = now
         return verdict
 
     def accept_challenge(self, ch: proto.Challenge) -> bytes | None:
@@ -293,6 +327,7 @@ class HostEndpoint(_Endpoint):
         self._hello = None
         if self.session is not None:
             self.previous = self.session
+            self.previous_until_ns = self.clock_ns() + self.switch_over_ns
         self.session = Session(keys, True, tx_key=keys.h2d, rx_key=keys.d2h)
         self.counters["sessions"] += 1
         out = self.encode(FrameType.CONFIRM)

@@ -24,6 +24,7 @@ must implement: docs/bench_protocol.md ("Authentication and replay protection").
 
 from __future__ import annotations
 
+import errno
 import hmac
 import os
 import secrets
@@ -40,6 +41,10 @@ INSECURE_KEY_ID = 0
 INSECURE_KEY = b"dfls bench link: insecure loopback, public key, no authentication"
 WINDOW = 64  # replay window, frames
 MAX_PENDING = 4  # handshakes the device keeps open at once (a replayed HELLO flood is bounded)
+#: host nonces the device remembers: a HELLO repeating one is refused (``replayed``), so replayed
+#: HELLOs cannot push a live handshake out of the pending ones
+MAX_SEEN_HELLOS = 1024
+MAX_KEY_FILE_BYTES = 1 << 16  # a key file is a few lines
 MAX_SEQ = 0xFFFFFFFF  # the sender refuses to send past this: a new session is needed
 
 _LABEL_HS = {"h2d": b"dfls-link v2 handshake host->device",
@@ -106,20 +111,39 @@ class KeyRing:
     def load(cls, path: str | os.PathLike[str]) -> KeyRing:
         """Read and check a key file; :class:`KeyFileError` with a clear message if bad."""
         path = Path(path)
+        # one open file, checked and read through its descriptor: no stat-then-open race (a
+        # symlink or file swapped in between cannot smuggle in an open or foreign file)
+        flags = os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK
         try:
-            st = path.stat()
+            fd = os.open(path, flags)
         except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise KeyFileError(f"key file {path} is a symbolic link; refusing it (name "
+                                   f"the file itself)") from None
             raise KeyFileError(f"key file {path}: {exc.strerror or exc}") from None
-        if not stat.S_ISREG(st.st_mode):
-            raise KeyFileError(f"key file {path}: not a regular file")
-        if st.st_mode & 0o077:
-            raise KeyFileError(
-                f"key file {path} is accessible by group/others (mode "
-                f"{stat.S_IMODE(st.st_mode):04o}); refusing it: chmod 600 {path}")
         try:
-            text = path.read_text(encoding="ascii")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise KeyFileError(f"key file {path}: cannot read: {exc}") from None
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                raise KeyFileError(f"key file {path}: not a regular file")
+            if st.st_mode & 0o077:
+                raise KeyFileError(
+                    f"key file {path} is accessible by group/others (mode "
+                    f"{stat.S_IMODE(st.st_mode):04o}); refusing it: chmod 600 {path}")
+            if st.st_uid != os.geteuid():
+                raise KeyFileError(f"key file {path} is owned by uid {st.st_uid}, not by this "
+                                   f"user ({os.geteuid()}); refusing it")
+            try:
+                raw_bytes = b""
+                while chunk := os.read(fd, 65536):
+                    raw_bytes += chunk
+                    if len(raw_bytes) > MAX_KEY_FILE_BYTES:
+                        raise KeyFileError(f"key file {path}: larger than "
+                                           f"{MAX_KEY_FILE_BYTES} bytes")
+                text = raw_bytes.decode("ascii")
+            except (OSError, UnicodeDecodeError) as exc:
+                raise KeyFileError(f"key file {path}: cannot read: {exc}") from None
+        finally:
+            os.close(fd)
         keys: dict[int, bytes] = {}
         order: list[int] = []
         for n, raw in enumerate(text.splitlines(), 1):
