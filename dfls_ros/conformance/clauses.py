@@ -74,6 +74,9 @@ CLAUSES: dict[str, Clause] = dict([
        "bench_semantics.command_timeout_s, idle", active=True),
     _c("C5.2", "after the watchdog, the bench resumes as declared",
        "bench_semantics.resume_after_timeout", active=True),
+    _c("C5.3", "NaN/inf commands do not feed the watchdog: idle within the timeout of the "
+               "last valid command while only NaN/inf arrive",
+       "bench_semantics.nonfinite_commands, command_timeout_s", active=True),
     _c("C6.1", "arming: commands ignored until armed; arm accepted",
        "bench_semantics.arming.arm", active=True),
     _c("C6.2", "e-stop service: idle within one period, latched (commands ignored, arm refused)",
@@ -590,6 +593,19 @@ def _active(obs: Observation, bi: BenchInterface, sem: Semantics,
                               f"{off} of {n} samples moved before ~/arm; followed "
                               + (f"{1e3 * d:.0f} ms after ~/arm" if d is not None else "never"),
                               f"idle until ~/arm, then {lim_follow}", d))
+    # C5.3 NaN/inf do not feed the watchdog
+    p = phases.get("nonfinite_only")
+    if p is not None:
+        if not wd_ok:
+            out.append(_blocked("C5.3", fb, "C5.1", lim_wd))
+        else:
+            d = reached(t, u, p, tol, idle)
+            ok = d is not None and d <= wd_lim
+            out.append(Result("C5.3", fb, "pass" if ok else "fail",
+                              f"idle after {1e3 * d:.0f} ms" if d is not None else
+                              f"not idle {p.t1 - p.t0:.2f} s after the last valid command "
+                              "(NaN/inf fed the watchdog?)", lim_wd.replace("command", "valid "
+                                                                            "command"), d))
     # C6 arming and e-stop
     out += _arming(obs, t, u, phases, idle, follow_lim, follow, fb, tol)
     # C7 smoke

@@ -159,6 +159,14 @@ class Sequencer:
         if arming:
             self.call("rearm", "arm")
             self.hold("rearm", "rearm", base, 0.4 * s, base)
+        self.log("C5.3: only NaN/inf commands (they must not feed the watchdog)")
+        t_last = self.last_cmd if self.last_cmd is not None else time.monotonic()
+        idle_seen.clear()
+        self.hold("nonfinite_only", "nonfinite_wd", nan, wd_lim + 0.5, self.idle,
+                  until=idle_for_a_while).t0 = t_last
+        if arming:
+            self.call("rearm_after_nonfinite", "arm")
+            self.hold("after_nonfinite_only", "hold", base, 0.3 * s, base)
             self.log("C6.2: e-stop service")
             t0 = time.monotonic()
             self.call("estop", "estop")
