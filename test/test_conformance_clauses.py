@@ -59,6 +59,8 @@ class MiniBench:
     follow_unarmed: bool = False
     rearm_needed: bool | None = None  # None: as the contract says (with arming: yes)
     arm_while_estop: bool = False  # ~/arm accepted while e-stopped, and un-latches
+    arm_ok_but_latched: bool = False  # ~/arm answers ok while e-stopped (stays latched)
+    estop_not_latched: bool = False   # e-stop idles once, the next command is followed
     clear_ok: bool = True
     estop_topic: bool = True
     fuel_cap: float = math.inf     # applied fuel never above this
@@ -90,7 +92,8 @@ class MiniBench:
             return
         self.last_valid = t
         self.tripped = False
-        if (self.armed or self.follow_unarmed) and not self.estopped:
+        if (self.armed or self.follow_unarmed) and (not self.estopped
+                                                     or self.estop_not_latched):
             if self.clamp:
                 c = tuple(min(max(x, a), b) for x, a, b in zip(c, lo, hi, strict=True))
             self.u = (c[0], min(c[1], self.fuel_cap))
@@ -100,13 +103,16 @@ class MiniBench:
 
     def call(self, service: str) -> tuple[bool, str]:
         if service == "arm":
+            if self.estopped and self.arm_ok_but_latched:
+                return True, "ok"
             if self.estopped and not self.arm_while_estop:
                 return False, "e-stop latched"
             self.armed, self.estopped = True, False
         elif service == "disarm":
             self.armed, self.u = False, IDLE
         elif service == "estop":
-            self.estopped, self.armed, self.u = True, False, IDLE
+            self.estopped, self.u = True, IDLE
+            self.armed = self.armed and self.estop_not_latched
         elif service == "clear_estop":
             if not self.clear_ok:
                 return False, "refused"
@@ -441,6 +447,9 @@ BENCH_BREAKS = {  # id -> (bench model, the clauses that must fail (on the feedb
     "no_arming_needs_rearm": (MiniBench(arming=False, rearm_needed=True), {"C5.2"}),
     "follows_unarmed": (MiniBench(follow_unarmed=True), {"C6.1", "C5.2"}),  # also after a trip
     "arm_accepted_while_estopped": (MiniBench(arm_while_estop=True), {"C6.2"}),
+    "arm_ok_while_estopped": (MiniBench(arm_ok_but_latched=True), {"C6.2"}),
+    # idle only until the next command: on the topic not even seen at a sample (C6.4)
+    "estop_not_latched": (MiniBench(estop_not_latched=True), {"C6.2", "C6.4"}),
     "clear_estop_refused": (MiniBench(clear_ok=False), {"C6.3"}),
     "ignores_estop_topic": (MiniBench(estop_topic=False), {"C6.4"}),
     "thrust_wrong_sign": (MiniBench(thrust_sign=-1.0), {"C7.1"}),
