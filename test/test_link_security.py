@@ -7,8 +7,11 @@ test_bench_device_driver.py."""
 from __future__ import annotations
 
 import os
+import queue
 import random
+import socket
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -455,3 +458,164 @@ def test_key_file_opened_once_no_symlink_no_foreign_owner(tmp_path: Path):
         os.chown(real, 65534, 65534)
         with pytest.raises(KeyFileError, match="owned by uid 65534"):
             KeyRing.load(real)
+
+
+class ManualClock:
+    def __init__(self) -> None:
+        self.t = 1_000_000_000
+
+    def __call__(self) -> int:
+        return self.t
+
+
+class UdpDevice:
+    """The device end of the link in the test thread: a DeviceEndpoint on a real UDP socket."""
+
+    def __init__(self, ring: KeyRing, clock_ns=None, seed: int = 11) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(5.0)
+        self.port = self.sock.getsockname()[1]
+        kw = {"clock_ns": clock_ns} if clock_ns is not None else {}
+        self.ep = DeviceEndpoint(ring, nonce=_nonces(seed), **kw)
+        self.to: tuple[str, int] | None = None
+
+    def recv(self) -> tuple[bytes, list[p.Frame]]:
+        data, _ = self.sock.recvfrom(65535)
+        return data, self.ep.decoder.feed_datagram(data)
+
+    def handshake(self, deliver_confirm: bool = True) -> None:
+        _, (hello,) = self.recv()
+        assert hello.type == FT.HELLO
+        self.sock.sendto(self.ep.answer_hello(hello.payload), self.to)
+        data, _ = self.sock.recvfrom(65535)  # the CONFIRM (not fed unless delivered)
+        if deliver_confirm:
+            (conf,) = self.ep.decoder.feed_datagram(data)
+            assert conf.type == FT.CONFIRM
+
+    def send(self, ftype: FrameType, payload) -> None:
+        self.sock.sendto(self.ep.encode(ftype, payload)[1], self.to)
+
+    def answer(self, state: int, reason: int, accepted: bool = False) -> FrameType:
+        """Receive one request and ACK it with the given (possibly unknown) codes."""
+        _, (req,) = self.recv()
+        self.send(FT.ACK, p.Ack(req.seq, int(req.type), accepted, reason, state))
+        return req.type
+
+
+TEL = p.Telemetry(1, 2, 1, 3, 4, 0.05, 0.001, 0)
+
+
+def test_driver_link_rehandshakes_when_the_device_never_takes_the_new_session(tmp_path):
+    """The split link: the host switched to S2 but the device stays in S1 (its pending S2 was
+    evicted). S1 telemetry is accepted for the switch-over only and does not count as the link
+    being alive, so the driver re-handshakes and commands reach the device again. Also: a
+    request without a session returns at once (one attempt, no waiting)."""
+    from dfls_ros.drivers.bench_driver import DeviceLink, DriverParams
+
+    clk = ManualClock()
+    dev = UdpDevice(KeyRing({1: K1, 2: K2}, 1), clk)
+    hkey = write_key_file(tmp_path / "host.key", {1: K1})
+    tels: queue.Queue = queue.Queue()
+    params = DriverParams(device_port=dev.port, local_port=0, handshake_interval=1.0,
+                          request_timeout=0.3, request_retries=2)
+    link = DeviceLink(params, tels.put, lambda f: None, KeyRing.load(hkey), clock_ns=clk)
+    dev.to = ("127.0.0.1", link.local_port)
+    try:
+        assert link.request(FT.ARM) is None  # no session yet
+        assert link.endpoint.counters["tx_no_session"] == 1  # not 1 + retries attempts
+        link.maintain()
+        dev.handshake()
+        s1 = dev.ep.session.sid
+        dev.send(FT.TELEMETRY, TEL)
+        assert tels.get(timeout=5).session == s1
+        write_key_file(hkey, {2: K2, 1: K1})  # rotation: the switch-over handshake
+        clk.t += 1_100_000_000
+        link.maintain()
+        dev.handshake(deliver_confirm=False)
+        dev.ep.pending.clear()  # what replayed HELLOs did to the device before the fix
+        clk.t += 500_000_000
+        dev.send(FT.TELEMETRY, TEL)  # S1, still accepted during the switch-over
+        assert tels.get(timeout=5).session == s1
+        clk.t += 600_000_000
+        link.maintain()  # nothing of S2 for a handshake interval: a new handshake
+        dev.handshake()
+        assert dev.ep.session.sid == link.session_id != s1
+        with ThreadPoolExecutor(1) as pool:
+            fut = pool.submit(link.request, FT.ARM)
+            assert dev.answer(int(DeviceState.ARMED), 0, True) == FT.ARM
+            assert fut.result(timeout=10).accepted
+    finally:
+        link.close()
+        dev.sock.close()
+
+
+def test_driver_estop_without_session_and_unknown_ack_codes(tmp_path, ros_domain):
+    """The driver node in-process: an e-stop that cannot be sent is counted and makes the link
+    status ERROR until an e-stop is acknowledged; ACKs with state / reason codes this driver
+    does not know give a clear answer, not an exception in the service callback."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import Bool
+    from std_srvs.srv import Trigger
+
+    from dfls_ros.drivers.bench_driver import BenchDriver
+
+    key = write_key_file(tmp_path / "link.key", {1: K1})
+    dev = UdpDevice(KeyRing({1: K1}, 1))
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = None
+    try:
+        node = BenchDriver(context=ctx, parameter_overrides=[
+            Parameter("device_port", value=dev.port), Parameter("local_port", value=0),
+            Parameter("key_file", value=str(key)), Parameter("request_timeout", value=5.0),
+            Parameter("request_retries", value=0), Parameter("handshake_interval", value=60.0)])
+        assert node.ring is not None and node.key_error is None
+        node.trigger_configure()  # the first HELLO, not answered yet
+        dev.to = ("127.0.0.1", node._link.local_port)
+        node._on_estop_topic(Bool(data=True))
+        estop = node._srv(FT.ESTOP)
+        assert not estop(Trigger.Request(), Trigger.Response()).success
+        assert node.stats["estop_not_delivered"] == 2
+        (st, *_) = node.diagnostics_status()
+        assert st.level == DiagnosticStatus.ERROR and "e-stop not delivered" in st.message
+        assert {kv.key: kv.value for kv in st.values}["estop_not_delivered"] == "2"
+        dev.handshake()
+        (st, *_) = node.diagnostics_status()  # a session now, the e-stop still undelivered
+        assert st.level == DiagnosticStatus.ERROR and "e-stop not delivered" in st.message
+        with ThreadPoolExecutor(1) as pool:
+            fut = pool.submit(node._srv(FT.DISARM), Trigger.Request(), Trigger.Response())
+            assert dev.answer(state=99, reason=77) == FT.DISARM
+            res = fut.result(timeout=10)
+            assert not res.success and "unknown(99)" in res.message and "unknown(77)" in \
+                res.message
+            fut = pool.submit(node._disarm_device, "test")
+            dev.answer(state=99, reason=0, accepted=True)
+            fut.result(timeout=10)  # no exception
+            fut = pool.submit(estop, Trigger.Request(), Trigger.Response())
+            assert dev.answer(int(DeviceState.ESTOP), 0, True) == FT.ESTOP
+            assert fut.result(timeout=10).success
+        (st, *_) = node.diagnostics_status()
+        assert "e-stop not delivered" not in st.message  # acknowledged since
+    finally:
+        if node is not None:
+            node.shutdown_link("test")
+            node.destroy_node()
+        rclpy.shutdown(context=ctx)
+        dev.sock.close()
+
+
+def test_driver_params_take_the_loaded_key_file(tmp_path):
+    """validate() reuses the key file loaded at start-up (read once), or its error."""
+    from dfls_ros.drivers.bench_driver import DriverParams
+
+    key = write_key_file(tmp_path / "link.key", {1: K1})
+    ring = KeyRing.load(key)
+    key.unlink()  # a second read would now fail
+    DriverParams(key_file=str(key)).validate(ring)
+    with pytest.raises(ValueError, match="No such file"):
+        DriverParams(key_file=str(key)).validate()
+    with pytest.raises(ValueError, match="too open"):
+        DriverParams(key_file=str(key)).validate(KeyFileError("too open"))
