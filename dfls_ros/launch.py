@@ -554,7 +554,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         order = {"sim_clock": 0, "ampc_controller": 1, "mcap_recorder": 3}
         for child in sorted(children, key=lambda c: order.get(c.name, 2)):
             stop_child(child)
-        (run_dir / LINK_KEY_FILE).unlink(missing_ok=True)  # --bench device: the run's key
+        remove_link_keys()  # --bench device: the run's key (a private temp directory)
         executor.shutdown()
         monitor.destroy_node()
         rclpy.try_shutdown()
@@ -732,28 +732,54 @@ def _start_device(args, env, run_dir: Path, plant_file: str, pdir: Path, u0) -> 
         except ValueError:
             raise LaunchError(f"--link-proxy must be DRIVER_SIDE:DEVICE_SIDE ports, got "
                               f"{args.link_proxy!r}") from None
-    # the link key: a fresh random key per run in a private 0600 file, named to both sides
-    # (never on a command line, never in the bag; removed at the end of the run)
-    key_file = write_key_file(run_dir / LINK_KEY_FILE)
-    device += ["--port", str(dev_port), "--peer", f"127.0.0.1:{to_driver}",
-               "--key-file", str(key_file)]
-    ports = _write_params(pdir / "bench_driver.yaml", "bench_driver", {
-        "device_host": "127.0.0.1", "device_port": to_device, "local_host": "127.0.0.1",
-        "local_port": drv_port, "key_file": str(key_file)})
-    driver = node_argv("dfls_ros.drivers.bench_driver", [config_dir() / "bench_driver.yaml",
-                                                         ports], args.log_level)
-    return [start_child("bench_device", device, env, run_dir / "logs"),
-            start_child("bench_driver", driver, env, run_dir / "logs")]
+    # the link key: a fresh random key per run in a 0600 file in a private (0700) temporary
+    # directory, named to both sides (never on a command line, never next to the bag; removed
+    # at the end of the run, on an error, and at exit)
+    key_file = make_link_key()
+    try:
+        device += ["--port", str(dev_port), "--peer", f"127.0.0.1:{to_driver}",
+                   "--key-file", str(key_file)]
+        ports = _write_params(pdir / "bench_driver.yaml", "bench_driver", {
+            "device_host": "127.0.0.1", "device_port": to_device, "local_host": "127.0.0.1",
+            "local_port": drv_port, "key_file": str(key_file)})
+        driver = node_argv("dfls_ros.drivers.bench_driver",
+                           [config_dir() / "bench_driver.yaml", ports], args.log_level)
+        return [start_child("bench_device", device, env, run_dir / "logs"),
+                start_child("bench_driver", driver, env, run_dir / "logs")]
+    except BaseException:
+        remove_link_keys()
+        raise
 
 
 LINK_KEY_FILE = "link.key"
+_LINK_KEY_DIRS: list[Path] = []  # the private directories of this process's run keys
 
 
-def write_key_file(path: Path) -> Path:
-    """A fresh random link key in a 0600 file (dfls_ros.drivers.link_auth)."""
+def make_link_key() -> Path:
+    """A fresh random link key: ``link.key`` (0600) in a new private ``tempfile.mkdtemp``
+    directory (0700), removed by :func:`remove_link_keys` (also registered at exit)."""
+    import atexit
+    import tempfile
+
     from dfls_ros.drivers.link_auth import write_key_file as write
 
-    return write(path)
+    d = Path(tempfile.mkdtemp(prefix="dfls-link-"))
+    if not _LINK_KEY_DIRS:
+        atexit.register(remove_link_keys)
+    _LINK_KEY_DIRS.append(d)
+    try:
+        return write(d / LINK_KEY_FILE)
+    except BaseException:
+        remove_link_keys()
+        raise
+
+
+def remove_link_keys() -> None:
+    """Delete every run key directory made by :func:`make_link_key` in this process."""
+    import shutil
+
+    while _LINK_KEY_DIRS:
+        shutil.rmtree(_LINK_KEY_DIRS.pop(), ignore_errors=True)
 
 
 def _udp_ports(*wanted: int) -> list[int]:

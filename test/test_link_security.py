@@ -619,3 +619,24 @@ def test_driver_params_take_the_loaded_key_file(tmp_path):
         DriverParams(key_file=str(key)).validate()
     with pytest.raises(ValueError, match="too open"):
         DriverParams(key_file=str(key)).validate(KeyFileError("too open"))
+
+
+def test_run_link_key_in_a_private_temp_directory(tmp_path, monkeypatch):
+    """dfls-bench --bench device: the run's key is not in the run directory (next to the bag)
+    but in a 0700 temp directory, removed at the end."""
+    import stat
+    import tempfile
+
+    from dfls_ros import launch
+
+    sys_tmp = tmp_path / "tmp"  # the system temp directory, inside tmp_path for the test
+    sys_tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(sys_tmp))
+    key = launch.make_link_key()
+    try:
+        assert key.parent.parent == sys_tmp and key.name == "link.key"
+        assert stat.S_IMODE(key.parent.stat().st_mode) == 0o700
+        assert stat.S_IMODE(key.stat().st_mode) == 0o600 and KeyRing.load(key).authenticated
+    finally:
+        launch.remove_link_keys()
+    assert not key.parent.exists()
