@@ -230,19 +230,7 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> tuple[dict[str,
         probe = BenchProbe(bi, sem, domain)
         seq = Sequencer(probe, bi, sem, args, st, log)
         started = datetime.now(UTC).isoformat(timespec="seconds")
-        t_start = time.monotonic()
-        # every topic published (and data flowing where the type is the declared one: a
-        # driver may advertise its topics before its link to the bench is up), bounded
-        deadline = time.monotonic() + args.discovery_timeout
-        while not probe.ready() and time.monotonic() < deadline:
-            dead = check_alive(children)
-            if dead:
-                raise ConformanceError(f"the launched bench died: {dead}")
-            time.sleep(0.05)
-        if probe.ready():
-            log(f"discovered in {time.monotonic() - t_start:.1f} s")
-        else:
-            log(f"the bench side is incomplete after {args.discovery_timeout:g} s (see C1.x)")
+        _discover(probe, children, args.discovery_timeout, log)
         # a bench that has just started (or a kit whose subscriptions have just matched) may
         # stall at first: what arrives in the warm-up is not judged
         time.sleep(args.warmup)
@@ -284,22 +272,45 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> tuple[dict[str,
         if tmp is not None:
             tmp.cleanup()
     results = evaluate(obs, bi, sem, st)
-    meta = {
+    meta = _meta(args, bi, st, obs, domain, started, probe.callback_errors)
+    return report.document(results, meta), not mandatory_failures(results)
+
+
+def _discover(probe: Any, children: list[Any], timeout: float,
+              log: Callable[[str], None]) -> None:
+    """Wait (bounded) until every topic is published, and data flows where the type is the
+    declared one (a driver may advertise its topics before its link to the bench is up)."""
+    from dfls_ros.conformance.benches import check_alive
+
+    t_start = time.monotonic()
+    while not probe.ready() and time.monotonic() < t_start + timeout:
+        dead = check_alive(children)
+        if dead:
+            raise ConformanceError(f"the launched bench died: {dead}")
+        time.sleep(0.05)
+    if probe.ready():
+        log(f"discovered in {time.monotonic() - t_start:.1f} s")
+    else:
+        log(f"the bench side is incomplete after {timeout:g} s (see C1.x)")
+
+
+def _meta(args: argparse.Namespace, bi: Any, st: Settings, obs: Observation, domain: int,
+          started: str, callback_errors: Any) -> dict[str, Any]:
+    """The report's header: what ran, against which contract, with which settings."""
+    return {
         "bench": (f"dfls-conformance --launch {args.launch}" if args.launch
                   else args.bench_name or "bench side on the domain"),
         "contract": _rel(bi.source), "contract_version": bi.version,
         "mode": obs.mode, "domain_id": domain, "started": started,
-        "duration_s": round(obs.duration_s, 3), "arming_exposed": arming,
+        "duration_s": round(obs.duration_s, 3), "arming_exposed": obs.arming,
         "settings": {"max_throttle": args.max_throttle, "max_fuel": args.max_fuel,
                      "phase_scale": args.phase_scale, "observe_s": args.observe,
                      "warmup_s": args.warmup,
                      "rate_tol": st.rate_tol, "max_gap_s": st.max_gap_s,
                      "age_percentile": st.age_percentile, "tol_throttle": st.tol[0],
                      "tol_fuel": st.tol[1]},
-        "kit_callback_errors": probe.callback_errors,
+        "kit_callback_errors": callback_errors,
     }
-    doc = report.document(results, meta)
-    return doc, not mandatory_failures(results)
 
 
 def _precondition(bi: Any, sem: Semantics, graph: Any) -> str:
