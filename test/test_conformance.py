@@ -13,7 +13,7 @@
 * without ROS: the contract's bench semantics are the benches' own limits, the CLI's help and
   argument errors, strict JSON.
 
-Every kit run is short (--phase-scale 0.7, about 6 s of commands); the reference benches run
+Every kit run is short (--phase-scale 0.7, about 7 s of commands); the reference benches run
 at the same time, as do the broken ones. Rates and watchdogs are wall-clock: ``realtime``.
 """
 
@@ -131,8 +131,10 @@ def test_device_bench_conforms(reference_runs) -> None:
     assert {r["verdict"] for r in doc["results"]} == {"pass"}, _why(run)
     assert {r["clause"] for r in doc["results"]} == set(CLAUSES)
     # the report's numbers: the watchdog idles after its 0.5 s, not before; the e-stop at once
-    wd = next(r for r in doc["results"] if r["clause"] == "C5.1")
-    assert 0.45 <= wd["value"] <= 0.65, wd
+    # (C5.3: the same while only NaN/inf commands arrive: they do not feed the watchdog)
+    for clause in ("C5.1", "C5.3"):
+        wd = next(r for r in doc["results"] if r["clause"] == clause)
+        assert 0.45 <= wd["value"] <= 0.65, wd
     assert "~/arm: refused" in run["err"], run["err"]  # arm while e-stopped (C6.2)
 
 
@@ -192,10 +194,13 @@ def test_broken_benches_fail_exactly_their_clauses(tmp_path: Path) -> None:
     beh = runs["behaviour"]
     assert beh["rc"] == 1 and beh["doc"] is not None, _why(beh)
     assert _by_verdict(beh["doc"], "fail") == set(BEHAVIOUR_FAILS.values()), _why(beh)
-    # resume semantics cannot be judged without a watchdog trip: blocked by C5.1
-    assert _by_verdict(beh["doc"], "blocked") == {("C5.2", "/dfls/engine/actuators")}
-    c52 = next(r for r in beh["doc"]["results"] if r["clause"] == "C5.2")
-    assert c52["detail"] == "blocked by C5.1"
+    # resume semantics, and whether NaN/inf feed the watchdog, cannot be judged without a
+    # watchdog trip: blocked by C5.1
+    assert _by_verdict(beh["doc"], "blocked") == {("C5.2", "/dfls/engine/actuators"),
+                                                  ("C5.3", "/dfls/engine/actuators")}
+    for r in beh["doc"]["results"]:
+        if r["clause"] in ("C5.2", "C5.3"):
+            assert r["detail"] == "blocked by C5.1", r
     c42 = next(r for r in beh["doc"]["results"] if r["clause"] == "C4.2")
     assert "applied (0.0000, 0.00000)" in c42["measured"], c42  # the command, unclamped
     md = (tmp_path / "behaviour.md").read_text()
