@@ -5,7 +5,8 @@ driver) with no controller running, the kit plays the controller's role itself a
 bench interface contract (``config/bench_interface.yaml``) clause by clause:
 
 * :mod:`dfls_ros.conformance.clauses`: the numbered clauses, each citing the contract, and
-  their evaluation from recorded observations (no ROS);
+  their evaluation from recorded observations (no ROS): the table and data in ``model``, the
+  checks in ``passive`` (C1-C3) and ``active`` (C4-C7);
 * :mod:`dfls_ros.conformance.probe`: the rclpy node that observes the bench and commands it;
 * :mod:`dfls_ros.conformance.runner`: the fixed, safe command sequence and the command line;
 * :mod:`dfls_ros.conformance.report`: the table, the JSON and the Markdown reports;
