@@ -14,8 +14,8 @@ At import, the whole session gets its own locked default domain and LOCALHOST di
 stray rclpy use outside the fixture is isolated as well.
 
 Markers (registered in pyproject.toml, ``--strict-markers``): ``integration`` (real processes,
-DDS), ``realtime`` (its verdict depends on wall-clock timing: it runs at SCHED_RR where
-permitted, see ``_realtime_scheduling``) and ``slow``. Every test that uses ``ros_domain`` or
+DDS), ``realtime`` (its verdict depends on wall-clock timing: it runs alone, at SCHED_RR where
+permitted, see test/realtime_lane.py) and ``slow``. Every test that uses ``ros_domain`` or
 ``ros_env`` is marked ``integration`` here automatically; a test that starts a child with
 ``proc_utils.start_process`` without being marked fails with a message saying so.
 ``make test-fast`` runs the rest.
@@ -38,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import proc_utils  # noqa: E402
 from domain_lock import DomainLock, acquire_domain  # noqa: E402
+from realtime_lane import RealtimeLane  # noqa: E402
 
 DISCOVERY_RANGE = "LOCALHOST"
 
@@ -50,13 +51,15 @@ os.environ.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy; would conflic
 ROS_FIXTURES = frozenset({"ros_domain", "ros_env"})
 
 
-#: modules scheduled first (longest first), so that ``-n N --dist loadfile`` does not end with
-#: one worker running a long module alone; the rest keep their (alphabetical) order
+#: modules scheduled first (longest first, modules with realtime tests between CPU-bound ones:
+#: realtime tests take turns, test/realtime_lane.py), so that ``-n N --dist loadfile`` does not
+#: end with one worker running a long module alone; the rest keep their (alphabetical) order
 LONG_MODULES = (
     "test_fuzz_graph.py", "test_models_repro.py", "test_graph_sim_time.py", "test_graph.py",
-    "test_benchmarks_smoke.py", "test_link_proxy.py", "test_conformance.py", "test_sweep.py",
-    "test_replay.py", "test_sim_recording.py", "test_bench_device_driver.py", "test_analysis.py",
-    "test_sim.py", "test_bag_live.py", "test_models_learn.py",
+    "test_benchmarks_smoke.py", "test_link_proxy.py", "test_sweep.py", "test_conformance.py",
+    "test_models_learn.py", "test_bench_device_driver.py", "test_sim.py", "test_replay.py",
+    "test_analysis.py", "test_sim_recording.py", "test_models_data.py", "test_bag_tools.py",
+    "test_bag_live.py",
 )
 
 
@@ -70,37 +73,33 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     items.sort(key=lambda it: rank.get(it.path.name, len(rank)))  # stable: order within kept
 
 
-def _set_policy(policy: int, priority: int) -> None:
-    """Scheduling policy of every thread of this process (new threads and children inherit)."""
-    for tid in (int(t) for t in os.listdir("/proc/self/task")):
-        try:
-            os.sched_setscheduler(tid, policy, os.sched_param(priority))
-        except ProcessLookupError:  # the thread ended meanwhile
-            pass
+def _lane(item: pytest.Item) -> RealtimeLane:
+    lane = item.config.stash.get(_LANE_KEY, None)
+    if lane is None:
+        base = item.config._tmp_path_factory.getbasetemp()  # noqa: SLF001 - pytest's own
+        shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+        lane = RealtimeLane(shared / "realtime_lane.lock")
+        item.config.stash[_LANE_KEY] = lane
+    return lane
 
 
-#: SCHED_RR priority of a ``realtime`` test's process and its children (dfls-bench raises its
-#: control path to 20): below the graph, above every SCHED_OTHER test running beside it
-REALTIME_TEST_PRIORITY = 10
+_LANE_KEY = pytest.StashKey[RealtimeLane]()
 
 
-@pytest.fixture(autouse=True)
-def _realtime_scheduling(request: pytest.FixtureRequest) -> Iterator[None]:
-    """A ``realtime`` test runs at SCHED_RR where permitted (root or CAP_SYS_NICE), so the
-    unit and sim-time tests that ``make test`` runs on the other workers meanwhile cannot
-    delay its graph, its probes or its children; where not permitted it runs as it is."""
-    if request.node.get_closest_marker("realtime") is None:
-        yield
-        return
-    try:
-        _set_policy(os.SCHED_RR, REALTIME_TEST_PRIORITY)
-    except PermissionError:
-        yield
-        return
-    try:
-        yield
-    finally:
-        _set_policy(os.SCHED_OTHER, 0)
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_setup(item: pytest.Item) -> Iterator[None]:
+    """A ``realtime`` test enters the realtime lane before its fixtures (test/realtime_lane.py)."""
+    if item.get_closest_marker("realtime") is not None:
+        _lane(item).enter()
+    yield
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    """... and leaves it after its teardown (also after a failed setup)."""
+    yield
+    if item.get_closest_marker("realtime") is not None:
+        _lane(item).leave()
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -93,7 +93,7 @@ def test_ros_domain_fixture_sets_env(ros_domain: int, ros_env: dict[str, str]) -
 @pytest.mark.integration
 def test_fixture_restores_env_after_test(tmp_path: Path) -> None:
     """Run an inner pytest session with the real conftest: env is restored after each test."""
-    for name in ("conftest.py", "domain_lock.py", "proc_utils.py"):
+    for name in ("conftest.py", "domain_lock.py", "proc_utils.py", "realtime_lane.py"):
         shutil.copy(TEST_DIR / name, tmp_path / name)
     (tmp_path / "pytest.ini").write_text("[pytest]\n")
     (tmp_path / "test_inner.py").write_text(
@@ -153,7 +153,7 @@ _INNER_MARKS = textwrap.dedent(
 def test_conftest_marks_ros_tests_and_keeps_child_output_in_tmp_path(tmp_path: Path) -> None:
     """ros_domain/ros_env tests are marked integration; a child of an unmarked test is an
     error; a child's output goes to the test's tmp_path, removed when the test passes."""
-    for name in ("conftest.py", "domain_lock.py", "proc_utils.py"):
+    for name in ("conftest.py", "domain_lock.py", "proc_utils.py", "realtime_lane.py"):
         shutil.copy(TEST_DIR / name, tmp_path / name)
     (tmp_path / "pytest.ini").write_text(
         "[pytest]\nmarkers =\n    integration: x\n    slow: x\n"
@@ -233,3 +233,57 @@ def test_wait_for_returns_value_and_times_out_with_message() -> None:
     assert wait_for(lambda: 42, timeout=1.0) == 42
     with pytest.raises(TimeoutError, match="the moon"):
         wait_for(lambda: False, timeout=0.2, interval=0.01, message="the moon")
+
+
+_INNER_REALTIME = textwrap.dedent(
+    """
+    import os, time
+    import pytest
+
+    def _span(tmp_path_factory, name):
+        t0 = time.monotonic_ns()
+        time.sleep(1.0)  # the test's "work"; what is checked is who else runs meanwhile
+        t1 = time.monotonic_ns()
+        out = tmp_path_factory.getbasetemp().parent / f"span_{name}"
+        worker = os.environ["PYTEST_XDIST_WORKER"]
+        out.write_text(f"{t0} {t1} {os.sched_getscheduler(0)} {worker}")
+
+    @pytest.mark.realtime
+    def test_a(tmp_path_factory):
+        _span(tmp_path_factory, "a")
+
+    @pytest.mark.realtime
+    def test_b(tmp_path_factory):
+        _span(tmp_path_factory, "b")
+    """
+)
+
+
+@pytest.mark.integration
+def test_realtime_tests_take_turns_at_sched_rr(tmp_path: Path) -> None:
+    """Two ``realtime`` tests in two modules on two xdist workers never overlap, and run at
+    SCHED_RR where this process may set it (test/realtime_lane.py)."""
+    for name in ("conftest.py", "domain_lock.py", "proc_utils.py", "realtime_lane.py"):
+        shutil.copy(TEST_DIR / name, tmp_path / name)
+    (tmp_path / "pytest.ini").write_text(
+        "[pytest]\nmarkers =\n    integration: x\n    slow: x\n    realtime: x\n")
+    (tmp_path / "test_one.py").write_text(_INNER_REALTIME.replace("test_b", "test_b_unused"))
+    (tmp_path / "test_two.py").write_text(_INNER_REALTIME.replace("test_a", "test_a_unused"))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
+    base = tmp_path / "basetemp"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--strict-markers",
+         "-n", "2", "--dist", "loadfile", "--basetemp", str(base),
+         "-k", "test_a or test_b", "test_one.py", "test_two.py"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    spans, workers = {}, set()
+    for name in ("a", "b"):
+        t0, t1, policy, worker = (base / f"span_{name}").read_text().split()
+        spans[name] = (int(t0), int(t1))
+        workers.add(worker)
+        if os.geteuid() == 0:  # root may set SCHED_RR
+            assert int(policy) == os.SCHED_RR, f"test_{name} ran at policy {policy}"
+    assert len(workers) == 2, f"both modules ran on {workers}: nothing shown"
+    (a0, a1), (b0, b1) = spans["a"], spans["b"]
+    assert a1 <= b0 or b1 <= a0, f"realtime tests overlapped: {spans}"
