@@ -261,20 +261,18 @@ _INNER_REALTIME = textwrap.dedent(
 
 @pytest.mark.integration
 def test_realtime_tests_take_turns_at_sched_rr(tmp_path: Path) -> None:
-    """Two ``realtime`` tests in two modules on two xdist workers never overlap, and run at
+    """Two ``realtime`` tests on two xdist workers never overlap, and run at
     SCHED_RR where this process may set it (test/realtime_lane.py)."""
     for name in ("conftest.py", "domain_lock.py", "proc_utils.py", "realtime_lane.py"):
         shutil.copy(TEST_DIR / name, tmp_path / name)
     (tmp_path / "pytest.ini").write_text(
         "[pytest]\nmarkers =\n    integration: x\n    slow: x\n    realtime: x\n")
-    (tmp_path / "test_one.py").write_text(_INNER_REALTIME.replace("test_b", "test_b_unused"))
-    (tmp_path / "test_two.py").write_text(_INNER_REALTIME.replace("test_a", "test_a_unused"))
+    (tmp_path / "test_inner.py").write_text(_INNER_REALTIME)
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
     base = tmp_path / "basetemp"
     proc = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--strict-markers",
-         "-n", "2", "--dist", "loadfile", "--basetemp", str(base),
-         "-k", "test_a or test_b", "test_one.py", "test_two.py"],
+         "-n", "2", "--dist", "load", "--basetemp", str(base), "test_inner.py"],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     spans, workers = {}, set()
@@ -284,6 +282,6 @@ def test_realtime_tests_take_turns_at_sched_rr(tmp_path: Path) -> None:
         workers.add(worker)
         if os.geteuid() == 0:  # root may set SCHED_RR
             assert int(policy) == os.SCHED_RR, f"test_{name} ran at policy {policy}"
-    assert len(workers) == 2, f"both modules ran on {workers}: nothing shown"
+    assert len(workers) == 2, f"both tests ran on {workers}: nothing shown"
     (a0, a1), (b0, b1) = spans["a"], spans["b"]
     assert a1 <= b0 or b1 <= a0, f"realtime tests overlapped: {spans}"
