@@ -591,9 +591,18 @@ class CondensedQP:
         return res.x, res.info
 
     def reset(self) -> None:
-        """Forget the warm start (e.g. after a fallback or a mode change)."""
+        """Forget the warm start (e.g. after a fallback or a mode change): the next solve starts
+        as a freshly set-up solver's first one (OSQP's own iterate set to zero and its adapted
+        rho back to the setting; otherwise OSQP, with warm starting on, would start from its
+        last solution)."""
         self._z_prev = None
         self._last_abc = (None, None, None)
+        ext = self._ext
+        if ext is not None:
+            ext.warm_start(np.zeros(self.nv), np.zeros(self.m))
+            ext.update_rho(float(self.s.rho))
+        else:
+            self.solver.warm_start(x=np.zeros(self.nv), y=np.zeros(self.m))
 
     def inject_failures(self, n: int) -> None:
         """Report the next ``n`` solves as failed (for testing the fallback path)."""
