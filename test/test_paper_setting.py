@@ -183,3 +183,21 @@ def test_paper_controller_on_the_paper_plant_short(parts):
     ours = run_closed_loop("takeoff_preparation", "ampc-paper", seed=0, duration=5.0, **parts)
     assert ours.metrics["thrust_rel_err_pct"]["min"] < -10.0
     assert math.isfinite(ours.metrics["thrust_rmse_kgf"])
+
+
+def test_a_reset_controller_equals_a_fresh_one(shipped, parts):
+    """AMPC.reset -> CondensedQP.reset forgets OSQP's own warm start too, so a controller reused
+    over runs (the benchmarks do) gives a fresh one's commands. Measured: equal to ~1e-12 of the
+    input range; with OSQP still warm from the previous run TPS differs by 0.03 % within 3 s."""
+    from dfls_ros.sim import run_closed_loop
+
+    def inputs(ctl, seed):
+        return run_closed_loop("takeoff_preparation", seed=seed, duration=3.0,
+                               ampc_config=shipped, controller_obj=ctl, **parts).inputs
+
+    fresh = inputs(make_controller("ampc", shipped, **parts), 0)
+    ctl = make_controller("ampc", shipped, **parts)
+    inputs(ctl, 1)
+    again = inputs(ctl, 0)
+    np.testing.assert_allclose(again[:, 0], fresh[:, 0], rtol=0, atol=1e-8)  # TPS %
+    np.testing.assert_allclose(again[:, 1], fresh[:, 1], rtol=0, atol=1e-13)  # kg/s
