@@ -149,6 +149,17 @@ def _timeout(run: dict[str, Any], profile_duration: float) -> float:
     return STARTUP_TIMEOUT_S + 4.0 * d + 180.0  # dfls-bench's own bounds, its analysis, slack
 
 
+def _scratch() -> str | None:
+    """The Dask worker's local directory (a LocalCluster's is removed with it, so a worker
+    killed mid-run leaves nothing behind), else the system's temporary directory."""
+    try:
+        from distributed import get_worker
+
+        return str(get_worker().local_directory)
+    except (ImportError, ValueError, AttributeError):
+        return None
+
+
 def run_graph(run: dict[str, Any], resources: dict[str, str | None]) -> dict[str, Any]:
     """One graph run in this (worker) process: dfls-bench on a domain of its own -> metrics."""
     from dfls_ros.sweep.domain import acquire_domain
@@ -158,7 +169,8 @@ def run_graph(run: dict[str, Any], resources: dict[str, str | None]) -> dict[str
     if base is None or ampc_settings(base, run["ampc"]) != _shipped_ampc():
         raise ValueError("this worker's config/ampc.yaml is not the campaign's AMPC settings; "
                          "dfls-bench would run another controller setting")
-    with tempfile.TemporaryDirectory(prefix="dfls-graph-") as tmp, acquire_domain() as lock:
+    with tempfile.TemporaryDirectory(prefix="dfls-graph-", dir=_scratch()) as tmp, \
+            acquire_domain() as lock:
         d = Path(tmp)
         ptext = resources.get(run["profile_sha"])
         profile = _write(d / "profile", run["profile"], ptext, "profile")
