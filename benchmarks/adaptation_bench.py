@@ -107,9 +107,8 @@ _SHARED: dict[str, Any] = {}
 
 
 def controller(variant: str) -> Any:
-    """A fresh AMPC of the variant; the network and the fan model are loaded once per
-    process. (A reused AMPC is not bit-identical to a fresh one after ``reset``: OSQP keeps
-    its solver state; so every run gets its own.)"""
+    """A fresh AMPC of the variant (every run its own); the network and the fan model are
+    loaded once per process."""
     if not _SHARED:
         from dfls_ros.models.rbf import RBFModel
         from dfls_ros.paths import config_dir
