@@ -145,11 +145,11 @@ def test_thrust_model_validation(tmp_path):
 def test_time_limit_from_the_period_budget_and_its_counter(shipped, parts):
     from dfls_ros.sim import run_closed_loop
 
-    assert shipped.mpc.time_limit == 0.0
-    assert shipped.mpc.solver_time_limit == pytest.approx(shipped.mpc.time_budget * 0.1)
-    assert 0.0 < shipped.mpc.solver_time_limit <= 0.1  # inside the control period
-    none = variant_config(shipped, {"mpc": {"time_budget": 0.0}})
-    assert none.mpc.solver_time_limit == 0.0
+    # offline and in sim time no wall-clock limit (results must not depend on the host's
+    # load); the controller node sets the budget in real time (solver_time_budget)
+    assert shipped.mpc.time_limit == 0.0 and shipped.mpc.solver_time_limit == 0.0
+    half = variant_config(shipped, {"mpc": {"time_budget": 0.5}})
+    assert half.mpc.solver_time_limit == pytest.approx(0.5 * 0.1)  # inside the period
     with pytest.raises(ValueError, match="time_budget"):
         variant_config(shipped, {"mpc": {"time_budget": 1.5}})
     # a limit no solve can meet: every solve hits it, is refused and falls back
@@ -160,7 +160,7 @@ def test_time_limit_from_the_period_budget_and_its_counter(shipped, parts):
     assert ctl.qp.solves == 10 and ctl.qp.time_limit_hits == 10
     assert r.metrics["fallbacks"] == 10
     assert np.all(np.isfinite(r.inputs))
-    # the default budget: no hit (solves take ~0.1 ms of the 100 ms)
+    # the shipped setting: no limit, so no hit whatever the load
     ctl = make_controller("ampc", shipped, **parts)
     run_closed_loop("takeoff_preparation", seed=0, duration=1.0, ampc_config=shipped,
                     controller_obj=ctl)

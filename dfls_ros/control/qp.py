@@ -148,14 +148,15 @@ class MPCSettings:
     """OSQP adaptive rho."""
     time_limit: float = 0.0
     """OSQP time limit per solve [s]; 0 = from the period budget, ``time_budget * dt``."""
-    time_budget: float = 1.0
+    time_budget: float = 0.0
     """Fraction of the control period the solver may use when ``time_limit`` is 0 (0 = no
-    limit; default: the whole period, a solve that outlasts it is useless). A solve stopped by
-    it (OSQP_TIME_LIMIT_REACHED) is not accepted: the controller falls back to its shifted plan
-    and counts it (``CondensedQP.time_limit_hits``). Solves take 20-80 us of CPU; the limit is
-    wall-clock, so only a preempted solve reaches it (measured on this shared host, niced, at
-    load 8-12 with half the period: 2 of 42500), and a hit makes a run differ from its
-    repetition: set 0 for bit-reproducible offline runs on a loaded host."""
+    limit). A solve stopped by it (OSQP_TIME_LIMIT_REACHED) is not accepted: the controller
+    falls back to its shifted plan and counts it (``CondensedQP.time_limit_hits``). Solves take
+    20-80 us of CPU; the limit is wall-clock, so only a preempted solve reaches it (measured on
+    this shared host, niced, at load 8-12 with half the period: 2 of 42500), and a hit makes a
+    run differ from its repetition. Hence 0 by default (offline closed loops, sim time: results
+    must not depend on the host's load); the controller node sets it in real time only, from
+    its ``solver_time_budget`` parameter (the whole period: a later solve is useless)."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Further OSQP settings passed through verbatim."""
 

@@ -80,6 +80,10 @@ PARAMS = {
     "mpc.nc": (0, "control horizon Nc (0 = from file)"),
     "estimator.enabled": ("", "'true'/'false' offset-free estimator ('' = from file)"),
     "adaptation.enabled": ("", "'true'/'false' online model adaptation ('' = from file)"),
+    "solver_time_budget": (1.0, "real time only: fraction of the control period one OSQP "
+                                "solve may take on the wall clock (a solve stopped by it falls "
+                                "back to the shifted plan, counted); off in sim time, where the "
+                                "wall clock must not change results"),
 }
 
 
@@ -176,6 +180,10 @@ class AmpcController(DflsNode):
                 "adaptation.enabled must be '', 'true' or 'false'")
         if adapt:
             flat["adaptation.enabled"] = adapt == "true"
+        budget = float(self.p["solver_time_budget"])
+        require(0.0 <= budget <= 1.0, "solver_time_budget must be in [0, 1]")
+        sim_time = bool(self.get_parameter("use_sim_time").value)
+        flat["mpc.time_budget"] = 0.0 if sim_time else budget
         try:
             data = {**data, **flat}
             return AMPCConfig.from_dict(data)
