@@ -224,6 +224,19 @@ def nmpc_peers(runner: Runner, seeds: list[int], jit: bool) -> dict[str, Any]:
     return out
 
 
+REALTIME_BUDGET = 1.0  # the controller node's solver_time_budget default (fraction of dt)
+
+
+def realtime_limit(runner: Runner, seeds: list[int], budget: float) -> dict[str, Any]:
+    """The shipped AMPC with the real-time OSQP limit (``budget`` x dt): solves that hit it."""
+    cfg = variant_config(runner.cfg, {"mpc": {"time_budget": budget, "time_limit": 0.0}})
+    ctl = runner.controller("ampc", "physical", cfg)
+    s0, h0 = runner.solves, runner.hits
+    runs = [runner.run("ampc", "physical", s, cfg=cfg, ctl=ctl) for s in seeds]
+    return {"time_budget": budget, "limit_s": cfg.mpc.solver_time_limit,
+            "solves": runner.solves - s0, "hits": runner.hits - h0, **summarise(runs)}
+
+
 # -------------------------------------------------------------------------------- report
 def _r(v: list[float | None], nd: int = 2) -> str:
     if v[0] is None or v[1] is None:
@@ -300,10 +313,20 @@ def markdown(doc: dict[str, Any]) -> str:
               f"{a1['speedup_p50_wall']:.1f}x, {a2['speedup_p50_wall']:.1f}x); thrust RMSE "
               f"AMPC / peer {_f(a1['thrust_rmse_ratio'], 2)} and "
               f"{_f(a2['thrust_rmse_ratio'], 2)}.", ""]
+    lim = (f"{tl['limit_s'] * 1e3:.0f} ms per solve (`mpc.time_budget` {tl['time_budget']:g} "
+           f"x dt {tl['dt']:g} s)" if tl["limit_s"] else
+           "none (`mpc.time_budget` 0: offline and in sim time no wall-clock limit)")
     L += ["### OSQP time limit", "",
-          f"Limit in force: {tl['limit_s'] * 1e3:.0f} ms per solve (`mpc.time_budget` "
-          f"{tl['time_budget']:g} x dt {tl['dt']:g} s). Solves in all AMPC and linear-MPC runs "
-          f"above: {tl['solves']}; stopped by the limit: **{tl['hits']}**.", END]
+          f"Limit in the runs above: {lim}; solves in all AMPC and linear-MPC runs above: "
+          f"{tl['solves']}, stopped by a limit: {tl['hits']}."]
+    rt = tl.get("realtime")
+    if rt and "error" not in rt:
+        L += ["", f"With the real-time limit the controller node applies "
+              f"(`solver_time_budget` {rt['time_budget']:g}: {rt['limit_s'] * 1e3:.0f} ms), "
+              f"the shipped AMPC, {rt['seeds']} seeds: {rt['solves']} solves, **{rt['hits']} "
+              f"stopped by the limit**; thrust {_r(rt['thrust_pct'])} %, AFR "
+              f"{_r(rt['afr_pct'])} %."]
+    L.append(END)
     return "\n".join(L)
 
 
@@ -357,6 +380,10 @@ def main(argv: list[str] | None = None) -> int:
     mpc = runner.cfg.mpc
     doc["time_limit"] = {"limit_s": mpc.solver_time_limit, "time_budget": mpc.time_budget,
                          "dt": mpc.dt, "solves": runner.solves, "hits": runner.hits}
+    try:  # the real-time budget the controller node applies (solver_time_budget, 1 period)
+        doc["time_limit"]["realtime"] = realtime_limit(runner, seeds, REALTIME_BUDGET)
+    except Exception as exc:
+        doc["time_limit"]["realtime"] = {"error": f"{type(exc).__name__}: {exc}"}
     doc["wall_s"] = time.perf_counter() - t0
     doc = _finite(doc)
     if a.report and not any("error" in doc[k] for k in ("reproduction", "ablation", "nmpc")):
