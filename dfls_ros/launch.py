@@ -529,7 +529,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             _call_trigger(monitor, executor, children, "/sim_clock/start")
         elif not sim:
             if args.bench == "device":
-                _call_trigger(monitor, executor, children, "/bench_driver/arm")
+                _call_trigger(monitor, executor, children, "/bench_driver/arm",
+                              retry_s=ARM_RETRY_S)
             _call_trigger(monitor, executor, children, "/reference_profile/start")
         if data.profile_start_ns is None and (sim or composed):
             data.profile_start_ns = 0  # lockstep profiles start at sim time 0 (autostart)
@@ -688,7 +689,14 @@ def _wait_for_graph(monitor, executor, children, timeout: float, sim: bool,
         executor.spin_once(timeout_sec=0.1)
 
 
-def _call_trigger(monitor, executor, children, service: str) -> None:
+#: how long the launcher retries arming a device bench whose driver is not ready yet (link
+#: handshake, first telemetry) [s]
+ARM_RETRY_S = 10.0
+
+
+def _call_trigger(monitor, executor, children, service: str, retry_s: float = 0.0) -> None:
+    """Call a Trigger service; a refusal is retried for ``retry_s`` (e.g. arming before the
+    driver's first telemetry after its link handshake), then reported with its reason."""
     from std_srvs.srv import Trigger
 
     client = monitor.create_client(Trigger, service)
@@ -697,11 +705,19 @@ def _call_trigger(monitor, executor, children, service: str) -> None:
         _check_children(children)
         if time.monotonic() > deadline:
             raise LaunchError(f"service {service} did not appear")
-    future = client.call_async(Trigger.Request())
-    executor.spin_until_future_complete(future, timeout_sec=10.0)
-    if not future.done() or not future.result().success:
+    retry_until = time.monotonic() + retry_s
+    while True:
+        future = client.call_async(Trigger.Request())
+        executor.spin_until_future_complete(future, timeout_sec=10.0)
+        if future.done() and future.result().success:
+            return
         why = future.result().message if future.done() else "no answer"
-        raise LaunchError(f"{service} failed: {why}")
+        if time.monotonic() >= retry_until:
+            raise LaunchError(f"{service} failed: {why}")
+        _check_children(children)
+        again = time.monotonic() + 0.2
+        while (left := again - time.monotonic()) > 0:
+            executor.spin_once(timeout_sec=left)  # the graph runs on meanwhile
 
 
 def _start_device(args, env, run_dir: Path, plant_file: str, pdir: Path, u0) -> list[Child]:
