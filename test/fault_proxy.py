@@ -100,7 +100,10 @@ class FaultProxy:
         self.device = device
         self.driver = driver
         self.faults = {"h2d": h2d or Faults(), "d2h": d2h or Faults()}
+        # datagram fates and injections on separate generators: the i-th datagram's fate
+        # depends on the seed and i only, however many injections the timing interleaves
         self._rng = {"h2d": random.Random(f"{seed}:h2d"), "d2h": random.Random(f"{seed}:d2h")}
+        self._inject_rng = {d: random.Random(f"{seed}:{d}:inject") for d in ("h2d", "d2h")}
         self.stats = {"h2d": DirStats(), "d2h": DirStats()}
         self.observed: dict[str, list[tuple[float, p.Frame]]] = {"h2d": [], "d2h": []}
         #: (monotonic time, "forged" | "replayed") of every injected datagram, per direction
@@ -190,6 +193,7 @@ class FaultProxy:
             del cap[:200]
         # one fixed sequence of draws per datagram: the pattern depends on the seed only
         r_loss, r_dup, r_reo, r_cor, r_jit = (rng.random() for _ in range(5))
+        flips = [rng.random() for _ in range(4)]  # drawn always: the sequence stays aligned
         if self.blacked_out(now):
             st.blacked_out += 1
             return
@@ -198,8 +202,8 @@ class FaultProxy:
             return
         if r_cor < f.corrupt:
             bad = bytearray(data)
-            for _ in range(rng.randint(1, 3)):
-                bit = rng.randrange(8 * len(bad))
+            for r in flips[1:2 + int(flips[0] * 3)]:  # 1-3 bits
+                bit = int(r * 8 * len(bad))
                 bad[bit // 8] ^= 1 << (bit % 8)
             data = bytes(bad)
             st.corrupted += 1
@@ -222,7 +226,7 @@ class FaultProxy:
         for direction in ("h2d", "d2h"):
             f = self.faults[direction]
             st = self.stats[direction]
-            rng = self._rng[direction]
+            rng = self._inject_rng[direction]
             if f.forge_hz > 0 and now >= self._next_inject[(direction, "forge")]:
                 self._next_inject[(direction, "forge")] = now + 1.0 / f.forge_hz
                 self._emit(direction, self._forged(direction, rng))
