@@ -6,7 +6,7 @@ in its own process, lockstep ``/clock``, the bag recorded and its run block as t
 with the offline run's settings: profile, controller, seed, duration and plant parameters /
 scenario (the files' text from the campaign, written to a temporary folder, so a remote worker
 needs no shared files). Each graph run holds a ROS domain no other process holds
-(:mod:`dfls_ros.sweep.domain`, the lock files of the tests) and discovers on this host only
+(:mod:`dfls_ros.domain_lock`, the lock files of the tests) and discovers on this host only
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``). A graph run that fails (dfls-bench exits
 non-zero, times out, writes no summary) is a row with its error, as any run.
 
@@ -162,7 +162,7 @@ def _scratch() -> str | None:
 
 def run_graph(run: dict[str, Any], resources: dict[str, str | None]) -> dict[str, Any]:
     """One graph run in this (worker) process: dfls-bench on a domain of its own -> metrics."""
-    from dfls_ros.sweep.domain import acquire_domain
+    from dfls_ros.domain_lock import acquire_domain
     from dfls_ros.sweep.worker import ampc_settings
 
     base = resources.get(run["ampc_base_sha"])
