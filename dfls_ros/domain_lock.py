@@ -1,11 +1,13 @@
-"""Exclusive ROS_DOMAIN_IDs for graph runs (``dfls-sweep --graph``) on one machine.
+"""Exclusive ROS_DOMAIN_IDs for concurrent graph runs on one machine: tests, ``dfls-sweep
+--graph``, anything that starts a graph beside others.
 
-The mechanism of ``test/domain_lock.py``, on the same lock files: a domain id is held by an
-``fcntl.flock`` on ``/tmp/dfls_ros_domain_<id>.lock`` (ids 1..100), so sweeps, tests and other
-sweeps never share a domain. The kernel drops the lock when every holder of the open file has
-closed it or died: a graph run hands the descriptor to its ``dfls-bench`` process
-(``pass_fds``), so the domain stays held while that process lives, even if the Dask worker
-that started it was killed.
+A domain id is held by an ``fcntl.flock`` on ``/tmp/dfls_ros_domain_<id>.lock`` (ids 1..100),
+so sweeps, tests and other sweeps never share a domain (test/domain_lock.py re-exports this
+module). The kernel drops the lock when every holder of the open file has closed it or died,
+so a crashed run never leaks a domain; a graph run hands the descriptor to its ``dfls-bench``
+process (``pass_fds``), so the domain stays held while that process lives, even if the Dask
+worker that started it was killed. ``flock`` locks belong to an open file description, so two
+holders in one process exclude each other too.
 """
 
 from __future__ import annotations
