@@ -22,7 +22,8 @@ bench: $(STAMP)
 
 # Every test at once on TEST_WORKERS pytest-xdist workers, a module per worker at a time
 # (test/conftest.py: long modules first). More workers than cores: most integration
-# tests wait on a real-time graph; `realtime` tests run at SCHED_RR where permitted.
+# tests wait on a graph; `realtime` tests take turns, at SCHED_RR where permitted
+# (test/realtime_lane.py).
 TEST_WORKERS ?= 3
 
 test: $(STAMP)
