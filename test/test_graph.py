@@ -16,6 +16,7 @@ from graph_helpers import Probe, start_node
 from proc_utils import output, stop_process, wait_for
 
 from dfls_ros.interface import load_interface
+from dfls_ros.paths import config_dir
 
 pytestmark = [pytest.mark.timeout(400), pytest.mark.integration, pytest.mark.slow]
 
@@ -360,6 +361,7 @@ def test_device_bench_runs_the_graph(ros_env, tmp_path: Path) -> None:
 @pytest.mark.parametrize("node, bad, needle", [
     ("engine_sim", {"publish_rate_hz": -5.0}, "publish_rate_hz"),
     ("fan_sim", {"nois_thrust_n": 1.0}, "nois_thrust_n"),
+    ("fan_sim", {"plant_params": str(config_dir() / "plant_paper.yaml")}, "absorbed_power"),
     ("reference_profile", {"profile": "no_such_profile"}, "profile"),
     ("ampc_controller", {"controller": "telepathy"}, "telepathy"),
 ])

@@ -63,6 +63,11 @@ class FanSim(DflsNode):
             params = load_plant_params(overrides=p["plant_params"] or None)
         except ValueError as exc:
             raise ParameterError(f"plant_params: {exc}") from None
+        if params.thrust_model != "fan_speed":  # the force meter sees the fan at its speed
+            raise ParameterError(
+                f"plant_params: thrust_model {params.thrust_model!r} is an offline plant option "
+                "(dfls-sim, dfls-sweep: config/plant_paper.yaml); the bench's fan_sim computes "
+                "thrust at the fan's speed only")
         self.fan = DuctedFan(params)
         sched = params.drift_schedule()
         self.drift = None if sched.neutral else sched
