@@ -86,20 +86,19 @@ def _lane(item: pytest.Item) -> RealtimeLane:
 _LANE_KEY = pytest.StashKey[RealtimeLane]()
 
 
-@pytest.hookimpl(hookwrapper=True)
-def pytest_runtest_setup(item: pytest.Item) -> Iterator[None]:
-    """A ``realtime`` test enters the realtime lane before its fixtures (test/realtime_lane.py)."""
-    if item.get_closest_marker("realtime") is not None:
-        _lane(item).enter()
-    yield
-
-
-@pytest.hookimpl(hookwrapper=True)
-def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
-    """... and leaves it after its teardown (also after a failed setup)."""
-    yield
-    if item.get_closest_marker("realtime") is not None:
-        _lane(item).leave()
+@pytest.hookimpl(hookwrapper=True, tryfirst=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    """A ``realtime`` test is in the realtime lane (test/realtime_lane.py) from before its
+    setup (module fixtures included) to after its teardown. Outermost wrapper: the wait for the
+    lane does not count against pytest-timeout's limit, which starts inside."""
+    lane = _lane(item) if item.get_closest_marker("realtime") is not None else None
+    if lane is not None:
+        lane.enter()
+    try:
+        yield
+    finally:
+        if lane is not None:
+            lane.leave()
 
 
 @pytest.fixture(scope="session", autouse=True)

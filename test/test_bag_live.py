@@ -120,6 +120,7 @@ def test_recorded_live_graph_decodes_with_rosbags_and_matches_metadata(live_bag)
         assert 0 < m.publish_time_ns <= m.log_time_ns
 
 
+@pytest.mark.realtime  # the player paces on the wall clock (the span ratio below)
 def test_record_play_record_gives_identical_payloads(live_bag, ros_env, tmp_path):
     src, _ = live_bag
     out = tmp_path / 'replayed'
