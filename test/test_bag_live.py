@@ -234,6 +234,7 @@ def test_player_on_damaged_bags(ros_env, tmp_path):
     assert 'bag_player: error:' in err and 'not an MCAP file' in err
 
 
+@pytest.mark.realtime  # the /clock lag bound below is wall-clock timing
 def test_use_sim_time_logs_on_the_clock_topic(ros_env, tmp_path):
     out = tmp_path / 'sim'
     rec = start_recorder(ros_env, out, regex='^/clock$', use_sim_time='true')

@@ -93,7 +93,10 @@ def reference_runs(tmp_path_factory: pytest.TempPathFactory):
     try:
         for kind, lock in zip(("sim", "device"), locks, strict=True):
             prefix = tmp / kind
-            procs[kind] = (_kit(lock.domain_id, prefix, "--launch", kind), prefix)
+            # 3 s of warm-up: both benches start at once, and a start-up stall (imports, DDS
+            # discovery of the kit) showed as a 0.44 s gap 0.4 s into the default 1 s warm-up
+            procs[kind] = (_kit(lock.domain_id, prefix, "--launch", kind, "--warmup", "3.0"),
+                           prefix)
         yield {kind: _finish(p, prefix) for kind, (p, prefix) in procs.items()}
     finally:
         for p, _ in procs.values():
