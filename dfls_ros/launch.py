@@ -72,18 +72,29 @@ def start_child(name: str, argv: list[str], env: dict[str, str], log_dir: Path) 
 
 def stop_child(child: Child, timeout: float = 8.0) -> int | None:
     """SIGINT (clean shutdown), then SIGTERM, then SIGKILL of its process group; bounded."""
+    return stop_children([child], timeout)[0]
+
+
+def stop_children(children: list[Child], timeout: float = 8.0) -> list[int | None]:
+    """:func:`stop_child` for several children at once (each signal goes to every one still
+    running, then all are awaited: a node's clean shutdown takes ~0.15 s, so stopping five in
+    turn took ~0.8 s); the return codes, in order."""
     for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
-        if child.proc.poll() is not None:
+        running = [c for c in children if c.proc.poll() is None]
+        if not running:
             break
-        try:
-            os.killpg(child.proc.pid, sig)
-        except ProcessLookupError:
-            break
-        try:
-            child.proc.wait(timeout=wait)
-        except subprocess.TimeoutExpired:
-            continue
-    return child.proc.poll()
+        for child in running:
+            try:
+                os.killpg(child.proc.pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + wait
+        for child in running:
+            try:
+                child.proc.wait(timeout=max(deadline - time.monotonic(), 0.0))
+            except subprocess.TimeoutExpired:
+                pass
+    return [c.proc.poll() for c in children]
 
 
 def node_argv(module: str, param_files: list[Path], log_level: str = "") -> list[str]:
@@ -418,8 +429,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    from dfls_ros.control.baselines import steady_state_inputs
     from dfls_ros.plant import DFLSPlant, load_plant_params
+    from dfls_ros.plant.trim import steady_state_inputs
     from dfls_ros.profiles import load_profile
 
     profile = load_profile(args.profile)
@@ -499,6 +510,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 children.append(start_child(name, node_argv(f"dfls_ros.nodes.{name}",
                                                             files_of[name], args.log_level),
                                             env, run_dir / "logs"))
+        if sim and not composed:
+            # started with the others (its start-up and discovery overlap theirs), it waits
+            # for the ~/start call once the graph is up
+            clock = _write_params(pdir / "sim_clock.yaml", "sim_clock", {
+                "speed": 0.0 if args.max_speed else float(args.speed),
+                "duration_s": duration, "participants": participants,
+                "status_file": str(clock_status),
+                "start_timeout_s": args.startup_timeout + 30.0, "autostart": False})
+            children.append(start_child("sim_clock", node_argv(
+                "dfls_ros.nodes.sim_clock", [config_dir() / "sim_clock.yaml", clock]), env,
+                run_dir / "logs"))
         if args.live:
             children.append(start_child("foxglove_bridge", [sys.executable, "-m",
                                                             "dfls_ros.live"], env,
@@ -517,15 +539,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             scheduling = _make_realtime(children, required=args.realtime)
         _wait_for_graph(monitor, executor, children, args.startup_timeout, sim,
                         recording=not args.no_record)
-        if sim and not composed:
-            clock = _write_params(pdir / "sim_clock.yaml", "sim_clock", {
-                "speed": 0.0 if args.max_speed else float(args.speed),
-                "duration_s": duration, "participants": participants,
-                "status_file": str(clock_status)})
-            children.append(start_child("sim_clock", node_argv(
-                "dfls_ros.nodes.sim_clock", [config_dir() / "sim_clock.yaml", clock]), env,
-                run_dir / "logs"))
-        elif composed:  # the in-process clock waits for us: nothing is missed by the recorder
+        if sim:  # the clock waits for us: nothing is missed by the recorder or the monitor
             _call_trigger(monitor, executor, children, "/sim_clock/start")
         elif not sim:
             if args.bench == "device":
@@ -553,8 +567,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         # than the controller seeing its sensors go stale), the recorder last (it sees the
         # final messages)
         order = {"sim_clock": 0, "ampc_controller": 1, "mcap_recorder": 3}
-        for child in sorted(children, key=lambda c: order.get(c.name, 2)):
-            stop_child(child)
+        for rank in sorted({order.get(c.name, 2) for c in children}):
+            stop_children([c for c in children if order.get(c.name, 2) == rank])
         remove_link_keys()  # --bench device: the run's key (a private temp directory)
         executor.shutdown()
         monitor.destroy_node()

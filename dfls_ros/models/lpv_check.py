@@ -88,7 +88,7 @@ def closed_loop_points(
     exactly (the plant is deterministic; profiles with plant-parameter disturbances are not
     supported).
     """
-    from dfls_ros.control.baselines import steady_state_inputs
+    from dfls_ros.plant.trim import steady_state_inputs
     from dfls_ros.sim import run_closed_loop
 
     res = run_closed_loop(profile, controller=controller, seed=seed)

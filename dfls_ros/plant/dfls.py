@@ -25,17 +25,31 @@ the exact code path of the nominal model (no drift evaluation at all).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
-from scipy.optimize import brentq
 
 from dfls_ros.plant.drift import NEUTRAL, DriftValues
 from dfls_ros.plant.engine import TwoStrokeMVEM
 from dfls_ros.plant.fan import DuctedFan, cached_fan
 from dfls_ros.plant.params import PlantParams, load_plant_params
+
+
+def brentq(f: Callable[[float], float], a: float, b: float, **kw: float) -> float:
+    """scipy's ``brentq``, imported on first use: scipy costs ~0.4 s of every node's start-up,
+    and only the equilibrium and inverse solves need it."""
+    from scipy.optimize import brentq as scipy_brentq
+
+    return scipy_brentq(f, a, b, **kw)
+
+
+def expm(m: np.ndarray) -> np.ndarray:
+    """scipy's matrix exponential, imported on first use (see :func:`brentq`)."""
+    from scipy.linalg import expm as scipy_expm
+
+    return scipy_expm(m)
+
 
 STATE_NAMES = ("manifold_pressure", "fuel_film", "fuel_delay_1", "fuel_delay_2",
                "fuel_delay_3", "engine_speed")
