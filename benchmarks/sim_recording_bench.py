@@ -103,7 +103,7 @@ def bench_run(out: Path, seed: int, compose: bool, profile: str, duration: float
     from dfls_ros.bag import BagReader
     from dfls_ros.bag.recorder import recorded_sequence, sequence_digest
 
-    args = [sys.executable, "-m", "dfls_ros.launch", "--no-progress", "--sim-time",
+    args = [sys.executable, "-m", "dfls_ros.launch", "--no-progress", "--no-figures", "--sim-time",
             "--max-speed", "--profile", profile, "--duration", str(duration), "--seed",
             str(seed), "--out", str(out)] + (["--compose"] if compose else [])
     t0 = time.monotonic()

@@ -366,6 +366,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--adaptation", action="store_true",
                     help="the AMPC adapts its model online (adaptation.enabled; issue 12)")
     ap.add_argument("--no-record", action="store_true", help="do not record a bag")
+    ap.add_argument("--no-figures", action="store_true",
+                    help="the run's analysis without its figures (report.md only; ~3 s less "
+                         "per run; `dfls-analyze BAG` draws them later)")
     ap.add_argument("--sim-time", action="store_true", help="lockstep simulated time (/clock)")
     speed = ap.add_mutually_exclusive_group()
     speed.add_argument("--speed", type=float, default=1.0,
@@ -577,7 +580,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for c in failed:
         print(f"dfls-bench: {c.name} exited with {c.proc.returncode}; log {c.log}",
               file=sys.stderr)
-    analysis, report = (None, {}) if args.no_record else _analyse_bag(run_dir)
+    analysis, report = (None, {}) if args.no_record else _analyse_bag(
+        run_dir, figures=not args.no_figures)
     if sim and analysis is not None and "outputs" in analysis.metrics:
         # sim time: the bag is the lossless record (the recorder is in the lockstep; the
         # monitor is not and can miss messages at --max-speed), so the summary is its run
@@ -605,7 +609,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return metrics
 
 
-def _analyse_bag(run_dir: Path) -> tuple[Any, dict[str, Any]]:
+def _analyse_bag(run_dir: Path, figures: bool = True) -> tuple[Any, dict[str, Any]]:
     """(the bag's dfls-analyze Analysis or None, {figures and report | analysis_error}):
     problems are reported, never raised (the run's own summary must not be lost)."""
     analysis = None
@@ -613,7 +617,7 @@ def _analyse_bag(run_dir: Path) -> tuple[Any, dict[str, Any]]:
         from dfls_ros.analysis.report import analyze, write_report
 
         analysis = analyze(run_dir / "bag")
-        written = write_report([analysis], run_dir / "analysis")
+        written = write_report([analysis], run_dir / "analysis", figures=figures)
         return analysis, {"analysis": str(run_dir / "analysis"),
                           "figures": {k: str(v) for k, v in written.items()}}
     except Exception as exc:  # noqa: BLE001 - a plotting or bag problem is reported

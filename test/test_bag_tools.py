@@ -173,8 +173,9 @@ def _alive(pid: int) -> bool:
 def test_sigkilled_recorder_stops_the_run_and_the_bag_is_recovered(ros_env, tmp_path):
     run_dir = tmp_path / "run"
     bag = run_dir / "bag"
-    bench = start_process([sys.executable, "-m", "dfls_ros.launch", "--sim-time", "--speed",
-                           "1", "--duration", "60", "--no-progress", "--out", str(run_dir)],
+    bench = start_process([sys.executable, "-m", "dfls_ros.launch", "--no-figures", "--sim-time",
+                           "--speed", "1", "--duration", "60", "--no-progress", "--out",
+                           str(run_dir)],
                           env=ros_env)
     kids: dict[int, str] = {}
     try:

@@ -148,7 +148,8 @@ def _fuzz_run(ros_env: dict, ros_domain: int, tmp: Path, extra: list[str]) -> tu
     from dfls_ros.nodes.reference_profile import PROFILE_START_TOPIC
 
     bench = start_process([sys.executable, "-m", "dfls_ros.launch", "--no-progress",
-                           "--profile", "takeoff_preparation", "--duration", str(RUN_S),
+                           "--no-figures", "--profile", "takeoff_preparation", "--duration",
+                           str(RUN_S),
                            "--out", str(tmp / "run"), "--json", str(tmp / "m.json"), *extra],
                           env=ros_env)
     wall = {"start": time.monotonic()}

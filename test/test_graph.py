@@ -31,7 +31,8 @@ REGRESSION_AFR_PCT = (-3.0, 6.0)
 
 
 def _bench(args: list[str], env: dict[str, str], timeout: float = 300.0) -> dict:
-    proc = subprocess.run([sys.executable, "-m", "dfls_ros.launch", "--no-progress", *args],
+    proc = subprocess.run([sys.executable, "-m", "dfls_ros.launch", "--no-progress",
+                           "--no-figures", *args],
                           env=env, capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, f"dfls-bench failed:\n{proc.stdout}\n{proc.stderr}"
     return proc

@@ -3,8 +3,10 @@ tracking, repeatability, lossless recording and analysis = run.
 
 The pair: the paper profile (take-off preparation, 25 s, seed 0) through ``dfls-bench
 --sim-time --max-speed``, recorded, once with a process per node (``"a"``) and once composed
-(``--compose``), under a CPU hog (the lockstep must not depend on load; ``make test`` runs
-other tests beside it as well). Made once per module; every test checks another property.
+(``--compose``), beside a CPU hog (the lockstep must not depend on load: the hog keeps a
+runnable competitor on every idle cycle; at nice 19 it takes little from the other tests that
+``make test`` runs beside it, which load the host as well). Made once per module; every test
+checks another property.
 
 * Tracking: the closed loop through the graph meets the issue target, and never leaves the
   regression bounds of docs/control_report.md.
@@ -55,8 +57,9 @@ SAMPLE_TOPICS = ("/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/engine/actu
                  "/dfls/engine/manifold_pressure", "/dfls/sim/fan_shaft", "/dfls/sim/truth",
                  "/dfls/fan/thrust", "/dfls/sim/thrust_truth")
 ACKING = ["engine_sim", "mcap_recorder", "reference_profile"]
-#: a CPU hog at default scheduling (a realtime test's SCHED_RR is not inherited)
-HOG = "import os; os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\nwhile 1: pass"
+#: a CPU hog at default scheduling (a realtime test's SCHED_RR is not inherited), nice 19
+HOG = ("import os; os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)); os.nice(19)"
+       "\nwhile 1: pass")
 
 
 class Run:
@@ -201,3 +204,9 @@ def test_summary_is_strict_json_and_the_analysis_of_its_bag(runs, name) -> None:
     got.pop("measured")
     assert got["outputs"] == "true plant output"
     assert_close_tree(got, {k: summary[k] for k in got})
+    # the run's own analysis: the report with its figures (the default; --no-figures skips
+    # them, test_replay.py)
+    figures = summary["figures"]
+    for key in ("tracking", "timing", "report"):
+        assert Path(figures[key]).stat().st_size > (10_000 if key != "report" else 500), key
+    assert "![tracking](tracking.png)" in Path(figures["report"]).read_text()

@@ -28,11 +28,14 @@ def test_open_loop_replay_reproduces_the_recorded_commands(ros_env, ros_domain, 
     from std_msgs.msg import Float64MultiArray
 
     run = tmp_path / "run"
-    rec = subprocess.run([sys.executable, "-m", "dfls_ros.launch", "--no-progress",
+    rec = subprocess.run([sys.executable, "-m", "dfls_ros.launch", "--no-progress", "--no-figures",
                           "--sim-time", "--speed", "3", "--compose", "--duration", "6",
                           "--out", str(run)], env=ros_env, capture_output=True, text=True,
                          timeout=240)
     assert rec.returncode == 0, rec.stdout + rec.stderr
+    # --no-figures: the run's analysis is its report alone
+    assert (run / "analysis" / "report.md").is_file()
+    assert not list((run / "analysis").glob("*.png"))
     recorded = np.array([list(m.msg.data) for m in BagReader(run / "bag").read_messages(
         topics=["/dfls/cmd/actuators"])])
     assert len(recorded) >= 60

@@ -73,7 +73,8 @@ def test_real_time_recorder_stalled_for_1s_loses_nothing_and_counts_losses(
     tiny-queue recorder lost messages and reports exactly the gaps its bag shows."""
     run_dir = tmp_path / "rt"
     bench = start_process([sys.executable, "-m", "dfls_ros.launch", "--no-progress",
-                           "--no-realtime", "--profile", "hover_hold", "--duration", "8",
+                           "--no-figures", "--no-realtime", "--profile", "hover_hold",
+                           "--duration", "8",
                            "--out", str(run_dir)], env=ros_env)
     small = start_process([sys.executable, "-m", "dfls_ros.bag.recorder", "--ros-args",
                            "-p", f"output:={tmp_path / 'small'}", "-p", "queue_depth:=2"],

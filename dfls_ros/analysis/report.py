@@ -330,14 +330,17 @@ def markdown_report(analyses: Sequence[Analysis], figures: Sequence[Path] = (),
 
 
 def write_report(analyses: Sequence[Analysis], out_dir: str | Path,
-                 t_skip: float = 2.0) -> dict[str, Path]:
-    """Write ``tracking.png``, ``timing.png`` (if compute times exist) and ``report.md``."""
+                 t_skip: float = 2.0, figures: bool = True) -> dict[str, Path]:
+    """Write ``tracking.png``, ``timing.png`` (if compute times exist) and ``report.md``
+    (``figures=False``: the report only; the figures take ~3 s of CPU, mostly matplotlib)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"tracking": plot_tracking(analyses, out / "tracking.png", t_skip=t_skip)}
-    timing = plot_timing(analyses, out / "timing.png")
-    if timing is not None:
-        paths["timing"] = timing
+    paths: dict[str, Path] = {}
+    if figures:
+        paths["tracking"] = plot_tracking(analyses, out / "tracking.png", t_skip=t_skip)
+        timing = plot_timing(analyses, out / "timing.png")
+        if timing is not None:
+            paths["timing"] = timing
     report = out / "report.md"
     report.write_text(markdown_report(analyses, list(paths.values()), base=out) + "\n",
                       encoding="utf-8")

@@ -181,7 +181,8 @@ def run_graph(run: dict[str, Any], resources: dict[str, str | None]) -> dict[str
         summary = d / "summary.json"
         argv = [sys.executable, "-m", "dfls_ros.launch", *bench_argv(run, str(profile), plant),
                 "--domain-id", str(lock.domain_id), "--out", str(d / "run"), "--json",
-                str(summary), "--no-progress", "--startup-timeout", str(STARTUP_TIMEOUT_S)]
+                str(summary), "--no-progress", "--no-figures", "--startup-timeout",
+                str(STARTUP_TIMEOUT_S)]
         env = dict(os.environ, ROS_DOMAIN_ID=str(lock.domain_id),
                    ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
         env.pop("ROS_STATIC_PEERS", None)
