@@ -14,9 +14,9 @@ from __future__ import annotations
 import sys
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 
-from dfls_ros.nodes.common import ParameterError
+from dfls_ros.nodes.common import ParameterError, make_executor
 from dfls_ros.process import freeze_startup_heap
 
 
@@ -34,7 +34,7 @@ def main(args: list[str] | None = None) -> int:
     from dfls_ros.nodes.reference_profile import ReferenceProfile
     from dfls_ros.nodes.sim_clock import SimClock
 
-    executor = SingleThreadedExecutor()
+    executor = make_executor()
     nodes = []
     code = 0
     try:

@@ -34,7 +34,7 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Header
@@ -45,6 +45,7 @@ from dfls_ros.nodes.common import (
     DflsNode,
     ParameterError,
     declare,
+    make_executor,
     reject_unknown,
     require,
     require_nonneg,
@@ -177,6 +178,7 @@ class SimClock(DflsNode):
         self.timeouts = 0
         self.retries = 0
         self.ticks = 0
+        self.wall_s = 0.0  # wall time from the first tick to the end (run phase)
         self.finished = False
         self.t_ns = 0
         self.started = bool(p["autostart"])
@@ -210,7 +212,7 @@ class SimClock(DflsNode):
         timeout (each one breaks repeatability), the sim time reached [s]."""
         return {"ticks": self.ticks, "repeated_ticks": self.retries,
                 "ack_timeouts": self.timeouts, "sim_time_s": self.t_ns * 1e-9,
-                "finished": self.finished}
+                "wall_s": self.wall_s, "finished": self.finished}
 
     def write_status(self) -> None:
         """The counters to ``status_file`` (strict JSON, replaced atomically)."""
@@ -224,7 +226,7 @@ class SimClock(DflsNode):
         except OSError as exc:
             self.get_logger().error(f"cannot write status_file {path}: {exc}")
 
-    def run(self, executor: SingleThreadedExecutor) -> None:
+    def run(self, executor: Executor) -> None:
         deadline = time.monotonic() + self.p["start_timeout_s"]
         while not self.started or self.missing_participants():
             if time.monotonic() > deadline:
@@ -239,6 +241,7 @@ class SimClock(DflsNode):
             if end_ns is not None and self.t_ns > end_ns:  # done: hold the last time
                 if not self.finished:
                     self.finished = True
+                    self.wall_s = time.monotonic() - wall0
                     self.get_logger().info(
                         f"lockstep done: {self.t_ns * 1e-9:.2f} s of sim time in "
                         f"{time.monotonic() - wall0:.2f} s wall, {self.retries} repeated "
@@ -274,7 +277,7 @@ class SimClock(DflsNode):
 def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args)
     node = None
-    executor = SingleThreadedExecutor()
+    executor = make_executor()
     code = 0
     try:
         node = SimClock()
