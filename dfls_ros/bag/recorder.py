@@ -93,11 +93,10 @@ from typing import Any
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 from rclpy.type_support import check_is_valid_msg_type
@@ -106,7 +105,8 @@ from std_msgs.msg import Header
 from dfls_ros.bag.qos import adapt_subscription_qos, is_compatible, qos_to_dict
 from dfls_ros.bag.reader import get_message_class
 from dfls_ros.bag.writer import BagError, BagWriter
-from dfls_ros.nodes.sim_clock import LEDGER_TOPIC, LOCKSTEP_QOS, READY_TOPIC, parse_ledger
+from dfls_ros.nodes.common import make_executor
+from dfls_ros.nodes.sim_clock import LEDGER_TOPIC, LOCKSTEP_QOS, READY_TOPIC, parse_ledger_cdr
 
 __all__ = ['McapRecorder', 'main', 'parse_custom_data', 'recorded_sequence', 'sequence_digest']
 
@@ -199,6 +199,7 @@ class _TakeLoop(threading.Thread):
         self._on_round = on_round
         self._lock = threading.Lock()
         self._subs: list[_Sub] = []
+        self._version = 0              # bumped on every change of _subs (wait set rebuilt)
         self._halt = threading.Event()
         with self._context.handle:
             self._gc = _rclpy.GuardCondition(self._context.handle)
@@ -207,6 +208,7 @@ class _TakeLoop(threading.Thread):
     def add(self, sub: _Sub) -> None:
         with self._lock:
             self._subs.append(sub)
+            self._version += 1
         self.wake()
 
     def subs_for(self, topic: str) -> list[_Sub]:
@@ -243,38 +245,52 @@ class _TakeLoop(threading.Thread):
                 self._final_drain()
 
     def _loop(self) -> None:
-        while not self._halt.is_set():
-            with self._lock:
-                subs = list(self._subs)
-            if not self._context.ok():
-                return
-            with contextlib.ExitStack() as stack:
-                stack.enter_context(self._context.handle)
-                stack.enter_context(self._gc)
-                for s in subs:
-                    stack.enter_context(s.handle)
-                ws = _rclpy.WaitSet(len(subs), 1, 0, 0, 0, 0, self._context.handle)
+        """One wait set for as long as the subscriptions do not change: their handles (and
+        the context's, the guard condition's) stay entered meanwhile, so a round is the wait,
+        the re-adding of the handles (rcl_wait clears the ones not ready) and the drains; a
+        change (add, retire) rebuilds it. A retired subscription's destruction waits for the
+        rebuild (``destroy_when_not_in_use``)."""
+        stack: contextlib.ExitStack | None = None
+        version = -1
+        try:
+            while not self._halt.is_set():
+                if not self._context.ok():
+                    return
+                with self._lock:
+                    if self._version != version:
+                        version, subs = self._version, list(self._subs)
+                        if stack is not None:
+                            stack.close()
+                        stack = contextlib.ExitStack()
+                        stack.enter_context(self._context.handle)
+                        stack.enter_context(self._gc)
+                        for s in subs:
+                            stack.enter_context(s.handle)
+                        ws = _rclpy.WaitSet(len(subs), 1, 0, 0, 0, 0, self._context.handle)
+                        by_pointer = {s.handle.pointer: s for s in subs}
+                        handles = [s.handle for s in subs]
                 ws.clear_entities()
-                for s in subs:
-                    ws.add_subscription(s.handle)
+                for h in handles:
+                    ws.add_subscription(h)
                 ws.add_guard_condition(self._gc)
                 ws.wait(_WAIT_TIMEOUT_NS)
-                ready = set(ws.get_ready_entities('subscription'))
-                if ready:
-                    for s in subs:
-                        if s.handle.pointer in ready:
-                            self._drain(s, _DRAIN_BATCH)
-            self._on_round()
-            self._retire(subs)
+                for ptr in ws.get_ready_entities('subscription'):
+                    self._drain(by_pointer[ptr], _DRAIN_BATCH)
+                self._on_round()
+                self._retire(subs)
+        finally:
+            if stack is not None:
+                stack.close()
 
     def _retire(self, subs: list[_Sub]) -> None:
         now = time.monotonic()
         for s in subs:
-            if s.retire_at is not None and now >= s.retire_at:
+            if s.retire_at is not None and now >= s.retire_at and s in self._subs:
                 with s.handle:
                     self._drain(s, 1 << 30)
                 with self._lock:
                     self._subs.remove(s)
+                    self._version += 1
                 s.handle.destroy_when_not_in_use()
 
     def _final_drain(self) -> None:
@@ -351,7 +367,7 @@ class _Lockstep:
                     self.tick = t
             elif name == LEDGER_TOPIC:
                 try:
-                    self._ledger(*parse_ledger(deserialize_message(data, st.msg_type)))
+                    self._ledger(*parse_ledger_cdr(data))
                 except (ValueError, TypeError) as exc:
                     self.rec.get_logger().warning(f'bad ledger: {exc}',
                                                   throttle_duration_sec=5.0)
@@ -431,8 +447,9 @@ class _Lockstep:
         """Nodes whose ledger has not reached the tick; topics with announced messages not
         taken yet (count)."""
         nodes = [n for n, t in self.ledger_tick.items() if t < self.tick]
-        topics = {k: c - max(self.got[k], self.waived[k]) for k, c in self.covered.items()
-                  if c > max(self.got[k], self.waived[k])}
+        got, waived = self.got, self.waived
+        topics = {k: c - max(got[k], waived[k]) for k, c in self.covered.items()
+                  if c > got[k] and c > waived[k]}
         return nodes, topics
 
     def check(self) -> None:
@@ -914,7 +931,7 @@ def main(args: list[str] | None = None) -> None:
         signal.signal(sig, on_signal)
     node = None
     spin = None
-    executor = SingleThreadedExecutor()
+    executor = make_executor()
     try:
         node = McapRecorder()
         executor.add_node(node)
@@ -941,7 +958,7 @@ def main(args: list[str] | None = None) -> None:
         raise SystemExit(code)
 
 
-def _spin(executor: SingleThreadedExecutor) -> None:
+def _spin(executor: Executor) -> None:
     with contextlib.suppress(ExternalShutdownException, KeyboardInterrupt):
         executor.spin()
 

@@ -161,6 +161,49 @@ def parse_ledger(msg: DiagnosticArray) -> tuple[str, int, dict[str, int]]:
     return msg.header.frame_id, stamp_to_ns(msg.header.stamp), counts
 
 
+def parse_ledger_cdr(data: bytes) -> tuple[str, int, dict[str, int]]:
+    """:func:`parse_ledger` of a ledger's serialized form (little-endian CDR, as the
+    middleware delivers it raw), without building the message: the recorder takes four
+    ledgers per tick. ``ValueError`` on anything that is not a well-formed ledger."""
+    try:
+        if data[:2] != b"\x00\x01":
+            raise ValueError("not little-endian CDR")
+        pos = 4  # CDR alignment counts from here (after the encapsulation header)
+
+        def u32() -> int:
+            nonlocal pos
+            pos += -(pos - 4) % 4
+            if pos + 4 > len(data):
+                raise ValueError("truncated")
+            v = int.from_bytes(data[pos:pos + 4], "little")
+            pos += 4
+            return v
+
+        def string() -> str:
+            nonlocal pos
+            n = u32()
+            if n < 1 or pos + n > len(data) or data[pos + n - 1] != 0:
+                raise ValueError("bad string")
+            v = data[pos:pos + n - 1].decode()
+            pos += n
+            return v
+
+        sec = u32()
+        sec -= (sec >> 31) << 32  # int32
+        nsec = u32()
+        node = string()
+        counts: dict[str, int] = {}
+        for _ in range(u32()):   # statuses
+            pos += 1             # level (octet)
+            string(), string(), string()  # name, message, hardware_id
+            for _ in range(u32()):
+                key = string()
+                counts[key] = int(string())
+        return node, sec * 1_000_000_000 + nsec, counts
+    except (IndexError, UnicodeDecodeError) as exc:
+        raise ValueError(f"bad ledger: {exc}") from None
+
+
 class SimClock(DflsNode):
     def __init__(self) -> None:
         super().__init__("sim_clock")
