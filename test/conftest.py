@@ -29,8 +29,10 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -38,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import proc_utils  # noqa: E402
 from domain_lock import DomainLock, acquire_domain  # noqa: E402
-from realtime_lane import RealtimeLane  # noqa: E402
+from realtime_lane import RealtimeLane, lane_summary  # noqa: E402
 
 DISCOVERY_RANGE = "LOCALHOST"
 
@@ -93,12 +95,37 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> 
     lane does not count against pytest-timeout's limit, which starts inside."""
     lane = _lane(item) if item.get_closest_marker("realtime") is not None else None
     if lane is not None:
-        lane.enter()
+        lane.enter(item.nodeid)
     try:
         yield
     finally:
         if lane is not None:
             lane.leave()
+
+
+_SESSION_START_NS = time.monotonic_ns()
+
+
+_LANE_SUMMARY_KEY = pytest.StashKey[str]()
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    """Read the lane's log before pytest removes the session's temporary directory."""
+    config = session.config
+    if os.environ.get("PYTEST_XDIST_WORKER") or not hasattr(config, "_tmp_path_factory"):
+        return
+    base = config._tmp_path_factory.getbasetemp()  # noqa: SLF001 - pytest's own
+    line = lane_summary(base / "realtime_lane.log", _SESSION_START_NS, time.monotonic_ns())
+    if line:
+        config.stash[_LANE_SUMMARY_KEY] = line
+
+
+def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
+    """How busy the realtime lane was (test/realtime_lane.py): the suite's critical path."""
+    line = config.stash.get(_LANE_SUMMARY_KEY, None)
+    if line:
+        terminalreporter.write_line(line)
 
 
 @pytest.fixture(scope="session", autouse=True)
