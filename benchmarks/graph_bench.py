@@ -1,46 +1,203 @@
-"""The whole node graph: real-time timing and sim-time speed (issue 7 targets). Prints JSON.
+"""The node graph's own overhead against its floors, in one run on one machine (issue 16).
+Prints JSON.
 
-* real time, paper profile: control period jitter p99 (target <= 2 ms), sensor-to-command
-  latency p99 (target <= 5 ms), from the controller's own diagnostics; default scheduling
-  (``--no-realtime``) and SCHED_RR for the control path (``--realtime``, dfls-bench's default
-  for real-time runs where permitted; root or CAP_SYS_NICE);
-* sim time (lockstep, as fast as possible): sim seconds per wall second of the run phase
-  (target >= 20x), with a process per node and composed in one process (--compose), and
-  that real and sim time agree (thrust/AFR error ranges side by side).
+Floors (what the graph cannot beat):
 
-Every node is its own process on this host (2 cores here, shared). Run on a quiet machine:
-these numbers measure the scheduler as much as the code.
+* ``dfls_sim``: the offline closed loop (plant + sensor noise + controller, no ROS) in this
+  process: its *marginal* speed (sim seconds per wall second between a short and a long run,
+  so start-up does not count) and its controller step (wall, p50/p99);
+* ``dds_round_trip``: a ping-pong between two rclpy processes over the middleware
+  (``Float64MultiArray``, reliable, the nodes' executor), SCHED_RR where permitted.
+
+Measured (``dfls-bench``, paper profile):
+
+* ``lockstep``: sim time as fast as possible, WITH recording (the recorder is a lockstep
+  participant), one process per node and ``--compose``d; speed = sim_clock's own count of
+  sim time over the wall time from its first tick (``lockstep.wall_s``);
+* ``real_time``: sensor->command latency, period start delay, jitter and step, default
+  scheduling and SCHED_RR (``--realtime``, needs root or CAP_SYS_NICE); medians over
+  ``--repeats`` runs of each run's p99.
+
+``ratios`` sets them side by side with the issue-16 targets: lockstep >= 25 % (per process) and
+>= 40 % (composed) of ``dfls_sim``'s marginal speed; latency p99 <= 2 x (round trip p50 +
+controller step p50) and <= 3 ms. Every node is its own process; on a shared 2-core host these
+numbers measure the scheduler as much as the code, so compare the ratios of one run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+PING_TOPIC, PONG_TOPIC = "/graph_bench/ping", "/graph_bench/pong"
+
+
+def _env(domain: int) -> dict[str, str]:
+    return dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
 
 
 def bench_run(extra: list[str], domain: int, duration: float) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "m.json"
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain),
-                   ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         proc = subprocess.run([sys.executable, "-m", "dfls_ros.launch", "--no-progress",
-                               "--no-record", "--duration", str(duration), "--out",
+                               "--no-figures", "--duration", str(duration), "--out",
                                str(Path(tmp) / "run"), "--json", str(out), *extra],
-                              env=env, capture_output=True, text=True, timeout=900)
+                              env=_env(domain), capture_output=True, text=True, timeout=900,
+                              cwd=ROOT)
         if proc.returncode != 0:
-            raise SystemExit(f"dfls-bench failed:\n{proc.stdout}\n{proc.stderr}")
+            raise RuntimeError(f"dfls-bench {extra} failed:\n{proc.stdout[-2000:]}\n"
+                               f"{proc.stderr[-2000:]}")
         return json.loads(out.read_text())
 
 
+def _p(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    v = sorted(values)
+    return v[min(len(v) - 1, int(math.ceil(q / 100.0 * len(v))) - 1)]
+
+
+# ------------------------------------------------------------------------------- floors
+def dfls_sim_floor(short_s: float, long_s: float) -> dict:
+    """Marginal speed of the offline closed loop and its controller step."""
+    from dfls_ros.sim import run_closed_loop
+
+    run_closed_loop("takeoff_preparation", duration=1.0)  # imports, model load, caches
+    walls = {}
+    metrics = None
+    for d in (short_s, long_s):
+        t0 = time.perf_counter()
+        r = run_closed_loop("takeoff_preparation", duration=d)
+        walls[d] = time.perf_counter() - t0
+        metrics = r.metrics
+    marginal = (long_s - short_s) / max(walls[long_s] - walls[short_s], 1e-9)
+    step = metrics["step_ms"] if metrics else {}
+    return {"marginal_speed": marginal, "short_s": short_s, "long_s": long_s,
+            "wall_s": [walls[short_s], walls[long_s]],
+            "controller_step_ms": {"p50": step.get("p50"), "p99": step.get("p99")}}
+
+
+def _realtime_threads(pid: int) -> bool:
+    if os.geteuid() != 0:
+        return False
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setscheduler(int(tid), os.SCHED_RR, os.sched_param(20))
+        return True
+    except OSError:
+        return False
+
+
+def _default_threads(pid: int) -> None:
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
+
+
+def echo_main() -> None:
+    """``--echo``: answer every ping with the same message (the far end of the round trip)."""
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+
+    from dfls_ros.nodes.common import make_executor
+
+    rclpy.init()
+    node = rclpy.create_node("graph_bench_echo")
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    pub = node.create_publisher(Float64MultiArray, PONG_TOPIC, qos)
+    node.create_subscription(Float64MultiArray, PING_TOPIC, pub.publish, qos)
+    ex = make_executor()
+    ex.add_node(node)
+    try:
+        ex.spin()
+    except BaseException:  # noqa: BLE001 - SIGINT / shutdown: just leave
+        pass
+    finally:
+        rclpy.try_shutdown()
+
+
+def dds_round_trip(domain: int, pings: int) -> dict:
+    """Ping-pong between this process and an echo process; RTT p50/p99 [ms]."""
+    os.environ.update(_env(domain))
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+
+    from dfls_ros.nodes.common import make_executor
+
+    echo = subprocess.Popen([sys.executable, __file__, "--echo"], env=_env(domain), cwd=ROOT)
+    rclpy.init()
+    node = rclpy.create_node("graph_bench_ping")
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    pub = node.create_publisher(Float64MultiArray, PING_TOPIC, qos)
+    got: list[int] = []
+    node.create_subscription(Float64MultiArray, PONG_TOPIC,
+                             lambda m: got.append(time.perf_counter_ns()), qos)
+    ex = make_executor()
+    ex.add_node(node)
+    rtts: list[float] = []
+    rr = False
+    try:
+        deadline = time.monotonic() + 30.0
+        while (pub.get_subscription_count() < 1 or node.count_publishers(PONG_TOPIC) < 1) \
+                and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        time.sleep(0.3)  # the echo's start-up threads exist now
+        rr = _realtime_threads(echo.pid) and _realtime_threads(os.getpid())
+        msg = Float64MultiArray()
+        msg.data = [0.0] * 4
+        for i in range(pings + 10):
+            got.clear()
+            t0 = time.perf_counter_ns()
+            pub.publish(msg)
+            t_end = time.monotonic() + 1.0
+            while not got and time.monotonic() < t_end:
+                ex.spin_once(timeout_sec=0.1)
+            if got and i >= 10:  # the first ones warm up the path
+                rtts.append((got[0] - t0) * 1e-6)
+            time.sleep(0.002)  # a period's spacing: both ends sleep between pings
+    finally:
+        _default_threads(os.getpid())
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+        echo.terminate()
+        try:
+            echo.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            echo.kill()
+    return {"p50_ms": _p(rtts, 50), "p99_ms": _p(rtts, 99), "pings": len(rtts),
+            "lost": pings - len(rtts), "scheduling": "SCHED_RR" if rr else "default"}
+
+
+# ------------------------------------------------------------------------------- graph
+def lockstep(extra: list[str], domain: int, duration: float) -> dict:
+    m = bench_run(["--sim-time", "--max-speed", *extra], domain, duration)
+    ls = m.get("lockstep") or {}
+    wall = ls.get("wall_s") or m.get("wall_s")
+    sim = ls.get("sim_time_s") or m["duration_s"]
+    return {"sim_s": sim, "wall_s": wall, "speed": sim / wall if wall else None,
+            "repeated_ticks": ls.get("repeated_ticks"), "ack_timeouts": ls.get("ack_timeouts"),
+            "thrust_rel_err_pct": m.get("thrust_rel_err_pct"),
+            "afr_rel_err_pct": m.get("afr_rel_err_pct")}
+
+
 def timing(m: dict) -> dict:
-    return {k: m.get(k) for k in ("control_period_jitter_ms", "sensor_to_command_ms",
-                                  "period_start_delay_ms", "step_ms", "scheduling")}
+    return {k: m.get(k) for k in ("sensor_to_command_ms", "period_start_delay_ms",
+                                  "control_period_jitter_ms", "step_ms", "scheduling")}
 
 
 def steal_ticks() -> int:
@@ -53,18 +210,69 @@ def steal_ticks() -> int:
 
 
 def real_time(extra: list[str], domain: int, duration: float, repeats: int) -> dict:
-    """``repeats`` runs (the tails of one run on a shared host are noisy); each run's timing,
-    the median over runs of each p99, the tracking errors of the first."""
     runs, first = [], None
     for _ in range(repeats):
         s0 = steal_ticks()
-        m = bench_run(extra, domain, duration)
+        m = bench_run(["--no-record", *extra], domain, duration)
         runs.append({**timing(m), "steal_ticks": steal_ticks() - s0})
         first = first or m
     med = {k: statistics.median(r[k]["p99"] for r in runs)
-           for k in ("control_period_jitter_ms", "sensor_to_command_ms", "period_start_delay_ms")}
-    keys = ("thrust_rel_err_pct", "afr_rel_err_pct", "thrust_rmse_kgf", "afr_rmse")
-    return {"median_p99_ms": med, "runs": runs, **{k: first[k] for k in keys}}
+           for k in ("sensor_to_command_ms", "period_start_delay_ms",
+                     "control_period_jitter_ms")}
+    med50 = {k: statistics.median(r[k]["p50"] for r in runs)
+             for k in ("sensor_to_command_ms", "period_start_delay_ms")}
+    keys = ("thrust_rel_err_pct", "afr_rel_err_pct")
+    return {"median_p99_ms": med, "median_p50_ms": med50, "runs": runs,
+            **{k: first.get(k) for k in keys}}
+
+
+def _section(fn, *args) -> dict:
+    try:
+        return fn(*args)
+    except Exception as exc:  # noqa: BLE001 - reported in the JSON, the others still run
+        return {"error": f"{type(exc).__name__}: {exc}"[:2000]}
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return a / b if a is not None and b else None
+
+
+def report(a: argparse.Namespace) -> dict:
+    load0 = os.getloadavg()[0]
+    floor = _section(dfls_sim_floor, *((1.0, 3.0) if a.smoke else (5.0, 25.0)))
+    rtt = _section(dds_round_trip, a.domain, 30 if a.smoke else 300)
+    per_process = None if a.smoke else _section(lockstep, [], a.domain, a.duration)
+    composed = _section(lockstep, ["--compose"], a.domain, a.duration)
+    rt = _section(real_time, ["--no-realtime"], a.domain, a.duration, a.repeats)
+    rr = (_section(real_time, ["--realtime"], a.domain, a.duration, a.repeats)
+          if os.geteuid() == 0 and not a.smoke else None)
+    marginal = floor.get("marginal_speed")
+    step50 = (floor.get("controller_step_ms") or {}).get("p50")
+    rtt50 = rtt.get("p50_ms")
+    lat_floor = rtt50 + step50 if rtt50 is not None and step50 is not None else None
+    lat_rr = ((rr or {}).get("median_p99_ms") or {}).get("sensor_to_command_ms")
+    ratios = {
+        "lockstep_per_process_over_dfls_sim": _ratio((per_process or {}).get("speed"),
+                                                     marginal),
+        "lockstep_composed_over_dfls_sim": _ratio(composed.get("speed"), marginal),
+        "latency_floor_ms": lat_floor,
+        "latency_p99_sched_rr_over_floor": _ratio(lat_rr, lat_floor),
+        "latency_p99_sched_rr_ms": lat_rr,
+    }
+    return {
+        "smoke": a.smoke,
+        "duration_s": a.duration,
+        "targets": {"lockstep_per_process_over_dfls_sim": 0.25,
+                    "lockstep_composed_over_dfls_sim": 0.40,
+                    "latency_p99_sched_rr_over_floor": 2.0, "latency_p99_sched_rr_ms": 3.0},
+        "ratios": ratios,
+        "floors": {"dfls_sim": floor, "dds_round_trip": rtt},
+        "lockstep_with_recording": {"per_process": per_process, "composed": composed},
+        "real_time_default_scheduling": rt,
+        "real_time_sched_rr": rr,
+        "cpu_count": os.cpu_count(),
+        "load_average_1min": {"start": load0, "end": os.getloadavg()[0]},
+    }
 
 
 def main() -> None:
@@ -74,51 +282,42 @@ def main() -> None:
                     help="ROS_DOMAIN_ID (default: a free one, locked as the tests do)")
     ap.add_argument("--repeats", type=int, default=3, help="real-time runs per scheduling")
     ap.add_argument("--smoke", action="store_true",
-                    help="tiny run (3 s; one real-time run, composed sim time; SCHED_RR and "
-                         "sim time per process skipped) to check that the benchmark works")
+                    help="tiny run (3 s; floors, composed lockstep, one real-time run; SCHED_RR "
+                         "and per-process lockstep skipped) to check that the benchmark works")
+    ap.add_argument("--echo", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.echo:
+        echo_main()
+        return
     if a.smoke:
         a.duration, a.repeats = 3.0, 1
     lock = None
     if a.domain is None:
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
-        from domain_lock import acquire_domain
+        from dfls_ros.domain_lock import acquire_domain
 
         lock = acquire_domain()
         a.domain = lock.domain_id
     try:
-        report(a)
+        doc = report(a)
     finally:
         if lock is not None:
             lock.release()
+    print(json.dumps(_strict(doc), indent=2, allow_nan=False))
 
 
-def report(a: argparse.Namespace) -> None:
-    rt = real_time(["--no-realtime"], a.domain, a.duration, a.repeats)
-    rr = (real_time(["--realtime"], a.domain, a.duration, a.repeats)
-          if os.geteuid() == 0 and not a.smoke else None)
-    st = None if a.smoke else bench_run(["--sim-time", "--max-speed"], a.domain, a.duration)
-    sc = bench_run(["--sim-time", "--max-speed", "--compose"], a.domain, a.duration)
-    keys = ("thrust_rel_err_pct", "afr_rel_err_pct", "thrust_rmse_kgf", "afr_rmse")
-    print(json.dumps({
-        "smoke": a.smoke,
-        "duration_s": a.duration,
-        "targets": {"jitter_p99_ms": 2.0, "latency_p99_ms": 5.0, "sim_time_factor": 20.0},
-        "real_time_default_scheduling": rt,
-        "real_time_sched_rr": rr,
-        "sim_time_process_per_node": None if st is None else {
-            "sim_s": st["duration_s"], "wall_s": st["wall_s"],
-            "realtime_factor": st["duration_s"] / st["wall_s"],
-            **{k: st[k] for k in keys},
-        },
-        "sim_time_composed": {
-            "sim_s": sc["duration_s"], "wall_s": sc["wall_s"],
-            "realtime_factor": sc["duration_s"] / sc["wall_s"],
-            **{k: sc[k] for k in keys},
-        },
-        "cpu_count": os.cpu_count(),
-        "load_average_1min": os.getloadavg()[0],
-    }, indent=2, default=float))
+def _strict(v):
+    """Strict JSON: non-finite floats -> null, numpy scalars -> float."""
+    if isinstance(v, dict):
+        return {k: _strict(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_strict(x) for x in v]
+    if isinstance(v, (bool, int, str)) or v is None:
+        return v
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return str(v)
+    return f if math.isfinite(f) else None
 
 
 if __name__ == "__main__":
