@@ -91,8 +91,16 @@ adaptation:                          # online adaptation of the model (dfls_ros/
     speed: 0.5                       # rad/s (ROS engine_sim; dfls-sim: exact)
     thrust: 3.68                     # N (0.375 kgf, the force meter of dfls-sim)
     lambda: 0.00145                  # - (the lambda sensor of dfls-sim)
-  dead_zone: 3.0                     # information check: a-priori error filtered over
-  dead_zone_tau_s: 0.5               # 0.5 s must leave 3 stds of the filtered noise
+  dead_zone: 4.0                     # information check: a-priori error filtered over
+  dead_zone_tau_s: 0.5               # 0.5 s must leave 4 stds of the filtered noise (3: a
+                                     # filtered-noise excursion passes it in ~6 % of 25 s runs)
+  max_sample_weight: 0.1             # a sample corrects at most 10 % of its a-priori error
+                                     # (RLS gain capped): an average over >= 10 samples; 1 =
+                                     # plain RLS, where the trace floor let one 3-sigma force-
+                                     # meter sample move the thrust gain 1.4 % at 80 kgf
+  fan_resolution: 0.004              # fan gains (in place of max_sample_weight): weight <=
+                                     # 0.004 / (noise / value), one noise std moves a gain <=
+                                     # 0.4 %: force meter at idle (10 kgf) 0.11, at 80 kgf 0.85
   max_step: 0.03                     # per-step weight change, 2-norm per row (normalised)
   max_total: 0.6                     # total change against the offline weights, 2-norm per
                                      # row (~10 % of a row's weight norm: 6.8 torque, 5.7 lambda)

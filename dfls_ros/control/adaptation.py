@@ -25,6 +25,9 @@ Guards (each counted, and visible in :meth:`ModelAdaptation.diagnostics`):
 * covariance bounded: trace capped at ``trace_max`` (rescaled), floored at ``trace_min``
   (adaptation stays alert); reset to P0 on a detected plant change (a-priori error above
   ``reset_error`` for ``reset_steps``) and after a monitor fallback;
+* each sample's weight capped (``max_sample_weight``: no sample corrects more than that share
+  of its a-priori error; fan gains: ``fan_resolution``, the cap scaled with the sample's
+  signal-to-noise ratio, so force-meter samples at idle weigh less than at hover);
 * the change of the parameters bounded per step (``max_step``) and in total against the offline
   model (``max_total``: projection back onto the ball / box);
 * a monitor of the one-step prediction error of the adapted vs the offline parameters (EWMA of
@@ -89,7 +92,7 @@ class AdaptationSettings:
     noise: dict[str, float] | None = None
     """Sensor noise std per channel (torque N.m, lambda -, thrust N, speed rad/s): the unit of
     the dead zones and of the monitor."""
-    dead_zone: float = 3.0
+    dead_zone: float = 4.0
     """Dead zone of the information check: the a-priori error filtered over
     ``dead_zone_tau_s`` must exceed this many stds of the filtered sensor noise."""
     dead_zone_tau_s: float = 0.5
@@ -98,6 +101,17 @@ class AdaptationSettings:
     """Per-step bound of the network weight change, 2-norm per row (normalised units)."""
     max_total: float = 0.6
     """Bound of the network weight change against the offline model, 2-norm per row."""
+    max_sample_weight: float = 0.1
+    """At most this fraction of a sample's a-priori error is corrected by its update (the
+    normalised RLS gain psi^T K capped): no single sample, noise spike or not, moves the
+    prediction at that point by more than this share of its error, so the estimate is an
+    average over at least ~1/max_sample_weight informative samples (1: plain RLS)."""
+    fan_resolution: float = 0.004
+    """Fan gains, in place of ``max_sample_weight``: a sample's weight (the share of its
+    error it corrects) is capped at fan_resolution / rho, rho = noise std / modelled value
+    (the sample's relative precision): one noise std moves a gain by at most fan_resolution.
+    A force-meter sample at idle (10 kgf: rho 3.7 %) is trusted 8x less than one at 80 kgf
+    (rho 0.47 %). 0: only ``max_sample_weight``."""
     fan_max_step: float = 0.02
     """Per-step bound of a fan factor's change (-)."""
     fan_range: tuple[float, float] = (0.75, 1.25)
@@ -142,16 +156,21 @@ class AdaptationSettings:
         if not 0.5 < float(self.forgetting) <= 1.0:
             raise ValueError(f"forgetting must lie in (0.5, 1], got {self.forgetting}")
         for name in ("prior_std", "prior_std_fan", "trace_max", "max_step", "fan_max_step",
+                     "max_sample_weight",
                      "dead_zone_tau_s", "monitor_tau_s", "monitor_margin"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
         for name in ("trace_min", "dead_zone", "monitor_floor", "max_total", "input_margin",
+                     "fan_resolution",
                      "monitor_min_s",
                      "fallback_hold_s", "reset_error", "reset_interval_s"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be >= 0, got {v}")
+        if float(self.max_sample_weight) > 1.0:
+            raise ValueError(f"max_sample_weight must lie in (0, 1], got "
+                             f"{self.max_sample_weight}")
         if not self.trace_min < self.trace_max:
             raise ValueError("trace_min must be < trace_max")
         lo, hi = (float(v) for v in self.fan_range)
@@ -194,11 +213,13 @@ class RLSBlock:
 
     def __init__(self, theta0: np.ndarray, p0: float, forgetting: float, max_step: float,
                  trace_max: float, trace_min: float, total: float | None = None,
-                 box: tuple[float, float] | None = None, r_noise: float = 1.0) -> None:
+                 box: tuple[float, float] | None = None, r_noise: float = 1.0,
+                 max_weight: float = 1.0) -> None:
         self.theta0 = np.array(theta0, dtype=float, copy=True).reshape(-1)
         self.p = self.theta0.size
         self.p0, self.lam, self.r_noise = float(p0), float(forgetting), float(r_noise)
         self.max_step, self.total, self.box = float(max_step), total, box
+        self.max_weight = float(max_weight)
         self.trace_max, self.trace_min = float(trace_max), float(trace_min)
         self._eye = np.eye(self.p)
         self.updates = 0
@@ -233,7 +254,8 @@ class RLSBlock:
         Ppsi = P @ psi
         den = self.lam * self.r_noise + float(psi @ Ppsi)
         K = Ppsi / den
-        d = K * e
+        w = float(psi @ Ppsi) / den           # share of e this update corrects at psi
+        d = K * (e * self.max_weight / w) if w > self.max_weight else K * e
         n = math.sqrt(float(d @ d))
         if n > self.max_step:
             d *= self.max_step / n
@@ -267,7 +289,8 @@ class RLSBlock:
         P = float(self.P[0, 0])
         Ppsi = P * psi
         den = self.lam * self.r_noise + psi * Ppsi
-        d = Ppsi / den * e
+        w = psi * Ppsi / den
+        d = Ppsi / den * e * (self.max_weight / w if w > self.max_weight else 1.0)
         d = max(-self.max_step, min(self.max_step, d))
         th0 = float(self.theta0[0])
         th = float(self.theta[0]) + d
@@ -330,6 +353,9 @@ class _Part:
         self.reset_error2 = float(s.reset_error) ** 2
         self.reset_steps = int(round(s.reset_interval_s / dt))
         self.hold_steps = int(round(s.fallback_hold_s / dt))
+        self.base_weight = float(block.max_weight)
+        self.resolution = 0.0
+        """> 0 for a gain (y = g psi): the sample weight cap is resolution |psi| / noise."""
         self.reset()
 
     def reset(self) -> None:
@@ -374,13 +400,16 @@ class _Part:
             self.block.reset(theta=False)   # a plant change: learn fast again
             self.cov_resets += 1
             self.since_reset = 0
-        a = self.alpha_dz if self.n_filt else 1.0
-        self.e_filt += a * (e_adapted - self.e_filt)
+        # the filter starts from 0 (no evidence of a model error yet): seeded with the first
+        # raw sample, it would carry 3.2x the filtered noise std the dead zone is sized for
+        self.e_filt += self.alpha_dz * (e_adapted - self.e_filt)
         self.n_filt += 1
         if abs(self.e_filt) <= self.zone:
             self.dead_zone_steps += 1
             self.last = "idle: dead zone"
             return False
+        if self.resolution > 0.0:
+            self.block.max_weight = min(1.0, self.resolution * abs(float(psi[0])) / self.noise)
         why = self.block.update(psi, e_adapted)
         self.last = "adapting" if not why else f"idle: {why}"
         return not why
@@ -467,7 +496,8 @@ class ModelAdaptation:
             self.parts[name] = _Part(name, RLSBlock(
                 self._part_theta0(row, name), p0, settings.forgetting, settings.max_step * f,
                 settings.trace_max * p0 * p_eng, settings.trace_min * p0 * p_eng,
-                total=float(settings.max_total) * f, r_noise=noise ** 2), settings, dt, noise)
+                total=float(settings.max_total) * f, r_noise=noise ** 2,
+                max_weight=settings.max_sample_weight), settings, dt, noise)
         noise_t = settings.noise_of("thrust") / self._t_scale
         k = shaft.dt / shaft.inertia if shaft is not None else 1.0
         # load target Q(t) - (n(t) - n(t-1)) / k: torque noise and two speed samples / k
@@ -480,7 +510,9 @@ class ModelAdaptation:
                 self.parts[name] = _Part(name, RLSBlock(
                     np.ones(1), pf, settings.forgetting, settings.fan_max_step,
                     settings.trace_max * pf, settings.trace_min * pf,
-                    box=(lo, hi), r_noise=noise ** 2), settings, dt, noise)
+                    box=(lo, hi), r_noise=noise ** 2,
+                    max_weight=settings.max_sample_weight), settings, dt, noise)
+                self.parts[name].resolution = float(settings.fan_resolution)
         self._h = np.empty(4)
         self.delta_x = np.zeros(3)
         """Change of the one-step prediction of x(t) [Q, n, lambda] made by the last
