@@ -248,13 +248,14 @@ class RLSBlock:
         e = float(err)
         if self.p == 1:
             return self._update_scalar(float(psi[0]), e)
-        if not (math.isfinite(e) and math.isfinite(float(psi @ psi))):
-            return "non-finite sample"
         P = self.P
         Ppsi = P @ psi
-        den = self.lam * self.r_noise + float(psi @ Ppsi)
+        s = float(psi @ Ppsi)
+        if not (math.isfinite(e) and math.isfinite(s)):   # P is finite: psi is not
+            return "non-finite sample"
+        den = self.lam * self.r_noise + s
         K = Ppsi / den
-        w = float(psi @ Ppsi) / den           # share of e this update corrects at psi
+        w = s / den                           # share of e this update corrects at psi
         d = K * (e * self.max_weight / w) if w > self.max_weight else K * e
         n = math.sqrt(float(d @ d))
         if n > self.max_step:
@@ -268,8 +269,8 @@ class RLSBlock:
         if self.box is not None:
             np.clip(th, self.box[0], self.box[1], out=th)
         self.theta = th
-        P = P - np.outer(K, Ppsi)
         inv = 1.0 / self.lam
+        P = P - K[:, None] * Ppsi             # a new array: P0 / a caller's P stay intact
         P *= inv
         tr = (self.tr - float(Ppsi @ Ppsi) / den) * inv   # trace of the update, exactly
         if tr > self.trace_max:
@@ -468,6 +469,12 @@ class ModelAdaptation:
         self.s, self.dt = settings, float(dt)
         self.offline = engine
         self.model = copy.copy(engine)              # same centres/radii, own output arrays
+        self.model.weights = engine.weights.copy(order="K")
+        self.model.bias = engine.bias.copy(order="K")
+        self.model.linear = engine.linear.copy(order="K")
+        self.model._precompute()                     # its own fast-path constants too
+        self._fast_rows = all(hasattr(self.model, a) for a in (
+            "_lw_p", "_jac_p", "_lin_p", "_bias_p", "_neg_inv_s2"))
         self.output = _GainOutput(output)
         self.shaft = _GainShaftRow(shaft) if shaft is not None else None
         self.lpv = EngineLPV(self.model, self.output, self.shaft)
@@ -514,6 +521,8 @@ class ModelAdaptation:
                     max_weight=settings.max_sample_weight), settings, dt, noise)
                 self.parts[name].resolution = float(settings.fan_resolution)
         self._h = np.empty(4)
+        self._psi = np.empty(self._centres.shape[0] + 5)
+        self._psi[self._centres.shape[0]] = 1.0
         self.delta_x = np.zeros(3)
         """Change of the one-step prediction of x(t) [Q, n, lambda] made by the last
         :meth:`observe` (new minus old model at the sample): the estimator moves it from its
@@ -573,21 +582,29 @@ class ModelAdaptation:
         """Drop the stored previous sample (e.g. after a reset from the safe state)."""
         self._prev = None
 
-    def _apply(self, engine: bool = True) -> None:
-        """Push the current parameters into the LPV model (the model's fast-path constants;
-        the network only if ``engine``)."""
+    def _apply(self, engine: bool = True, rows: tuple[int, ...] | None = None) -> None:
+        """Push the current parameters into the LPV model (the network only if ``engine``:
+        the adapted ``rows``, default all, written in place together with the model's
+        fast-path constants of those rows)."""
         if self._eng and engine:
+            m = self.model
             J = self.offline.n_centres
-            w = self.offline.weights.copy(order="K")   # same memory layout: same BLAS path
-            b = self.offline.bias.copy(order="K")
-            lin = self.offline.linear.copy(order="K")
             for r, name in self._eng:
+                if rows is not None and r not in rows:
+                    continue
                 th = self._row_theta(r, name, self.parts[name].block.theta)
-                w[r] = th[:J]
-                b[r] = th[J]
-                lin[r] = th[J + 1:]
-            self.model.weights, self.model.bias, self.model.linear = w, b, lin
-            self.model._precompute()
+                m.weights[r] = th[:J]
+                m.bias[r] = th[J]
+                m.linear[r] = th[J + 1:]
+                if self._fast_rows:   # RBFModel._precompute, row r only (same arithmetic)
+                    oi = self._oi[r]
+                    m._lw_p[r] = oi * m.weights[r]
+                    m._jac_p[r] = m._lw_p[r] * (2.0 * m._neg_inv_s2)
+                    m._lin_p[r] = oi * m.linear[r] * self._ins
+                    m._bias_p[r] = self._olo[r] + oi * (m.bias[r] + 1.0
+                                                        + float(m.linear[r] @ self._ino))
+            if not self._fast_rows:
+                m._precompute()
         if "thrust" in self.parts:
             self.output.gain = float(self.parts["thrust"].block.theta[0])
         if "load" in self.parts and self.shaft is not None:
@@ -623,21 +640,23 @@ class ModelAdaptation:
             if changed:
                 self._apply(engine=False)
             return
-        eng_changed = False
+        eng_rows: list[int] = []
         x0 = prev[0]
         h = self._h
         h[0], h[1], h[2], h[3] = u_applied[0], u_applied[1], x0[1], x0[2]
         z = h * self._ins + self._ino
         self.frozen_reason = ""
         if self._eng:
-            if float(np.max(np.abs(z))) > 1.0 + self.s.input_margin:
+            if float(np.abs(z).max()) > 1.0 + self.s.input_margin:
                 self.frozen_reason = "outside the training range"
                 for _, name in self._eng:
                     self.parts[name].last = "frozen: outside the training range"
             else:
                 d = z - self._centres
-                phi = np.exp(np.einsum("ij,ij->i", d, d) * self._nis2)
-                psi = np.concatenate((phi, [1.0], z))
+                psi = self._psi                  # [phi (J), 1, z (4)], one buffer
+                J = self._centres.shape[0]
+                np.exp(np.einsum("ij,ij->i", d, d) * self._nis2, out=psi[:J])
+                psi[J + 1:] = z
                 for r, name in self._eng:
                     part = self.parts[name]
                     target = (float(x[r]) - self._olo[r]) / self._oi[r] - 1.0
@@ -646,7 +665,7 @@ class ModelAdaptation:
                     if part.step(ps, target - fixed - float(ps @ th0),
                                  target - fixed - float(ps @ part.block.theta0)):
                         dx[r] = self._oi[r] * float(ps @ (part.block.theta - th0))
-                        eng_changed = True
+                        eng_rows.append(r)
         ld = self.parts.get("load")
         if ld is not None and self.shaft is not None:
             n0 = float(x0[1])
@@ -659,8 +678,8 @@ class ModelAdaptation:
             dx[1] = self.shaft._k * (dx[0] - dg * load * self._q_scale)
         elif self.shaft is not None:
             dx[1] = self.shaft._k * dx[0]
-        if changed or eng_changed:
-            self._apply(engine=eng_changed)
+        if changed or eng_rows:
+            self._apply(engine=bool(eng_rows), rows=tuple(eng_rows))
 
     def _thrust_nominal(self, x: np.ndarray) -> float:
         """The offline output map's thrust at x [N] (without its gradient when it can)."""
