@@ -13,7 +13,7 @@ Controllers (all share ``reset(u0)``, ``step(measurement, reference_preview) -> 
     exact setting (:data:`PAPER_SETTING`, complete: it inherits nothing of eq. 16 from the
     YAML); ``ampc-power``, ``ampc-speed-network``,
     ``ampc-noest``, ``ampc-absolute``, ``ampc-equal-inputs`` change one design choice each
-    (:data:`VARIANTS`).
+    (:data:`VARIANTS`); ``ampc-adaptive`` switches the online adaptation on (issue 12).
 ``linear-mpc``
     The same QP with the LPV model frozen at the initial operating point (the paper's
     comparison). ``linear-mpc-paper``: frozen, in the paper's exact setting.
@@ -311,6 +311,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "ampc-noest": {"estimator": {"enabled": False}},
     "ampc-absolute": {"mpc": {"thrust_error": "absolute"}},
     "ampc-equal-inputs": {"mpc": {"input_weights": (1.0, 1.0)}},
+    "ampc-adaptive": {"adaptation": {"enabled": True}},
 }
 
 
@@ -387,6 +388,8 @@ CONTROLLERS: dict[str, str] = {
     "ampc-noest": "ampc without the disturbance estimator",
     "ampc-absolute": "ampc with the paper's absolute thrust error",
     "ampc-equal-inputs": "ampc with the paper's equal input-move weights",
+    "ampc-adaptive": "ampc with the online adaptation of its model on (config/ampc.yaml "
+                     "adaptation section; issue 12)",
     "linear-mpc": "ampc's QP with the LPV model frozen at the initial operating point",
     "linear-mpc-paper": "linear MPC in the paper's exact setting (the paper's comparison)",
     "sl-mpc": "successive-linearisation MPC on the plant equations (finite differences)",
