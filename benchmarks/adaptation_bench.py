@@ -37,7 +37,6 @@ import platform
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -505,9 +504,11 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [(v, sc, seed, a.duration) for seed in range(a.seeds) for sc in scenarios
             for v in variants]
     try:
-        if a.workers > 1:
-            with ProcessPoolExecutor(a.workers) as ex:
-                runs = list(ex.map(run_one, jobs, chunksize=2))
+        if a.workers > 1:   # the sweep engine's Dask cluster (embedded LocalCluster)
+            from dfls_ros.sweep.engine import dask_client
+
+            with dask_client(workers=a.workers) as client:
+                runs = client.gather(client.map(run_one, jobs, pure=False))
         else:
             runs = [run_one(j) for j in jobs]
         doc["runs"] = len(runs)
