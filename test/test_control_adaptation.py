@@ -67,6 +67,21 @@ def test_rls_covariance_bounded_without_excitation():
     assert b.update(psi, float("nan")) == "non-finite sample"
 
 
+def test_rls_sample_weight_cap():
+    """max_weight: one update corrects at most that share of its a-priori error at psi (plain
+    RLS with a wide prior corrects nearly all of it); P is updated as plain RLS."""
+    psi = np.array([1.0, 0.5, 0.0, 0.0, 0.0])
+    plain, capped = _block(), _block(max_weight=0.1)
+    plain.update(psi, 1.0)
+    capped.update(psi, 1.0)
+    assert float(psi @ plain.theta) > 0.99
+    assert float(psi @ capped.theta) == pytest.approx(0.1, rel=1e-9)
+    np.testing.assert_array_equal(capped.P, plain.P)
+    s = _block(theta0=np.ones(1), trace_max=1.0, max_weight=0.1)
+    s.update(np.array([2.0]), 1.0)
+    assert 2.0 * (float(s.theta[0]) - 1.0) == pytest.approx(0.1, rel=1e-9)
+
+
 # ----------------------------------------------------------------------------- network
 @pytest.fixture(scope="module")
 def parts():
@@ -135,6 +150,63 @@ def test_biased_engine_is_learnt(parts):
     np.testing.assert_array_equal(ad.model.weights[1], ad.offline.weights[1])  # speed row
 
 
+def test_adapted_rows_written_in_place_match_a_full_precompute(parts):
+    """The adapted rows go into the model with their fast-path constants (no copy, no
+    _precompute per period): the same constants and predictions as a full _precompute of the
+    same weights; the offline network is untouched."""
+    import copy
+
+    ad = _adaptive(parts).adaptation
+    w_off = ad.offline.weights.copy()
+    _data(ad, 100, 0.9, seed=2)
+    assert ad.parts["torque"].block.updates > 10
+    ref = copy.copy(ad.model)
+    ref.weights, ref.bias, ref.linear = (ad.model.weights.copy(), ad.model.bias.copy(),
+                                         ad.model.linear.copy())
+    ref._precompute()
+    for name in ("_lw_p", "_jac_p", "_lin_p", "_bias_p"):
+        np.testing.assert_allclose(getattr(ad.model, name), getattr(ref, name), rtol=1e-13,
+                                   atol=1e-13, err_msg=name)
+    h = np.array([36.3, 0.00296, 510.0, 1.0])
+    for a, b in zip(ad.model.predict_and_jacobian(h), ref.predict_and_jacobian(h), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(ad.offline.weights, w_off)
+    ad.reset()                                   # back to the offline constants
+    np.testing.assert_allclose(ad.model._bias_p, ad.offline._bias_p, rtol=1e-13)
+
+
+def test_dead_zone_filter_starts_from_zero(parts):
+    """One sample with a 3-sigma error does not pass the dead zone (sized for the filtered
+    noise, 1.25 sigma at 4 stds); a persistent one does within a few samples."""
+    tq = _adaptive(parts).adaptation.parts["torque"]
+    psi = np.full(tq.block.p, 0.2)
+    e = 3.0 * tq.noise
+    tq.step(psi, e, e)
+    assert tq.last == "idle: dead zone" and tq.block.updates == 0
+    for _ in range(4):
+        tq.step(psi, e, e)
+    assert tq.block.updates > 0
+
+
+def test_fan_gain_sample_weight_scales_with_the_thrust(parts):
+    """fan_resolution: a force-meter sample at idle (10 kgf, noise 3.7 % of it) corrects
+    0.004 / 0.037 ~ 11 % of its error, one at 80 kgf (0.47 %) 85 %; with
+    fan_resolution 0 both get max_sample_weight."""
+    share = {}
+    for res in (0.004, 0.0):
+        for kgf in (10.0, 80.0):
+            ad = _adaptive(parts, fan_max_step=1.0, fan_resolution=res).adaptation
+            th = ad.parts["thrust"]
+            psi = kgf * 9.80665 / ad._t_scale
+            e = 10.0 * th.noise                      # passes the dead zone at once
+            th.step(np.array([psi]), e, e)
+            share[res, kgf] = psi * (float(th.block.theta[0]) - 1.0) / e
+    rho = {k: 3.68 / (k * 9.80665) for k in (10.0, 80.0)}
+    assert share[0.004, 10.0] == pytest.approx(0.004 / rho[10.0], rel=1e-3)   # 0.107
+    assert share[0.004, 80.0] == pytest.approx(0.004 / rho[80.0], rel=1e-3)   # 0.853
+    assert share[0.0, 10.0] == pytest.approx(0.1) and share[0.0, 80.0] == pytest.approx(0.1)
+
+
 def test_monitor_falls_back_to_offline(parts):
     """A bad adapted torque row (set by hand, learning too slow to repair it) on data of the
     offline engine: the monitor sees it predict worse and falls back to the offline weights,
@@ -193,8 +265,18 @@ def test_settings_validation():
         AdaptationSettings.from_dict({"row_terms": {"torque": "all"}})
     with pytest.raises(ValueError, match="noise"):
         AdaptationSettings.from_dict({"noise": {"torque": -1.0}})
+    with pytest.raises(ValueError, match="max_sample_weight"):
+        AdaptationSettings.from_dict({"max_sample_weight": 1.5})
     cfg = load_ampc_config()
     assert cfg.adaptation.enabled is False   # shipped: off (the paper's mode, today's AMPC)
+
+
+def test_ampc_adaptive_controller_name(parts):
+    from dfls_ros.control.baselines import CONTROLLERS, make_controller
+
+    assert "ampc-adaptive" in CONTROLLERS
+    assert make_controller("ampc-adaptive", **parts).adaptation is not None
+    assert make_controller("ampc", **parts).adaptation is None
 
 
 # ----------------------------------------------------------------------------- closed loop
@@ -214,6 +296,34 @@ def thin_air_runs(parts):
                               controller_obj=ctl)
         out[name] = (res, ctl)
     return out
+
+
+def test_nominal_idle_exit_no_noise_learning(parts):
+    """Nominal plant, seed 7: its force-meter noise at idle moved the thrust gain by 2 % in one
+    sample before the sample-weight cap, the SNR-scaled fan weight and the zero-started
+    dead-zone filter (+2.4 % at the idle exit, t = 2.1 s, against +1.69 % without adaptation).
+    Now the gain stays within 0.5 % of 1 and the idle exit is no worse than the AMPC without
+    adaptation on the same noise (measured: equal, +1.69 %)."""
+    from dfls_ros.sim import run_closed_loop
+
+    worst, gains = {}, []
+    for on in (False, True):
+        ctl = _adaptive(parts) if on else build_ampc(load_ampc_config(), **parts)
+        if on:
+            orig = ctl.step
+
+            def step(m, p, _o=orig, _c=ctl):
+                cmd = _o(m, p)
+                gains.append(_c.adaptation.output.gain)
+                return cmd
+
+            ctl.step = step
+        res = run_closed_loop("takeoff_preparation", "ampc", 7, 4.0, None, ctl.config,
+                              controller_obj=ctl)
+        e = 100.0 * (res.output[:, 0] - res.reference[:, 0]) / res.reference[:, 0]
+        worst[on] = float(np.abs(e[res.t >= 2.0]).max())
+    assert max(abs(g - 1.0) for g in gains) < 0.005
+    assert worst[True] <= worst[False] + 0.1, worst
 
 
 def test_drifted_plant_adaptation_tracks_better(thin_air_runs):
