@@ -17,3 +17,5 @@ bench_driver:
                                 #   arming and set-points refused (dfls-bench --bench device makes one per run)
     insecure_loopback: false    # without key_file: arm and forward anyway (loopback addresses only)
     handshake_interval: 1.0     # s: new session handshake after this long without a valid frame (and retry period)
+    setpoint_copies: 2          # SETPOINT frames sent per command, separate datagrams (1..4): on a lossy link a
+                                #   command is lost only if every copy is (10 % loss: 1 % with 2 copies)

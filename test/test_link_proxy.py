@@ -19,11 +19,13 @@ import sys
 import time
 
 import pytest
+import yaml
 from fault_proxy import FaultProxy, Faults
 from graph_helpers import Probe
 from proc_utils import output, start_process, stop_process, wait_for
 
 from dfls_ros.drivers.protocol import DeviceState, FrameType, Status
+from dfls_ros.paths import config_dir
 
 pytestmark = [pytest.mark.integration, pytest.mark.realtime]
 
@@ -245,7 +247,12 @@ def test_forged_replayed_corrupt_datagrams_are_counted_never_acted_on(proxied_ru
     # the driver's ARMs (the launcher's and the test's, with the driver's retries when an
     # ACK is lost) and never cleared (a third of the forged frames are ARM, a third CLEAR)
     drv = _values(_statuses(probe, ": link")[-1][1])
-    assert dev["commands_accepted"] <= int(drv["commands_forwarded"]), (dev, drv)
+    # (each command goes out as setpoint_copies SETPOINT frames: config/bench_driver.yaml)
+    copies = yaml.safe_load((config_dir() / "bench_driver.yaml").read_text())[
+        "bench_driver"]["ros__parameters"]["setpoint_copies"]
+    assert copies >= 2 and fp["h2d"]["frames"]["SETPOINT"] >= copies * int(
+        drv["commands_forwarded"]), (copies, fp, drv)
+    assert dev["commands_accepted"] <= copies * int(drv["commands_forwarded"]), (dev, drv)
     assert 2 <= dev["arms"] <= fp["h2d"]["frames"]["ARM"] and dev["clears"] == 0, (dev, fp)
     # the driver's side: forged telemetry, replays, corruption counted in /diagnostics
     t_drv = _statuses(probe, ": link")[-1][0]

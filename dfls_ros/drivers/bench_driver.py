@@ -138,6 +138,8 @@ class DriverParams:
     key_file: str = ""  # link key file (mode 0600); "" = no key
     insecure_loopback: bool = False  # no key: still arm / forward (loopback addresses only)
     handshake_interval: float = 1.0  # s: new handshake after this long without a valid frame
+    setpoint_copies: int = 2  # SETPOINT frames per command (separate datagrams): a lost one
+    #                         costs a control period of the ramp; all copies lost: p^copies
 
     def validate(self, key: KeyRing | KeyFileError | None = None) -> DriverParams:
         """Check every value (ValueError naming all bad ones). ``key``: the result of loading
@@ -160,6 +162,8 @@ class DriverParams:
                 errors.append(f"{name} must be in (0, 60] s, got {v}")
         if not 0 <= self.request_retries <= 10:
             errors.append(f"request_retries must be 0..10, got {self.request_retries}")
+        if not 1 <= self.setpoint_copies <= 4:
+            errors.append(f"setpoint_copies must be 1..4, got {self.setpoint_copies}")
         if self.key_file:
             if key is None:
                 try:
@@ -554,7 +558,12 @@ class BenchDriver(LifecycleNode):
                 self.stats["commands_unauthenticated"] += 1
                 return
             link = self._link
-        if link.send(FrameType.SETPOINT, proto.Setpoint(cmd[0], cmd[1])) is None:
+        # the same set-point in ``setpoint_copies`` frames, each its own sequence number and
+        # tag (the device applies the first to arrive; a copy re-applies the same value, a
+        # reordered older frame is dropped as late)
+        sp = proto.Setpoint(cmd[0], cmd[1])
+        sent = [link.send(FrameType.SETPOINT, sp) for _ in range(self.params.setpoint_copies)]
+        if sent[0] is None:
             with self._lock:
                 self.stats["commands_no_session"] += 1
             return
