@@ -7,6 +7,7 @@ import contextlib
 import math
 import os
 import sys
+import threading
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
@@ -54,39 +55,101 @@ class DflsNode(Node):
         return super().create_subscription(*args, **kwargs)
 
 
+class _Plan:
+    """The entities of an executor's nodes and one wait set for them. The handles stay
+    entered (valid) while the plan lives, so a round does not re-enter them; an entity a
+    node destroys meanwhile is destroyed when the plan closes (``destroy_when_not_in_use``)."""
+
+    def __init__(self, executor: LeanExecutor) -> None:
+        self.stack = stack = contextlib.ExitStack()
+        ctx = executor._context
+        stack.enter_context(ctx.handle)
+
+        def entered(ents: Iterable[Any]) -> list[Any]:
+            out = []
+            for e in ents:
+                try:
+                    stack.enter_context(e.handle)
+                except InvalidHandle:  # destroyed meanwhile
+                    continue
+                out.append(e)
+            return out
+
+        nodes = executor.get_nodes()
+        self.subs = entered(e for n in nodes for e in n.subscriptions)
+        self.timers = entered(e for n in nodes for e in n.timers)
+        self.srvs = entered(e for n in nodes for e in n.services)
+        self.clis = entered(e for n in nodes for e in n.clients)
+        self.gcs = entered(e for n in nodes for e in n.guards)
+        self.guards = entered([executor._guard, executor._sigint_gc]) + self.gcs
+        self.wts = []
+        n = [len(self.subs), len(self.guards), len(self.timers), len(self.clis), len(self.srvs),
+             0]
+        for w in (w for nd in nodes for w in nd.waitables):
+            try:
+                stack.enter_context(w)
+            except InvalidHandle:
+                continue
+            self.wts.append(w)
+            c = w.get_num_entities()
+            n[0] += c.num_subscriptions
+            n[1] += c.num_guard_conditions
+            n[2] += c.num_timers
+            n[3] += c.num_clients
+            n[4] += c.num_services
+            n[5] += c.num_events
+        self.ws = _rclpy.WaitSet(*n, ctx.handle)
+        self.adders = ([(self.ws.add_subscription, e.handle) for e in self.subs]
+                       + [(self.ws.add_timer, e.handle) for e in self.timers]
+                       + [(self.ws.add_service, e.handle) for e in self.srvs]
+                       + [(self.ws.add_client, e.handle) for e in self.clis]
+                       + [(self.ws.add_guard_condition, e.handle) for e in self.guards])
+        self.by_ptr = {e.handle.pointer: e for e in (*self.subs, *self.timers, *self.srvs,
+                                                       *self.clis, *self.gcs)}
+        self.guard_ptr = executor._guard.handle.pointer
+
+    def close(self) -> None:
+        self.stack.close()
+
+
 class LeanExecutor(SingleThreadedExecutor):
     """A single-threaded executor with a short path from a wake-up to the callbacks.
 
     rclpy's :class:`SingleThreadedExecutor` runs one callback per ``spin_once`` through a
-    generator, a Task and a coroutine, re-collects every entity of every node for each wait,
-    creates an rcl timer for each ``spin_once`` timeout and triggers its guard condition twice
-    per callback (so every callback costs an extra, empty wake-up). Here one wait serves every
-    ready entity: each ready subscription is drained (up to ``drain`` messages), timers,
-    services, clients, guard conditions and waitables (QoS events) are served in the same
-    round, the entity lists are rebuilt only when the executor is woken (a node added or
-    an entity created/destroyed: rclpy wakes its executor then) and a timeout is the wait's
-    own. Same callbacks, same API (``spin``, ``spin_once``, ``add_node``, ``shutdown``;
-    ``spin_until_future_complete`` takes rclpy's path); it measured ~2x less CPU per lockstep
-    tick per node (docs/graph.md, "Overhead budget")."""
+    generator, a Task and a coroutine, re-collects and re-enters every entity of every node
+    and builds a new wait set for each wait, creates an rcl timer for each ``spin_once``
+    timeout and triggers its guard condition twice per callback (so every callback costs an
+    extra, empty wake-up). Here one wait serves every ready entity: each ready subscription is
+    drained (up to ``drain`` messages), timers, services, clients, guard conditions and
+    waitables (QoS events) are served in the same round; the entities and the wait set are
+    kept (:class:`_Plan`) until the executor is woken (a node added, an entity created or
+    destroyed: rclpy wakes its executor then; the rest of that round is left to the next one)
+    and a timeout is the wait's own. Same callbacks, same API (``spin``, ``spin_once``,
+    ``add_node``, ``shutdown``; ``spin_until_future_complete`` takes rclpy's path).
+    Measured in docs/graph.md, "Overhead budget"."""
 
     drain = 64
 
     def __init__(self, *, context: Any = None) -> None:
         super().__init__(context=context)
-        self._plan: tuple | None = None
+        self._plan: _Plan | None = None
+        self._dirty = False
+        self._round_lock = threading.RLock()
 
-    def _entities(self) -> tuple:
-        if self._plan is None:
-            subs, timers, srvs, clis, gcs, wts = [], [], [], [], [], []
-            for node in self.get_nodes():
-                subs.extend(node.subscriptions)
-                timers.extend(node.timers)
-                srvs.extend(node.services)
-                clis.extend(node.clients)
-                gcs.extend(node.guards)
-                wts.extend(node.waitables)
-            self._plan = (subs, timers, srvs, clis, gcs, wts)
-        return self._plan
+    def wake(self) -> None:
+        self._dirty = True
+        super().wake()
+
+    def shutdown(self, timeout_sec: float | None = None) -> bool:
+        done = super().shutdown(timeout_sec)  # wakes a waiting round, which then returns
+        with self._round_lock:
+            self._close_plan()
+        return done
+
+    def _close_plan(self) -> None:
+        if self._plan is not None:
+            self._plan.close()
+            self._plan = None
 
     def spin(self) -> None:
         while self._context.ok() and not self._is_shutdown:
@@ -107,95 +170,57 @@ class LeanExecutor(SingleThreadedExecutor):
             self._tasks = [t for t in self._tasks if not t[0].done()]
 
     def _round(self, timeout_ns: int) -> None:
-        if self._is_shutdown or self._guard is None:
-            return
-        if self._tasks:
-            self._run_tasks()
-        subs, timers, srvs, clis, gcs, wts = self._entities()
-        guards = [self._guard, self._sigint_gc, *gcs]
-        with contextlib.ExitStack() as stack:
-            live: list[list] = [[], [], [], [], [], []]
-            for kind, ents in enumerate((subs, timers, srvs, clis, guards)):
-                for e in ents:
-                    try:
-                        stack.enter_context(e.handle)
-                    except InvalidHandle:  # destroyed meanwhile
-                        self._plan = None
-                        continue
-                    live[kind].append(e)
-            n_events = 0
-            n = [len(x) for x in live[:5]]
-            for w in wts:
-                try:
-                    stack.enter_context(w)
-                except InvalidHandle:
-                    self._plan = None
-                    continue
-                live[5].append(w)
-                c = w.get_num_entities()
-                n[0] += c.num_subscriptions
-                n[4] += c.num_guard_conditions
-                n[1] += c.num_timers
-                n[3] += c.num_clients
-                n[2] += c.num_services
-                n_events += c.num_events
-            stack.enter_context(self._context.handle)
-            ws = _rclpy.WaitSet(n[0], n[4], n[1], n[3], n[2], n_events, self._context.handle)
+        with self._round_lock:
+            if self._is_shutdown or self._guard is None:
+                self._close_plan()
+                return
+            if self._tasks:
+                self._run_tasks()
+            if self._dirty or self._plan is None:
+                self._close_plan()
+                self._dirty = False
+                self._plan = _Plan(self)
+            plan = self._plan
+            ws = plan.ws
             ws.clear_entities()
-            for e in live[0]:
-                ws.add_subscription(e.handle)
-            for e in live[1]:
-                ws.add_timer(e.handle)
-            for e in live[2]:
-                ws.add_service(e.handle)
-            for e in live[3]:
-                ws.add_client(e.handle)
-            for e in live[4]:
-                ws.add_guard_condition(e.handle)
-            for w in live[5]:
+            for add, handle in plan.adders:
+                add(handle)
+            for w in plan.wts:
                 w.add_to_wait_set(ws)
             ws.wait(timeout_ns)
             if self._is_shutdown:
+                self._close_plan()
                 return
             if not self._context.ok():
                 raise ExternalShutdownException()
             ready_gc = ws.get_ready_entities("guard_condition")
-            ready_wt = [w for w in live[5] if w.is_ready(ws)]
-            ready_tm = ws.get_ready_entities("timer")
-            ready_sub = ws.get_ready_entities("subscription")
-            ready_srv = ws.get_ready_entities("service")
-            ready_cli = ws.get_ready_entities("client")
-        if self._guard.handle.pointer in ready_gc:
-            self._plan = None  # woken: a node or an entity was added or removed
-        for tmr in live[1]:
-            if tmr.handle.pointer in ready_tm:
-                try:
-                    with tmr.handle:
-                        if not tmr.handle.is_timer_ready():  # a cancelled timer (rcl)
-                            continue
-                        tmr.handle.call_timer()
-                except InvalidHandle:
-                    continue
-                tmr.callback()
-        for sub in live[0]:
-            if sub.handle.pointer in ready_sub:
-                self._drain(sub)
-        for srv in live[2]:
-            if srv.handle.pointer in ready_srv:
-                try:
-                    with srv.handle:
-                        request, header = srv.handle.service_take_request(srv.srv_type.Request)
-                except InvalidHandle:
-                    continue
+            if plan.guard_ptr in ready_gc:
+                self._dirty = True  # woken: a node or an entity was added or removed
+            ready_wt = [w for w in plan.wts if w.is_ready(ws)]
+            by_ptr = plan.by_ptr
+            for ptr in ws.get_ready_entities("timer"):
+                if self._dirty:
+                    break
+                tmr = by_ptr[ptr]
+                if tmr.handle.is_timer_ready():  # a cancelled timer is not (rcl)
+                    tmr.handle.call_timer()
+                    tmr.callback()
+            for ptr in ws.get_ready_entities("subscription"):
+                if self._dirty:
+                    break
+                self._drain(by_ptr[ptr])
+            for ptr in ws.get_ready_entities("service"):
+                if self._dirty:
+                    break
+                srv = by_ptr[ptr]
+                request, header = srv.handle.service_take_request(srv.srv_type.Request)
                 if header is not None:
                     srv.send_response(srv.callback(request, srv.srv_type.Response()), header)
-        for cli in live[3]:
-            if cli.handle.pointer in ready_cli:
-                try:
-                    with cli.handle:
-                        header, response = cli.handle.take_response(cli.srv_type.Response)
-                except InvalidHandle:
-                    continue
+            for ptr in ws.get_ready_entities("client"):
+                if self._dirty:
+                    break
+                cli = by_ptr[ptr]
+                header, response = cli.handle.take_response(cli.srv_type.Response)
                 if header is None:
                     continue
                 try:
@@ -204,38 +229,45 @@ class LeanExecutor(SingleThreadedExecutor):
                     continue  # the request was cancelled
                 future._set_executor(self)
                 future.set_result(response)
-        for gc in gcs:
-            if gc.handle.pointer in ready_gc and gc.callback is not None:
-                gc.callback()
-        for w in ready_wt:
-            data = w.take_data()
-            for f in w._futures:
-                f._set_executor(self)
-            task = Task(w.execute, (data,), executor=self)
-            task()
-            if not task.done():
-                with self._tasks_lock:
-                    self._tasks.append((task, w, None))
-            elif task.exception() is not None:
-                raise task.exception()
-        if self._tasks:
-            self._run_tasks()
+            for gc in plan.gcs:
+                if not self._dirty and gc.handle.pointer in ready_gc and gc.callback:
+                    gc.callback()
+            for w in ready_wt:
+                if self._dirty:
+                    break
+                data = w.take_data()
+                for f in w._futures:
+                    f._set_executor(self)
+                task = Task(w.execute, (data,), executor=self)
+                task()
+                if not task.done():
+                    with self._tasks_lock:
+                        self._tasks.append((task, w, None))
+                elif task.exception() is not None:
+                    raise task.exception()
+            if self._tasks:
+                self._run_tasks()
 
     def _drain(self, sub: Subscription) -> None:
-        message_only = sub._callback_type is Subscription.CallbackType.MessageOnly
-        handle, mtype, raw = sub.handle, sub.msg_type, sub.raw
-        for _ in range(self.drain):
-            try:
-                with handle:
-                    r = handle.take_message(mtype, raw)
-            except InvalidHandle:  # destroyed by a callback meanwhile
-                return
-            if r is None:
-                return
-            if message_only:
-                sub.callback(r[0])
-            else:
-                sub.callback(*r)
+        """Take and serve up to ``drain`` messages (the plan keeps the handle valid)."""
+        take, mtype, raw = sub.handle.take_message, sub.msg_type, sub.raw
+        callback = sub.callback
+        if sub._callback_type is Subscription.CallbackType.MessageOnly:
+            for _ in range(self.drain):
+                r = take(mtype, raw)
+                if r is None:
+                    return
+                callback(r[0])
+                if self._dirty:
+                    return
+        else:
+            for _ in range(self.drain):
+                r = take(mtype, raw)
+                if r is None:
+                    return
+                callback(*r)
+                if self._dirty:
+                    return
 
 
 class ParameterError(ValueError):

@@ -64,7 +64,9 @@ TRUTH_NAMES = ("engine_speed", "engine_torque", "lambda", "thrust_fan_map", "thr
                "fuel_kg_s", "manifold_pressure")
 CONTROL_PERIOD_NS = 100_000_000
 STEP_QUANTUM_NS = 1_000_000  # plant steps are whole milliseconds (see advance_to)
-ALIGN_TOLERANCE_NS = 5_000_000  # a sample this far past its grid instant re-aligns the timer
+ALIGN_TOLERANCE_NS = 1_000_000  # a sample this far past its grid instant re-aligns the timer
+# (1 ms: a sample taken late by a whole plant quantum delays every period start by it; the
+# start-up phase of the timer was 2 ms late here, which 5 ms left in place)
 
 PARAMS = {
     "plant_params": ("", "YAML file overriding config/plant.yaml values ('' = nominal)"),
@@ -206,6 +208,9 @@ class EngineSim(DflsNode):
             self.destroy_timer(self._sampler)
             self._sampler = None
         self.counts["sampling_alignments"] += 1
+        # the delay from the clock read right here: a timer counts from its creation, and the
+        # caller's now_ns may be a sample's work (plant step, publishing: ~0.5 ms) old
+        now_ns = self.get_clock().now().nanoseconds
         self._align = self.create_timer(((-now_ns) % self.dt_ns) * 1e-9, self._start_sampling)
 
     def _start_sampling(self) -> None:
@@ -216,10 +221,18 @@ class EngineSim(DflsNode):
 
     def timer_callback(self) -> None:
         now = self.get_clock().now().nanoseconds
-        self.advance_to(now)
+        self.advance_to(now)  # nothing left to do when the step was prepared (below)
         self.publish(self.t_ns)
         if now % self.dt_ns > ALIGN_TOLERANCE_NS and self._align is None:
             self._align_sampling(now)
+        nxt = (self.t_ns // self.dt_ns + 1) * self.dt_ns
+        if nxt % CONTROL_PERIOD_NS == 0:
+            # preparation: the plant step up to the next control instant is computed now, not
+            # when its sample is due, so that sample (the one the controller waits for) goes
+            # out without the step's ~0.4 ms. Its input is known: the next command follows
+            # that instant. (A command more than half a period late then takes effect from
+            # that instant instead of from this sample.)
+            self.advance_to(nxt)
 
     def clock_callback(self, msg: Clock) -> None:
         """Lockstep tick: step to the new time, publish, acknowledge (after the command if
