@@ -360,8 +360,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--controller", default="ampc",
                     help="ampc | ampc-paper | ampc-speed | linear-mpc | sl-mpc | pi-lut")
     ap.add_argument("--duration", type=float, help="run length [s] (default: the profile's)")
-    ap.add_argument("--plant-params", help="YAML overriding the simulated plant's parameters "
-                                           "(the controller keeps its model)")
+    ap.add_argument("--plant-params", help="YAML overriding the simulated plant's parameters, "
+                                           "or a scenario name of config/scenarios (dfls-sim "
+                                           "--list-scenarios; the controller keeps its model)")
     ap.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     ap.add_argument("--adaptation", action="store_true",
                     help="the AMPC adapts its model online (adaptation.enabled; issue 12)")
@@ -440,7 +441,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     duration = float(args.duration if args.duration is not None else profile.duration_s)
     if not duration > 0:
         raise LaunchError("--duration must be > 0")
-    plant_file = str(Path(args.plant_params).resolve()) if args.plant_params else ""
+    plant_file = ""
+    if args.plant_params:  # a file, or a scenario of config/scenarios by name (as dfls-sim)
+        from dfls_ros.plant.drift import resolve_scenario
+
+        try:
+            plant_file = str(resolve_scenario(args.plant_params).resolve())
+        except ValueError as exc:
+            raise LaunchError(str(exc)) from None
     bench = DFLSPlant(load_plant_params(overrides=plant_file or None))
     u0 = steady_state_inputs(bench, *profile.value(0.0))
     stamp = datetime.now().strftime("%Y%m%d_%H%M%S")
