@@ -133,6 +133,7 @@ class AmpcController(DflsNode):
         self.last_cmd_msg: Any = None
         self.period_start_ns = 0
         self.pending: list[tuple[int, dict]] = []  # lockstep periods waiting for a preview
+        self._prepared: tuple[int, Any, tuple] | None = None  # real time: (t, refs, preview)
         self.by_stamp: dict[str, dict[int, tuple[int, dict[str, float], int]]] = {}
         self.mode = "starting"
         self.counts = {"periods": 0, "waiting_periods": 0, "safe_periods": 0,
@@ -241,7 +242,22 @@ class AmpcController(DflsNode):
             return
         ref = (int(decoded.stamp_ns or 0), decoded.times, decoded.values)
         self.refs = [r for r in self.refs if r[0] < ref[0]][-4:] + [ref]  # by stamp, last 5
-        self._run_pending()
+        if self.p["lockstep"]:
+            self._run_pending()
+        elif self.next_tick_ns is not None:
+            self._prepare(self.next_tick_ns)
+
+    def _prepare(self, t_ns: int) -> None:
+        """Real time: the preview of the period at t_ns, computed before its samples arrive
+        (after the previous period, again when a newer preview comes), so it is off the path
+        from the sample to the command. Used only if no preview came in between."""
+        self._prepared = (t_ns, self.refs, self._preview(t_ns))
+
+    def _preview_for(self, t_ns: int) -> tuple[np.ndarray | None, str]:
+        p = self._prepared
+        if p is not None and p[0] == t_ns and p[1] is self.refs:
+            return p[2]
+        return self._preview(t_ns)
 
     def _run_pending(self) -> None:
         """Lockstep: run the queued periods, in order, as far as the preview allows. A period
@@ -349,7 +365,8 @@ class AmpcController(DflsNode):
         if meas is None:
             preview, why_ref = None, ""
         else:
-            preview, why_ref = preview_why if preview_why is not None else self._preview(t_ns)
+            preview, why_ref = preview_why if preview_why is not None else \
+                self._preview_for(t_ns)
             if preview is None:
                 self.counts["reference_faults"] += 1
         cmd_u, level, pred = self.idle, DIAG_ERROR, None
@@ -409,6 +426,8 @@ class AmpcController(DflsNode):
         self.publish_diagnostics(level, t_ns, cmd_u)
         if self.lockstep is not None:
             self.lockstep.progress(t_ns)
+        elif self.next_tick_ns is not None:
+            self._prepare(self.next_tick_ns)  # the next period's preview, while idle
 
     def publish_diagnostics(self, level: int, t_ns: int, u: np.ndarray) -> None:
         stats = dict(getattr(self.ctl, "stats", {}) or {})
