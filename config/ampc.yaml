@@ -94,6 +94,11 @@ adaptation:                          # online adaptation of the model (dfls_ros/
   dead_zone: 4.0                     # information check: a-priori error filtered over
   dead_zone_tau_s: 0.5               # 0.5 s must leave 4 stds of the filtered noise (3: a
                                      # filtered-noise excursion passes it in ~6 % of 25 s runs)
+  model_residual: {lambda: 0.0067}   # added to a row's dead zone: the offline network's own
+                                     # one-step error (lambda: its validation MAPE, 0.67 %,
+                                     # models/rbf_engine.npz meta); below it the lambda row
+                                     # learnt the network's transient residual on the nominal
+                                     # plant (nominal AFR +0.57 % vs +0.51 % without)
   max_sample_weight: 0.1             # a sample corrects at most 10 % of its a-priori error
                                      # (RLS gain capped): an average over >= 10 samples; 1 =
                                      # plain RLS, where the trace floor let one 3-sigma force-

@@ -188,6 +188,19 @@ def test_dead_zone_filter_starts_from_zero(parts):
     assert tq.block.updates > 0
 
 
+def test_model_residual_widens_the_lambda_dead_zone(parts):
+    """model_residual.lambda (the network's validation error, 0.0067) is added to the lambda
+    row's dead zone: a sustained 0.005 lambda error (3.4 sensor stds, the network's own
+    transient residual) is not learnt; 0.012 is."""
+    for err, learnt in ((0.005, False), (0.012, True)):
+        lam = _adaptive(parts).adaptation.parts["lambda"]
+        e = err / _adaptive(parts).adaptation._oi[2]         # normalised units
+        psi = np.array([0.5, 1.0])
+        for _ in range(30):
+            lam.step(psi, e, e)
+        assert (lam.block.updates > 0) is learnt, (err, lam.last)
+
+
 def test_fan_gain_sample_weight_scales_with_the_thrust(parts):
     """fan_resolution: a force-meter sample at idle (10 kgf, noise 3.7 % of it) corrects
     0.004 / 0.037 ~ 11 % of its error, one at 80 kgf (0.47 %) 85 %; with
@@ -265,6 +278,8 @@ def test_settings_validation():
         AdaptationSettings.from_dict({"row_terms": {"torque": "all"}})
     with pytest.raises(ValueError, match="noise"):
         AdaptationSettings.from_dict({"noise": {"torque": -1.0}})
+    with pytest.raises(ValueError, match="model_residual"):
+        AdaptationSettings.from_dict({"model_residual": {"speed": 1.0}})
     with pytest.raises(ValueError, match="max_sample_weight"):
         AdaptationSettings.from_dict({"max_sample_weight": 1.5})
     cfg = load_ampc_config()

@@ -95,6 +95,10 @@ class AdaptationSettings:
     dead_zone: float = 4.0
     """Dead zone of the information check: the a-priori error filtered over
     ``dead_zone_tau_s`` must exceed this many stds of the filtered sensor noise."""
+    model_residual: dict[str, float] | None = None
+    """Per network row (torque N.m, lambda -), the offline network's own one-step error on
+    the plant it was trained for, added to that row's dead zone: errors of that size are the
+    model's residual (dynamics it does not have), not a drift to learn. Default none."""
     dead_zone_tau_s: float = 0.5
     """Time constant of that filter [s]."""
     max_step: float = 0.03
@@ -142,7 +146,7 @@ class AdaptationSettings:
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         if kw.get("row_terms") is not None:
             kw["row_terms"] = {str(k): str(v) for k, v in dict(kw["row_terms"]).items()}
-        for key in ("noise", "row_scale"):
+        for key in ("noise", "row_scale", "model_residual"):
             if kw.get(key) is not None:
                 kw[key] = {str(k): float(v) for k, v in dict(kw[key]).items()}
         s = cls(**kw)
@@ -187,6 +191,10 @@ class AdaptationSettings:
             if row not in ENGINE_ROWS or not (math.isfinite(v) and v > 0):
                 raise ValueError(f"row_scale.{row} must name a row of {sorted(ENGINE_ROWS)} "
                                  f"and be > 0, got {v}")
+        for row, v in (self.model_residual or {}).items():
+            if row not in ENGINE_ROWS or not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"model_residual.{row} must name a row of "
+                                 f"{sorted(ENGINE_ROWS)} and be >= 0, got {v}")
         for ch, v in (self.noise or {}).items():
             if ch not in DEFAULT_NOISE:
                 raise ValueError(f"unknown noise channel {ch!r}; known {sorted(DEFAULT_NOISE)}")
@@ -505,6 +513,8 @@ class ModelAdaptation:
                 settings.trace_max * p0 * p_eng, settings.trace_min * p0 * p_eng,
                 total=float(settings.max_total) * f, r_noise=noise ** 2,
                 max_weight=settings.max_sample_weight), settings, dt, noise)
+            self.parts[name].zone += float((settings.model_residual or {}).get(name, 0.0)
+                                           ) / self._oi[row]
         noise_t = settings.noise_of("thrust") / self._t_scale
         k = shaft.dt / shaft.inertia if shaft is not None else 1.0
         # load target Q(t) - (n(t) - n(t-1)) / k: torque noise and two speed samples / k
