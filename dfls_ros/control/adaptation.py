@@ -496,6 +496,8 @@ class ModelAdaptation:
         self._centres = np.ascontiguousarray(engine.centres)
         theta0 = np.vstack([engine.weights.T, engine.bias[None, :], engine.linear.T])
         self._theta0 = theta0
+        self._rows0 = np.ascontiguousarray(theta0.T)    # (3, p): each row's weights, contiguous
+        self._n_centres = int(engine.n_centres)
         self._terms = {name: (settings.row_terms or {}).get(name, "full") for _, name in self._eng}
         lo, hi = (float(v) for v in settings.fan_range)
         # the fan factors' regressors in model units: thrust / its scale, load / torque scale
@@ -530,6 +532,10 @@ class ModelAdaptation:
                     box=(lo, hi), r_noise=noise ** 2,
                     max_weight=settings.max_sample_weight), settings, dt, noise)
                 self.parts[name].resolution = float(settings.fan_resolution)
+        fan, ratio = getattr(output, "fan", None), getattr(output, "ratio", None)
+        self._fan_thrust = (fan.thrust_at_speed if ratio is not None
+                            and hasattr(fan, "thrust_at_speed") else None)
+        self._fan_ratio = float(ratio) if ratio is not None else 1.0
         self._h = np.empty(4)
         self._psi = np.empty(self._centres.shape[0] + 5)
         self._psi[self._centres.shape[0]] = 1.0
@@ -545,29 +551,29 @@ class ModelAdaptation:
         if self._terms[name] == "gain":
             return np.array([1.0, 0.0])
         if self._terms[name] == "local":
-            return self._theta0[:self.offline.n_centres, row].copy()
-        return self._theta0[:, row].copy()
+            return self._rows0[row, :self._n_centres].copy()
+        return self._rows0[row].copy()
 
     def _row_theta(self, row: int, name: str, th: np.ndarray) -> np.ndarray:
         """The row's full weight vector [LW (J), b, W (4)] from the part's parameters."""
-        full = self._theta0[:, row].copy()
-        J = self.offline.n_centres
+        if self._terms[name] == "full":
+            return th
+        full = self._rows0[row].copy()
+        J = self._n_centres
         if self._terms[name] == "gain":
             full *= th[0]
             full[J] += th[1]
-        elif self._terms[name] == "local":
+        else:                                   # local
             full[:J] = th
-        else:
-            full[:] = th
         return full
 
     def _regressor(self, row: int, name: str, psi: np.ndarray) -> tuple[np.ndarray, float]:
         """(the part's regressor, the fixed terms' share of the prediction)."""
-        J = self.offline.n_centres
+        J = self._n_centres
         if self._terms[name] == "gain":
-            return np.array([float(psi @ self._theta0[:, row]), 1.0]), 0.0
+            return np.array([float(psi @ self._rows0[row]), 1.0]), 0.0
         if self._terms[name] == "local":
-            return psi[:J], float(psi[J:] @ self._theta0[J:, row])
+            return psi[:J], float(psi[J:] @ self._rows0[row, J:])
         return psi, 0.0
 
     # ------------------------------------------------------------------ state
@@ -598,7 +604,7 @@ class ModelAdaptation:
         fast-path constants of those rows)."""
         if self._eng and engine:
             m = self.model
-            J = self.offline.n_centres
+            J = self._n_centres
             for r, name in self._eng:
                 if rows is not None and r not in rows:
                     continue
@@ -693,11 +699,9 @@ class ModelAdaptation:
 
     def _thrust_nominal(self, x: np.ndarray) -> float:
         """The offline output map's thrust at x [N] (without its gradient when it can)."""
-        inner = self.output.inner
-        fan, ratio = getattr(inner, "fan", None), getattr(inner, "ratio", None)
-        if ratio is not None and hasattr(fan, "thrust_at_speed"):
-            return float(fan.thrust_at_speed(ratio * float(x[1])))
-        return float(inner.output_and_grad(x)[0][0])
+        if self._fan_thrust is not None:
+            return float(self._fan_thrust(self._fan_ratio * float(x[1])))
+        return float(self.output.inner.output_and_grad(x)[0][0])
 
     # ------------------------------------------------------------------ reporting
     @property
