@@ -27,6 +27,7 @@ applied to the published ``lambda``; ``/dfls/sim/truth`` keeps the true value.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -128,6 +129,7 @@ class EngineSim(DflsNode):
                                                 durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.counts = {"commands": 0, "rejected_commands": 0, "clamped_commands": 0,
                        "watchdog_trips": 0, "lockstep_missed_commands": 0,
+                       "lockstep_prepared_samples": 0, "lockstep_prepare_mismatches": 0,
                        "sampling_alignments": 0}
         self.watchdog_tripped = True  # idle until the first valid command
         self.last_cmd_ns: int | None = None
@@ -138,6 +140,9 @@ class EngineSim(DflsNode):
         self.dt_ns = int(round(1e9 / p["publish_rate_hz"]))
         self.awaiting_command = False
         self.ticks = 0
+        self.tick_ns = self.t_ns    # lockstep: the newest tick (the plant may be prepared ahead)
+        self.tick_step_ns = 0       # and its distance from the one before
+        self.prepared: deque = deque()  # lockstep: (sample ns, its messages) built ahead
         self.sent: list = []
         if p["lockstep"]:  # acks + tick ledger of every sample topic (recorder: lossless)
             self.lockstep = LockstepParticipant(
@@ -170,11 +175,12 @@ class EngineSim(DflsNode):
         self.counts["commands"] += 1
         self.counts["clamped_commands"] += int(clamped)
         self.u = (tps, fuel)
-        self.last_cmd_ns = self.t_ns
+        self.last_cmd_ns = self.tick_ns if self.p["lockstep"] else self.t_ns
         self.watchdog_tripped = False
         if self.awaiting_command:
             self.awaiting_command = False
-            self.ready(self.t_ns)
+            self.ready(self.tick_ns)
+            self._prepare()
 
     def applied_input(self) -> tuple[float, float]:
         """The command in force, or idle if the command watchdog has tripped."""
@@ -239,9 +245,9 @@ class EngineSim(DflsNode):
         this is a control instant). A tick that comes while a command is still awaited means
         sim_clock gave up waiting: the missing command is counted, the old one stays."""
         t_ns = stamp_to_ns(msg.clock)
-        if t_ns < self.t_ns:
+        if t_ns < self.tick_ns:
             return
-        if t_ns == self.t_ns and self.ticks > 0:
+        if t_ns == self.tick_ns and self.ticks > 0:
             # sim_clock repeats a tick it has no acknowledgement for (a sample or the command
             # was not matched yet): send the identical messages again, or the ack
             if self.awaiting_command:
@@ -253,15 +259,17 @@ class EngineSim(DflsNode):
             self.counts["lockstep_missed_commands"] += 1
             self.awaiting_command = False
         self.ticks += 1
+        self.tick_step_ns = t_ns - self.tick_ns if self.ticks > 1 else 0
         # one tick may span several sensor periods: publish every sample in between (the
         # sensor streams keep their rate; the clock only steps as often as it must)
-        first = self.t_ns + self.dt_ns if self.ticks > 1 else t_ns
+        first = self.tick_ns + self.dt_ns if self.ticks > 1 else t_ns
+        last = self.tick_ns
         for sample_ns in range(first, t_ns + 1, self.dt_ns):
-            self.advance_to(sample_ns)
-            self.publish(sample_ns)
-        if self.t_ns != t_ns:  # a tick off the sample grid
-            self.advance_to(t_ns)
-            self.publish(t_ns)
+            self._send(self._sample(sample_ns))
+            last = sample_ns
+        if last != t_ns:  # a tick off the sample grid
+            self._send(self._sample(t_ns))
+        self.tick_ns = t_ns
         if t_ns % CONTROL_PERIOD_NS == 0:
             self.awaiting_command = True
         else:
@@ -272,16 +280,29 @@ class EngineSim(DflsNode):
         self.lockstep.done(t_ns)
 
     def publish(self, t_ns: int) -> None:
-        """Publish the sample at t_ns, the fan shaft first: the force meter (fan_sim) derives
-        the thrust from it, and that second hop is the longest path to the controller."""
+        """Publish the sample at t_ns (the plant's state now), the fan shaft first: the force
+        meter (fan_sim) derives the thrust from it, and that second hop is the longest path to
+        the controller, so it goes out before the other messages are even built."""
+        self.sent = []
+        for pub, msg in self._messages(t_ns):
+            pub.publish(msg)
+            self.sent.append((pub, msg))
+
+    def _send(self, messages: list) -> None:
+        for pub, msg in messages:
+            pub.publish(msg)
+        self.sent = messages
+
+    def _messages(self, t_ns: int):
+        """The sample's messages at the plant's current state, in publication order (a
+        generator: each is built when it is asked for)."""
         out = self.plant.output()
         fan = JointState()
         fan.header.stamp.sec, fan.header.stamp.nanosec = divmod(t_ns, 1_000_000_000)
         fan.header.frame_id = "fan_shaft"
         fan.name = ["fan"]
         fan.velocity = [out.fan_speed]
-        self.fan_pub.publish(fan)
-        self.sent = [(self.fan_pub, fan)]
+        yield self.fan_pub, fan
         n = self.rng.standard_normal(4) * (self.p["noise_speed_rad_s"], self.p["noise_torque_nm"],
                                            self.p["noise_lambda"], self.p["noise_pressure_pa"])
         lam_read = self.plant.measure(out.thrust, out.lambda_)[1]  # lambda sensor error
@@ -295,16 +316,45 @@ class EngineSim(DflsNode):
             "/dfls/engine/manifold_pressure": {"manifold_pressure": out.manifold_pressure + n[3]},
         }
         for topic, vals in values.items():
-            msg = self.bi.encode(topic, vals, t_ns)
-            self.pubs[topic].publish(msg)
-            self.sent.append((self.pubs[topic], msg))
+            yield self.pubs[topic], self.bi.encode(topic, vals, t_ns)
         truth = JointState()
         truth.header = fan.header
         truth.name = list(TRUTH_NAMES)
         truth.position = [out.engine_speed, out.engine_torque, out.lambda_, out.thrust,
                           out.throttle, out.fuel_flow, out.manifold_pressure]
-        self.truth_pub.publish(truth)
-        self.sent.append((self.truth_pub, truth))
+        yield self.truth_pub, truth
+
+    def _sample(self, t_ns: int) -> list:
+        """Lockstep: the sample at t_ns, prepared earlier (:meth:`_prepare`) or now."""
+        if self.prepared:
+            if self.prepared[0][0] == t_ns:
+                self.counts["lockstep_prepared_samples"] += 1
+                return self.prepared.popleft()[1]
+            # cannot happen with a clock stepping by the control period (the only case that
+            # is prepared); the plant is then ahead of this sample: say so, loudly
+            self.counts["lockstep_prepare_mismatches"] += 1
+            self.get_logger().error(f"lockstep: prepared sample {self.prepared[0][0]} ns, "
+                                    f"tick wants {t_ns} ns (the run is not repeatable)")
+            self.prepared.clear()
+        self.advance_to(t_ns)
+        return list(self._messages(t_ns))
+
+    def _prepare(self) -> None:
+        """Lockstep, once the command for the tick has arrived and the tick is acknowledged:
+        step the plant and build the samples up to the next control instant, while the clock
+        collects the other acknowledgements (the next tick then only publishes them). Their
+        input is this command: the next one comes after that instant. The same plant steps
+        and random draws in the same order as at the tick, so the messages are identical.
+        Only while the clock steps by the control period, and with a drift scenario only once
+        the profile's start (the scenario clock) is known."""
+        if self.tick_step_ns != CONTROL_PERIOD_NS or (self.plant.drift is not None
+                                                      and self.profile_start_ns is None):
+            return
+        s = (self.prepared[-1][0] if self.prepared else self.tick_ns) + self.dt_ns
+        while s <= self.tick_ns + CONTROL_PERIOD_NS:
+            self.advance_to(s)
+            self.prepared.append((s, list(self._messages(s))))
+            s += self.dt_ns
 
     def republish(self) -> None:
         """(Re)send the messages of the current sample (identical on a repeated tick)."""
