@@ -1,0 +1,180 @@
+"""The graph's overhead cuts (issue 16) keep behaviour: the lean executor serves every kind of
+entity, the recorder's CDR ledger parse equals the message parse, and engine_sim's prepared
+lockstep samples are the samples it would have computed at the tick (same bytes).
+
+Speed itself is measured in benchmarks/graph_bench.py, never asserted here.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.serialization import serialize_message
+
+from dfls_ros.nodes.sim_clock import parse_ledger, parse_ledger_cdr
+
+
+def _ledger(node: str, sec: int, nsec: int, counts: dict[str, int], extra: bool) -> Any:
+    m = DiagnosticArray()
+    m.header.frame_id = node
+    m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
+    st = DiagnosticStatus(name=node, message="m" * 3, hardware_id="hw")
+    st.level = b"\x02"
+    st.values = [KeyValue(key=k, value=str(v)) for k, v in counts.items()]
+    m.status = [st] + ([DiagnosticStatus(name="x", values=[KeyValue(key="/y", value="7")])]
+                       if extra else [])
+    return m
+
+
+@pytest.mark.parametrize("node,sec,nsec,counts,extra", [
+    ("engine_sim", 0, 0, {}, False),
+    ("fan_sim", 12, 500_000_000, {"/dfls/fan/thrust": 241, "/dfls/sim/thrust_truth": 241}, False),
+    ("ampc_controller", 2**31 - 1, 999_999_999, {f"/dfls/t{i}": 10**i for i in range(9)}, True),
+    ("ab", 3, 1, {"/a": 1, "/bc": 22, "/def": 333}, True),  # every string length mod 4
+])
+def test_cdr_ledger_parse_equals_the_message_parse(node, sec, nsec, counts, extra) -> None:
+    msg = _ledger(node, sec, nsec, counts, extra)
+    assert parse_ledger_cdr(serialize_message(msg)) == parse_ledger(msg)
+
+
+def test_cdr_ledger_parse_rejects_malformed_data() -> None:
+    data = serialize_message(_ledger("engine_sim", 1, 2, {"/dfls/a": 3}, False))
+    for bad in (data[:10], data[:-3], b"\x01\x00" + data[2:], data[:4] + b"\xff" * 40, b""):
+        with pytest.raises(ValueError):
+            parse_ledger_cdr(bad)
+
+
+# ------------------------------------------------------------------- ROS in this process
+@pytest.fixture
+def context(ros_domain: int):
+    """rclpy's default context in this test's domain, every node with lockstep and sim time
+    (the nodes below are built as the graph builds them, from their parameters)."""
+    import rclpy
+    from rclpy.utilities import get_default_context
+
+    rclpy.init(args=["--ros-args", "-p", "lockstep:=true", "-p", "use_sim_time:=true"])
+    yield get_default_context()
+    rclpy.try_shutdown()
+
+
+def _spin_until(ex, cond, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        ex.spin_once(timeout_sec=0.05)
+    return cond()
+
+
+def test_lean_executor_serves_every_entity(context) -> None:
+    """Subscriptions (drained in order), timers, services, clients' futures, guard
+    conditions, an entity created and one destroyed by a callback mid-run."""
+    from rclpy.clock import Clock, ClockType
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Int32
+    from std_srvs.srv import Trigger
+
+    from dfls_ros.nodes.common import LeanExecutor
+
+    node = Node("budget_probe", context=context)
+    ex = LeanExecutor(context=context)
+    ex.add_node(node)
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    pub = node.create_publisher(Int32, "/budget/a", qos)
+    got_a, got_b, ticks, guard_hits = [], [], [], []
+    state: dict = {}
+
+    def on_a(msg: Int32) -> None:
+        got_a.append(msg.data)
+        if msg.data == 9:  # swap subscriptions from inside a callback
+            node.destroy_subscription(state["sub_a"])
+            state["sub_b"] = node.create_subscription(Int32, "/budget/a",
+                                                      lambda m: got_b.append(m.data), qos)
+
+    state["sub_a"] = node.create_subscription(Int32, "/budget/a", on_a, qos)
+    node.create_timer(0.01, lambda: ticks.append(1),  # (the node is on sim time)
+                      clock=Clock(clock_type=ClockType.STEADY_TIME))
+    gc = node.create_guard_condition(lambda: guard_hits.append(1))
+    node.create_service(Trigger, "/budget/srv",
+                        lambda req, resp: (setattr(resp, "success", True),
+                                           setattr(resp, "message", "served"))[-1] or resp)
+    client = node.create_client(Trigger, "/budget/srv")
+    try:
+        assert _spin_until(ex, lambda: pub.get_subscription_count() == 1)
+        for i in range(10):
+            pub.publish(Int32(data=i))
+        assert _spin_until(ex, lambda: len(got_a) == 10 and "sub_b" in state)
+        assert got_a == list(range(10))
+        assert _spin_until(ex, lambda: pub.get_subscription_count() == 1)  # the new one
+        for i in range(10, 15):
+            pub.publish(Int32(data=i))
+        assert _spin_until(ex, lambda: len(got_b) == 5)
+        assert got_b == list(range(10, 15)) and got_a == list(range(10))  # old one is gone
+        assert _spin_until(ex, lambda: len(ticks) >= 5)
+        gc.trigger()
+        assert _spin_until(ex, lambda: guard_hits == [1])
+        assert client.wait_for_service(timeout_sec=10.0)
+        future = client.call_async(Trigger.Request())
+        ex.spin_until_future_complete(future, timeout_sec=10.0)
+        assert future.done() and future.result().message == "served"
+        future = client.call_async(Trigger.Request())  # and on the lean path itself
+        assert _spin_until(ex, future.done)
+        assert future.result().success
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+
+
+def test_prepared_lockstep_samples_are_the_samples_of_the_tick(context) -> None:
+    """Two lockstep engine_sims in one process get the same ticks and commands (changing
+    every tick, a repeated tick and a repeated command among them); one prepares the next
+    tick's samples after each command, the other computes them at the tick. Every message
+    either publishes is identical (every field, exactly) and in the same order."""
+    from rosgraph_msgs.msg import Clock
+
+    from dfls_ros.interface import load_interface
+    from dfls_ros.nodes.engine_sim import EngineSim
+
+    bi = load_interface()
+    engines, logs = [], []
+    for _ in range(2):
+        e = EngineSim()
+        log: list[tuple[str, Any]] = []
+        for pub in [*e.pubs.values(), e.fan_pub, e.truth_pub, e.lockstep.ready_pub,
+                    e.lockstep.ledger_pub]:
+            publish = pub.publish
+
+            def recording(msg, publish=publish, topic=pub.topic_name, log=log) -> None:
+                log.append((topic, msg))  # fields compare exactly (serialize_message leaves
+                # the CDR padding uninitialised, so its bytes are no test)
+                publish(msg)
+
+            pub.publish = recording
+        engines.append(e)
+        logs.append(log)
+    reference = engines[1]
+    reference._prepare = lambda: None  # computes every sample at its tick
+    try:
+        for k in range(40):
+            t = k * 100_000_000
+            clock = Clock()
+            clock.clock.sec, clock.clock.nanosec = divmod(t, 1_000_000_000)
+            cmd = bi.encode("/dfls/cmd/actuators", {"throttle_cmd": 0.08 + 0.004 * (k % 17),
+                                                    "fuel_flow_cmd": 0.0012 + 1e-5 * k})
+            for e in engines:
+                e.clock_callback(clock)
+                if k == 7:
+                    e.clock_callback(clock)   # a repeated tick (sim_clock's retry)
+                e.command_callback(cmd)
+                if k == 11:
+                    e.command_callback(cmd)  # a repeated command
+        assert engines[0].counts["lockstep_prepared_samples"] >= 70
+        assert engines[0].counts["lockstep_prepare_mismatches"] == 0
+        assert reference.counts["lockstep_prepared_samples"] == 0
+        assert len(logs[0]) == len(logs[1]) > 500
+        assert logs[0] == logs[1]
+    finally:
+        for e in engines:
+            e.destroy_node()
