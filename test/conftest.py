@@ -65,6 +65,14 @@ LONG_MODULES = (
 )
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Keep the module order of :data:`LONG_MODULES`: pytest-xdist's ``loadfile`` otherwise
+    hands modules out by number of tests, largest first (``--no-loadscope-reorder``), which
+    left the realtime lane idle for the first minute."""
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Mark every test that joins a ROS domain (``ros_domain``/``ros_env``) ``integration``;
     long modules first (xdist's ``loadfile`` hands modules out in this order)."""
@@ -86,6 +94,12 @@ def _lane(item: pytest.Item) -> RealtimeLane:
 
 
 _LANE_KEY = pytest.StashKey[RealtimeLane]()
+#: DFLS_TEST_TIMELINE=FILE: one line per test, ``worker t_called t_lane t_done nodeid``
+#: (CLOCK_MONOTONIC ns; t_lane - t_called is the wait for the realtime lane)
+TIMELINE = os.environ.get("DFLS_TEST_TIMELINE", "")
+if TIMELINE and not os.environ.get("PYTEST_XDIST_WORKER"):
+    with open(TIMELINE, "a") as _f:
+        _f.write(f"session {time.monotonic_ns()}\n")
 
 
 @pytest.hookimpl(hookwrapper=True, tryfirst=True)
@@ -94,13 +108,19 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> 
     setup (module fixtures included) to after its teardown. Outermost wrapper: the wait for the
     lane does not count against pytest-timeout's limit, which starts inside."""
     lane = _lane(item) if item.get_closest_marker("realtime") is not None else None
+    t0 = time.monotonic_ns()
     if lane is not None:
         lane.enter(item.nodeid)
+    t1 = time.monotonic_ns()
     try:
         yield
     finally:
         if lane is not None:
             lane.leave()
+        if TIMELINE:  # tuning the suite's schedule: DFLS_TEST_TIMELINE=FILE
+            with open(TIMELINE, "a") as f:
+                f.write(f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')} {t0} {t1} "
+                        f"{time.monotonic_ns()} {item.nodeid}\n")
 
 
 _SESSION_START_NS = time.monotonic_ns()

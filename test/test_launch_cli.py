@@ -11,15 +11,19 @@ import pytest
 
 from dfls_ros.launch import Child, main, stop_children
 
-#: a child that records when SIGINT reached it, then takes 0.3 s to shut down
-SLOW_EXIT = """
-import signal, sys, time
+#: a child that, on SIGINT, writes ``<dir>/<name>.int`` and exits once all ``n`` children of
+#: its rank have written theirs (exit code 0), or after 10 s without (exit code 3): only a
+#: stop that signals the whole rank before waiting lets every child exit 0; no timing assumed
+RANK_CHILD = """
+import pathlib, signal, sys, time
+d, name, n = pathlib.Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
 def on_int(*_):
-    with open(sys.argv[1], "a") as f:
-        f.write(f"int {time.monotonic_ns()}\\n")
-    time.sleep(0.3)
-    with open(sys.argv[1], "a") as f:
-        f.write(f"exit {time.monotonic_ns()}\\n")
+    (d / (name + ".int")).write_text("")
+    deadline = time.monotonic() + 10.0
+    while len(list(d.glob("*.int"))) < n:
+        if time.monotonic() > deadline:
+            sys.exit(3)
+        time.sleep(0.01)
     sys.exit(0)
 signal.signal(signal.SIGINT, on_int)
 print("ready", flush=True)
@@ -55,27 +59,25 @@ def test_unknown_plant_params_name_is_a_clear_error_before_anything_starts(tmp_p
 
 @pytest.mark.integration
 def test_a_stop_rank_gets_sigint_at_once(tmp_path):
-    """Every child of a rank has SIGINT before the first one finishes its shutdown (stopping
-    them one after another cost each one's shutdown time in turn)."""
-    logs = [tmp_path / f"c{i}.txt" for i in range(3)]
-    kids = [_child(f"c{i}", SLOW_EXIT, tmp_path, str(log)) for i, log in enumerate(logs)]
+    """Every child of a rank gets SIGINT before the stop waits for any of them (stopping them
+    one after another cost each one's shutdown time in turn)."""
+    rank = tmp_path / "rank"
+    rank.mkdir()
+    kids = [_child(f"c{i}", RANK_CHILD, tmp_path, str(rank), f"c{i}", "3") for i in range(3)]
     try:
-        assert stop_children(kids, timeout=10.0) == [0, 0, 0]
+        assert stop_children(kids, timeout=20.0) == [0, 0, 0]
     finally:
         for k in kids:
             k.proc.kill()
             k.proc.wait(timeout=10)
-    events = [line.split() for log in logs for line in log.read_text().splitlines()]
-    ints = [int(t) for what, t in events if what == "int"]
-    exits = [int(t) for what, t in events if what == "exit"]
-    assert len(ints) == 3 and len(exits) == 3
-    assert max(ints) < min(exits), events
+    assert sorted(p.name for p in rank.iterdir()) == ["c0.int", "c1.int", "c2.int"]
 
 
 @pytest.mark.integration
 def test_stop_escalates_to_sigkill_and_stops_the_others(tmp_path):
     stubborn = _child("stubborn", STUBBORN, tmp_path)
-    polite = _child("polite", SLOW_EXIT, tmp_path, str(tmp_path / "p.txt"))
+    (tmp_path / "rank").mkdir()
+    polite = _child("polite", RANK_CHILD, tmp_path, str(tmp_path / "rank"), "polite", "1")
     try:
         codes = stop_children([stubborn, polite], timeout=1.0)
     finally:
