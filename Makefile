@@ -24,7 +24,7 @@ bench: $(STAMP)
 # (test/conftest.py: long modules first). More workers than cores: most integration
 # tests wait on a graph; `realtime` tests take turns, at SCHED_RR where permitted
 # (test/realtime_lane.py).
-TEST_WORKERS ?= 3
+TEST_WORKERS ?= 4
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -53,15 +53,17 @@ os.environ.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy; would conflic
 ROS_FIXTURES = frozenset({"ros_domain", "ros_env"})
 
 
-#: modules scheduled first (longest first, modules with realtime tests between CPU-bound ones:
-#: realtime tests take turns, test/realtime_lane.py), so that ``-n N --dist loadfile`` does not
-#: end with one worker running a long module alone; the rest keep their (alphabetical) order
+#: modules scheduled first, in this order (``pytest_configure`` keeps it): modules with realtime
+#: tests alternate with CPU-bound ones, so that the realtime lane (the suite's critical path,
+#: test/realtime_lane.py) starts at once and always has a test waiting, while the other
+#: workers keep both cores busy and no long module is left to run alone at the end; the rest
+#: keep their (alphabetical) order
 LONG_MODULES = (
     "test_fuzz_graph.py", "test_models_repro.py", "test_graph_sim_time.py", "test_graph.py",
-    "test_benchmarks_smoke.py", "test_link_proxy.py", "test_sweep.py", "test_conformance.py",
-    "test_models_learn.py", "test_bench_device_driver.py", "test_sim.py", "test_replay.py",
-    "test_analysis.py", "test_sim_recording.py", "test_models_data.py", "test_bag_tools.py",
-    "test_bag_live.py",
+    "test_benchmarks_smoke.py", "test_link_proxy.py", "test_models_learn.py",
+    "test_conformance.py", "test_analysis.py", "test_bench_device_driver.py", "test_sweep.py",
+    "test_replay.py", "test_sim.py", "test_sim_recording.py", "test_models_data.py",
+    "test_bag_tools.py", "test_bag_live.py", "test_bench_netns.py",
 )
 
 
