@@ -24,6 +24,7 @@ import importlib
 import json
 import math
 import re
+import struct
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -112,6 +113,11 @@ def _range(raw: Any) -> tuple[float, float] | None:
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
         raise ValueError(f"range {raw!r} must be two finite numbers lo < hi")
     return lo, hi
+
+
+_U32 = struct.Struct("<I")
+_TIME = struct.Struct("<iI")          # builtin_interfaces Time/Duration: int32 sec, uint32 ns
+_EMPTY3 = b"\x00" * 12
 
 
 @cache
@@ -378,6 +384,48 @@ class BenchInterface:
             points.append(pt)
         msg.points = points
         return msg
+
+    def encode_trajectory_cdr(self, name: str, stamp_ns: int, offsets_ns: Sequence[int],
+                              values: np.ndarray) -> bytes:
+        """:meth:`encode_trajectory` as its serialized form (little-endian CDR, zero padding:
+        the bytes the middleware delivers for that message), for ``Publisher.publish``, which
+        sends bytes as they are. Building and converting a 21-point preview message costs
+        ~0.6 ms in rclpy, these bytes ~0.05 ms (the message is the same: test_graph_budget)."""
+        topic = self.topic(name)
+        values = np.asarray(values, dtype=float)
+        if values.ndim != 2 or values.shape[0] != len(offsets_ns):
+            raise InterfaceError(f"{name}: values must be (len(offsets_ns), joints)")
+        out = bytearray(b"\x00\x01\x00\x00")
+
+        def align(k: int) -> None:
+            out.extend(b"\x00" * (-(len(out) - 4) % k))
+
+        def string(text: str) -> None:
+            data = text.encode()
+            align(4)
+            out.extend(_U32.pack(len(data) + 1) + data + b"\x00")
+
+        sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+        out.extend(_TIME.pack(sec, nsec))
+        string("")  # header.frame_id (encode_trajectory leaves it empty)
+        align(4)
+        out.extend(_U32.pack(len(topic.joint_names)))
+        for jn in topic.joint_names:
+            string(jn)
+        align(4)
+        out.extend(_U32.pack(len(offsets_ns)))
+        width = values.shape[1]
+        doubles = struct.Struct(f"<{width}d")
+        for off, row in zip(offsets_ns, values.tolist(), strict=True):
+            align(4)
+            out.extend(_U32.pack(width))
+            if width:
+                align(8)
+                out.extend(doubles.pack(*row))
+            align(4)
+            out.extend(_EMPTY3)  # velocities, accelerations, effort: empty sequences
+            out.extend(_TIME.pack(*divmod(int(off), 1_000_000_000)))
+        return bytes(out)
 
     def decode_trajectory(self, name: str, msg: Any) -> tuple[int, np.ndarray, np.ndarray]:
         """(stamp_ns, absolute times [ns] (int64), values (n, joints)) of a preview message."""

@@ -47,6 +47,27 @@ def test_cdr_ledger_parse_rejects_malformed_data() -> None:
             parse_ledger_cdr(bad)
 
 
+@pytest.mark.parametrize("name,stamp_ns,points", [
+    ("/dfls/reference", 0, 21), ("/dfls/reference", 1_797_601_780_204_654_608, 21),
+    ("/dfls/controller/prediction", 12_300_000_000, 8), ("/dfls/reference", 5, 1),
+])
+def test_trajectory_bytes_are_the_trajectory_message(name, stamp_ns, points) -> None:
+    """The CDR a preview is published as deserialises to exactly the message
+    encode_trajectory builds (the bytes' equality with the middleware's: the bag digests)."""
+    import numpy as np
+    from rclpy.serialization import deserialize_message
+
+    from dfls_ros.interface import load_interface
+
+    bi = load_interface()
+    rng = np.random.default_rng(points)
+    values = rng.normal(size=(points, 2)) * [1e3, 1e-2]
+    offsets = [k * 100_000_000 + (7 if k == 3 else 0) for k in range(points)]
+    msg = bi.encode_trajectory(name, stamp_ns, offsets, values)
+    data = bi.encode_trajectory_cdr(name, stamp_ns, offsets, values)
+    assert deserialize_message(data, type(msg)) == msg
+
+
 # ------------------------------------------------------------------- ROS in this process
 @pytest.fixture
 def context(ros_domain: int):

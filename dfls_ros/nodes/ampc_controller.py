@@ -415,7 +415,7 @@ class AmpcController(DflsNode):
         cmd_sent_ns = self.get_clock().now().nanoseconds
         if pred is not None and np.all(np.isfinite(pred)):
             offs = [self.period_ns * (j + 1) for j in range(pred.shape[0])]
-            self.pred_pub.publish(self.bi.encode_trajectory(PREDICTION, t_ns, offs, pred))
+            self.pred_pub.publish(self.bi.encode_trajectory_cdr(PREDICTION, t_ns, offs, pred))
         newest = max((v[0] for v in self.latest.values()), default=t_ns)
         if not self.p["lockstep"] and self.latest:  # the slowest sensor's stamp -> arrival
             self.last["input_delay_ms"] = max(v[2] - v[0] for v in self.latest.values()) * 1e-6

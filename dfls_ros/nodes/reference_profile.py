@@ -114,8 +114,8 @@ class ReferenceProfile(DflsNode):
         else:
             times = np.array([(now_ns + off - self.start_ns) * 1e-9 for off in self.offsets_ns])
         values = self.profile.values(np.maximum(times, 0.0))
-        self.pub.publish(self.bi.encode_trajectory(REFERENCE_TOPIC, now_ns, self.offsets_ns,
-                                                   values))
+        self.pub.publish(self.bi.encode_trajectory_cdr(REFERENCE_TOPIC, now_ns,
+                                                       self.offsets_ns, values))
 
 
 def main(args: list[str] | None = None) -> int:
