@@ -30,8 +30,10 @@ mpc:
   xi: 0.25                           # weight on scaled input increments, eq. (16); paper: 0.5
   output_weights: [1.0, 1.0]         # [thrust, lambda] inside epsilon (paper: equal)
   input_weights: [1.0, 4.0]          # [TPS, fuel] inside xi (paper: equal); 4 on fuel moves
-                                     # keeps the lambda loop stable where the network's fuel
-                                     # gain is 2-4x too low (idle, 30 kgf): see the report
+                                     # was chosen for an earlier network whose fuel gain was
+                                     # 2-4x too low; with the shipped one equal weights track
+                                     # better in the ablation (docs/control_report.md), kept
+                                     # until measured on the step and hover profiles
   thrust_error: relative             # absolute (paper) | relative: thrust errors weighted by
                                      # (75 kgf / max(T_ref, 5 kgf))^2, the relative error the
                                      # targets bound; equal to absolute at 75 kgf

@@ -189,10 +189,12 @@ class ShaftRow:
     \lambda)`, :math:`\partial n^+/\partial n = 1 + (\Delta t / I)(\partial Q^+/\partial n -
     dQ_{load}/dn)`.
 
-    Why: a network trained on noisy one-step data learns the speed output as almost pure
-    persistence (n(t+1) ~ n(t): the one-step change is ~1 % of n, far below the 5 dB noise),
-    so its speed row has no inertia and ~zero input gain; the torque row carries the engine's
-    input response, and the shaft dynamics are known physics (the same fan model that gives C).
+    Why: the shaft dynamics are known physics (the same fan model that gives C), whatever the
+    network learnt of the speed. An earlier network, trained on noisier one-step data, had
+    learnt the speed as almost pure persistence (n(t+1) ~ n(t): the one-step change is ~1 % of
+    n), a speed row with no inertia and ~zero input gain. With the shipped network the
+    network's own speed row tracks as well (docs/control_report.md, the ablation); the shaft
+    row is kept as the robust choice.
     """
 
     def __init__(self, fan, gear_ratio: float, inertia: float, dt: float) -> None:
