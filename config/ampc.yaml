@@ -22,10 +22,9 @@ mpc:
   dt: 0.1                            # s, control period = network sampling interval
   n1: 1
   n2: 8
-  nc: 8                              # paper: 3. Measured over 10 seeds (docs/control_report.md):
-                                     # Nc 3 / xi 0.5 give thrust -3.2 .. +5.2 %, the input held
-                                     # after 3 moves lags the accelerating reference; Nc 8 /
-                                     # xi 0.25 give -1.4 .. +1.7 % (AFR -0.5 .. +0.5 %)
+  nc: 8                              # paper: 3. With Nc 3 the input held after 3 moves lags
+                                     # the accelerating reference: 3.7x the thrust RMSE over
+                                     # 10 seeds (docs/control_report.md, the ablation)
   epsilon: 0.8                       # weight on scaled output tracking errors, eq. (16)
   xi: 0.25                           # weight on scaled input increments, eq. (16); paper: 0.5
   output_weights: [1.0, 1.0]         # [thrust, lambda] inside epsilon (paper: equal)
