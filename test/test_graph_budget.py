@@ -68,6 +68,32 @@ def test_trajectory_bytes_are_the_trajectory_message(name, stamp_ns, points) -> 
     assert deserialize_message(data, type(msg)) == msg
 
 
+def test_diagnostics_bytes_are_the_diagnostics_message() -> None:
+    """diagnostics_cdr (the controller's status, the ledgers) deserialises to the message
+    diag_status/diag_array would build, and a ledger to what the recorder parses."""
+    from rclpy.serialization import deserialize_message
+
+    from dfls_ros.nodes.common import diag_status, diagnostics_cdr
+
+    values = {"mode": "tracking", "solve_ms": 1.23456789, "periods": 42,
+              "latency_ms": float("nan"), "estimator_d_x": "[1 -2 3]", "w\u00e9ird": "\u00fc",
+              "": "", "abc": "de"}
+    data = diagnostics_cdr(1_797_601_780_204_654_608,
+                           [(2, "ampc_controller", "safe state", "dfls", values),
+                            (0, "b", "", "", {})], frame_id="x")
+    msg = deserialize_message(data, DiagnosticArray)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_797_601_780, 204_654_608)
+    assert msg.header.frame_id == "x"
+    assert msg.status[0] == diag_status("ampc_controller", 2, "safe state", values)
+    assert msg.status[1] == DiagnosticStatus(name="b")
+    counts = {"/dfls/fan/thrust": 241, "/dfls/sim/thrust_truth": 7}
+    ledger = diagnostics_cdr(12_500_000_000, [(0, "fan_sim", "", "", counts)],
+                             frame_id="fan_sim")
+    assert parse_ledger_cdr(ledger) == ("fan_sim", 12_500_000_000, counts)
+    assert parse_ledger(deserialize_message(ledger, DiagnosticArray)) == \
+        ("fan_sim", 12_500_000_000, counts)
+
+
 # ------------------------------------------------------------------- ROS in this process
 @pytest.fixture
 def context(ros_domain: int):

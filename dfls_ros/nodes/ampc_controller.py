@@ -40,8 +40,7 @@ from dfls_ros.nodes.common import (
     DflsNode,
     ParameterError,
     declare,
-    diag_array,
-    diag_status,
+    diagnostics_cdr,
     reject_unknown,
     require,
     require_positive,
@@ -453,8 +452,8 @@ class AmpcController(DflsNode):
         msg = {DIAG_OK: "tracking", DIAG_WARN: "fallback command",
                DIAG_ERROR: "safe state" if self.mode != "starting" else
                "waiting for valid data (safe state)"}[level]
-        self.diag_pub.publish(diag_array(self, [diag_status("ampc_controller", level, msg,
-                                                            values)]))
+        self.diag_pub.publish(diagnostics_cdr(self.get_clock().now().nanoseconds,
+                                              [(level, "ampc_controller", msg, "dfls", values)]))
 
 
 def main(args: list[str] | None = None) -> int:

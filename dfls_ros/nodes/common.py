@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import struct
 import sys
 import threading
 from collections.abc import Callable, Iterable, Mapping
@@ -328,6 +329,46 @@ def diag_array(node: Node, statuses: Iterable[DiagnosticStatus]) -> DiagnosticAr
     arr.header.stamp = node.get_clock().now().to_msg()
     arr.status = list(statuses)
     return arr
+
+
+def diagnostics_cdr(stamp_ns: int, statuses: Iterable[tuple[int, str, str, str,
+                                                               Mapping[str, Any]]],
+                    frame_id: str = "") -> bytes:
+    """A ``diagnostic_msgs/DiagnosticArray`` as its serialized form (little-endian CDR, zero
+    padding: the bytes the middleware delivers for the message), from ``(level, name,
+    message, hardware_id, values)`` per status, values formatted as :func:`diag_status` does.
+    For ``Publisher.publish``, which sends bytes as they are: a controller's status of ~35
+    values costs ~0.3 ms as a message (objects, then their conversion), a few tens of us as
+    bytes; the lockstep ledgers (4 per tick) likewise."""
+    out = bytearray(b"\x00\x01\x00\x00")
+    u32 = _U32.pack
+
+    def string(text: str) -> None:
+        data = text.encode()
+        out.extend(b"\x00" * (-len(out) % 4))  # (len(out) - 4) % 4 == len(out) % 4
+        out.extend(u32(len(data) + 1) + data + b"\x00")
+
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    out.extend(_TIME.pack(sec, nsec))
+    string(frame_id)
+    statuses = list(statuses)
+    out.extend(b"\x00" * (-len(out) % 4))
+    out.extend(u32(len(statuses)))
+    for level, name, message, hardware_id, values in statuses:
+        out.append(level & 0xFF)
+        string(name)
+        string(message)
+        string(hardware_id)
+        out.extend(b"\x00" * (-len(out) % 4))
+        out.extend(u32(len(values)))
+        for k, v in values.items():
+            string(str(k))
+            string(_fmt(v))
+    return bytes(out)
+
+
+_U32 = struct.Struct("<I")
+_TIME = struct.Struct("<iI")
 
 
 def _fmt(v: Any) -> str:

@@ -43,8 +43,7 @@ from dfls_ros.nodes.common import (
     DflsNode,
     ParameterError,
     declare,
-    diag_array,
-    diag_status,
+    diagnostics_cdr,
     reject_unknown,
     require,
     require_nonneg,
@@ -380,7 +379,8 @@ class EngineSim(DflsNode):
             for name, v in dv._asdict().items():
                 if v != NEUTRAL._asdict()[name]:
                     values[f"drift.{name}"] = v
-        self.diag_pub.publish(diag_array(self, [diag_status("engine_sim", level, msg, values)]))
+        self.diag_pub.publish(diagnostics_cdr(self.get_clock().now().nanoseconds,
+                                              [(level, "engine_sim", msg, "dfls", values)]))
 
 
 def main(args: list[str] | None = None) -> int:

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -45,6 +45,7 @@ from dfls_ros.nodes.common import (
     DflsNode,
     ParameterError,
     declare,
+    diagnostics_cdr,
     make_executor,
     reject_unknown,
     require,
@@ -125,13 +126,9 @@ class LockstepParticipant:
             h.stamp.sec, h.stamp.nanosec = sec, nsec
             h.frame_id = self.name
             self.ready_pub.publish(h)
-        led = DiagnosticArray()
-        led.header.stamp.sec, led.header.stamp.nanosec = sec, nsec
-        led.header.frame_id = self.name
-        st = DiagnosticStatus(name=self.name)
-        st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
-        led.status = [st]
-        self.ledger_pub.publish(led)
+        # as CDR bytes (diagnostics_cdr): the same message, without building its objects
+        self.ledger_pub.publish(diagnostics_cdr(t_ns, [(0, self.name, "", "", self.counts)],
+                                                frame_id=self.name))
 
     def progress(self, t_ns: int) -> None:
         """The node has published everything for the sample/instant t_ns."""
