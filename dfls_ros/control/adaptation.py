@@ -19,8 +19,9 @@ What is adapted (every part is linear in its parameters, so each is a least-squa
 
 Guards (each counted, and visible in :meth:`ModelAdaptation.diagnostics`):
 
-* dead zone / information check: a sample updates the estimate only if its a-priori error
-  leaves the dead zone (it carries information beyond the sensor noise); forgetting is applied
+* dead zone / information check: a sample updates the estimate only if its a-priori error,
+  filtered from zero, leaves the dead zone (it carries information beyond the sensor noise
+  and, per row, the offline network's own residual ``model_residual``); forgetting is applied
   only on such updates, so a steady hover within the noise neither forgets nor winds up;
 * covariance bounded: trace capped at ``trace_max`` (rescaled), floored at ``trace_min``
   (adaptation stays alert); reset to P0 on a detected plant change (a-priori error above
