@@ -19,3 +19,7 @@ bench_driver:
     handshake_interval: 1.0     # s: new session handshake after this long without a valid frame (and retry period)
     setpoint_copies: 2          # SETPOINT frames sent per command, separate datagrams (1..4): on a lossy link a
                                 #   command is lost only if every copy is (10 % loss: 1 % with 2 copies)
+    max_frame_loss: 0.4         # share of the device's frames lost over frame_loss_window above which the link is
+                                #   degraded: the bench is disarmed and arming refused until the loss is back
+                                #   under 3/4 of it a window later; an outage is the telemetry timeout (link_quality.py)
+    frame_loss_window: 2.0      # s, that window (0.5..60)

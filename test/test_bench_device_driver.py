@@ -896,3 +896,57 @@ def test_driver_messages_follow_the_contract():
     assert cm.command(Float64MultiArray(data=[0.3, 0.002])) == (0.3, 0.002)
     for bad in ([], [0.3], [float("nan"), 0.002], [0.3, float("inf")]):
         assert cm.command(Float64MultiArray(data=bad)) is None
+
+
+@pytest.mark.realtime
+def test_sixty_percent_loss_degrades_the_link_disarms_and_rearming_is_needed(
+        ros_env, probe, sup_config, link_key):
+    """Issue 15: at 60 % loss each way some set-points still get through (two copies per
+    command), so the device's watchdog alone may never fire. The driver's loss window
+    (link_quality.py) declares the link degraded and disarms the bench; arming is refused while
+    degraded; after the link is good again the driver says so and the bench stays disarmed
+    until ``~/arm``."""
+    from fault_proxy import FaultProxy, Faults
+
+    local = free_udp_port()
+    proxy = FaultProxy(("127.0.0.1", 9), ("127.0.0.1", local), seed=7)
+    dev = drv = None
+    try:
+        dev, dport = start_device(ros_env, proxy.port_b, sup_config, link_key)
+        proxy.device = ("127.0.0.1", dport)
+        drv = start_driver(ros_env, proxy.port_a, local, link_key)
+        probe.until(lambda: len(probe.actuators) >= 3, 30.0,
+                    lambda: f"telemetry through the proxy: {output(drv)}")
+        assert probe.trigger("arm").success
+        probe.cmd = (0.3, 0.002)
+        probe.until(lambda: probe.throttle() == pytest.approx(0.3), 10.0, "throttle up")
+        for d in ("h2d", "d2h"):
+            proxy.set_faults(d, Faults(loss=0.6))
+        t_bad = time.monotonic()
+
+        def degraded() -> bool:
+            st = probe.link_status(since=t_bad)
+            return st is not None and st.message.startswith("link degraded")
+        probe.until(degraded, 20.0, lambda: f"driver: link degraded ({probe.link_status()})")
+        assert float(probe.diag_value("frame_loss_window_pct", since=t_bad)) > 40.0
+        refused = probe.trigger("arm")  # decided by the driver, not sent over the link
+        assert not refused.success and "link degraded" in refused.message, refused.message
+        # the bench goes to idle (the driver's DISARM, or its own watchdog) and reports it
+        probe.until(lambda: probe.diag_value("device_state", since=t_bad) == "DISARMED"
+                    and probe.throttle() == pytest.approx(SAFE_THROTTLE), 20.0,
+                    lambda: f"device disarmed at 60 % loss: {probe.link_status()}")
+        for d in ("h2d", "d2h"):
+            proxy.set_faults(d, Faults())
+        t_good = time.monotonic()
+        probe.until(lambda: (st := probe.link_status(since=t_good)) is not None
+                    and st.level == DIAG_OK, 20.0,
+                    lambda: f"driver: link restored ({probe.link_status()})")
+        assert probe.diag_value("device_state", since=t_good) == "DISARMED"  # not by itself
+        assert int(probe.diag_value("link_degradations")) == 1
+        assert probe.trigger("arm").success
+        probe.until(lambda: probe.throttle() == pytest.approx(0.3), 10.0, "re-armed: follows")
+    finally:
+        for proc in (drv, dev):
+            if proc is not None:
+                stop_process(proc)
+        proxy.close()

@@ -61,6 +61,7 @@ from std_srvs.srv import Trigger
 from dfls_ros.drivers import protocol as proto
 from dfls_ros.drivers.link import DEVICE_TO_HOST, HostEndpoint
 from dfls_ros.drivers.link_auth import REJECT_CLASSES, KeyFileError, KeyRing
+from dfls_ros.drivers.link_quality import FrameLossWindow
 from dfls_ros.drivers.protocol import DeviceState, FrameType, Status, TripReason
 from dfls_ros.interface import (
     BenchInterface,
@@ -140,6 +141,9 @@ class DriverParams:
     handshake_interval: float = 1.0  # s: new handshake after this long without a valid frame
     setpoint_copies: int = 2  # SETPOINT frames per command (separate datagrams): a lost one
     #                         costs a control period of the ramp; all copies lost: p^copies
+    max_frame_loss: float = 0.4  # device frames lost over frame_loss_window above this:
+    #                            the link is degraded, the bench disarmed (link_quality.py)
+    frame_loss_window: float = 2.0  # s
 
     def validate(self, key: KeyRing | KeyFileError | None = None) -> DriverParams:
         """Check every value (ValueError naming all bad ones). ``key``: the result of loading
@@ -164,6 +168,11 @@ class DriverParams:
             errors.append(f"request_retries must be 0..10, got {self.request_retries}")
         if not 1 <= self.setpoint_copies <= 4:
             errors.append(f"setpoint_copies must be 1..4, got {self.setpoint_copies}")
+        if not (math.isfinite(self.max_frame_loss) and 0.0 < self.max_frame_loss < 1.0):
+            errors.append(f"max_frame_loss must be in (0, 1), got {self.max_frame_loss}")
+        if not (math.isfinite(self.frame_loss_window) and 0.5 <= self.frame_loss_window <= 60):
+            errors.append(f"frame_loss_window must be in [0.5, 60] s, got "
+                          f"{self.frame_loss_window}")
         if self.key_file:
             if key is None:
                 try:
@@ -400,8 +409,12 @@ class BenchDriver(LifecycleNode):
             "telemetry_frames": 0, "telemetry_timeouts": 0, "telemetry_invalid": 0,
             "commands_forwarded": 0, "commands_rejected": 0, "commands_while_inactive": 0,
             "estop_requests": 0, "requests_unanswered": 0, "commands_unauthenticated": 0,
-            "commands_no_session": 0, "estop_not_delivered": 0,
+            "commands_no_session": 0, "estop_not_delivered": 0, "link_degradations": 0,
         }
+        p = self.params
+        self._loss = FrameLossWindow(p.frame_loss_window, p.max_frame_loss) \
+            if 0.0 < p.max_frame_loss < 1.0 and p.frame_loss_window > 0 else None
+        self._loss_session: int | None = None
         self._estop_undelivered = False  # an e-stop found no session (cleared by an ESTOP ACK)
         self._last_tel_steady: float | None = None
         self._tel_lost = True
@@ -517,9 +530,19 @@ class BenchDriver(LifecycleNode):
                                    f"(state {_code_name(DeviceState, ack.state)})")
 
     # ------------------------------------------------------------------ link callbacks
+    def _count_frame(self, frame: proto.Frame) -> None:
+        """A device frame for the loss window (lock held); a new session starts it anew."""
+        if self._loss is None:
+            return
+        if frame.session != self._loss_session:
+            self._loss_session = frame.session
+            self._loss.reset()
+        self._loss.add(time.monotonic(), frame.seq)
+
     def _on_telemetry(self, frame: proto.Frame) -> None:
         tel: proto.Telemetry = frame.payload
         with self._lock:
+            self._count_frame(frame)
             self.stats["telemetry_frames"] += 1
             self._last_tel_steady = time.monotonic()
             if self._tel_lost and self.stats["telemetry_frames"] > 1:
@@ -542,6 +565,7 @@ class BenchDriver(LifecycleNode):
 
     def _on_diag(self, frame: proto.Frame) -> None:
         with self._lock:
+            self._count_frame(frame)
             self._device_diag = frame.payload
 
     # ------------------------------------------------------------------ ROS callbacks
@@ -608,6 +632,11 @@ class BenchDriver(LifecycleNode):
             if ftype == FrameType.ARM and self._tel_lost:
                 response.success, response.message = False, "no telemetry: not arming"
                 return response
+            if ftype == FrameType.ARM and self._loss is not None and self._loss.degraded:
+                response.success, response.message = False, (
+                    f"link degraded (more than {100 * self.params.max_frame_loss:.0f} % of "
+                    f"the device's frames lost): not arming")
+                return response
             if link.session_id is None:
                 response.success, response.message = False, (
                     f"{ftype.name}: no session with the device (handshake unanswered)")
@@ -657,8 +686,26 @@ class BenchDriver(LifecycleNode):
             if lost and not self._tel_lost:
                 self._tel_lost = True
                 self.stats["telemetry_timeouts"] += 1
+                if self._loss is not None:  # an outage is the timeout's to report: the loss
+                    self._loss.reset()      # is judged on the frames after it
                 self.get_logger().error(
                     f"telemetry lost: nothing for {self.params.telemetry_timeout:.3f} s")
+            event = self._loss.update(now) if self._loss is not None else None
+            loss = self._loss.loss(now) if event else None
+            if event == "degraded":
+                self.stats["link_degradations"] += 1
+        if event == "degraded":
+            self.get_logger().error(
+                f"link degraded: {100 * (loss or 0):.0f} % of the device's frames lost over "
+                f"{self.params.frame_loss_window:g} s (max "
+                f"{100 * self.params.max_frame_loss:.0f} %): disarming the bench")
+            # off the executor thread: the request waits for its ACK (with retries)
+            threading.Thread(target=self._disarm_device, args=("link degraded",),
+                             name="degraded_disarm", daemon=True).start()
+        elif event == "restored":
+            self.get_logger().info(
+                f"link quality restored ({100 * (loss or 0):.0f} % lost): the bench stays "
+                "disarmed until ~/arm")
 
     def diagnostics_status(self) -> list[DiagnosticStatus]:
         link = self._link
@@ -669,6 +716,8 @@ class BenchDriver(LifecycleNode):
             ddiag = self._device_diag
             age = (time.monotonic() - self._last_tel_steady
                    if self._last_tel_steady is not None else math.inf)
+            degraded = self._loss is not None and self._loss.degraded
+            loss = self._loss.loss(time.monotonic()) if self._loss is not None else None
         dec = link.decoder.stats.as_dict() if link is not None else {}
         lnk = dict(link.counters) if link is not None else {}
         st = DiagnosticStatus()
@@ -684,6 +733,8 @@ class BenchDriver(LifecycleNode):
             st.level, st.message = DiagnosticStatus.ERROR, "no session with the device"
         elif lost:
             st.level, st.message = DiagnosticStatus.ERROR, "telemetry lost"
+        elif degraded:
+            st.level, st.message = DiagnosticStatus.ERROR, "link degraded (frames lost)"
         elif dev_state == DeviceState.FAULT:
             st.level, st.message = DiagnosticStatus.ERROR, "bench tripped (FAULT)"
         elif dev_state == DeviceState.ESTOP:
@@ -699,6 +750,8 @@ class BenchDriver(LifecycleNode):
             "key_id": (link.endpoint.session.keys.key_id
                        if link is not None and link.endpoint.session is not None else "none"),
             "session": f"{link.session_id:08x}" if link and link.session_id else "none",
+            "link_degraded": degraded,
+            "frame_loss_window_pct": "nan" if loss is None else f"{100 * loss:.1f}",
         }
         values.update(stats)
         with self._lock:
