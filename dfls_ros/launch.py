@@ -431,8 +431,8 @@ def _env(args: argparse.Namespace) -> dict[str, str]:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
 
+    from dfls_ros.nodes.common import make_executor
     from dfls_ros.plant import DFLSPlant, load_plant_params
     from dfls_ros.plant.trim import steady_state_inputs
     from dfls_ros.profiles import load_profile
@@ -479,7 +479,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     data = RunData()
     monitor = make_monitor(data, sim_time=bool(args.sim_time))
-    executor = SingleThreadedExecutor()
+    executor = make_executor()  # the lean executor (nodes/common.py): less CPU per callback
     executor.add_node(monitor)
     try:
         if not args.no_record:
