@@ -135,6 +135,10 @@ def proxied_run(tmp_path_factory):
         wait_for(lambda: any(_level(st) == 0 for _, st in _statuses(
             probe, "ampc_controller", since=out["t_back"])), 10.0, 0.02,
             message="controller tracking again after the blackout")
+        # and the device has sent a few frames since (checked: still disarmed, safe output)
+        wait_for(lambda: sum(1 for t, f in proxy.observed["d2h"] if t >= out["t_back"] + 0.2
+                             and f.type == FrameType.TELEMETRY) >= 5, 10.0, 0.02,
+                 message="device telemetry after the blackout")
         out["t_pre_arm"] = time.monotonic()
         wait_for(arm.service_is_ready, 10.0, 0.02)
         for _ in range(5):  # the ARM crosses the lossy link; the driver retries it too
@@ -290,7 +294,7 @@ def test_blackout_idles_the_bench_by_its_watchdog_and_recovery_needs_arming(prox
     assert ctrl and "stale" in _values(ctrl[0])["reason"], [_values(s) for s in ctrl]
     # link back, controller commanding again: the bench stays disarmed until ~/arm
     back = _device_telemetry(run, t_back + 0.2, run["t_pre_arm"])
-    assert back and all(_state(f.payload.status) == DeviceState.DISARMED and
+    assert len(back) >= 5 and all(_state(f.payload.status) == DeviceState.DISARMED and
                         f.payload.throttle == pytest.approx(0.05) for _, f in back)
     assert run["arm"].success, run["arm"].message
     after = _device_telemetry(run, run["t_arm"])
