@@ -753,7 +753,10 @@ def test_link_loss_puts_device_in_safe_state_within_watchdog(ros_env, probe, sup
         assert probe.diag_value("device_state", since=t_back) == "DISARMED"
         assert int(probe.diag_value("telemetry_timeouts", since=t_back)) == 1
         assert int(probe.diag_value("frames_lost", since=t_back)) > 0
-        # only re-arming resumes
+        # only re-arming resumes, once the driver's loss window has the outage behind it
+        # (link_quality.py: a blackout inside the window is loss)
+        probe.until(lambda: (st := probe.link_status(since=time.monotonic() - 0.3)) is not None
+                    and st.level == DIAG_OK, 15.0, lambda: f"link OK: {probe.link_status()}")
         assert probe.trigger("arm").success
         probe.until(lambda: probe.throttle() == pytest.approx(0.45), 10.0, "resumes on arm")
     finally:
@@ -931,6 +934,9 @@ def test_sixty_percent_loss_degrades_the_link_disarms_and_rearming_is_needed(
         assert float(probe.diag_value("frame_loss_window_pct", since=t_bad)) > 40.0
         refused = probe.trigger("arm")  # decided by the driver, not sent over the link
         assert not refused.success and "link degraded" in refused.message, refused.message
+        # set-points are held back while degraded (the device's watchdog idles it anyway)
+        probe.until(lambda: int(probe.diag_value("commands_while_degraded") or 0) > 0, 5.0,
+                    "commands held back while degraded")
         # the bench goes to idle (the driver's DISARM, or its own watchdog) and reports it
         probe.until(lambda: probe.diag_value("device_state", since=t_bad) == "DISARMED"
                     and probe.throttle() == pytest.approx(SAFE_THROTTLE), 20.0,

@@ -31,7 +31,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.realtime]
 
 PROFILE_S = 25.0
 BLACKOUT_AT, BLACKOUT_S = 25.1, 1.0
-RUN_S = 28.5
+RUN_S = 31.5  # the blackout, ~2 s until the loss window is clean (arming refused), arming
 WATCHDOG, PERIOD = 0.5, 0.05  # device command watchdog, telemetry period
 #: bounds of the proxied run, from its measured spread. The issue's target, +/-2 % thrust
 #: and +/-1.5 % AFR, is NOT met through the faulty link (nor by this device bench in real
@@ -286,7 +286,9 @@ def test_blackout_idles_the_bench_by_its_watchdog_and_recovery_needs_arming(prox
                 for _, s in _statuses(probe, ": link", t_from, t_to)]
     assert timeouts(t_back, run["t_pre_arm"])[-1] == timeouts(0, t_cut)[-1] + 1
     lost = [s for _, s in _statuses(probe, ": link", t_cut, t_back + 0.3) if _level(s) == 2]
-    assert all(s.message == "telemetry lost" for s in lost)  # (1 Hz: maybe none in 1 s)
+    # (1 Hz: maybe none in 1 s; right after the link returns the loss window, which holds
+    # the blackout, may say so: drivers/link_quality.py)
+    assert all(s.message in ("telemetry lost", "link degraded (frames lost)") for s in lost)
     log = (run["tmp"] / "run" / "logs" / "bench_driver.log").read_text()
     assert "telemetry lost" in log and "telemetry restored" in log
     ctrl = [s for _, s in _statuses(probe, "ampc_controller", t_cut, t_back + 0.3)

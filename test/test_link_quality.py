@@ -57,9 +57,25 @@ def test_not_judged_before_a_whole_window_nor_on_too_few_frames():
         assert win.update(0.05 * i) is None
     assert win.loss(1.5) is None and not win.degraded
     win.reset()
-    for i in range(5):  # a blackout's edge: too few frames in the window
-        win.add(10.0 + 0.5 * i, i * 10)
+    win.add(10.0, 0)  # then a single frame in the window: nothing to judge
+    win.add(12.05, 40)
     assert win.loss(12.1) is None and win.update(12.1) is None and not win.degraded
+
+
+@pytest.mark.parametrize("loss", [0.75, 0.90])
+def test_sparse_frames_of_heavy_loss_are_judged(loss):
+    """Fewer frames than the window would hold still give the loss by their sequence span."""
+    win, rng = FrameLossWindow(2.0, 0.4), random.Random(3)
+    _, _, events = _feed(win, rng, 0.0, 6.0, loss, 0)  # lossy from the session's start
+    assert [e for _, e in events][:1] == ["degraded"] and events[0][0] <= 3.0, events
+
+
+def test_a_blackout_inside_the_window_counts_as_loss():
+    win, rng = FrameLossWindow(2.0, 0.4), random.Random(4)
+    t, seq, _ = _feed(win, rng, 0.0, 3.0, 0.0, 0)
+    t, seq = t + 1.0, seq + 20  # 1 s without frames
+    t, seq, events = _feed(win, rng, t, 4.0, 0.0, seq)
+    assert [e for _, e in events] == ["degraded", "restored"], events
 
 
 def test_duplicates_count_once():

@@ -410,6 +410,7 @@ class BenchDriver(LifecycleNode):
             "commands_forwarded": 0, "commands_rejected": 0, "commands_while_inactive": 0,
             "estop_requests": 0, "requests_unanswered": 0, "commands_unauthenticated": 0,
             "commands_no_session": 0, "estop_not_delivered": 0, "link_degradations": 0,
+            "commands_while_degraded": 0,
         }
         p = self.params
         self._loss = FrameLossWindow(p.frame_loss_window, p.max_frame_loss) \
@@ -517,17 +518,29 @@ class BenchDriver(LifecycleNode):
             self._link.close()
             self._link = None
 
-    def _disarm_device(self, why: str) -> None:
+    def _disarm_while_degraded(self, attempts: int = 10) -> None:
+        """DISARM until the device acknowledges it (a lossy link may lose the first requests)
+        or the link is restored; at most ``attempts`` requests (each with its retries)."""
+        for _ in range(attempts):
+            if self._loss is None or not self._loss.degraded or self._link is None:
+                return
+            if self._disarm_device("link degraded"):
+                return
+
+    def _disarm_device(self, why: str) -> bool:
+        """DISARM; True if the device acknowledged it."""
         link = self._link
         if link is None:
-            return
+            return False
         ack = link.request(FrameType.DISARM)
         if ack is None:
-            self.stats["requests_unanswered"] += 1
+            with self._lock:
+                self.stats["requests_unanswered"] += 1
             self.get_logger().warning(f"{why}: device did not acknowledge DISARM")
-        else:
-            self.get_logger().info(f"{why}: device disarmed "
-                                   f"(state {_code_name(DeviceState, ack.state)})")
+            return False
+        self.get_logger().info(f"{why}: device disarmed "
+                               f"(state {_code_name(DeviceState, ack.state)})")
+        return True
 
     # ------------------------------------------------------------------ link callbacks
     def _count_frame(self, frame: proto.Frame) -> None:
@@ -580,6 +593,9 @@ class BenchDriver(LifecycleNode):
                 return
             if not self.may_move:
                 self.stats["commands_unauthenticated"] += 1
+                return
+            if self._loss is not None and self._loss.degraded:  # the device's watchdog idles
+                self.stats["commands_while_degraded"] += 1      # it, whatever DISARM does
                 return
             link = self._link
         # the same set-point in ``setpoint_copies`` frames, each its own sequence number and
@@ -686,8 +702,6 @@ class BenchDriver(LifecycleNode):
             if lost and not self._tel_lost:
                 self._tel_lost = True
                 self.stats["telemetry_timeouts"] += 1
-                if self._loss is not None:  # an outage is the timeout's to report: the loss
-                    self._loss.reset()      # is judged on the frames after it
                 self.get_logger().error(
                     f"telemetry lost: nothing for {self.params.telemetry_timeout:.3f} s")
             event = self._loss.update(now) if self._loss is not None else None
@@ -700,8 +714,8 @@ class BenchDriver(LifecycleNode):
                 f"{self.params.frame_loss_window:g} s (max "
                 f"{100 * self.params.max_frame_loss:.0f} %): disarming the bench")
             # off the executor thread: the request waits for its ACK (with retries)
-            threading.Thread(target=self._disarm_device, args=("link degraded",),
-                             name="degraded_disarm", daemon=True).start()
+            threading.Thread(target=self._disarm_while_degraded, name="degraded_disarm",
+                             daemon=True).start()
         elif event == "restored":
             self.get_logger().info(
                 f"link quality restored ({100 * (loss or 0):.0f} % lost): the bench stays "

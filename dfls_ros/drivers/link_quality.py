@@ -5,10 +5,12 @@ command watchdog (no set-point for 0.5 s) may never fire, while the controller f
 late telemetry. The driver therefore judges the link itself: frames carry the sender's
 sequence number, so over the last ``window_s`` seconds the loss is
 ``1 - received / (newest seq - oldest seq + 1)``. Above ``max_loss`` the link is *degraded*
-(the driver disarms the bench and refuses to arm); it is *restored* once the loss is at most
-three quarters of that over a window, a whole window later (arming is then allowed again,
-never automatic). An outage (no frames: the telemetry timeout) is not loss: the driver resets
-the window, and the loss is judged on the frames after it.
+(the driver stops forwarding set-points, disarms the bench and refuses to arm); it is
+*restored* once the loss is at most three quarters of that over a window, a whole window later
+(arming is then allowed again, never automatic). Sparse frames are judged too (90 % loss leaves
+4 frames in 2 s, their sequence span tells the loss), and an outage within the window (a
+blackout) counts as the loss it is. Only a window with fewer than two frames is not judged:
+that is the telemetry timeout's to report.
 
 Plain Python, no ROS: the driver feeds it received frames and polls it from its watchdog timer.
 """
@@ -17,8 +19,8 @@ from __future__ import annotations
 
 from collections import deque
 
-#: fewest frames in the window before the loss is judged (20 Hz telemetry: 0.5 s)
-MIN_FRAMES = 10
+#: smallest sequence span (frames sent) over which the loss is judged (20 Hz: 0.5 s)
+MIN_SPAN = 10
 #: restored at this share of the limit (hysteresis: 30 % for the default 40 %)
 RESTORE = 0.75
 
@@ -58,16 +60,16 @@ class FrameLossWindow:
         self._start = None
 
     def loss(self, now: float) -> float | None:
-        """Loss fraction over the window ending at ``now`` (None: not a whole window of frames
-        since the last reset, or too few frames to judge: a blackout is the telemetry
-        timeout's to report)."""
+        """Loss fraction over the window ending at ``now`` (None: not a whole window since the
+        last reset, fewer than two frames in it, or a sequence span under ``MIN_SPAN``)."""
         while self._frames and self._frames[0][0] < now - self.window_s:
             self._frames.popleft()
-        if (self._start is None or now - self._start < self.window_s
-                or len(self._frames) < MIN_FRAMES):
+        if self._start is None or now - self._start < self.window_s or len(self._frames) < 2:
             return None
         seqs = [s for _, s in self._frames]
         span = max(seqs) - min(seqs) + 1
+        if span < MIN_SPAN:
+            return None
         return max(0.0, 1.0 - len(set(seqs)) / span)
 
     def update(self, now: float) -> str | None:
