@@ -225,3 +225,44 @@ def test_prepared_lockstep_samples_are_the_samples_of_the_tick(context) -> None:
     finally:
         for e in engines:
             e.destroy_node()
+
+
+def test_lean_executor_exits_cleanly_when_shutdown_races_a_round(context) -> None:
+    """SIGINT shuts the context down between a round's wait and its takes/callbacks (seen
+    once: a take on a destroyed handle raised RuntimeError and the node exited 1). An error
+    raised there after shutdown is a clean exit (ExternalShutdownException, as rclpy's
+    executor makes it); the same error with the context alive still propagates."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Int32
+
+    from dfls_ros.nodes.common import LeanExecutor
+
+    node = Node("shutdown_race_probe", context=context)
+    ex = LeanExecutor(context=context)
+    ex.add_node(node)
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    pub = node.create_publisher(Int32, "/budget/race", qos)
+    seen: list[int] = []
+
+    def on_msg(msg: Int32) -> None:
+        seen.append(msg.data)
+        if msg.data == 2:  # the shutdown lands inside the round
+            rclpy.shutdown(context=context)
+        raise RuntimeError("Unable to convert call argument '0' to Python object")
+
+    node.create_subscription(Int32, "/budget/race", on_msg, qos)
+    try:
+        assert _spin_until(ex, lambda: pub.get_subscription_count() == 1)
+        pub.publish(Int32(data=1))
+        with pytest.raises(RuntimeError, match="convert call argument"):
+            _spin_until(ex, lambda: bool(seen))
+        pub.publish(Int32(data=2))
+        with pytest.raises(ExternalShutdownException):
+            _spin_until(ex, lambda: len(seen) > 1)
+        assert seen == [1, 2]
+    finally:
+        ex.shutdown()
+        node.destroy_node()
