@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from dfls_ros.cdr import CdrWriter
 from dfls_ros.paths import config_file
 
 __all__ = ["BenchInterface", "Decoded", "InputGuard", "InterfaceError", "RejectCounter",
@@ -115,9 +116,6 @@ def _range(raw: Any) -> tuple[float, float] | None:
     return lo, hi
 
 
-_U32 = struct.Struct("<I")
-_TIME = struct.Struct("<iI")          # builtin_interfaces Time/Duration: int32 sec, uint32 ns
-_EMPTY3 = b"\x00" * 12
 
 
 @cache
@@ -395,37 +393,23 @@ class BenchInterface:
         values = np.asarray(values, dtype=float)
         if values.ndim != 2 or values.shape[0] != len(offsets_ns):
             raise InterfaceError(f"{name}: values must be (len(offsets_ns), joints)")
-        out = bytearray(b"\x00\x01\x00\x00")
-
-        def align(k: int) -> None:
-            out.extend(b"\x00" * (-(len(out) - 4) % k))
-
-        def string(text: str) -> None:
-            data = text.encode()
-            align(4)
-            out.extend(_U32.pack(len(data) + 1) + data + b"\x00")
-
-        sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-        out.extend(_TIME.pack(sec, nsec))
-        string("")  # header.frame_id (encode_trajectory leaves it empty)
-        align(4)
-        out.extend(_U32.pack(len(topic.joint_names)))
+        w = CdrWriter()
+        w.time_ns(stamp_ns)
+        w.string("")  # header.frame_id (encode_trajectory leaves it empty)
+        w.u32(len(topic.joint_names))
         for jn in topic.joint_names:
-            string(jn)
-        align(4)
-        out.extend(_U32.pack(len(offsets_ns)))
+            w.string(jn)
+        w.u32(len(offsets_ns))
         width = values.shape[1]
         doubles = struct.Struct(f"<{width}d")
         for off, row in zip(offsets_ns, values.tolist(), strict=True):
-            align(4)
-            out.extend(_U32.pack(width))
+            w.u32(width)
             if width:
-                align(8)
-                out.extend(doubles.pack(*row))
-            align(4)
-            out.extend(_EMPTY3)  # velocities, accelerations, effort: empty sequences
-            out.extend(_TIME.pack(*divmod(int(off), 1_000_000_000)))
-        return bytes(out)
+                w.raw(doubles.pack(*row), align=8)
+            for _ in range(3):  # velocities, accelerations, effort: empty sequences
+                w.u32(0)
+            w.time_ns(off)  # time_from_start
+        return w.bytes()
 
     def decode_trajectory(self, name: str, msg: Any) -> tuple[int, np.ndarray, np.ndarray]:
         """(stamp_ns, absolute times [ns] (int64), values (n, joints)) of a preview message."""

@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-import struct
 import sys
 import threading
 from collections.abc import Callable, Iterable, Mapping
@@ -22,6 +21,7 @@ from rclpy.node import Node
 from rclpy.subscription import Subscription
 from rclpy.task import Task
 
+from dfls_ros.cdr import CdrWriter
 from dfls_ros.process import freeze_startup_heap
 
 #: diagnostic levels as ints (DiagnosticStatus stores them as one byte)
@@ -347,35 +347,21 @@ def diagnostics_cdr(stamp_ns: int, statuses: Iterable[tuple[int, str, str, str,
     For ``Publisher.publish``, which sends bytes as they are: a controller's status of ~35
     values costs ~0.3 ms as a message (objects, then their conversion), a few tens of us as
     bytes; the lockstep ledgers (4 per tick) likewise."""
-    out = bytearray(b"\x00\x01\x00\x00")
-    u32 = _U32.pack
-
-    def string(text: str) -> None:
-        data = text.encode()
-        out.extend(b"\x00" * (-len(out) % 4))  # (len(out) - 4) % 4 == len(out) % 4
-        out.extend(u32(len(data) + 1) + data + b"\x00")
-
-    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    out.extend(_TIME.pack(sec, nsec))
-    string(frame_id)
+    w = CdrWriter()
+    w.time_ns(stamp_ns)
+    w.string(frame_id)
     statuses = list(statuses)
-    out.extend(b"\x00" * (-len(out) % 4))
-    out.extend(u32(len(statuses)))
+    w.u32(len(statuses))
     for level, name, message, hardware_id, values in statuses:
-        out.append(level & 0xFF)
-        string(name)
-        string(message)
-        string(hardware_id)
-        out.extend(b"\x00" * (-len(out) % 4))
-        out.extend(u32(len(values)))
+        w.octet(level)
+        w.string(name)
+        w.string(message)
+        w.string(hardware_id)
+        w.u32(len(values))
         for k, v in values.items():
-            string(str(k))
-            string(_fmt(v))
-    return bytes(out)
-
-
-_U32 = struct.Struct("<I")
-_TIME = struct.Struct("<iI")
+            w.string(str(k))
+            w.string(_fmt(v))
+    return w.bytes()
 
 
 def _fmt(v: Any) -> str:
