@@ -602,11 +602,12 @@ class BenchDriver(LifecycleNode):
         # tag (the device applies the first to arrive; a copy re-applies the same value, a
         # reordered older frame is dropped as late)
         sp = proto.Setpoint(cmd[0], cmd[1])
-        sent = [link.send(FrameType.SETPOINT, sp) for _ in range(self.params.setpoint_copies)]
-        if sent[0] is None:
+        if link.send(FrameType.SETPOINT, sp) is None:
             with self._lock:
                 self.stats["commands_no_session"] += 1
             return
+        for _ in range(self.params.setpoint_copies - 1):
+            link.send(FrameType.SETPOINT, sp)
         with self._lock:
             self.stats["commands_forwarded"] += 1
 
