@@ -70,7 +70,7 @@ def test_trajectory_bytes_are_the_trajectory_message(name, stamp_ns, points) -> 
 
 def test_diagnostics_bytes_are_the_diagnostics_message() -> None:
     """diagnostics_cdr (the controller's status, the ledgers) deserialises to the message
-    diag_status/diag_array would build, and a ledger to what the recorder parses."""
+    diag_status would build, and a ledger to what the recorder parses."""
     from rclpy.serialization import deserialize_message
 
     from dfls_ros.nodes.common import diag_status, diagnostics_cdr

@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -329,13 +329,6 @@ def diag_status(name: str, level: int, message: str, values: Mapping[str, Any],
     st.hardware_id = hardware_id
     st.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in values.items()]
     return st
-
-
-def diag_array(node: Node, statuses: Iterable[DiagnosticStatus]) -> DiagnosticArray:
-    arr = DiagnosticArray()
-    arr.header.stamp = node.get_clock().now().to_msg()
-    arr.status = list(statuses)
-    return arr
 
 
 def diagnostics_cdr(stamp_ns: int, statuses: Iterable[tuple[int, str, str, str,
