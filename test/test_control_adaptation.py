@@ -69,17 +69,27 @@ def test_rls_covariance_bounded_without_excitation():
 
 def test_rls_sample_weight_cap():
     """max_weight: one update corrects at most that share of its a-priori error at psi (plain
-    RLS with a wide prior corrects nearly all of it); P is updated as plain RLS."""
-    psi = np.array([1.0, 0.5, 0.0, 0.0, 0.0])
-    plain, capped = _block(), _block(max_weight=0.1)
-    plain.update(psi, 1.0)
-    capped.update(psi, 1.0)
-    assert float(psi @ plain.theta) > 0.99
-    assert float(psi @ capped.theta) == pytest.approx(0.1, rel=1e-9)
-    np.testing.assert_array_equal(capped.P, plain.P)
-    s = _block(theta0=np.ones(1), trace_max=1.0, max_weight=0.1)
-    s.update(np.array([2.0]), 1.0)
-    assert 2.0 * (float(s.theta[0]) - 1.0) == pytest.approx(0.1, rel=1e-9)
+    RLS with a wide prior corrects nearly all of it), and P shrinks by the same capped gain:
+    the capped update is exactly plain RLS with the measurement noise inflated so that its
+    gain is the cap (psi^T P psi falls to (1 - cap) of its value / lambda, not to ~0: a capped
+    sample must not leave P overconfident). Scalar and vector forms."""
+    lam = 0.99
+    for psi in (np.array([1.0, 0.5, 0.0, 0.0, 0.0]), np.array([2.0])):
+        kw = {"theta0": np.ones(1), "trace_max": 1.0} if psi.size == 1 else {}
+        plain, capped = _block(**kw), _block(max_weight=0.1, **kw)
+        s = float(psi @ plain.P @ psi)
+        plain.update(psi, 1.0)
+        capped.update(psi, 1.0)
+        assert float(psi @ (plain.theta - plain.theta0)) > 0.99
+        assert float(psi @ (capped.theta - capped.theta0)) == pytest.approx(0.1, rel=1e-9)
+        assert float(psi @ plain.P @ psi) < 0.01 * s / lam
+        assert float(psi @ capped.P @ psi) == pytest.approx(0.9 * s / lam, rel=1e-9)
+        # the same as plain RLS with the noise r' that makes its gain 0.1: s / (lam r' + s)
+        inflated = _block(r_noise=(s / 0.1 - s) / lam, **kw)
+        inflated.update(psi, 1.0)
+        np.testing.assert_allclose(capped.theta, inflated.theta, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(capped.P, inflated.P, rtol=1e-12, atol=1e-15)
+        assert capped.trace == pytest.approx(float(np.trace(capped.P)), rel=1e-12)
 
 
 # ----------------------------------------------------------------------------- network

@@ -28,7 +28,8 @@ Guards (each counted, and visible in :meth:`ModelAdaptation.diagnostics`):
   ``reset_error`` for ``reset_steps``) and after a monitor fallback;
 * each sample's weight capped (``max_sample_weight``: no sample corrects more than that share
   of its a-priori error; fan gains: ``fan_resolution``, the cap scaled with the sample's
-  signal-to-noise ratio, so force-meter samples at idle weigh less than at hover);
+  signal-to-noise ratio, so force-meter samples at idle weigh less than at hover); the cap
+  acts as an inflated measurement noise, so P shrinks only by what the capped sample taught;
 * the change of the parameters bounded per step (``max_step``) and in total against the offline
   model (``max_total``: projection back onto the ball / box);
 * a monitor of the one-step prediction error of the adapted vs the offline parameters (EWMA of
@@ -108,7 +109,8 @@ class AdaptationSettings:
     """Bound of the network weight change against the offline model, 2-norm per row."""
     max_sample_weight: float = 0.1
     """At most this fraction of a sample's a-priori error is corrected by its update (the
-    normalised RLS gain psi^T K capped): no single sample, noise spike or not, moves the
+    normalised RLS gain psi^T K capped, as an inflated measurement noise: the covariance
+    shrinks by the same capped gain): no single sample, noise spike or not, moves the
     prediction at that point by more than this share of its error, so the estimate is an
     average over at least ~1/max_sample_weight informative samples (1: plain RLS)."""
     fan_resolution: float = 0.004
@@ -213,7 +215,9 @@ class RLSBlock:
 
     ``theta`` (p,) starts at ``theta0`` (the offline model), P = p0 I (prior covariance,
     parameter units), measurement noise variance ``r_noise``. :meth:`update` with the a-priori
-    error e = y - theta^T psi: gain K = P psi / (lambda r_noise + psi^T P psi), the change
+    error e = y - theta^T psi: gain K = P psi / (lambda r_noise + psi^T P psi), its sample
+    weight psi^T K capped at ``max_weight`` as an inflated measurement noise (denominator
+    psi^T P psi / max_weight: the step and the covariance update use the same gain), the change
     K e bounded per step (2-norm, ``max_step``) and in total against theta0 (``total``:
     projection onto the ball; ``box``: clip), then P <- (P - K psi^T P) / lambda with
     trace(P) capped at ``trace_max`` (rescaled) and floored at ``trace_min`` (a constant
@@ -263,9 +267,10 @@ class RLSBlock:
         if not (math.isfinite(e) and math.isfinite(s)):   # P is finite: psi is not
             return "non-finite sample"
         den = self.lam * self.r_noise + s
-        K = Ppsi / den
-        w = s / den                           # share of e this update corrects at psi
-        d = K * (e * self.max_weight / w) if w > self.max_weight else K * e
+        if s > self.max_weight * den:         # share s / den of e corrected at psi: capped
+            den = s / self.max_weight         # as an inflated measurement noise, so that P
+        K = Ppsi / den                        # below shrinks by the same (capped) gain
+        d = K * e
         n = math.sqrt(float(d @ d))
         if n > self.max_step:
             d *= self.max_step / n
@@ -298,9 +303,11 @@ class RLSBlock:
             return "non-finite sample"
         P = float(self.P[0, 0])
         Ppsi = P * psi
-        den = self.lam * self.r_noise + psi * Ppsi
-        w = psi * Ppsi / den
-        d = Ppsi / den * e * (self.max_weight / w if w > self.max_weight else 1.0)
+        s = psi * Ppsi
+        den = self.lam * self.r_noise + s
+        if s > self.max_weight * den:         # the cap as an inflated noise (see update)
+            den = s / self.max_weight
+        d = Ppsi / den * e
         d = max(-self.max_step, min(self.max_step, d))
         th0 = float(self.theta0[0])
         th = float(self.theta[0]) + d
