@@ -33,6 +33,8 @@ mpc:
                                      # 2-4x too low; with the shipped one equal weights track
                                      # better in the ablation (docs/control_report.md), kept
                                      # until measured on the step and hover profiles
+  reference: preview                 # preview: the profile's future over the horizon (look
+                                     # ahead) | hold: r(k+1) held (the paper's figures match it)
   thrust_error: relative             # absolute (paper) | relative: thrust errors weighted by
                                      # (75 kgf / max(T_ref, 5 kgf))^2, the relative error the
                                      # targets bound; equal to absolute at 75 kgf

@@ -50,7 +50,8 @@ def test_paper_setting_is_the_papers(shipped, parts, name):
     far = variant_config(shipped, {"mpc": {"nc": 7, "xi": 0.1, "epsilon": 2.0, "n2": 10,
                                            "input_weights": (1.0, 9.0),
                                            "output_weights": (3.0, 1.0),
-                                           "thrust_error": "relative", "tail": "ramp"},
+                                           "thrust_error": "relative", "tail": "ramp",
+                                           "reference": "preview"},
                                    "estimator": {"enabled": True}})
     x0, u0 = np.array([4.0, 190.0, 0.82]), np.array([8.0, 0.0012])
     ctl = make_controller(name, far, x0=x0, u0=u0, **parts)
@@ -59,13 +60,14 @@ def test_paper_setting_is_the_papers(shipped, parts, name):
         got = getattr(m, key)
         assert np.allclose(np.asarray(got, float), np.asarray(want, float), rtol=1e-12), key
     assert m.thrust_error == "absolute" and m.tail == "hold" and tuple(m.move_steps) == ()
+    assert m.reference == "hold"  # the reading of eq. (16)'s r(j) the paper's figures match
     assert ctl.config.output_map == "power" and ctl.config.speed_row == "network"
     assert not ctl.config.estimator.enabled and not ctl.config.adaptation.enabled
     assert ctl.qp.nv == PAPER["nc"] * 2 + 4  # the QP really has Nc = 3 moves
 
 
 def test_departures_each_revert_one_knob_to_the_papers(shipped):
-    assert len(DEPARTURES) == 7
+    assert len(DEPARTURES) == 8
     paper = variant_config(shipped, PAPER_SETTING)
     for label, ov in DEPARTURES.items():
         cfg = variant_config(shipped, ov)
@@ -170,19 +172,45 @@ def test_time_limit_from_the_period_budget_and_its_counter(shipped, parts):
 # ------------------------------------------------------------------ paper's closed loop
 def test_paper_controller_on_the_paper_plant_short(parts):
     """The paper's controller on the paper's plant through the start of the ramp (8 s, seed 0):
-    no divergence, thrust inside the paper's range widened by 1 point; on our plant the same
-    controller lags (the power C credits the fan with the shaft's acceleration)."""
+    no divergence, thrust and AFR inside the paper's ranges widened by 1 point; on our plant the
+    same controller lags (the power C credits the fan with the shaft's acceleration)."""
     from dfls_ros.sim import run_closed_loop
 
     r = run_closed_loop("takeoff_preparation", "ampc-paper", seed=0, duration=8.0,
                         plant_params=config_file("plant_paper.yaml"), **parts)
     m = r.metrics
     assert not m["diverged"] and m["fallbacks"] == 0
-    assert -4.5 < m["thrust_rel_err_pct"]["min"] and m["thrust_rel_err_pct"]["max"] < 3.0
+    assert -4.5 < m["thrust_rel_err_pct"]["min"] and m["thrust_rel_err_pct"]["max"] < 2.0
     assert -3.1 < m["afr_rel_err_pct"]["min"] and m["afr_rel_err_pct"]["max"] < 3.2
     ours = run_closed_loop("takeoff_preparation", "ampc-paper", seed=0, duration=5.0, **parts)
     assert ours.metrics["thrust_rel_err_pct"]["min"] < -10.0
     assert math.isfinite(ours.metrics["thrust_rmse_kgf"])
+
+
+def test_held_reference_sees_only_the_next_set_point(shipped, parts):
+    """``reference: hold``: the controller acts on r(k+1) alone (a ramp's future changes
+    nothing); ``preview`` (shipped) looks ahead (the same ramp moves the command)."""
+    x0, u0 = np.array([4.0, 173.3, 0.82]), np.array([8.23, 0.001185])
+    meas = {"engine_torque": 4.0, "engine_speed": 173.3, "lambda_": 0.82, "thrust": 10 * KGF}
+    n2 = shipped.mpc.n2
+    flat = np.tile([10.0 * KGF, 0.82], (n2, 1))
+    ramp = flat.copy()
+    ramp[1:, 0] += np.arange(1, n2) * 1.0 * KGF  # r(k+1) unchanged, then rising 1 kgf/sample
+
+    def first_command(reference, preview):
+        cfg = variant_config(shipped, {"mpc": {"reference": reference}})
+        ctl = make_controller("ampc", cfg, x0=x0, u0=u0, **parts)
+        ctl.reset(u0)
+        c = ctl.step(meas, preview)
+        return np.array([c.tps, c.fuel])
+
+    held_flat, held_ramp = first_command("hold", flat), first_command("hold", ramp)
+    np.testing.assert_allclose(held_ramp, held_flat, rtol=0, atol=1e-12)
+    look_flat, look_ramp = first_command("preview", flat), first_command("preview", ramp)
+    np.testing.assert_allclose(look_flat, held_flat, rtol=0, atol=1e-12)  # flat: the same
+    assert look_ramp[0] > look_flat[0] + 0.1  # TPS % up for the coming ramp
+    with pytest.raises(ValueError, match="reference must be"):
+        variant_config(shipped, {"mpc": {"reference": "future"}})
 
 
 def test_a_reset_controller_equals_a_fresh_one(shipped, parts):

@@ -267,6 +267,14 @@ class AMPC:
         return x, np.array([meas.thrust, meas.lambda_]), ""
 
     def _reference(self, ref: Any) -> np.ndarray | None:
+        """The validated (N2, 2) reference over the horizon (None if invalid); with
+        ``reference: hold`` the first row held over it (no look-ahead)."""
+        r = self._horizon_reference(ref)
+        if r is not None and self.settings.reference == "hold":
+            r = np.repeat(r[:1], r.shape[0], axis=0)
+        return r
+
+    def _horizon_reference(self, ref: Any) -> np.ndarray | None:
         n2 = self.settings.n2
         try:
             r = np.asarray(ref, dtype=float)

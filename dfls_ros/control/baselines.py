@@ -259,7 +259,10 @@ class PILookupController:
 # ------------------------------------------------------------------------------ registry
 #: The paper's exact AMPC setting, section 4: everything of eq. (16) as the paper gives it
 #: ("N1 = 1, N2 = 8, Nc = 3, epsilon = 0.8, xi = 0.5", equal weights on both outputs and both
-#: inputs, the absolute thrust error, the input held after Nc), the limits of section 4.3, the
+#: inputs, the absolute thrust error, the input held after Nc, and the reference r(k+1) held
+#: over the horizon: eq. (16) writes r(j) without saying whether the controller knows the
+#: profile's future; the paper's lag-dominated error range matches the held reading, see
+#: docs/control_report.md), the limits of section 4.3, the
 #: power-matched C of eq. (24) with the network's own speed row (eqs. 22-23), no disturbance
 #: estimator and no online adaptation. Complete: nothing is inherited from config/ampc.yaml
 #: except the solver's numerics (OSQP tolerances) and the measurement plausibility limits.
@@ -276,6 +279,7 @@ PAPER_SETTING: dict[str, Any] = {
         "output_weights": (1.0, 1.0),
         "input_weights": (1.0, 1.0),
         "thrust_error": "absolute",
+        "reference": "hold",
         "tail": "hold",
         "move_steps": (),
         "u_min": (5.0, 0.0011),
@@ -289,7 +293,7 @@ PAPER_SETTING: dict[str, Any] = {
     "adaptation": {"enabled": False},
 }
 
-#: The seven departures of the shipped setting (config/ampc.yaml) from the paper's, each as the
+#: The eight departures of the shipped setting (config/ampc.yaml) from the paper's, each as the
 #: override that reverts it alone (the ablation of benchmarks/paper_repro_bench.py).
 DEPARTURES: dict[str, dict[str, Any]] = {
     "output map: speed -> paper's power": {"output_map": "power"},
@@ -299,6 +303,7 @@ DEPARTURES: dict[str, dict[str, Any]] = {
     "input weights: [1, 4] -> paper's [1, 1]": {"mpc": {"input_weights": (1.0, 1.0)}},
     "thrust error: relative -> paper's absolute": {"mpc": {"thrust_error": "absolute"}},
     "estimator: on -> paper's off": {"estimator": {"enabled": False}},
+    "reference: preview -> paper's held": {"mpc": {"reference": "hold"}},
 }
 
 #: Controller variants: overrides of the AMPC config (``config/ampc.yaml``).

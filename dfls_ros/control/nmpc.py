@@ -223,6 +223,8 @@ class NMPC:
         if ref.shape[0] < s.n2:
             ref = np.vstack((ref, np.repeat(ref[-1:], s.n2 - ref.shape[0], axis=0)))
         ref = ref[: s.n2]
+        if s.reference == "hold":  # no look-ahead (MPCConfig.reference)
+            ref = np.repeat(ref[:1], s.n2, axis=0)
         d_x = np.zeros(3)
         d_y = np.zeros(2)
         if self.estimator.enabled:

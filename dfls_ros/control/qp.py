@@ -103,6 +103,11 @@ class MPCSettings:
     predicted sample); one value for both inputs or a pair [TPS, fuel]."""
     input_weights: tuple[float, float] = (1.0, 1.0)
     """Relative weights [TPS, fuel] inside the xi term (paper: equal)."""
+    reference: str = "preview"
+    """Reference over the horizon, eq. (16): 'preview' (the profile's future r(k+j), j = N1 ..
+    N2: the controller looks ahead) or 'hold' (the set-point of the first predicted sample,
+    r(k+1), held over the horizon: a controller without look-ahead; the paper does not say
+    which, its lag-dominated error range matches 'hold', docs/control_report.md)."""
     thrust_error: str = "absolute"
     """'absolute' (the paper: thrust error scaled by the fixed range ``scale_y``) or
     'relative': each predicted thrust error is additionally weighted by
@@ -201,6 +206,8 @@ class MPCSettings:
             raise ValueError("u_min must be < u_max")
         if np.any(np.asarray(self.y_min) >= np.asarray(self.y_max)):
             raise ValueError("y_min must be < y_max")
+        if self.reference not in ("preview", "hold"):
+            raise ValueError(f"reference must be 'preview' or 'hold', got {self.reference!r}")
         tails = (self.tail, self.tail) if isinstance(self.tail, str) else tuple(self.tail)
         if len(tails) != 2 or any(t not in ("hold", "ramp") for t in tails):
             raise ValueError(f"tail must be 'hold', 'ramp' or a pair of them, got {self.tail!r}")
