@@ -9,7 +9,9 @@
    (the paper's, ``linear-mpc-paper``, and ours, ``linear-mpc``) on both; take-off
    preparation, ``--seeds`` noise seeds; worst errors over the seeds beside the paper's
    -3.5 .. +1.0 % / -2.1 .. +2.2 %.
-2. **Ablation**: the shipped setting with each of its seven departures from the paper
+   The paper's controller also with the other reading of eq. (16)'s r(j): looking ahead
+   (``reference: preview``) instead of holding r(k+1).
+2. **Ablation**: the shipped setting with each of its eight departures from the paper
    (:data:`dfls_ros.control.baselines.DEPARTURES`) reverted alone, physical plant.
 3. **NMPC peers** (needs CasADi): ``nmpc`` (IPOPT tol 1e-8, the reference optimum) and
    ``nmpc-fair`` (OSQP's tolerance, warm start, JIT-compiled), seeds interleaved with the
@@ -44,6 +46,7 @@ sys.path.insert(0, str(ROOT))
 from dfls_ros.control.ampc import load_ampc_config  # noqa: E402
 from dfls_ros.control.baselines import (  # noqa: E402
     DEPARTURES,
+    PAPER_SETTING,
     make_controller,
     steady_state_inputs,
     variant_config,
@@ -162,6 +165,14 @@ def reproduction(runner: Runner, seeds: list[int]) -> dict[str, Any]:
             ctl = runner.controller(name, plant)
             runs = [runner.run(name, plant, s, ctl=ctl) for s in seeds]
             out[f"{name}@{plant}"] = summarise(runs)
+    # the reading of eq. (16)'s r(j) (MPCConfig.reference): PAPER_SETTING holds r(k+1); the
+    # same controller looking ahead, on both plants
+    look = variant_config(runner.cfg, PAPER_SETTING | {
+        "mpc": PAPER_SETTING["mpc"] | {"reference": "preview"}})
+    for plant in PLANTS:
+        ctl = runner.controller("ampc", plant, look)
+        runs = [runner.run("ampc", plant, s, cfg=look, ctl=ctl) for s in seeds]
+        out[f"ampc-paper-preview@{plant}"] = summarise(runs)
     pp = out["ampc-paper@paper"]
     out["target"] = {
         "thrust_box_pct": [PAPER_THRUST[0] - WIDEN, PAPER_THRUST[1] + WIDEN],
@@ -258,7 +269,9 @@ def markdown(doc: dict[str, Any]) -> str:
          f"({n} seeds, take-off preparation)", "",
          "Worst errors over the seeds (relative error [%], t >= 2 s). *Paper's plant*: "
          "`config/plant_paper.yaml` (thrust from the engine's output power, section 2.3); "
-         "*physical plant*: `config/plant.yaml` (thrust at the fan speed).", "",
+         "*physical plant*: `config/plant.yaml` (thrust at the fan speed). The paper's "
+         "controller holds the next sample's set-point r(k+1) over the horizon "
+         "(`reference: hold`); looking ahead it sees the profile's future r(k+j).", "",
          "| controller | plant | thrust err [%] | AFR err [%] | thrust RMSE max [kgf] | "
          "AFR RMSE max | diverged |", "|---|---|---|---|---|---|---|",
          f"| paper's AMPC (figs. 23-24) | paper's | {PAPER_THRUST[0]:+.1f} .. "
@@ -266,7 +279,11 @@ def markdown(doc: dict[str, Any]) -> str:
     names = {"ampc-paper": "paper's controller (`ampc-paper`)", "ampc": "ours (`ampc`)",
              "linear-mpc-paper": "paper's linear MPC (`linear-mpc-paper`)",
              "linear-mpc": "our linear MPC (`linear-mpc`)"}
-    for name in REPRO:
+    names["ampc-paper-preview"] = ("paper's controller looking ahead (`ampc-paper`, "
+                                   "`reference: preview`)")
+    rows = [n for n in REPRO[:1] + ("ampc-paper-preview",) + REPRO[1:]
+            if f"{n}@paper" in rep]  # a saved run from before the reading has no such row
+    for name in rows:
         for plant in PLANTS:
             c = rep[f"{name}@{plant}"]
             L.append(f"| {names[name]} | {plant} | {_r(c['thrust_pct'])} | {_r(c['afr_pct'])} | "
