@@ -176,9 +176,13 @@ def test_lean_executor_serves_every_entity(context) -> None:
 
 def test_prepared_lockstep_samples_are_the_samples_of_the_tick(context) -> None:
     """Two lockstep engine_sims in one process get the same ticks and commands (changing
-    every tick, a repeated tick and a repeated command among them); one prepares the next
-    tick's samples after each command, the other computes them at the tick. Every message
-    either publishes is identical (every field, exactly) and in the same order."""
+    every tick, a repeated tick, a repeated command and a second, different command for an
+    acknowledged tick among them: a late command after an acknowledgement timeout, then the
+    tick's own); one prepares the next tick's samples after each command, the other computes
+    them at the tick. Every message either publishes is identical (every field, exactly) and
+    in the same order, and /diagnostics report the published sample, not the plant prepared
+    ahead of it."""
+    from rclpy.serialization import deserialize_message
     from rosgraph_msgs.msg import Clock
 
     from dfls_ros.interface import load_interface
@@ -186,8 +190,11 @@ def test_prepared_lockstep_samples_are_the_samples_of_the_tick(context) -> None:
 
     bi = load_interface()
     engines, logs = [], []
+    diag_logs: dict = {}
     for _ in range(2):
         e = EngineSim()
+        diag_logs[e] = []
+        e.diag_pub.publish = diag_logs[e].append
         log: list[tuple[str, Any]] = []
         for pub in [*e.pubs.values(), e.fan_pub, e.truth_pub, e.lockstep.ready_pub,
                     e.lockstep.ledger_pub]:
@@ -217,11 +224,31 @@ def test_prepared_lockstep_samples_are_the_samples_of_the_tick(context) -> None:
                 e.command_callback(cmd)
                 if k == 11:
                     e.command_callback(cmd)  # a repeated command
+                if k in (13, 29):  # a second, different command for the acknowledged tick
+                    e.command_callback(bi.encode("/dfls/cmd/actuators", {
+                        "throttle_cmd": 0.3, "fuel_flow_cmd": 0.002}))
+            if k % 5 == 4:  # /diagnostics: the plant time and output of the tick's sample
+                for e in engines:
+                    e.diagnostics_callback()
         assert engines[0].counts["lockstep_prepared_samples"] >= 70
         assert engines[0].counts["lockstep_prepare_mismatches"] == 0
         assert reference.counts["lockstep_prepared_samples"] == 0
         assert len(logs[0]) == len(logs[1]) > 500
         assert logs[0] == logs[1]
+        assert engines[0].counts["lockstep_prepare_redone"] == 2
+        diags = [deserialize_message(m, DiagnosticArray) for e in engines
+                 for m in diag_logs[e]]
+        assert len(diags) == 16
+        for d in diags:
+            kv = {v.key: v.value for v in d.status[0].values}
+            t = float(kv["plant_time_s"])
+            truth = [m for topic, m in logs[0] if topic == "/dfls/sim/truth"
+                     and m.header.stamp.sec * 1e9 + m.header.stamp.nanosec == round(t * 1e9)]
+            assert truth, kv["plant_time_s"]  # a published sample's time
+            assert float(kv["thrust_n"]) == pytest.approx(truth[0].position[3], rel=1e-5)
+        ticks = [float({v.key: v.value for v in d.status[0].values}["plant_time_s"])
+                 for d in diags[:8]]
+        assert ticks == pytest.approx([0.4 + 0.5 * i for i in range(8)], abs=1e-9)
     finally:
         for e in engines:
             e.destroy_node()
@@ -266,3 +293,51 @@ def test_lean_executor_exits_cleanly_when_shutdown_races_a_round(context) -> Non
     finally:
         ex.shutdown()
         node.destroy_node()
+
+
+@pytest.fixture
+def rt_context(ros_domain: int):
+    """rclpy's default context in this test's domain, nodes in real time (defaults)."""
+    import rclpy
+    from rclpy.utilities import get_default_context
+
+    rclpy.init(args=[])
+    yield get_default_context()
+    rclpy.try_shutdown()
+
+
+@pytest.mark.realtime  # a timer's phase on the wall clock
+def test_real_time_samples_are_on_the_grid_with_the_timer_in_phase(rt_context) -> None:
+    """engine_sim in real time: every sample is stamped on the 50 ms grid, the sample timer's
+    calls are on that grid within 0.1 ms (its phase comes from its creation, not from a
+    one-shot timer's wake-up, which put every sample 0.2-0.5 ms late)."""
+    from dfls_ros.nodes.common import LeanExecutor
+    from dfls_ros.nodes.engine_sim import EngineSim
+
+    e = EngineSim()
+    stamps: list[int] = []
+    phase: list[int] = []
+    publish = e.fan_pub.publish
+
+    def on_fan(msg) -> None:
+        stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+        publish(msg)
+
+    e.fan_pub.publish = on_fan
+    callback = e.timer_callback
+
+    def timed() -> None:
+        callback()
+        phase.append(e._phase_error_ns(e.get_clock().now().nanoseconds))
+
+    e.timer_callback = timed
+    e._align_sampling(0)  # again, now with the wrapped callback
+    ex = LeanExecutor(context=rt_context)
+    ex.add_node(e)
+    try:
+        assert _spin_until(ex, lambda: len(phase) >= 12, timeout=5.0)
+        assert all(s % 50_000_000 == 0 for s in stamps[1:]), stamps  # [0]: the start sample
+        assert max(phase[1:]) <= 100_000, phase
+    finally:
+        ex.shutdown()
+        e.destroy_node()

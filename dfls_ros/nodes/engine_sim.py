@@ -64,9 +64,8 @@ TRUTH_NAMES = ("engine_speed", "engine_torque", "lambda", "thrust_fan_map", "thr
                "fuel_kg_s", "manifold_pressure")
 CONTROL_PERIOD_NS = 100_000_000
 STEP_QUANTUM_NS = 1_000_000  # plant steps are whole milliseconds (see advance_to)
-ALIGN_TOLERANCE_NS = 1_000_000  # a sample this far past its grid instant re-aligns the timer
-# (1 ms: a sample taken late by a whole plant quantum delays every period start by it; the
-# start-up phase of the timer was 2 ms late here, which 5 ms left in place)
+ALIGN_TOLERANCE_NS = 100_000  # the sample timer's next call this far off the grid re-aligns it
+# (its phase is set at creation to a few us; a clock step would move it)
 
 PARAMS = {
     "plant_params": ("", "YAML file overriding config/plant.yaml values ('' = nominal)"),
@@ -129,7 +128,7 @@ class EngineSim(DflsNode):
         self.counts = {"commands": 0, "rejected_commands": 0, "clamped_commands": 0,
                        "watchdog_trips": 0, "lockstep_missed_commands": 0,
                        "lockstep_prepared_samples": 0, "lockstep_prepare_mismatches": 0,
-                       "sampling_alignments": 0}
+                       "lockstep_prepare_redone": 0, "sampling_alignments": 0}
         self.watchdog_tripped = True  # idle until the first valid command
         self.last_cmd_ns: int | None = None
         # plant time moves in whole STEP_QUANTUM_NS from a start on that grid, so the sample
@@ -141,8 +140,12 @@ class EngineSim(DflsNode):
         self.ticks = 0
         self.tick_ns = self.t_ns    # lockstep: the newest tick (the plant may be prepared ahead)
         self.tick_step_ns = 0       # and its distance from the one before
-        self.prepared: deque = deque()  # lockstep: (sample ns, its messages) built ahead
+        self.prepared: deque = deque()  # lockstep: (sample ns, its messages, output) built ahead
+        self._undo: tuple | None = None  # lockstep: the state before the preparation
+        self._prep_u: tuple[float, float] | None = None  # and the command it assumed
+        self.rt_prepared: tuple[int, list, object] | None = None  # real time: the next instant
         self.sent: list = []
+        self.sent_out: tuple[int, object] | None = None  # the newest published sample's output
         if p["lockstep"]:  # acks + tick ledger of every sample topic (recorder: lossless)
             self.lockstep = LockstepParticipant(
                 self, [*self.pubs.values(), self.fan_pub, self.truth_pub])
@@ -150,7 +153,7 @@ class EngineSim(DflsNode):
         else:
             # phase-lock the sample instants to the period grid of the clock (k / rate), so a
             # controller on the 0.1 s grid gets a fresh sample right after each of its instants
-            self._sampler = self._align = None
+            self._sampler = None
             self._align_sampling(self.get_clock().now().nanoseconds)
             self.publish(self.t_ns)
         self.create_timer(1.0, self.diagnostics_callback)
@@ -179,6 +182,14 @@ class EngineSim(DflsNode):
         if self.awaiting_command:
             self.awaiting_command = False
             self.ready(self.tick_ns)
+            self._prepare()
+        elif self.prepared and self._undo is not None and self.u != self._prep_u:
+            # another command for a tick already acknowledged (e.g. a late one after an
+            # acknowledgement timeout, then this tick's own): the prepared samples assumed the
+            # first; without preparation the step at the next tick would take this one, so
+            # undo the preparation and prepare again with it
+            self._rollback()
+            self.counts["lockstep_prepare_redone"] += 1
             self._prepare()
 
     def applied_input(self) -> tuple[float, float]:
@@ -213,31 +224,46 @@ class EngineSim(DflsNode):
             self.destroy_timer(self._sampler)
             self._sampler = None
         self.counts["sampling_alignments"] += 1
-        # the delay from the clock read right here: a timer counts from its creation, and the
-        # caller's now_ns may be a sample's work (plant step, publishing: ~0.5 ms) old
+        # one timer whose first call is the next grid instant, then every dt from there: rcl
+        # counts a timer's calls from its first one (next = previous + period, missed calls
+        # skipped), so its phase is the few us between this clock read and the timer's own.
+        # (A one-shot timer that started the periodic one put the phase at the one-shot's
+        # wake-up, 0.2-0.5 ms late on every sample.)
         now_ns = self.get_clock().now().nanoseconds
-        self._align = self.create_timer(((-now_ns) % self.dt_ns) * 1e-9, self._start_sampling)
+        self._sampler = self.create_timer(((-now_ns) % self.dt_ns or self.dt_ns) * 1e-9,
+                                          self.timer_callback)
+        self._sampler.timer_period_ns = self.dt_ns
 
-    def _start_sampling(self) -> None:
-        self.destroy_timer(self._align)
-        self._align = None
-        self._sampler = self.create_timer(self.dt_ns * 1e-9, self.timer_callback)
-        self.timer_callback()
+    def _phase_error_ns(self, now_ns: int) -> int:
+        """How far the sample timer's next call is off the grid k / rate [ns]."""
+        nxt = now_ns + self._sampler.time_until_next_call()
+        return abs((nxt + self.dt_ns // 2) % self.dt_ns - self.dt_ns // 2)
 
     def timer_callback(self) -> None:
         now = self.get_clock().now().nanoseconds
-        self.advance_to(now)  # nothing left to do when the step was prepared (below)
-        self.publish(self.t_ns)
-        if now % self.dt_ns > ALIGN_TOLERANCE_NS and self._align is None:
+        rt = self.rt_prepared
+        self.rt_prepared = None
+        if rt is not None and rt[0] == self.t_ns and now >= rt[0]:
+            # the instant's sample, built after the mid-period one (below): only published
+            # here (stamped at its instant, as the plant was there, however late the wake-up)
+            self._send(rt[1], rt[2], rt[0])
+        else:
+            self.advance_to(now)
+            self.publish(self.t_ns)
+        if self._phase_error_ns(now) > ALIGN_TOLERANCE_NS:
             self._align_sampling(now)
         nxt = (self.t_ns // self.dt_ns + 1) * self.dt_ns
         if nxt % CONTROL_PERIOD_NS == 0:
-            # preparation: the plant step up to the next control instant is computed now, not
-            # when its sample is due, so that sample (the one the controller waits for) goes
-            # out without the step's ~0.4 ms. Its input is known: the next command follows
-            # that instant. (A command more than half a period late then takes effect from
-            # that instant instead of from this sample.)
+            # preparation: the plant step up to the next control instant and that sample's
+            # messages are computed now, not when the sample is due, so the sample the
+            # controller waits for goes out without the step's ~0.4 ms and the messages'
+            # ~0.1 ms. Its input is known: the next command follows that instant. (A command
+            # more than half a period late then takes effect from that instant instead of
+            # from this sample.) The same steps and noise draws in the same order.
             self.advance_to(nxt)
+            if self.t_ns == nxt:
+                msgs, out = self._build(nxt)
+                self.rt_prepared = (nxt, msgs, out)
 
     def clock_callback(self, msg: Clock) -> None:
         """Lockstep tick: step to the new time, publish, acknowledge (after the command if
@@ -264,11 +290,12 @@ class EngineSim(DflsNode):
         first = self.tick_ns + self.dt_ns if self.ticks > 1 else t_ns
         last = self.tick_ns
         for sample_ns in range(first, t_ns + 1, self.dt_ns):
-            self._send(self._sample(sample_ns))
+            self._send(*self._sample(sample_ns), sample_ns)
             last = sample_ns
         if last != t_ns:  # a tick off the sample grid
-            self._send(self._sample(t_ns))
+            self._send(*self._sample(t_ns), t_ns)
         self.tick_ns = t_ns
+        self._undo = None  # the preparation (if any) is published: nothing to undo
         if t_ns % CONTROL_PERIOD_NS == 0:
             self.awaiting_command = True
         else:
@@ -283,19 +310,26 @@ class EngineSim(DflsNode):
         meter (fan_sim) derives the thrust from it, and that second hop is the longest path to
         the controller, so it goes out before the other messages are even built."""
         self.sent = []
-        for pub, msg in self._messages(t_ns):
+        out = self.plant.output()
+        for pub, msg in self._messages(t_ns, out):
             pub.publish(msg)
             self.sent.append((pub, msg))
+        self.sent_out = (t_ns, out)
 
-    def _send(self, messages: list) -> None:
+    def _send(self, messages: list, out: object, t_ns: int) -> None:
         for pub, msg in messages:
             pub.publish(msg)
         self.sent = messages
+        self.sent_out = (t_ns, out)
 
-    def _messages(self, t_ns: int):
-        """The sample's messages at the plant's current state, in publication order (a
-        generator: each is built when it is asked for)."""
+    def _build(self, t_ns: int) -> tuple[list, object]:
+        """The sample's messages at the plant's current state, and its output."""
         out = self.plant.output()
+        return list(self._messages(t_ns, out)), out
+
+    def _messages(self, t_ns: int, out):
+        """The sample's messages for the plant output ``out`` at t_ns, in publication order
+        (a generator: each is built when it is asked for)."""
         fan = JointState()
         fan.header.stamp.sec, fan.header.stamp.nanosec = divmod(t_ns, 1_000_000_000)
         fan.header.frame_id = "fan_shaft"
@@ -323,12 +357,13 @@ class EngineSim(DflsNode):
                           out.throttle, out.fuel_flow, out.manifold_pressure]
         yield self.truth_pub, truth
 
-    def _sample(self, t_ns: int) -> list:
-        """Lockstep: the sample at t_ns, prepared earlier (:meth:`_prepare`) or now."""
+    def _sample(self, t_ns: int) -> tuple[list, object]:
+        """Lockstep: the sample at t_ns (messages, output), prepared earlier
+        (:meth:`_prepare`) or now."""
         if self.prepared:
             if self.prepared[0][0] == t_ns:
                 self.counts["lockstep_prepared_samples"] += 1
-                return self.prepared.popleft()[1]
+                return self.prepared.popleft()[1:]
             # cannot happen with a clock stepping by the control period (the only case that
             # is prepared); the plant is then ahead of this sample: say so, loudly
             self.counts["lockstep_prepare_mismatches"] += 1
@@ -336,7 +371,25 @@ class EngineSim(DflsNode):
                                     f"tick wants {t_ns} ns (the run is not repeatable)")
             self.prepared.clear()
         self.advance_to(t_ns)
-        return list(self._messages(t_ns))
+        return self._build(t_ns)
+
+    def _snapshot(self) -> tuple:
+        """What a preparation changes: the plant (and its engine's drift constants), the
+        noise generator, plant time and the command watchdog (all rebound, never mutated in
+        place, so shallow copies hold them)."""
+        return (dict(self.plant.__dict__), dict(self.plant.engine.__dict__),
+                self.rng.bit_generator.state, self.t_ns, self.watchdog_tripped,
+                self.counts["watchdog_trips"])
+
+    def _rollback(self) -> None:
+        plant, engine, rng, t_ns, tripped, trips = self._undo
+        self.plant.__dict__.update(plant)
+        self.plant.engine.__dict__.update(engine)
+        self.rng.bit_generator.state = rng
+        self.t_ns, self.watchdog_tripped = t_ns, tripped
+        self.counts["watchdog_trips"] = trips
+        self.prepared.clear()
+        self._undo = None
 
     def _prepare(self) -> None:
         """Lockstep, once the command for the tick has arrived and the tick is acknowledged:
@@ -349,10 +402,12 @@ class EngineSim(DflsNode):
         if self.tick_step_ns != CONTROL_PERIOD_NS or (self.plant.drift is not None
                                                       and self.profile_start_ns is None):
             return
+        if not self.prepared:
+            self._undo, self._prep_u = self._snapshot(), self.u
         s = (self.prepared[-1][0] if self.prepared else self.tick_ns) + self.dt_ns
         while s <= self.tick_ns + CONTROL_PERIOD_NS:
             self.advance_to(s)
-            self.prepared.append((s, list(self._messages(s))))
+            self.prepared.append((s, *self._build(s)))
             s += self.dt_ns
 
     def republish(self) -> None:
@@ -366,16 +421,18 @@ class EngineSim(DflsNode):
             level, msg = DIAG_WARN, "idle: no valid actuator command"
         if self.counts["rejected_commands"]:
             level = max(level, DIAG_WARN)
-        out = self.plant.output()
+        # the newest published sample, not the plant itself: that may be prepared ahead
+        t_ns, out = self.sent_out if self.sent_out is not None else (self.t_ns,
+                                                                    self.plant.output())
         values = dict(self.counts)
         values.update(self.guard.rejects.diagnostics())
         values.update(tps_pct=out.throttle, fuel_kg_s=out.fuel_flow, thrust_n=out.thrust,
-                      plant_time_s=(self.t_ns - self.t0_ns) * 1e-9)
+                      plant_time_s=(t_ns - self.t0_ns) * 1e-9)
         if self.plant.drift is not None:  # the scenario's drift in force (non-neutral ones)
             started = self.profile_start_ns is not None
-            values["scenario_time_s"] = ((self.t_ns - self.profile_start_ns) * 1e-9 if started
+            values["scenario_time_s"] = ((t_ns - self.profile_start_ns) * 1e-9 if started
                                          else "not started")
-            dv = self.plant.drift_values()
+            dv = self.plant.drift_values(t_ns * 1e-9)
             for name, v in dv._asdict().items():
                 if v != NEUTRAL._asdict()[name]:
                     values[f"drift.{name}"] = v
