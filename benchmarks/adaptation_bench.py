@@ -176,6 +176,7 @@ class _SideBySide:
         self.main, self.shadow = main, shadow
         self.cpu: dict[str, list[float]] = {"adaptive": [], "non_adaptive": []}
         self.wall: dict[str, list[float]] = {"adaptive": [], "non_adaptive": []}
+        self.learn_cpu: list[float] = []   # the adaptive's deferred update, per step (0: none)
         self.k = 0
 
     @property
@@ -198,6 +199,10 @@ class _SideBySide:
             self.wall[name].append(out.compute_s)
             if c is self.main:
                 cmd = out
+                # the node's order: command out, then the deferred learning update
+                c.learn_cpu_s = 0.0
+                c.learn()
+                self.learn_cpu.append(c.learn_cpu_s)
         if hasattr(self.shadow, "track_applied_input"):
             self.shadow.track_applied_input(cmd.u)   # the shadow sees what the plant got
         return cmd
@@ -206,7 +211,7 @@ class _SideBySide:
 def timing(seeds: int, duration: float | None, scenarios: list[str | None]) -> dict[str, Any]:
     from dfls_ros.sim import run_closed_loop
 
-    both, est = variant_config("both"), variant_config("estimator")  # noqa: F841
+    both, est = variant_config("both"), variant_config("estimator")
     sbs = _SideBySide(build_ampc(both, **_shared()), build_ampc(est, **_shared()))
     for sc in scenarios:
         for seed in range(seeds):
@@ -216,10 +221,20 @@ def timing(seeds: int, duration: float | None, scenarios: list[str | None]) -> d
     for name in sbs.cpu:
         out[name] = {"cpu_ms": percentiles_ms(np.array(sbs.cpu[name])),
                      "wall_ms": percentiles_ms(np.array(sbs.wall[name]))}
+    # adaptive: cpu_ms = sample -> command (step()); learn_cpu_ms = the deferred learning
+    # update after the command; whole_cpu_ms = both, per step (the whole period's work)
+    learn = np.array(sbs.learn_cpu)
+    out["adaptive"]["learn_cpu_ms"] = percentiles_ms(learn)
+    out["adaptive"]["whole_cpu_ms"] = percentiles_ms(np.array(sbs.cpu["adaptive"]) + learn)
+    out["learn_after_command"] = bool(both.adaptation.learn_after_command)
     a, n = out["adaptive"]["cpu_ms"], out["non_adaptive"]["cpu_ms"]
+    w = out["adaptive"]["whole_cpu_ms"]
     out["cpu_p99_ms_adaptive"] = a["p99"]
+    out["cpu_p99_ms_adaptive_whole"] = w["p99"]
     out["cpu_p50_extra_ms"] = a["p50"] - n["p50"]
+    out["cpu_p50_extra_ms_whole"] = w["p50"] - n["p50"]
     out["target_p99_le_1ms_met"] = bool(a["p99"] <= 1.0)
+    out["target_p99_le_1ms_met_whole"] = bool(w["p99"] <= 1.0)
     return out
 
 
@@ -457,11 +472,18 @@ def write_report(path: Path, doc: dict[str, Any]) -> None:
              f"-0.45 .. +0.51 %): {'no worse' if nom.get('no_worse') else 'WORSE'}"
              f" at the issue's resolution.", "",
              f"**Step time, same run** ({tim['steps']} steps, adaptive drives, non-adaptive "
-             f"shadow on the same inputs): CPU p50 / p99 adaptive "
+             f"shadow on the same inputs; thread CPU time; learning update "
+             f"{'after the command' if tim.get('learn_after_command') else 'before'}): "
+             f"p50 / p99 adaptive sample -> command "
              f"{tim['adaptive']['cpu_ms']['p50']:.3f} / {tim['adaptive']['cpu_ms']['p99']:.3f}"
-             f" ms, non-adaptive {tim['non_adaptive']['cpu_ms']['p50']:.3f} / "
+             f" ms, its learning update {tim['adaptive']['learn_cpu_ms']['p50']:.3f} / "
+             f"{tim['adaptive']['learn_cpu_ms']['p99']:.3f} ms, the whole (both, per period) "
+             f"{tim['adaptive']['whole_cpu_ms']['p50']:.3f} / "
+             f"{tim['adaptive']['whole_cpu_ms']['p99']:.3f} ms; non-adaptive "
+             f"{tim['non_adaptive']['cpu_ms']['p50']:.3f} / "
              f"{tim['non_adaptive']['cpu_ms']['p99']:.3f} ms (target p99 <= 1 ms: "
-             f"{'met' if tim['target_p99_le_1ms_met'] else 'missed'}).", ""]
+             f"sample -> command {'met' if tim['target_p99_le_1ms_met'] else 'missed'}, "
+             f"whole {'met' if tim['target_p99_le_1ms_met_whole'] else 'missed'}).", ""]
     for name, r in hov["runs"].items():
         ps = "; ".join(f"{p} change max {v['change_max']:.3g} (bound {v['change_bound']}), "
                        f"trace max {v['trace_max'] / v['trace_p0']:.3g} x P0, updates "

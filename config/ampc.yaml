@@ -114,6 +114,9 @@ adaptation:                          # online adaptation of the model (dfls_ros/
                                      # row (~10 % of a row's weight norm: 6.8 torque, 5.7 lambda)
   fan_max_step: 0.02                 # per-step change of a fan factor [-]
   fan_range: [0.75, 1.25]            # bounds of a fan factor (offline: 1)
+  learn_after_command: true          # the learning update runs after the command is out
+                                     # (off the sample -> command path; the node calls
+                                     # AMPC.learn(), else the next step runs it first)
   input_margin: 0.1                  # frozen outside the network's training box + 0.1
   monitor_tau_s: 3.0                 # one-step prediction error EWMAs, adapted vs offline
   monitor_margin: 1.2                # fallback to offline when adapted > 1.2 x offline + 4

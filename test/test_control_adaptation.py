@@ -255,28 +255,74 @@ def test_outside_training_range_freezes(parts):
     assert ad.parts["torque"].block.updates == 0
 
 
-def test_ampc_freezes_adaptation_on_invalid_input_and_fallback(parts):
-    ctl = _adaptive(parts)
+@pytest.mark.parametrize("defer", [True, False])
+def test_ampc_freezes_adaptation_on_invalid_input_and_fallback(parts, defer):
+    """Frozen on an invalid measurement, after a fallback and in one; no pair across a gap.
+    Deferred (learn_after_command, the node's learn() after each command) or not: the same
+    sequence, except that a period ending in a fallback learns nothing when deferred."""
+    ctl = _adaptive(parts, learn_after_command=defer)
     ad = ctl.adaptation
     meas = {"engine_torque": 30.0, "engine_speed": 510.0, "lambda_": 1.0, "thrust": 780.0}
     ref = np.tile([784.5, 1.0], (8, 1))
+
+    def step(m):
+        cmd = ctl.step(m, ref)
+        ctl.learn()
+        return cmd
+
     ctl.reset(HOVER_U)
-    ctl.step(meas, ref)
+    step(meas)
     assert ad.counts["samples"] == 1
-    cmd = ctl.step({**meas, "engine_speed": float("nan")}, ref)
+    cmd = step({**meas, "engine_speed": float("nan")})
     assert cmd.fallback and ad.frozen_reason == "invalid measurement"
-    ctl.step(meas, ref)
+    step(meas)
     assert ad.frozen_reason == "after a controller fallback"
     ctl.qp.inject_failures(1)
-    cmd = ctl.step(meas, ref)
+    cmd = step(meas)
     assert cmd.fallback and ad.frozen_reason == "controller fallback"
-    assert ad.counts["samples"] == 2 and ad.counts["frozen"] == 3
-    ctl.step(meas, ref)
+    assert ad.counts["samples"] == (1 if defer else 2) and ad.counts["frozen"] == 3
+    step(meas)
     assert ad.frozen_reason == "after a controller fallback"
-    ctl.step(meas, ref)
+    step(meas)
     assert ad.frozen_reason == "no previous sample"      # a pair needs two clean periods
-    ctl.step(meas, ref)
+    step(meas)
     assert ad.frozen_reason == ""
+
+
+def test_deferred_learning_runs_after_the_command(parts):
+    """learn_after_command: step() returns before the sample is learnt (learn() does it);
+    a step without learn() before it learns the pending sample first, so calling learn()
+    after each command or not gives the same loop, to the bit (same process)."""
+    from dfls_ros.sim import run_closed_loop
+
+    ctl = _adaptive(parts)
+    ctl.reset(HOVER_U)
+    meas = {"engine_torque": 30.0, "engine_speed": 510.0, "lambda_": 1.0, "thrust": 780.0}
+    ctl.step(meas, np.tile([784.5, 1.0], (8, 1)))
+    assert ctl.adaptation.counts["samples"] == 0
+    ctl.learn()
+    assert ctl.adaptation.counts["samples"] == 1 and ctl.learn_cpu_s > 0.0
+
+    class LearnAfter:                      # the node's order: step, publish, learn
+        def __init__(self, c):
+            self.c, self.stats = c, c.stats
+
+        def reset(self, u0=None):
+            self.c.reset(u0)
+
+        def step(self, m, p):
+            cmd = self.c.step(m, p)
+            self.c.learn()
+            return cmd
+
+    out = []
+    for wrap in (False, True):
+        c = _adaptive(parts)
+        res = run_closed_loop("takeoff_preparation", "ampc", 1, 3.0, "thin_air", c.config,
+                              controller_obj=LearnAfter(c) if wrap else c)
+        out.append((res.inputs, c.adaptation.counts["samples"]))
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    assert out[0][1] == out[1][1] - 1 > 20     # the last sample is pending without learn()
 
 
 def test_settings_validation():

@@ -288,6 +288,7 @@ def test_adaptation_off_is_todays_controller_bit_for_bit():
         runs[name] = np.array(seq)
     for name, seq in runs.items():
         np.testing.assert_array_equal(seq, runs["by_hand"], err_msg=name)
+    ctls["on_no_learning"].learn()   # the last period's update (learn_after_command)
     assert ctls["on_no_learning"].adaptation.counts["samples"] == 60
     assert all(p.block.updates == 0 for p in ctls["on_no_learning"].adaptation.parts.values())
 

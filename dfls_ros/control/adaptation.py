@@ -123,6 +123,11 @@ class AdaptationSettings:
     """Per-step bound of a fan factor's change (-)."""
     fan_range: tuple[float, float] = (0.75, 1.25)
     """Bounds of each fan factor (offline model: 1)."""
+    learn_after_command: bool = True
+    """The AMPC runs the learning update after the period's command is computed (off the
+    sample -> command path: :meth:`AMPC.learn` after the command went out, else at the start
+    of the next step); the next period's model includes it. False: before the linearisation
+    (this period's model already includes this period's sample)."""
     input_margin: float = 0.1
     """Frozen when the network input leaves its training box by more than this (normalised)."""
     monitor_tau_s: float = 3.0
@@ -260,7 +265,7 @@ class RLSBlock:
         """One step with the a-priori error ``err``. Returns '' if used, else why not."""
         e = float(err)
         if self.p == 1:
-            return self._update_scalar(float(psi[0]), e)
+            return self.update_scalar(float(psi[0]), e)
         P = self.P
         Ppsi = P @ psi
         s = float(psi @ Ppsi)
@@ -269,12 +274,11 @@ class RLSBlock:
         den = self.lam * self.r_noise + s
         if s > self.max_weight * den:         # share s / den of e corrected at psi: capped
             den = s / self.max_weight         # as an inflated measurement noise, so that P
-        K = Ppsi / den                        # below shrinks by the same (capped) gain
-        d = K * e
-        n = math.sqrt(float(d @ d))
-        if n > self.max_step:
-            d *= self.max_step / n
-        th = self.theta + d
+        pp = float(Ppsi @ Ppsi)               # below shrinks by the same (capped) gain
+        # the step K e = Ppsi e / den, its 2-norm from |Ppsi| (bounded to max_step)
+        n = math.sqrt(pp) * abs(e) / den
+        c = e / den if n <= self.max_step else math.copysign(self.max_step / math.sqrt(pp), e)
+        th = self.theta + c * Ppsi
         if self.total is not None:                                # ball around theta0
             dev = th - self.theta0
             dn = math.sqrt(float(dev @ dev))
@@ -284,9 +288,9 @@ class RLSBlock:
             np.clip(th, self.box[0], self.box[1], out=th)
         self.theta = th
         inv = 1.0 / self.lam
-        P = P - K[:, None] * Ppsi             # a new array: P0 / a caller's P stay intact
-        P *= inv
-        tr = (self.tr - float(Ppsi @ Ppsi) / den) * inv   # trace of the update, exactly
+        P = P * inv                           # a new array: P0 / a caller's P stay intact
+        P -= np.multiply.outer(Ppsi, Ppsi * (inv / den))        # rank-1: (P - K psi^T P)
+        tr = (self.tr - pp / den) * inv     # trace of the update, exactly
         if tr > self.trace_max:
             P *= self.trace_max / tr
             tr = self.trace_max
@@ -297,8 +301,8 @@ class RLSBlock:
         self.updates += 1
         return ""
 
-    def _update_scalar(self, psi: float, e: float) -> str:
-        """The same for one parameter, in floats."""
+    def update_scalar(self, psi: float, e: float) -> str:
+        """:meth:`update` for one parameter, in floats (theta and P written in place)."""
         if not (math.isfinite(e) and math.isfinite(psi)):
             return "non-finite sample"
         P = float(self.P[0, 0])
@@ -317,8 +321,8 @@ class RLSBlock:
             th = max(self.box[0], min(self.box[1], th))
         P = (P - Ppsi * Ppsi / den) / self.lam
         P = max(self.trace_min, min(self.trace_max, P))
-        self.theta = np.array([th])
-        self.P = np.array([[P]])
+        self.theta[0] = th                    # reset() gives fresh arrays: no one shares them
+        self.P[0, 0] = P
         self.tr = P
         self.updates += 1
         return ""
@@ -390,9 +394,10 @@ class _Part:
         self.err_adapted = float("nan")
         self.err_offline = float("nan")
 
-    def step(self, psi: np.ndarray, e_adapted: float, e_offline: float) -> bool:
-        """Monitor, change detection, information check, then the update (unless held).
-        Returns True if the parameters changed (updated or fell back)."""
+    def step(self, psi: np.ndarray | float, e_adapted: float, e_offline: float) -> bool:
+        """Monitor, change detection, information check, then the update (unless held);
+        ``psi`` a float for a one-parameter part. Returns True if the parameters changed
+        (updated or fell back)."""
         ea = e_adapted / self.noise
         eo = e_offline / self.noise
         self.err_adapted, self.err_offline = abs(ea), abs(eo)
@@ -425,9 +430,14 @@ class _Part:
             self.dead_zone_steps += 1
             self.last = "idle: dead zone"
             return False
-        if self.resolution > 0.0:
-            self.block.max_weight = min(1.0, self.resolution * abs(float(psi[0])) / self.noise)
-        why = self.block.update(psi, e_adapted)
+        blk = self.block
+        if blk.p == 1:
+            ps = float(psi) if isinstance(psi, float) else float(np.asarray(psi).ravel()[0])
+            if self.resolution > 0.0:
+                blk.max_weight = min(1.0, self.resolution * abs(ps) / self.noise)
+            why = blk.update_scalar(ps, e_adapted)
+        else:
+            why = blk.update(psi, e_adapted)
         self.last = "adapting" if not why else f"idle: {why}"
         return not why
 
@@ -501,6 +511,7 @@ class ModelAdaptation:
         self._ins = np.asarray(engine.in_scaler.scale, dtype=float)
         self._ino = np.asarray(engine.in_scaler.offset, dtype=float)
         self._nis2 = -1.0 / np.asarray(engine.radii, dtype=float) ** 2
+        self._two_nis2 = 2.0 * np.asarray(getattr(engine, "_neg_inv_s2", self._nis2))
         self._centres = np.ascontiguousarray(engine.centres)
         theta0 = np.vstack([engine.weights.T, engine.bias[None, :], engine.linear.T])
         self._theta0 = theta0
@@ -544,9 +555,25 @@ class ModelAdaptation:
         self._fan_thrust = (fan.thrust_at_speed if ratio is not None
                             and hasattr(fan, "thrust_at_speed") else None)
         self._fan_ratio = float(ratio) if ratio is not None else 1.0
-        self._h = np.empty(4)
-        self._psi = np.empty(self._centres.shape[0] + 5)
-        self._psi[self._centres.shape[0]] = 1.0
+        J = self._centres.shape[0]
+        self._psi = np.empty(J + 5)
+        """[phi (J), 1, z (4)]: the regressor of the network rows, one buffer."""
+        self._psi[J] = 1.0
+        self._z = self._psi[J + 1:]                  # a view: z is written once, in psi
+        self._d = np.empty_like(self._centres)
+        self._r2 = np.empty(J)
+        self._zlim = 1.0 + float(settings.input_margin)
+        ins, ino = self._ins.tolist(), self._ino.tolist()
+        self._in_lin = tuple(zip(ins, ino, strict=True))
+        # per adapted row: (row, name, part, term, out scale, out lo); their offline
+        # weights stacked for one product
+        self._rows = [(r, name, self.parts[name], self._terms[name], float(self._oi[r]),
+                       float(self._olo[r])) for r, name in self._eng]
+        self._rows0_eng = np.ascontiguousarray(self._rows0[[r for r, _ in self._eng]])
+        self._gain_psi = {name: np.array([0.0, 1.0]) for _, name in self._eng}
+        self._part_thrust = self.parts.get("thrust")
+        self._part_load = self.parts.get("load") if self.shaft is not None else None
+        self._inv_t_scale = 1.0 / self._t_scale
         self.delta_x = np.zeros(3)
         """Change of the one-step prediction of x(t) [Q, n, lambda] made by the last
         :meth:`observe` (new minus old model at the sample): the estimator moves it from its
@@ -575,27 +602,44 @@ class ModelAdaptation:
             full[:J] = th
         return full
 
-    def _regressor(self, row: int, name: str, psi: np.ndarray) -> tuple[np.ndarray, float]:
-        """(the part's regressor, the fixed terms' share of the prediction)."""
-        J = self._n_centres
-        if self._terms[name] == "gain":
-            return np.array([float(psi @ self._rows0[row]), 1.0]), 0.0
-        if self._terms[name] == "local":
-            return psi[:J], float(psi[J:] @ self._rows0[row, J:])
-        return psi, 0.0
-
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Back to the offline model, P0, no previous sample."""
         for part in self.parts.values():
             part.reset()
-        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self._prev: tuple[float, float] | None = None
+        self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.frozen_reason = "starting"
         self.counts = {"samples": 0, "frozen": 0}
         self._apply()
 
+    def defer(self, x: np.ndarray, y: np.ndarray, u_applied: np.ndarray) -> None:
+        """Keep this period's data for :meth:`learn` (the AMPC's ``learn_after_command``:
+        the update runs after the command went out, off the sample -> command path; the
+        model of the next period includes it)."""
+        if self._pending is not None:
+            self.learn()
+        self._pending = (x, y, np.array(u_applied, dtype=float))
+
+    def learn(self) -> bool:
+        """Run the deferred :meth:`observe` of :meth:`defer`, if one is pending."""
+        p = self._pending
+        if p is None:
+            return False
+        self._pending = None
+        self.observe(*p)
+        return True
+
+    def consume_delta(self) -> None:
+        """The estimator took over :attr:`delta_x` / :attr:`delta_thrust`: zero them."""
+        self.delta_x.fill(0.0)
+        self.delta_thrust = 0.0
+
     def freeze(self, reason: str) -> None:
-        """No update this period, and no sample pair across it (safe state, fallback, ...)."""
+        """No update this period, and no sample pair across it (safe state, fallback, ...);
+        a pending sample of the period before is learnt first."""
+        if self._pending is not None:
+            self.learn()
         self._prev = None
         self.delta_x[:] = 0.0
         self.delta_thrust = 0.0
@@ -603,7 +647,10 @@ class ModelAdaptation:
         self.counts["frozen"] += 1
 
     def forget_sample(self) -> None:
-        """Drop the stored previous sample (e.g. after a reset from the safe state)."""
+        """Drop the stored previous sample (e.g. after a reset from the safe state); a
+        pending one is learnt first."""
+        if self._pending is not None:
+            self.learn()
         self._prev = None
 
     def _apply(self, engine: bool = True, rows: tuple[int, ...] | None = None) -> None:
@@ -616,15 +663,21 @@ class ModelAdaptation:
             for r, name in self._eng:
                 if rows is not None and r not in rows:
                     continue
+                if self._terms[name] == "gain" and self._fast_rows:
+                    self._apply_gain_row(r, name)
+                    continue
                 th = self._row_theta(r, name, self.parts[name].block.theta)
                 m.weights[r] = th[:J]
                 m.bias[r] = th[J]
                 m.linear[r] = th[J + 1:]
                 if self._fast_rows:   # RBFModel._precompute, row r only (same arithmetic)
                     oi = self._oi[r]
-                    m._lw_p[r] = oi * m.weights[r]
-                    m._jac_p[r] = m._lw_p[r] * (2.0 * m._neg_inv_s2)
-                    m._lin_p[r] = oi * m.linear[r] * self._ins
+                    lw = m._lw_p[r]
+                    np.multiply(m.weights[r], oi, out=lw)
+                    np.multiply(lw, self._two_nis2, out=m._jac_p[r])
+                    lin = m._lin_p[r]
+                    np.multiply(m.linear[r], oi, out=lin)
+                    lin *= self._ins
                     m._bias_p[r] = self._olo[r] + oi * (m.bias[r] + 1.0
                                                         + float(m.linear[r] @ self._ino))
             if not self._fast_rows:
@@ -634,6 +687,22 @@ class ModelAdaptation:
         if "load" in self.parts and self.shaft is not None:
             self.shaft.gain = float(self.parts["load"].block.theta[0])
 
+    def _apply_gain_row(self, r: int, name: str) -> None:
+        """A 'gain' row (theta = [a, b]: weights a x offline, bias a b0 + b) written with its
+        fast-path constants scaled from the offline model's (those of _precompute to
+        rounding)."""
+        a, b = self.parts[name].block.theta.tolist()
+        m, off = self.model, self.offline
+        np.multiply(off.weights[r], a, out=m.weights[r])
+        np.multiply(off.linear[r], a, out=m.linear[r])
+        m.bias[r] = a * float(off.bias[r]) + b
+        np.multiply(off._lw_p[r], a, out=m._lw_p[r])
+        np.multiply(off._jac_p[r], a, out=m._jac_p[r])
+        np.multiply(off._lin_p[r], a, out=m._lin_p[r])
+        # as _precompute (a = 1, b = 0: the offline constants exactly)
+        m._bias_p[r] = self._olo[r] + self._oi[r] * (m.bias[r] + 1.0
+                                                     + float(m.linear[r] @ self._ino))
+
     # ------------------------------------------------------------------ LPV
     def linearise(self, x: np.ndarray, u: np.ndarray) -> Linearisation:
         return self.lpv.linearise(x, u)
@@ -642,21 +711,27 @@ class ModelAdaptation:
     def observe(self, x: np.ndarray, y: np.ndarray, u_applied: np.ndarray) -> None:
         """One period's data: measured state x(t) = [Q, n, lambda], output y(t) = [T, lambda]
         and the input applied over the last period u(t-1). Uses the pair (x(t-1), u(t-1)) ->
-        x(t) for the network and the load gain, y(t) vs x(t) for the thrust gain."""
+        x(t) for the network and the load gain, y(t) vs x(t) for the thrust gain.
+
+        On the controller's step path: floats and preallocated buffers (no per-sample
+        arrays), one product for the offline predictions of all adapted rows."""
+        if self._pending is not None:       # a deferred sample comes first
+            self.learn()
         prev = self._prev
-        self._prev = (x.copy(), y.copy())
+        n1 = float(x[1])
+        self._prev = (n1, float(x[2]))
         self.counts["samples"] += 1
         changed = False
         dx = self.delta_x
-        dx[:] = 0.0
+        dx.fill(0.0)
         self.delta_thrust = 0.0
-        th = self.parts.get("thrust")
+        th = self._part_thrust
         if th is not None:
             t_nom = self._thrust_nominal(x)
-            psi = np.array([t_nom / self._t_scale])
-            y_n = float(y[0]) / self._t_scale
+            psi_t = t_nom * self._inv_t_scale
+            y_n = float(y[0]) * self._inv_t_scale
             g0 = float(th.block.theta[0])
-            if th.step(psi, y_n - g0 * psi[0], y_n - psi[0]):
+            if th.step(psi_t, y_n - g0 * psi_t, y_n - psi_t):
                 self.delta_thrust = (float(th.block.theta[0]) - g0) * t_nom
                 changed = True
         if prev is None:
@@ -664,44 +739,66 @@ class ModelAdaptation:
             if changed:
                 self._apply(engine=False)
             return
+        n0, l0 = prev
         eng_rows: list[int] = []
-        x0 = prev[0]
-        h = self._h
-        h[0], h[1], h[2], h[3] = u_applied[0], u_applied[1], x0[1], x0[2]
-        z = h * self._ins + self._ino
         self.frozen_reason = ""
-        if self._eng:
-            if float(np.abs(z).max()) > 1.0 + self.s.input_margin:
+        if self._rows:
+            (s0, o0), (s1, o1), (s2, o2), (s3, o3) = self._in_lin
+            z0, z1 = float(u_applied[0]) * s0 + o0, float(u_applied[1]) * s1 + o1
+            z2, z3 = n0 * s2 + o2, l0 * s3 + o3
+            if max(abs(z0), abs(z1), abs(z2), abs(z3)) > self._zlim:
                 self.frozen_reason = "outside the training range"
                 for _, name in self._eng:
                     self.parts[name].last = "frozen: outside the training range"
             else:
-                d = z - self._centres
-                psi = self._psi                  # [phi (J), 1, z (4)], one buffer
-                J = self._centres.shape[0]
-                np.exp(np.einsum("ij,ij->i", d, d) * self._nis2, out=psi[:J])
-                psi[J + 1:] = z
-                for r, name in self._eng:
-                    part = self.parts[name]
-                    target = (float(x[r]) - self._olo[r]) / self._oi[r] - 1.0
-                    ps, fixed = self._regressor(r, name, psi)
-                    th0 = part.block.theta
-                    if part.step(ps, target - fixed - float(ps @ th0),
-                                 target - fixed - float(ps @ part.block.theta0)):
-                        dx[r] = self._oi[r] * float(ps @ (part.block.theta - th0))
+                psi, z, d, r2 = self._psi, self._z, self._d, self._r2
+                z[0], z[1], z[2], z[3] = z0, z1, z2, z3
+                J = d.shape[0]
+                np.subtract(z, self._centres, out=d)
+                np.einsum("ij,ij->i", d, d, out=r2)
+                r2 *= self._nis2
+                np.exp(r2, out=psi[:J])
+                off = (self._rows0_eng @ psi).tolist()   # offline predictions (normalised)
+                for i, (r, name, part, term, oi, olo) in enumerate(self._rows):
+                    target = (float(x[r]) - olo) / oi - 1.0
+                    p_off = off[i]
+                    blk = part.block
+                    if term == "gain":                  # theta = [a, b]: a p_off + b
+                        a, b = blk.theta.tolist()
+                        ps = self._gain_psi[name]
+                        ps[0] = p_off
+                        pred = a * p_off + b
+                    elif term == "local":               # the Gaussians' weights only
+                        ps = psi[:J]
+                        fixed = float(psi[J:] @ self._rows0[r, J:])
+                        pred = float(ps @ blk.theta) + fixed
+                    else:
+                        ps = psi
+                        pred = float(psi @ blk.theta)
+                    if part.step(ps, target - pred, target - p_off):
+                        if term == "gain":
+                            a, b = blk.theta.tolist()
+                            new = a * p_off + b
+                        elif term == "local":
+                            new = float(ps @ blk.theta) + fixed
+                        else:
+                            new = float(psi @ blk.theta)
+                        dx[r] = oi * (new - pred)
                         eng_rows.append(r)
-        ld = self.parts.get("load")
-        if ld is not None and self.shaft is not None:
-            n0 = float(x0[1])
-            load = ShaftRow.load_torque(self.shaft, n0) / self._q_scale   # nominal load
-            target = (float(x[0]) - (float(x[1]) - n0) / self.shaft._k) / self._q_scale
-            g = float(ld.block.theta[0])
-            if ld.step(np.array([load]), target - g * load, target - load):
-                changed = True
-            dg = float(ld.block.theta[0]) - g
-            dx[1] = self.shaft._k * (dx[0] - dg * load * self._q_scale)
-        elif self.shaft is not None:
-            dx[1] = self.shaft._k * dx[0]
+        sh = self.shaft
+        if sh is not None:
+            ld = self._part_load
+            if ld is not None:
+                q_scale = self._q_scale
+                load = ShaftRow.load_torque(sh, n0) / q_scale        # nominal load
+                target = (float(x[0]) - (n1 - n0) / sh._k) / q_scale
+                g = float(ld.block.theta[0])
+                if ld.step(load, target - g * load, target - load):
+                    changed = True
+                dg = float(ld.block.theta[0]) - g
+                dx[1] = sh._k * (dx[0] - dg * load * q_scale)
+            else:
+                dx[1] = sh._k * dx[0]
         if changed or eng_rows:
             self._apply(engine=bool(eng_rows), rows=tuple(eng_rows))
 

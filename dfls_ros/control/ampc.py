@@ -206,6 +206,10 @@ class AMPC:
         self.adaptation: ModelAdaptation | None = (
             lpv if isinstance(lpv, ModelAdaptation) else None)
         self._after_fallback = False
+        self._defer = bool(self.adaptation is not None
+                           and config.adaptation.learn_after_command)
+        self.learn_cpu_s = 0.0
+        """CPU time of the last :meth:`learn` that ran a deferred update [s]."""
         self.settings = config.mpc
         self.qp = CondensedQP(config.mpc, nx=lpv.nx)
         self.estimator = DisturbanceEstimator(config.estimator, nx=lpv.nx)
@@ -232,7 +236,7 @@ class AMPC:
         self.estimator.reset()
         if self.adaptation is not None:
             if keep_model:
-                self.adaptation.forget_sample()
+                self.adaptation.forget_sample()   # learns a pending sample first
             else:
                 self.adaptation.reset()
         self._after_fallback = False
@@ -240,6 +244,15 @@ class AMPC:
                       "rejected_references": 0, "solver_failures": 0}
         self.last_result = None
         self._c0 = time.thread_time()
+
+    def learn(self) -> None:
+        """The deferred learning update of the last period (``adaptation.learn_after_command``):
+        call it after the command went out; if not called, :meth:`step` runs it first (then
+        on the sample -> command path). No-op without adaptation or a pending sample."""
+        if self.adaptation is not None:
+            c = time.thread_time()
+            if self.adaptation.learn():
+                self.learn_cpu_s = time.thread_time() - c
 
     def track_applied_input(self, u: np.ndarray) -> None:
         """Take ``u`` [TPS %, fuel kg/s], the input the bench reports it applied over the last
@@ -314,6 +327,8 @@ class AMPC:
         c0 = time.thread_time()
         self._c0 = c0
         self.stats["steps"] += 1
+        if self._defer:   # the last period's learning, if the caller did not run it
+            self.adaptation.learn()
         x, y, why = self._state(measurement)
         if x is None:
             self.stats["rejected_measurements"] += 1
@@ -327,10 +342,13 @@ class AMPC:
                 self.adaptation.freeze("invalid reference")
             return self._fallback("invalid reference preview", t0)
         u_prev = self.u_prev
+        sample = False   # learn this period's sample after the command (learn_after_command)
         if self.adaptation is not None:
             if self._after_fallback:  # no sample pair across a fallback command
                 self.adaptation.freeze("after a controller fallback")
                 self._after_fallback = False
+            elif self._defer:
+                sample = True
             else:
                 self.adaptation.observe(x, y, u_prev)
         try:
@@ -352,6 +370,7 @@ class AMPC:
                     ad = self.adaptation
                     x_pred = x_pred + ad.delta_x
                     self.estimator.shift(ad.delta_x, ad.delta_thrust)
+                    ad.consume_delta()
                 d_x, d_y = self.estimator.update(x, x_pred, y, y_model)
         self._last = lin
         c = lin.x1 - x
@@ -374,6 +393,8 @@ class AMPC:
         u = plan[0]
         self.u_prev = u
         self.u_safe = u.copy()
+        if sample:   # a period that ended in a fallback learns nothing
+            self.adaptation.defer(x, y, u_prev)
         return Command(float(u[0]), float(u[1]), False, "", res.y_pred,
                        time.perf_counter() - t0, time.thread_time() - c0)
 
