@@ -139,8 +139,11 @@ class RunData:
     first_tick_wall: float | None = None  # time.monotonic() at the first /clock (sim time)
 
 
-def make_monitor(data: RunData, sim_time: bool = False):
-    """An rclpy node in the launcher's process that collects the summary's signals."""
+def make_monitor(data: RunData, sim_time: bool = False, signals: bool = True):
+    """An rclpy node in the launcher's process that collects the summary's signals. Without
+    ``signals`` (sim time with a bag: the summary and signals.npz come from the bag) it reads
+    only /clock, /diagnostics and the profile start: each subscriber costs every publisher
+    and the run ~1 ms of CPU per lockstep tick (docs/graph.md, "Overhead budget")."""
     import json
 
     from diagnostic_msgs.msg import DiagnosticArray
@@ -237,6 +240,13 @@ def make_monitor(data: RunData, sim_time: bool = False):
         if data.first_tick_wall is None:
             data.first_tick_wall = time.monotonic()
 
+    if not signals:
+        node.create_subscription(DiagnosticArray, "/diagnostics", diag_cb, 50)
+        node.create_subscription(Header, PROFILE_START_TOPIC, start_cb,
+                                 QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        node.create_subscription(Clock, "/clock", clock_cb, reliable)
+        return node
     node.create_subscription(JointState, TRUTH_TOPIC, truth_cb, reliable)
     node.create_subscription(bi.msg_type("/dfls/fan/thrust"), THRUST_TRUTH_TOPIC,
                              thrust_truth_cb, reliable)
@@ -478,7 +488,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     rclpy.init(args=None, domain_id=int(env["ROS_DOMAIN_ID"]))
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     data = RunData()
-    monitor = make_monitor(data, sim_time=bool(args.sim_time))
+    # sim time with a bag: the bag is the summary's and signals.npz's source (lossless)
+    from_bag = sim and not args.no_record
+    monitor = make_monitor(data, sim_time=sim, signals=not from_bag)
     executor = make_executor()  # the lean executor (nodes/common.py): less CPU per callback
     executor.add_node(monitor)
     try:
@@ -611,10 +623,35 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         metrics["bag"] = str(run_dir / "bag")
         metrics.update(report)
     (run_dir / "summary.json").write_text(dumps_strict(metrics) + "\n")
+    if from_bag and analysis is not None:
+        data.truth, data.commands, data.thrust_meas = _bag_signals(run_dir / "bag", analysis)
     np.savez(run_dir / "signals.npz", truth=np.array(data.truth, dtype=float),
              commands=np.array([c[1:] for c in data.commands], dtype=float),
              thrust_meas=np.array(sorted(data.thrust_meas.items()), dtype=float))
     return metrics
+
+
+def _bag_signals(bag: Path, analysis: Any) -> tuple[list, list, dict]:
+    """signals.npz's truth rows, commands (in publication order) and measured thrust from
+    the bag (and its analysis), as the monitor would have collected them."""
+    from rclpy.serialization import deserialize_message
+
+    from dfls_ros.bag.reader import BagReader
+    from dfls_ros.interface import load_interface
+
+    rec = analysis.signals.run
+    truth = [(t, *v[:6]) for t, v in sorted(rec.truth.items())]
+    bi = load_interface()
+    topic = "/dfls/cmd/actuators"
+    mtype = bi.msg_type(topic)
+    commands = []
+    for m in BagReader(bag).messages():
+        if m.topic == topic:
+            d = getattr(bi.decode_checked(topic, deserialize_message(bytes(m.data), mtype)),
+                        "signals", None)  # None: rejected, as the monitor's guard would
+            if d is not None:
+                commands.append((m.log_time_ns, 100.0 * d["throttle_cmd"], d["fuel_flow_cmd"]))
+    return truth, commands, dict(rec.thrust_meas)
 
 
 def _analyse_bag(run_dir: Path, figures: bool = True) -> tuple[Any, dict[str, Any]]:
@@ -891,6 +928,8 @@ def _run_until(monitor, executor, children, data: RunData, duration: float, sim:
         t_end = time.monotonic() + 10.0
 
         def behind() -> bool:  # every stream the summary reads has reached the end
+            if not (data.thrust_meas or data.lambda_meas or data.truth):
+                return False  # a monitor without signals (sim time: the bag has them)
             streams = [max(data.thrust_meas, default=0), max(data.lambda_meas, default=0)]
             if data.truth:  # the simulated bench's truth (none from a device bench)
                 streams.append(data.truth[-1][0])
