@@ -341,3 +341,61 @@ def test_real_time_samples_are_on_the_grid_with_the_timer_in_phase(rt_context) -
     finally:
         ex.shutdown()
         e.destroy_node()
+
+
+def test_lean_executor_reraises_task_errors_keeps_guard_triggers_and_times_out(context) -> None:
+    """As rclpy's executor: an exception in a task (create_task, a future's done callback)
+    comes out of spin_once; a guard condition triggered in a round that an entity created by
+    a callback cuts short still runs its callback (the wait consumed the trigger); shutdown
+    (timeout_sec) returns False while a callback is still running."""
+    import threading
+
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Int32
+
+    from dfls_ros.nodes.common import LeanExecutor
+
+    node = Node("task_probe", context=context)
+    ex = LeanExecutor(context=context)
+    ex.add_node(node)
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    pub = node.create_publisher(Int32, "/budget/cut", qos)
+    hits: list[int] = []
+    release = threading.Event()
+    entered = threading.Event()
+
+    def on_msg(msg: Int32) -> None:
+        if msg.data == 1:  # a new entity: the executor is woken and cuts this round short
+            node.create_timer(3600.0, lambda: None)
+        else:  # blocks until released (bounded), for the shutdown timeout
+            entered.set()
+            release.wait(10.0)
+
+    node.create_subscription(Int32, "/budget/cut", on_msg, qos)
+    gc = node.create_guard_condition(lambda: hits.append(1))
+
+    def boom() -> None:
+        raise ValueError("task failed")
+
+    try:
+        ex.create_task(boom)
+        with pytest.raises(ValueError, match="task failed"):
+            _spin_until(ex, lambda: False, timeout=2.0)
+        assert _spin_until(ex, lambda: pub.get_subscription_count() == 1)
+        pub.publish(Int32(data=1))
+        gc.trigger()
+        assert _spin_until(ex, lambda: hits == [1], timeout=5.0), hits
+        spinner = threading.Thread(target=lambda: _spin_until(ex, entered.is_set, 10.0))
+        spinner.start()
+        pub.publish(Int32(data=2))
+        assert entered.wait(10.0)
+        assert ex.shutdown(timeout_sec=0.2) is False  # the callback is still running
+        release.set()
+        spinner.join(10.0)
+        assert not spinner.is_alive()
+        assert ex.shutdown(timeout_sec=5.0) is True
+    finally:
+        release.set()
+        ex.shutdown()
+        node.destroy_node()

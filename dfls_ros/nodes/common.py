@@ -142,9 +142,16 @@ class LeanExecutor(SingleThreadedExecutor):
         super().wake()
 
     def shutdown(self, timeout_sec: float | None = None) -> bool:
+        """As rclpy's: False if a round (a callback) is still running after ``timeout_sec``
+        (None: wait for it)."""
         done = super().shutdown(timeout_sec)  # wakes a waiting round, which then returns
-        with self._round_lock:
+        if not self._round_lock.acquire(timeout=-1 if timeout_sec is None or timeout_sec < 0
+                                        else max(timeout_sec, 0.0)):
+            return False  # that round closes the plan when it ends (it sees the shutdown)
+        try:
             self._close_plan()
+        finally:
+            self._round_lock.release()
         return done
 
     def _close_plan(self) -> None:
@@ -161,14 +168,20 @@ class LeanExecutor(SingleThreadedExecutor):
                     else int(timeout_sec * 1e9))
 
     def _run_tasks(self) -> None:
-        """Tasks created by futures' done callbacks (service clients) and waitables."""
+        """Tasks created by futures' done callbacks (service clients), ``create_task`` and
+        waitables. A task that raised re-raises here, as in rclpy's executor."""
         with self._tasks_lock:
             tasks = list(self._tasks)
+        failed = None
         for task, _entity, _node in tasks:
             if not task.executing() and not task.done():
                 task()
+                if failed is None and task.done() and task.exception() is not None:
+                    failed = task.exception()
         with self._tasks_lock:
             self._tasks = [t for t in self._tasks if not t[0].done()]
+        if failed is not None:
+            raise failed
 
     def _round(self, timeout_ns: int) -> None:
         with self._round_lock:
@@ -232,8 +245,11 @@ class LeanExecutor(SingleThreadedExecutor):
                     future._set_executor(self)
                     future.set_result(response)
                 for gc in plan.gcs:
-                    if not self._dirty and gc.handle.pointer in ready_gc and gc.callback:
-                        gc.callback()
+                    if gc.handle.pointer in ready_gc and gc.callback:
+                        if self._dirty:
+                            gc.trigger()  # the wait consumed it: ready again next round
+                        else:
+                            gc.callback()
                 for w in ready_wt:
                     if self._dirty:
                         break
