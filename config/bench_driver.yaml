@@ -17,9 +17,12 @@ bench_driver:
                                 #   arming and set-points refused (dfls-bench --bench device makes one per run)
     insecure_loopback: false    # without key_file: arm and forward anyway (loopback addresses only)
     handshake_interval: 1.0     # s: new session handshake after this long without a valid frame (and retry period)
-    setpoint_copies: 2          # SETPOINT frames sent per command, separate datagrams (1..4): on a lossy link a
-                                #   command is lost only if every copy is (10 % loss: 1 % with 2 copies)
+    setpoint_copies: 3          # SETPOINT frames sent per command, separate datagrams (1..4): on a lossy link a
+                                #   command is lost only if every copy is (10 % loss: 0.1 % with 3, 1 % with 2);
+                                #   a lost command holds the last set-point a whole period (docs/bench_protocol.md)
     max_frame_loss: 0.4         # share of the device's frames lost over frame_loss_window above which the link is
                                 #   degraded: the bench is disarmed and arming refused until the loss is back
                                 #   under 3/4 of it a window later; an outage is the telemetry timeout (link_quality.py)
     frame_loss_window: 2.0      # s, that window (0.5..60)
+    stamp_source: device        # telemetry stamped with its sample instant (the frame's device clock through a
+                                #   minimum-delay filter, drivers/sample_clock.py) or "arrival" (link jitter in the stamp)

@@ -63,6 +63,7 @@ from dfls_ros.drivers.link import DEVICE_TO_HOST, HostEndpoint
 from dfls_ros.drivers.link_auth import REJECT_CLASSES, KeyFileError, KeyRing
 from dfls_ros.drivers.link_quality import FrameLossWindow
 from dfls_ros.drivers.protocol import DeviceState, FrameType, Status, TripReason
+from dfls_ros.drivers.sample_clock import SampleClock
 from dfls_ros.interface import (
     BenchInterface,
     InterfaceError,
@@ -139,11 +140,13 @@ class DriverParams:
     key_file: str = ""  # link key file (mode 0600); "" = no key
     insecure_loopback: bool = False  # no key: still arm / forward (loopback addresses only)
     handshake_interval: float = 1.0  # s: new handshake after this long without a valid frame
-    setpoint_copies: int = 2  # SETPOINT frames per command (separate datagrams): a lost one
+    setpoint_copies: int = 3  # SETPOINT frames per command (separate datagrams): a lost one
     #                         costs a control period of the ramp; all copies lost: p^copies
     max_frame_loss: float = 0.4  # device frames lost over frame_loss_window above this:
     #                            the link is degraded, the bench disarmed (link_quality.py)
     frame_loss_window: float = 2.0  # s
+    stamp_source: str = "device"  # telemetry stamped with its sample instant (the frame's
+    #                             t_ns on the host clock, sample_clock.py) or "arrival"
 
     def validate(self, key: KeyRing | KeyFileError | None = None) -> DriverParams:
         """Check every value (ValueError naming all bad ones). ``key``: the result of loading
@@ -173,6 +176,9 @@ class DriverParams:
         if not (math.isfinite(self.frame_loss_window) and 0.5 <= self.frame_loss_window <= 60):
             errors.append(f"frame_loss_window must be in [0.5, 60] s, got "
                           f"{self.frame_loss_window}")
+        if self.stamp_source not in ("device", "arrival"):
+            errors.append(f"stamp_source must be 'device' or 'arrival', got "
+                          f"{self.stamp_source!r}")
         if self.key_file:
             if key is None:
                 try:
@@ -233,6 +239,11 @@ class DeviceLink:
         self._last_hello = -math.inf
         self.last_latency_s = math.nan  # one-way, meaningful only on one host
         self.max_latency_s = 0.0
+        # the sample instant of a TELEMETRY frame on the host's steady clock: its t_ns through
+        # the minimum-delay filter (sample_clock.py); valid during the on_telemetry callback
+        self.sample_clock = SampleClock()
+        self._clock_session: int | None = None
+        self.last_sample_ns = 0
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
@@ -362,6 +373,10 @@ class DeviceLink:
                 self.last_latency_s = lat
                 if 0 <= lat < 10.0:
                     self.max_latency_s = max(self.max_latency_s, lat)
+                if f.session != self._clock_session:  # a new session: maybe a new device clock
+                    self._clock_session = f.session
+                    self.sample_clock.reset()
+                self.last_sample_ns = now_ns - self.sample_clock.excess_ns(f.t_ns, now_ns)
                 self._on_telemetry(f)
             elif f.type == FrameType.DIAG:
                 self._on_diag(f)
@@ -570,7 +585,12 @@ class BenchDriver(LifecycleNode):
             active = self._active
         if not active:
             return
-        msgs = self._contract.build(tel, self.get_clock().now().nanoseconds)
+        stamp = self.get_clock().now().nanoseconds
+        link = self._link
+        if self.params.stamp_source == "device" and link is not None:
+            # the sample's instant, not its arrival: the link's excess delay taken off
+            stamp -= max(0, link.clock_ns() - link.last_sample_ns)
+        msgs = self._contract.build(tel, stamp)
         for topic, msg in msgs.items():
             pub = self._pubs.get(topic)
             if pub is not None:
@@ -767,6 +787,11 @@ class BenchDriver(LifecycleNode):
             "session": f"{link.session_id:08x}" if link and link.session_id else "none",
             "link_degraded": degraded,
             "frame_loss_window_pct": "nan" if loss is None else f"{100 * loss:.1f}",
+            "stamp_source": p.stamp_source,
+            "stamp_excess_last_ms": (f"{1e-6 * link.sample_clock.last_excess_ns:.3f}"
+                                     if link else "nan"),
+            "stamp_excess_max_ms": (f"{1e-6 * link.sample_clock.max_excess_seen_ns:.3f}"
+                                    if link else "nan"),
         }
         values.update(stats)
         with self._lock:
