@@ -264,6 +264,23 @@ class AMPC:
         if u.shape == (2,) and np.all(np.isfinite(u)):
             self.u_prev = np.clip(u, self._umin, self._umax)
 
+    def predicted_measurement(self) -> dict[str, float] | None:
+        """The model's measurement one period after the last step, with the input it
+        commanded: the state f(x, u) (+ the estimator's d_x), thrust and lambda from the last
+        plan's first predicted output. For a period whose fresh sample was lost or is late
+        (delay compensation: step from the predicted state, not an old sample). None unless
+        the last step was a solve (first step, fallback, reset)."""
+        lin, res = self._last, self.last_result
+        if lin is None or res is None or self._plan is None or self._plan_idx != 0:
+            return None
+        x = lin.x1 + lin.B @ (self.u_prev - lin.u0)
+        if self.estimator.enabled:
+            x = x + self.estimator.d_x
+        y = res.y_pred[0]
+        out = {"engine_torque": float(x[0]), "engine_speed": float(x[1]),
+               "lambda_": float(y[1]), "thrust": float(y[0])}
+        return out if all(math.isfinite(v) for v in out.values()) else None
+
     # ---------------------------------------------------------------- inputs
     def _state(self, m: Any) -> tuple[np.ndarray | None, np.ndarray | None, str]:
         try:

@@ -79,6 +79,10 @@ PARAMS = {
     "mpc.nc": (0, "control horizon Nc (0 = from file)"),
     "estimator.enabled": ("", "'true'/'false' offset-free estimator ('' = from file)"),
     "adaptation.enabled": ("", "'true'/'false' online model adaptation ('' = from file)"),
+    "align_to_samples": (True, "real time: a period steps from its sample's instant (the "
+                               "reference from the sample's stamp: a bench sampling on its own "
+                               "clock) and from the model's prediction when no newer sample "
+                               "came (lost or late); not in lockstep, nor with adaptation"),
     "solver_time_budget": (1.0, "real time only: fraction of the control period one OSQP "
                                 "solve may take on the wall clock (a solve stopped by it falls "
                                 "back to the shifted plan, counted); off in sim time, where the "
@@ -137,7 +141,8 @@ class AmpcController(DflsNode):
         self.mode = "starting"
         self.counts = {"periods": 0, "waiting_periods": 0, "safe_periods": 0,
                        "stale_inputs": 0, "invalid_inputs": 0, "reference_faults": 0,
-                       "late_periods": 0, "skipped_periods": 0}
+                       "late_periods": 0, "skipped_periods": 0, "predicted_periods": 0}
+        self.state_ns: int | None = None  # align_to_samples: the last period's state instant
         self.last = {"solve_ms": float("nan"), "latency_ms": float("nan"),
                      "input_delay_ms": float("nan"), "qp_status": "",
                      "reason": ""}
@@ -349,6 +354,26 @@ class AmpcController(DflsNode):
                                 for j in range(values.shape[1])])
         return prev, ""
 
+    def _align(self, t_ns: int, meas: dict) -> tuple[int, tuple[dict, Any] | None]:
+        """align_to_samples (real time): the instant of the state this period steps from: its
+        sample's stamp; or, when the period ran late (no sample at its instant) with nothing
+        newer than the last state's mid-period sample (lost, late), the model's prediction one
+        period after the last state (delay compensation: the command acts from about then).
+        -> (instant, (predicted measurement, its preview) or None)."""
+        if not self.p["align_to_samples"] or self.p["lockstep"] or getattr(
+                self.ctl, "adaptation", None) is not None:
+            return t_ns, None
+        stamp = min(self.latest[t][0] for t in self.sensors)
+        last, self.state_ns = self.state_ns, stamp
+        if last is not None and stamp < t_ns and stamp <= last + self.period_ns * 3 // 5:
+            pm = getattr(self.ctl, "predicted_measurement", lambda: None)()
+            ref = self._preview(last + self.period_ns)[0] if pm is not None else None
+            if ref is not None:
+                self.state_ns = last + self.period_ns
+                self.counts["predicted_periods"] += 1
+                return self.state_ns, (pm, ref)
+        return stamp, None
+
     # -- one control period --------------------------------------------------------------
     def run_period(self, t_ns: int,
                    preview_why: tuple[np.ndarray | None, str] | None = None) -> None:
@@ -395,8 +420,14 @@ class AmpcController(DflsNode):
                     self.ctl.reset(u_start, keep_model=self.mode == "safe")
                 else:
                     self.ctl.reset(u_start)
+                self.state_ns = None
             self.mode = "tracking"
-            if self.applied is not None and hasattr(self.ctl, "track_applied_input"):
+            t_ref, predicted = self._align(t_ns, meas)
+            if predicted is not None:  # the reference from the instant of the state
+                meas, preview = predicted
+            elif t_ref != t_ns and (aligned := self._preview(t_ref)[0]) is not None:
+                preview = aligned
+            elif self.applied is not None and hasattr(self.ctl, "track_applied_input"):
                 self.ctl.track_applied_input(self.applied)
             cmd = self.ctl.step(meas, preview)
             cmd_u = np.array([cmd.tps, cmd.fuel])

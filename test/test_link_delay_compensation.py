@@ -1,0 +1,54 @@
+"""Delay compensation for a lost or late sample (the controller side of a bad bench link):
+``AMPC.predicted_measurement`` is the model's next sample, and stepping from it is closer to
+the plant than stepping from the sample it replaces (docs/bench_protocol.md, "Timing")."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def test_predicted_measurement_is_closer_to_the_plant_than_the_old_sample():
+    from dfls_ros.control.ampc import load_ampc_config
+    from dfls_ros.control.baselines import make_controller
+    from dfls_ros.plant import DFLSPlant, load_plant_params
+    from dfls_ros.plant.trim import steady_state_inputs
+    from dfls_ros.profiles import load_profile
+
+    cfg, prof = load_ampc_config(), load_profile("takeoff_preparation")
+    plant = DFLSPlant(load_plant_params())
+    u0 = steady_state_inputs(plant, *prof.value(0.0))
+    out = plant.reset(u=tuple(u0))
+    ctl = make_controller("ampc", cfg, x0=np.array([out.engine_torque, out.engine_speed,
+                                                    out.lambda_]), u0=u0)
+    ctl.reset(u0)
+    assert ctl.predicted_measurement() is None  # nothing solved yet
+    dt, n2 = cfg.mpc.dt, cfg.mpc.n2
+    pred_err, hold_err, prev = [], [], None
+    for k in range(160):  # 16 s: the ramp (2-10 s) and the lambda step (15-16 s)
+        meas = {"engine_torque": out.engine_torque, "engine_speed": out.engine_speed,
+                "lambda_": out.lambda_, "thrust": out.thrust}
+        pm = ctl.predicted_measurement()
+        if k >= 20 and pm is not None:  # from the ramp on
+            truth = np.array([meas["thrust"], meas["lambda_"]])
+            pred_err.append(np.abs(np.array([pm["thrust"], pm["lambda_"]]) - truth))
+            hold_err.append(np.abs(np.array([prev["thrust"], prev["lambda_"]]) - truth))
+        cmd = ctl.step(meas, prof.preview(k * dt, n2, dt))
+        assert not cmd.fallback
+        prev = meas
+        out = plant.step((cmd.tps, cmd.fuel), dt)
+    pred_err, hold_err = np.array(pred_err), np.array(hold_err)
+    assert len(pred_err) == 140
+    # thrust [N] and lambda: the model's next sample is closer than the old one (measured,
+    # noise-free: thrust 0.044 N mean vs 5.1 N, lambda 0.00046 vs 0.0012)
+    print("mean |error| predicted, held:", pred_err.mean(axis=0), hold_err.mean(axis=0))
+    assert np.all(pred_err.mean(axis=0) < 0.6 * hold_err.mean(axis=0)), (
+        pred_err.mean(axis=0), hold_err.mean(axis=0))
+    assert np.all(np.percentile(pred_err, 95, axis=0) < np.percentile(hold_err, 95, axis=0))
+    # after a fallback (a rejected measurement) there is no plan to predict from
+    ctl.step({"engine_torque": np.nan, "engine_speed": 1.0, "lambda_": 1.0, "thrust": 1.0},
+             prof.preview(0.0, n2, dt))
+    assert ctl.predicted_measurement() is None
+    ctl.step(meas, prof.preview(16.0, n2, dt))
+    assert ctl.predicted_measurement() is not None
+    ctl.reset(u0)
+    assert ctl.predicted_measurement() is None
