@@ -22,11 +22,17 @@ Measured (``dfls-bench``, paper profile):
 >= 40 % (composed) of ``dfls_sim``'s marginal speed; latency p99 <= 2 x (round trip p50 +
 controller step p50) and <= 3 ms. Every node is its own process; on a shared 2-core host these
 numbers measure the scheduler as much as the code, so compare the ratios of one run.
+
+The wall-clock parts (the round trip, the real-time runs) hold the machine-wide lock
+``/tmp/dfls_rt.lock`` (``DFLS_RT_LOCK``; flock), one section at a time, so that real-time
+measurements of several users of the host do not overlap; the lockstep runs do not take it.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
 import math
 import os
@@ -46,18 +52,59 @@ def _env(domain: int) -> dict[str, str]:
     return dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
 
 
-def bench_run(extra: list[str], domain: int, duration: float) -> dict:
+def _cpu_of(tag: str) -> dict[str, int]:
+    """CPU clock ticks (user + system) of the processes whose command line holds ``tag``,
+    by role (the dfls_ros module each runs; the launcher is ``launch``)."""
+    out: dict[str, int] = {}
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                argv = f.read().decode(errors="replace").split("\0")
+            with open(f"/proc/{pid}/stat") as f:
+                st = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if tag not in " ".join(argv):
+            continue
+        mod = next((a for a in argv if a.startswith("dfls_ros.")), None)
+        if mod is not None:
+            role = mod.rsplit(".", 1)[-1]
+            out[role] = out.get(role, 0) + int(st[11]) + int(st[12])
+    return out
+
+
+def bench_run(extra: list[str], domain: int, duration: float, cpu: bool = False) -> dict:
+    """One dfls-bench run's summary; with ``cpu``, ``cpu_samples``: (monotonic s, CPU ticks
+    by process role) every 0.25 s while it runs."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "m.json"
-        proc = subprocess.run([sys.executable, "-m", "dfls_ros.launch", "--no-progress",
-                               "--no-figures", "--duration", str(duration), "--out",
-                               str(Path(tmp) / "run"), "--json", str(out), *extra],
-                              env=_env(domain), capture_output=True, text=True, timeout=900,
-                              cwd=ROOT)
+        log = Path(tmp) / "launch.log"
+        with open(log, "w") as f:  # a file: nothing blocks on a full pipe meanwhile
+            proc = subprocess.Popen([sys.executable, "-m", "dfls_ros.launch", "--no-progress",
+                                     "--no-figures", "--duration", str(duration), "--out",
+                                     str(Path(tmp) / "run"), "--json", str(out), *extra],
+                                    env=_env(domain), stdout=f, stderr=subprocess.STDOUT,
+                                    cwd=ROOT)
+            samples = []
+            t_end = time.monotonic() + 900
+            while cpu and proc.poll() is None and time.monotonic() < t_end:
+                samples.append((time.monotonic(), _cpu_of(tmp)))
+                time.sleep(0.25)
+            try:
+                proc.wait(timeout=max(t_end - time.monotonic(), 1))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        stdout, stderr = log.read_text(), ""
         if proc.returncode != 0:
-            raise RuntimeError(f"dfls-bench {extra} failed:\n{proc.stdout[-2000:]}\n"
-                               f"{proc.stderr[-2000:]}")
-        return json.loads(out.read_text())
+            raise RuntimeError(f"dfls-bench {extra} failed:\n{stdout[-2000:]}\n"
+                               f"{stderr[-2000:]}")
+        m = json.loads(out.read_text())
+        if cpu:
+            m["cpu_samples"] = samples
+        return m
 
 
 def _p(values: list[float], q: float) -> float | None:
@@ -184,12 +231,30 @@ def dds_round_trip(domain: int, pings: int) -> dict:
 
 
 # ------------------------------------------------------------------------------- graph
+def cpu_per_tick(samples: list, speed: float | None) -> dict | None:
+    """CPU per lockstep tick (0.1 s of sim time) and process [ms]: between the first and the
+    last sample at which the clock runs (sim_clock or the container up, and still up),
+    over the ticks run meanwhile (the run's speed times the window)."""
+    clock = ("sim_clock", "container")
+    run = [(t, c) for t, c in samples if any(k in c for k in clock)]
+    if len(run) < 6 or not speed:
+        return None
+    (t0, c0), (t1, c1) = run[1], run[-2]  # the clock's start-up and stop are not the run's
+    ticks = (t1 - t0) * speed * 10.0
+    hz = os.sysconf("SC_CLK_TCK")
+    out = {k: (c1[k] - c0.get(k, 0)) * 1e3 / hz / ticks for k in sorted(c1)}
+    out["sum"] = sum(out.values())
+    return {k: round(v, 2) for k, v in out.items()}
+
+
 def lockstep(extra: list[str], domain: int, duration: float) -> dict:
-    m = bench_run(["--sim-time", "--max-speed", *extra], domain, duration)
+    m = bench_run(["--sim-time", "--max-speed", *extra], domain, duration, cpu=True)
     ls = m.get("lockstep") or {}
     wall = ls.get("wall_s") or m.get("wall_s")
     sim = ls.get("sim_time_s") or m["duration_s"]
-    return {"sim_s": sim, "wall_s": wall, "speed": sim / wall if wall else None,
+    speed = sim / wall if wall else None
+    return {"sim_s": sim, "wall_s": wall, "speed": speed,
+            "cpu_ms_per_tick": cpu_per_tick(m.get("cpu_samples") or [], speed),
             "repeated_ticks": ls.get("repeated_ticks"), "ack_timeouts": ls.get("ack_timeouts"),
             "thrust_rel_err_pct": m.get("thrust_rel_err_pct"),
             "afr_rel_err_pct": m.get("afr_rel_err_pct")}
@@ -226,7 +291,21 @@ def real_time(extra: list[str], domain: int, duration: float, repeats: int) -> d
             **{k: first.get(k) for k in keys}}
 
 
-def _section(fn, *args) -> dict:
+@contextlib.contextmanager
+def rt_lock():
+    """Hold the host's real-time measurement lock (flock) for one section."""
+    with open(os.environ.get("DFLS_RT_LOCK", "/tmp/dfls_rt.lock"), "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _section(fn, *args, lock: bool = False) -> dict:
+    if lock:
+        with rt_lock():
+            return _section(fn, *args)
     try:
         return fn(*args)
     except Exception as exc:  # noqa: BLE001 - reported in the JSON, the others still run
@@ -240,11 +319,11 @@ def _ratio(a: float | None, b: float | None) -> float | None:
 def report(a: argparse.Namespace) -> dict:
     load0 = os.getloadavg()[0]
     floor = _section(dfls_sim_floor, *((1.0, 3.0) if a.smoke else (5.0, 25.0)))
-    rtt = _section(dds_round_trip, a.domain, 30 if a.smoke else 300)
+    rtt = _section(dds_round_trip, a.domain, 30 if a.smoke else 300, lock=True)
     per_process = None if a.smoke else _section(lockstep, [], a.domain, a.duration)
     composed = _section(lockstep, ["--compose"], a.domain, a.duration)
-    rt = _section(real_time, ["--no-realtime"], a.domain, a.duration, a.repeats)
-    rr = (_section(real_time, ["--realtime"], a.domain, a.duration, a.repeats)
+    rt = _section(real_time, ["--no-realtime"], a.domain, a.duration, a.repeats, lock=True)
+    rr = (_section(real_time, ["--realtime"], a.domain, a.duration, a.repeats, lock=True)
           if os.geteuid() == 0 and not a.smoke else None)
     marginal = floor.get("marginal_speed")
     step50 = (floor.get("controller_step_ms") or {}).get("p50")
