@@ -51,7 +51,7 @@ from dfls_ros.nodes.common import (
     run_node,
 )
 from dfls_ros.nodes.reference_profile import PROFILE_START_TOPIC
-from dfls_ros.nodes.sim_clock import LockstepParticipant
+from dfls_ros.nodes.sim_clock import LockstepParticipant, follow_clock
 from dfls_ros.plant import DFLSPlant, load_plant_params
 from dfls_ros.plant.drift import NEUTRAL
 
@@ -149,7 +149,7 @@ class EngineSim(DflsNode):
         if p["lockstep"]:  # acks + tick ledger of every sample topic (recorder: lossless)
             self.lockstep = LockstepParticipant(
                 self, [*self.pubs.values(), self.fan_pub, self.truth_pub])
-            self.create_subscription(Clock, "/clock", self.clock_callback, internal)
+            follow_clock(self, self.clock_callback, internal)
         else:
             # phase-lock the sample instants to the period grid of the clock (k / rate), so a
             # controller on the 0.1 s grid gets a fresh sample right after each of its instants

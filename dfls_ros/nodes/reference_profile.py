@@ -29,7 +29,7 @@ from dfls_ros.nodes.common import (
     require_positive,
     run_node,
 )
-from dfls_ros.nodes.sim_clock import LockstepParticipant
+from dfls_ros.nodes.sim_clock import LockstepParticipant, follow_clock
 from dfls_ros.profiles import ProfileError, load_profile
 
 REFERENCE_TOPIC = "/dfls/reference"
@@ -73,7 +73,7 @@ class ReferenceProfile(DflsNode):
             # so the controller never runs on a preview that is more than one tick old
             reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
             self.lockstep = LockstepParticipant(self, [self.pub, self.start_pub])
-            self.create_subscription(Clock, "/clock", self.clock_callback, reliable)
+            follow_clock(self, self.clock_callback, reliable)
         else:
             self.create_timer(1.0 / p["rate_hz"], self.timer_callback)
         if p["autostart"]:

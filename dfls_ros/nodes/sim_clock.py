@@ -74,6 +74,27 @@ PARAMS = {
 }
 
 
+def follow_clock(node: Any, callback: Callable[[Clock], None], qos: QoSProfile) -> Any:
+    """Subscribe ``callback`` to ``/clock`` and let that one subscription drive the node's
+    sim-time ROS clock too: rclpy's TimeSource has its own ``/clock`` subscription, a second
+    reader of every tick per node (the clock's publish and each take cost ~50 us; issue 16).
+    The ROS clock is set before ``callback`` runs, as when the TimeSource's subscription (the
+    node's first) was served first in the round."""
+    source = getattr(node, "_time_source", None)
+    own = getattr(source, "_clock_sub", None) if source is not None else None
+    if own is None:  # no sim time, or an rclpy without these internals: two subscriptions
+        return node.create_subscription(Clock, "/clock", callback, qos)
+    node.destroy_subscription(own)
+    source._clock_sub = None
+    feed = source.clock_callback
+
+    def both(msg: Clock) -> None:
+        feed(msg)
+        callback(msg)
+
+    return node.create_subscription(Clock, "/clock", both, qos)
+
+
 class LockstepParticipant:
     """A lockstep node's side of the tick protocol: counts the messages of ``publishers``
     (every ``publish`` call of each, one topic per publisher), acknowledges ticks on
@@ -102,7 +123,7 @@ class LockstepParticipant:
         self.pending_ns: int | None = None
         self.progress_ns = -1
         if works_at is not None:
-            node.create_subscription(Clock, "/clock", self._clock_callback, LOCKSTEP_QOS)
+            follow_clock(node, self._clock_callback, LOCKSTEP_QOS)
 
     def _count(self, pub: Any) -> None:
         topic = pub.topic_name
