@@ -290,7 +290,8 @@ def test_ampc_freezes_adaptation_on_invalid_input_and_fallback(parts, defer):
 
 
 def test_deferred_learning_runs_after_the_command(parts):
-    """learn_after_command: step() returns before the sample is learnt (learn() does it);
+    """learn_after_command: step() returns before the sample is learnt by the network rows
+    and the load gain (learn() does it; the thrust gain's float update stays on the path);
     a step without learn() before it learns the pending sample first, so calling learn()
     after each command or not gives the same loop, to the bit (same process)."""
     from dfls_ros.sim import run_closed_loop
@@ -300,6 +301,8 @@ def test_deferred_learning_runs_after_the_command(parts):
     meas = {"engine_torque": 30.0, "engine_speed": 510.0, "lambda_": 1.0, "thrust": 780.0}
     ctl.step(meas, np.tile([784.5, 1.0], (8, 1)))
     assert ctl.adaptation.counts["samples"] == 0
+    assert ctl.adaptation.parts["thrust"].last != "starting"      # judged on the path
+    assert ctl.adaptation.parts["torque"].last == "starting"
     ctl.learn()
     assert ctl.adaptation.counts["samples"] == 1 and ctl.learn_cpu_s > 0.0
 

@@ -124,10 +124,11 @@ class AdaptationSettings:
     fan_range: tuple[float, float] = (0.75, 1.25)
     """Bounds of each fan factor (offline model: 1)."""
     learn_after_command: bool = True
-    """The AMPC runs the learning update after the period's command is computed (off the
-    sample -> command path: :meth:`AMPC.learn` after the command went out, else at the start
-    of the next step); the next period's model includes it. False: before the linearisation
-    (this period's model already includes this period's sample)."""
+    """The AMPC runs the learning update of the network rows and the load gain after the
+    period's command is computed (off the sample -> command path: :meth:`AMPC.learn` after
+    the command went out, else at the start of the next step); the next period's model
+    includes it. The thrust gain (one float update) stays before the linearisation. False:
+    all before the linearisation (this period's model already includes this sample)."""
     input_margin: float = 0.1
     """Frozen when the network input leaves its training box by more than this (normalised)."""
     monitor_tau_s: float = 3.0
@@ -615,8 +616,9 @@ class ModelAdaptation:
 
     def defer(self, x: np.ndarray, y: np.ndarray, u_applied: np.ndarray) -> None:
         """Keep this period's data for :meth:`learn` (the AMPC's ``learn_after_command``:
-        the update runs after the command went out, off the sample -> command path; the
-        model of the next period includes it)."""
+        the network rows and the load gain are updated after the command went out, off the
+        sample -> command path; the model of the next period includes them). The thrust
+        gain is not in it: :meth:`observe_thrust` runs on the path (one float update)."""
         if self._pending is not None:
             self.learn()
         self._pending = (x, y, np.array(u_applied, dtype=float))
@@ -627,7 +629,7 @@ class ModelAdaptation:
         if p is None:
             return False
         self._pending = None
-        self.observe(*p)
+        self.observe(*p, thrust=False)
         return True
 
     def consume_delta(self) -> None:
@@ -708,10 +710,30 @@ class ModelAdaptation:
         return self.lpv.linearise(x, u)
 
     # ------------------------------------------------------------------ learning
-    def observe(self, x: np.ndarray, y: np.ndarray, u_applied: np.ndarray) -> None:
+    def observe_thrust(self, x: np.ndarray, y: np.ndarray) -> None:
+        """The thrust gain's update alone (y(t) vs x(t)): on the controller's path when the
+        rest is deferred (:meth:`defer`); sets :attr:`delta_thrust`."""
+        self.delta_thrust = 0.0
+        if self._part_thrust is not None and self._thrust_step(x, y):
+            self._apply(engine=False)
+
+    def _thrust_step(self, x: np.ndarray, y: np.ndarray) -> bool:
+        th = self._part_thrust
+        t_nom = self._thrust_nominal(x)
+        psi_t = t_nom * self._inv_t_scale
+        y_n = float(y[0]) * self._inv_t_scale
+        g0 = float(th.block.theta[0])
+        if th.step(psi_t, y_n - g0 * psi_t, y_n - psi_t):
+            self.delta_thrust = (float(th.block.theta[0]) - g0) * t_nom
+            return True
+        return False
+
+    def observe(self, x: np.ndarray, y: np.ndarray, u_applied: np.ndarray,
+                thrust: bool = True) -> None:
         """One period's data: measured state x(t) = [Q, n, lambda], output y(t) = [T, lambda]
         and the input applied over the last period u(t-1). Uses the pair (x(t-1), u(t-1)) ->
-        x(t) for the network and the load gain, y(t) vs x(t) for the thrust gain.
+        x(t) for the network and the load gain, y(t) vs x(t) for the thrust gain (unless
+        ``thrust`` is False: :meth:`observe_thrust` did it).
 
         On the controller's step path: floats and preallocated buffers (no per-sample
         arrays), one product for the offline predictions of all adapted rows."""
@@ -724,16 +746,10 @@ class ModelAdaptation:
         changed = False
         dx = self.delta_x
         dx.fill(0.0)
-        self.delta_thrust = 0.0
-        th = self._part_thrust
-        if th is not None:
-            t_nom = self._thrust_nominal(x)
-            psi_t = t_nom * self._inv_t_scale
-            y_n = float(y[0]) * self._inv_t_scale
-            g0 = float(th.block.theta[0])
-            if th.step(psi_t, y_n - g0 * psi_t, y_n - psi_t):
-                self.delta_thrust = (float(th.block.theta[0]) - g0) * t_nom
-                changed = True
+        if thrust:
+            self.delta_thrust = 0.0
+            if self._part_thrust is not None:
+                changed = self._thrust_step(x, y)
         if prev is None:
             self.frozen_reason = "no previous sample"
             if changed:

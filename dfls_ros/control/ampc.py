@@ -364,7 +364,8 @@ class AMPC:
             if self._after_fallback:  # no sample pair across a fallback command
                 self.adaptation.freeze("after a controller fallback")
                 self._after_fallback = False
-            elif self._defer:
+            elif self._defer:   # the thrust gain now (cheap), the rest after the command
+                self.adaptation.observe_thrust(x, y)
                 sample = True
             else:
                 self.adaptation.observe(x, y, u_prev)
