@@ -53,6 +53,7 @@ SENSORS = ("/dfls/engine/shaft", "/dfls/engine/lambda", "/dfls/fan/thrust")
 ACTUATORS = "/dfls/engine/actuators"  # the bench's applied inputs (use_applied_input)
 # plausible applied inputs: throttle fraction, fuel flow [kg/s]; outside -> invalid input
 APPLIED_LIMITS = {"throttle_actual": (0.0, 1.0), "fuel_flow_actual": (0.0, 0.05)}
+FOLLOW_TOL = np.array([0.01, 1e-6])  # applied input = a command [TPS %, kg/s] (align_to_samples)
 REFERENCE = "/dfls/reference"
 COMMAND = "/dfls/cmd/actuators"
 PREDICTION = "/dfls/controller/prediction"
@@ -143,6 +144,7 @@ class AmpcController(DflsNode):
                        "stale_inputs": 0, "invalid_inputs": 0, "reference_faults": 0,
                        "late_periods": 0, "skipped_periods": 0, "predicted_periods": 0}
         self.state_ns: int | None = None  # align_to_samples: the last period's state instant
+        self.sent_u: list[np.ndarray] = []  # the last two commands [TPS %, kg/s]
         self.last = {"solve_ms": float("nan"), "latency_ms": float("nan"),
                      "input_delay_ms": float("nan"), "qp_status": "",
                      "reason": ""}
@@ -357,15 +359,19 @@ class AmpcController(DflsNode):
     def _align(self, t_ns: int, meas: dict) -> tuple[int, tuple[dict, Any] | None]:
         """align_to_samples (real time): the instant of the state this period steps from: its
         sample's stamp; or, when the period ran late (no sample at its instant) with nothing
-        newer than the last state's mid-period sample (lost, late), the model's prediction one
-        period after the last state (delay compensation: the command acts from about then).
+        newer than the last state's mid-period sample (lost, late) and the bench follows the
+        commands (its applied input is one of the last two), the model's prediction one period
+        after the last state (delay compensation: the command acts from about then).
         -> (instant, (predicted measurement, its preview) or None)."""
         if not self.p["align_to_samples"] or self.p["lockstep"] or getattr(
                 self.ctl, "adaptation", None) is not None:
             return t_ns, None
         stamp = min(self.latest[t][0] for t in self.sensors)
         last, self.state_ns = self.state_ns, stamp
-        if last is not None and stamp < t_ns and stamp <= last + self.period_ns * 3 // 5:
+        follows = self.applied is not None and any(
+            bool(np.all(np.abs(self.applied - u) <= FOLLOW_TOL)) for u in self.sent_u)
+        if follows and last is not None and stamp < t_ns <= last + 2 * self.period_ns and \
+                stamp <= last + self.period_ns * 3 // 5:
             pm = getattr(self.ctl, "predicted_measurement", lambda: None)()
             ref = self._preview(last + self.period_ns)[0] if pm is not None else None
             if ref is not None:
@@ -439,6 +445,7 @@ class AmpcController(DflsNode):
         if not np.all(np.isfinite(cmd_u)):  # never publish NaN, whatever happened above
             cmd_u, level, reason = self.idle, DIAG_ERROR, "non-finite command replaced by idle"
         cmd_u = np.clip(cmd_u, self.u_min, self.u_max)
+        self.sent_u = [*self.sent_u[-1:], cmd_u]
         self.last_cmd_msg = self.bi.encode(COMMAND, {"throttle_cmd": cmd_u[0] / 100.0,
                                                      "fuel_flow_cmd": cmd_u[1]})
         self.cmd_pub.publish(self.last_cmd_msg)
