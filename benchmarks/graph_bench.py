@@ -7,7 +7,9 @@ Floors (what the graph cannot beat):
   process: its *marginal* speed (sim seconds per wall second between a short and a long run,
   so start-up does not count) and its controller step (wall, p50/p99);
 * ``dds_round_trip``: a ping-pong between two rclpy processes over the middleware
-  (``Float64MultiArray``, reliable, the nodes' executor), SCHED_RR where permitted.
+  (``Float64MultiArray``, reliable, the nodes' executor), SCHED_RR where permitted: pings
+  2 ms apart (the issue's floor) and 50 ms apart (``idle_*``: both ends idle in between, as
+  the hops of a control period come; ``latency_floor_idle_ms`` uses it).
 
 Measured (``dfls-bench``, paper profile):
 
@@ -176,8 +178,11 @@ def echo_main() -> None:
         rclpy.try_shutdown()
 
 
-def dds_round_trip(domain: int, pings: int) -> dict:
-    """Ping-pong between this process and an echo process; RTT p50/p99 [ms]."""
+def dds_round_trip(domain: int, pings: int, idle_pings: int = 0) -> dict:
+    """Ping-pong between this process and an echo process; RTT p50/p99 [ms], pings 2 ms
+    apart (the path hot: the issue's floor) and, ``idle_*``, ``idle_pings`` 50 ms apart (as
+    a control period's hops come: both ends idle in between; on this VM a wake-up from idle
+    costs a few hundred us more per hop)."""
     os.environ.update(_env(domain))
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -206,16 +211,19 @@ def dds_round_trip(domain: int, pings: int) -> dict:
         rr = _realtime_threads(echo.pid) and _realtime_threads(os.getpid())
         msg = Float64MultiArray()
         msg.data = [0.0] * 4
-        for i in range(pings + 10):
+        idle: list[float] = []
+        for i in range(pings + 10 + idle_pings):
             got.clear()
             t0 = time.perf_counter_ns()
             pub.publish(msg)
             t_end = time.monotonic() + 1.0
             while not got and time.monotonic() < t_end:
                 ex.spin_once(timeout_sec=0.1)
-            if got and i >= 10:  # the first ones warm up the path
+            if got and 10 <= i < pings + 10:  # the first ones warm up the path
                 rtts.append((got[0] - t0) * 1e-6)
-            time.sleep(0.002)  # a period's spacing: both ends sleep between pings
+            elif got and i >= pings + 10:
+                idle.append((got[0] - t0) * 1e-6)
+            time.sleep(0.002 if i < pings + 10 else 0.05)  # both ends sleep between pings
     finally:
         _default_threads(os.getpid())
         ex.shutdown()
@@ -227,7 +235,8 @@ def dds_round_trip(domain: int, pings: int) -> dict:
         except subprocess.TimeoutExpired:
             echo.kill()
     return {"p50_ms": _p(rtts, 50), "p99_ms": _p(rtts, 99), "pings": len(rtts),
-            "lost": pings - len(rtts), "scheduling": "SCHED_RR" if rr else "default"}
+            "lost": pings - len(rtts), "idle_p50_ms": _p(idle, 50), "idle_p99_ms": _p(idle, 99),
+            "idle_pings": len(idle), "scheduling": "SCHED_RR" if rr else "default"}
 
 
 # ------------------------------------------------------------------------------- graph
@@ -319,7 +328,8 @@ def _ratio(a: float | None, b: float | None) -> float | None:
 def report(a: argparse.Namespace) -> dict:
     load0 = os.getloadavg()[0]
     floor = _section(dfls_sim_floor, *((1.0, 3.0) if a.smoke else (5.0, 25.0)))
-    rtt = _section(dds_round_trip, a.domain, 30 if a.smoke else 300, lock=True)
+    rtt = _section(dds_round_trip, a.domain, 30 if a.smoke else 300, 10 if a.smoke else 100,
+                   lock=True)
     per_process = None if a.smoke else _section(lockstep, [], a.domain, a.duration)
     composed = _section(lockstep, ["--compose"], a.domain, a.duration)
     rt = _section(real_time, ["--no-realtime"], a.domain, a.duration, a.repeats, lock=True)
@@ -329,6 +339,8 @@ def report(a: argparse.Namespace) -> dict:
     step50 = (floor.get("controller_step_ms") or {}).get("p50")
     rtt50 = rtt.get("p50_ms")
     lat_floor = rtt50 + step50 if rtt50 is not None and step50 is not None else None
+    idle50 = rtt.get("idle_p50_ms")
+    lat_floor_idle = idle50 + step50 if idle50 is not None and step50 is not None else None
     lat_rr = ((rr or {}).get("median_p99_ms") or {}).get("sensor_to_command_ms")
     ratios = {
         "lockstep_per_process_over_dfls_sim": _ratio((per_process or {}).get("speed"),
@@ -336,6 +348,9 @@ def report(a: argparse.Namespace) -> dict:
         "lockstep_composed_over_dfls_sim": _ratio(composed.get("speed"), marginal),
         "latency_floor_ms": lat_floor,
         "latency_p99_sched_rr_over_floor": _ratio(lat_rr, lat_floor),
+        # the same with the round trip of idle ends (50 ms apart, as the period's hops)
+        "latency_floor_idle_ms": lat_floor_idle,
+        "latency_p99_sched_rr_over_idle_floor": _ratio(lat_rr, lat_floor_idle),
         "latency_p99_sched_rr_ms": lat_rr,
     }
     return {
