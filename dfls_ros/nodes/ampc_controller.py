@@ -431,10 +431,11 @@ class AmpcController(DflsNode):
             t_ref, predicted = self._align(t_ns, meas)
             if predicted is not None:  # the reference from the instant of the state
                 meas, preview = predicted
-            elif t_ref != t_ns and (aligned := self._preview(t_ref)[0]) is not None:
-                preview = aligned
-            elif self.applied is not None and hasattr(self.ctl, "track_applied_input"):
-                self.ctl.track_applied_input(self.applied)
+            else:
+                if t_ref != t_ns and (aligned := self._preview(t_ref)[0]) is not None:
+                    preview = aligned
+                if self.applied is not None and hasattr(self.ctl, "track_applied_input"):
+                    self.ctl.track_applied_input(self.applied)
             cmd = self.ctl.step(meas, preview)
             cmd_u = np.array([cmd.tps, cmd.fuel])
             reason = cmd.reason
