@@ -251,7 +251,13 @@ class AMPC:
         on the sample -> command path). No-op without adaptation or a pending sample."""
         if self.adaptation is not None:
             c = time.thread_time()
-            if self.adaptation.learn():
+            try:
+                learned = self.adaptation.learn()
+            except (ValueError, FloatingPointError, ArithmeticError) as exc:
+                # never out of a caller's callback: the model stays, nothing learnt now
+                self.adaptation.freeze(f"learning update failed ({exc})")
+                learned = False
+            if learned:
                 self.learn_cpu_s = time.thread_time() - c
 
     def track_applied_input(self, u: np.ndarray) -> None:
@@ -345,7 +351,7 @@ class AMPC:
         self._c0 = c0
         self.stats["steps"] += 1
         if self._defer:   # the last period's learning, if the caller did not run it
-            self.adaptation.learn()
+            self.learn()
         x, y, why = self._state(measurement)
         if x is None:
             self.stats["rejected_measurements"] += 1

@@ -466,6 +466,9 @@ class AmpcController(DflsNode):
             self.lockstep.progress(t_ns)
         elif self.next_tick_ns is not None:
             self._prepare(self.next_tick_ns)  # the next period's preview, while idle
+        learn = getattr(self.ctl, "learn", None)
+        if learn is not None:  # the adaptation's update, off the sample -> command path
+            learn()
 
     def publish_diagnostics(self, level: int, t_ns: int, u: np.ndarray) -> None:
         stats = dict(getattr(self.ctl, "stats", {}) or {})
