@@ -60,6 +60,7 @@ ROS_FIXTURES = frozenset({"ros_domain", "ros_env"})
 #: keep their (alphabetical) order
 LONG_MODULES = (
     "test_fuzz_graph.py", "test_models_repro.py", "test_graph_sim_time.py", "test_graph.py",
+    "test_graph_adaptation.py",
     "test_benchmarks_smoke.py", "test_link_proxy.py", "test_models_learn.py",
     "test_conformance.py", "test_analysis.py", "test_bench_device_driver.py", "test_sweep.py",
     "test_replay.py", "test_sim.py", "test_sim_recording.py", "test_models_data.py",
