@@ -410,6 +410,8 @@ class BenchDriver(LifecycleNode):
         self.may_move = self.ring is not None or (self.params.insecure_loopback
                                                   and not self.params.key_file)
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._device_stamps = self.params.stamp_source == "device" and not bool(
+            self.get_parameter("use_sim_time").value)
         self._contract = _ContractMessages()
         self._rejects = RejectCounter(self.get_logger().warning)
         self._link: DeviceLink | None = None
@@ -587,8 +589,9 @@ class BenchDriver(LifecycleNode):
             return
         stamp = self.get_clock().now().nanoseconds
         link = self._link
-        if self.params.stamp_source == "device" and link is not None:
-            # the sample's instant, not its arrival: the link's excess delay taken off
+        if self._device_stamps and link is not None:
+            # the sample's instant, not its arrival: the link's excess delay taken off (not
+            # under use_sim_time: a wall-clock delay is no part of sim time)
             stamp -= max(0, link.clock_ns() - link.last_sample_ns)
         msgs = self._contract.build(tel, stamp)
         for topic, msg in msgs.items():
@@ -787,7 +790,7 @@ class BenchDriver(LifecycleNode):
             "session": f"{link.session_id:08x}" if link and link.session_id else "none",
             "link_degraded": degraded,
             "frame_loss_window_pct": "nan" if loss is None else f"{100 * loss:.1f}",
-            "stamp_source": p.stamp_source,
+            "stamp_source": "device" if self._device_stamps else "arrival",
             "stamp_excess_last_ms": (f"{1e-6 * link.sample_clock.last_excess_ns:.3f}"
                                      if link else "nan"),
             "stamp_excess_max_ms": (f"{1e-6 * link.sample_clock.max_excess_seen_ns:.3f}"
