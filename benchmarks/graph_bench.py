@@ -25,9 +25,10 @@ Measured (``dfls-bench``, paper profile):
 controller step p50) and <= 3 ms. Every node is its own process; on a shared 2-core host these
 numbers measure the scheduler as much as the code, so compare the ratios of one run.
 
-The wall-clock parts (the round trip, the real-time runs) hold the machine-wide lock
-``/tmp/dfls_rt.lock`` (``DFLS_RT_LOCK``; flock), one section at a time, so that real-time
-measurements of several users of the host do not overlap; the lockstep runs do not take it.
+With ``DFLS_RT_LOCK=FILE`` set, the wall-clock parts (the round trip, the real-time runs) hold
+an flock on FILE, one section at a time, so that real-time measurements of several users of a
+shared host do not overlap; the lockstep runs do not take it. Unset (the default, and the
+test suite's smoke run): no lock, nothing to wait for.
 """
 
 from __future__ import annotations
@@ -302,8 +303,13 @@ def real_time(extra: list[str], domain: int, duration: float, repeats: int) -> d
 
 @contextlib.contextmanager
 def rt_lock():
-    """Hold the host's real-time measurement lock (flock) for one section."""
-    with open(os.environ.get("DFLS_RT_LOCK", "/tmp/dfls_rt.lock"), "a") as f:
+    """Hold the host's real-time measurement lock (flock on ``$DFLS_RT_LOCK``, if set) for
+    one section."""
+    path = os.environ.get("DFLS_RT_LOCK")
+    if not path:
+        yield
+        return
+    with open(path, "a") as f:
         fcntl.flock(f, fcntl.LOCK_EX)
         try:
             yield
