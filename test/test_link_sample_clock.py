@@ -42,15 +42,17 @@ def test_stamp_is_the_send_instant_plus_the_smallest_delay_seen():
         assert -10.0 * 100e-6 * 1e9 <= err <= 0
 
 
-def test_a_clock_jump_or_device_restart_starts_the_window_anew():
-    sc = SampleClock(window_s=10.0, max_excess_s=1.0)
-    assert sc.excess_ns(0, 1 * MS) == 0 and sc.offset_ns == 1 * MS
-    assert sc.excess_ns(50 * MS, 55 * MS) == 4 * MS  # 5 ms delay, 1 ms the floor
-    # the device restarted: its clock is 5 s behind; not 5 s of "excess" for 10 s
-    assert sc.excess_ns(100 * MS, 5_100 * MS + 2 * MS) == 0 and sc.resets == 1
-    assert sc.excess_ns(150 * MS, 5_150 * MS + 3 * MS) == 1 * MS
-    # a clock that jumps the other way is a smaller offset: taken at once
-    assert sc.excess_ns(10_000 * MS, 10_000 * MS + 1 * MS) == 0 and sc.resets == 1
+def test_a_stalled_receiver_keeps_the_samples_instants_in_order():
+    """Frames queued behind a 1.5 s stall of the receiver: each keeps its own instant (old:
+    stale for the controller), in order; none is restamped at its arrival."""
+    sc = SampleClock(window_s=10.0)
+    stamps = []
+    for k in range(60):
+        sent = k * 50 * MS
+        arrival = sent + 1 * MS if k < 30 else 30 * 50 * MS + 1_500 * MS + (k - 30) * MS
+        stamps.append(arrival - sc.excess_ns(sent, arrival))
+    assert stamps == [k * 50 * MS + 1 * MS for k in range(60)]
+    assert sc.max_excess_seen_ns == 1_499 * MS  # 1.5 s late, 1 ms the floor
     with pytest.raises(ValueError):
         SampleClock(window_s=0.0)
 

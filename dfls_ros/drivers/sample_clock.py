@@ -14,9 +14,12 @@ stamped ``t_ns + that minimum``, i.e. ``arrival - excess``, where ``excess`` is 
 delay above the smallest one: the sample's own instant, late only by the link's floor (tens of
 microseconds on loopback, never in the future), whatever the jitter.
 
-The window follows a slow drift of the two clocks; a new session (device restart) or a jump of
-more than ``max_excess_s`` starts it anew (the stamp is then the arrival time until the window
-has frames). Plain Python, no ROS.
+The window follows a slow drift of the two clocks; a new session (device restart: maybe a new
+clock) starts it anew (the driver calls :meth:`SampleClock.reset`). Within a session the
+sender's clock is monotonic (the protocol's ``t_ns``), so a large excess is a real delay (a
+stalled host, a held-back frame), never a clock jump: the sample keeps its old instant and is
+stale for the controller as it should be (restarting the window there would stamp it at its
+arrival and the frames after it earlier: out of order). Plain Python, no ROS.
 """
 
 from __future__ import annotations
@@ -33,18 +36,13 @@ class SampleClock:
     ----------
     window_s
         Length of the window [s] (arrival time).
-    max_excess_s
-        A frame delayed by more than this above the window's minimum is taken for a clock jump
-        (or a device restart) and restarts the window.
     """
 
-    def __init__(self, window_s: float = 10.0, max_excess_s: float = 1.0) -> None:
-        if not window_s > 0 or not max_excess_s > 0:
-            raise ValueError("window_s and max_excess_s must be > 0")
+    def __init__(self, window_s: float = 10.0) -> None:
+        if not window_s > 0:
+            raise ValueError("window_s must be > 0")
         self.window_ns = int(window_s * 1e9)
-        self.max_excess_ns = int(max_excess_s * 1e9)
         self._mins: deque[tuple[int, int]] = deque()  # (arrival, offset), offsets increasing
-        self.resets = 0
         self.last_excess_ns = 0
         self.max_excess_seen_ns = 0
 
@@ -62,9 +60,6 @@ class SampleClock:
         minus this, on the receiver's clock."""
         off = arrival_ns - sent_ns
         q = self._mins
-        if q and off - q[0][1] > self.max_excess_ns:  # a clock jump / restart: start anew
-            q.clear()
-            self.resets += 1
         while q and q[-1][1] >= off:  # monotonic deque: the minimum is at the front
             q.pop()
         q.append((arrival_ns, off))
