@@ -328,16 +328,20 @@ def test_real_time_samples_are_on_the_grid_with_the_timer_in_phase(rt_context) -
 
     def timed() -> None:
         callback()
-        phase.append(e._phase_error_ns(e.get_clock().now().nanoseconds))
+        phase.append(e._phase_error_ns())
 
     e.timer_callback = timed
     e._align_sampling(0)  # again, now with the wrapped callback
+    aligned = e.counts["sampling_alignments"]
     ex = LeanExecutor(context=rt_context)
     ex.add_node(e)
     try:
         assert _spin_until(ex, lambda: len(phase) >= 12, timeout=5.0)
         assert all(s % 50_000_000 == 0 for s in stamps[1:]), stamps  # [0]: the start sample
         assert max(phase[1:]) <= 100_000, phase
+        # in phase, the timer is kept: re-creating it on every sample (a phase error read
+        # against a stale now) wakes the executor and cuts its round short each time
+        assert e.counts["sampling_alignments"] - aligned <= 1, e.counts
     finally:
         ex.shutdown()
         e.destroy_node()

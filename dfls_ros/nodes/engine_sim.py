@@ -234,9 +234,12 @@ class EngineSim(DflsNode):
                                           self.timer_callback)
         self._sampler.timer_period_ns = self.dt_ns
 
-    def _phase_error_ns(self, now_ns: int) -> int:
-        """How far the sample timer's next call is off the grid k / rate [ns]."""
-        nxt = now_ns + self._sampler.time_until_next_call()
+    def _phase_error_ns(self) -> int:
+        """How far the sample timer's next call is off the grid k / rate [ns]. The clock is
+        read right beside ``time_until_next_call`` (both relative to the same now: a ``now``
+        from the callback's start would add the callback's own run time, 0.2-3 ms, and
+        rebuild the timer on every sample)."""
+        nxt = self.get_clock().now().nanoseconds + self._sampler.time_until_next_call()
         return abs((nxt + self.dt_ns // 2) % self.dt_ns - self.dt_ns // 2)
 
     def timer_callback(self) -> None:
@@ -250,7 +253,7 @@ class EngineSim(DflsNode):
         else:
             self.advance_to(now)
             self.publish(self.t_ns)
-        if self._phase_error_ns(now) > ALIGN_TOLERANCE_NS:
+        if self._phase_error_ns() > ALIGN_TOLERANCE_NS:
             self._align_sampling(now)
         nxt = (self.t_ns // self.dt_ns + 1) * self.dt_ns
         if nxt % CONTROL_PERIOD_NS == 0:
