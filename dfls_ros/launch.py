@@ -608,6 +608,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         # block: what dfls-analyze reports for this bag, by construction
         metrics = {k: v for k, v in analysis.metrics.items() if k != "measured"}
         metrics["summary_source"] = "bag"
+    elif from_bag:  # the lean monitor collected no signals: without the bag's analysis there
+        metrics = {"summary_source": "none"}  # is nothing to score; the rest is still kept
     else:
         metrics = summarise(data, profile, duration_s=duration, sim_time=sim)
         metrics["summary_source"] = "monitor"
@@ -623,6 +625,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         metrics["bag"] = str(run_dir / "bag")
         metrics.update(report)
     (run_dir / "summary.json").write_text(dumps_strict(metrics) + "\n")
+    if metrics["summary_source"] == "none":
+        why = report.get("analysis_error", "no run block")
+        raise LaunchError(f"the bag's analysis failed ({why}), so the run has no tracking "
+                          f"summary; the bag and {run_dir / 'summary.json'} are kept "
+                          f"(dfls-analyze {run_dir / 'bag'})")
     if from_bag and analysis is not None:
         data.truth, data.commands, data.thrust_meas = _bag_signals(run_dir / "bag", analysis)
     np.savez(run_dir / "signals.npz", truth=np.array(data.truth, dtype=float),

@@ -85,3 +85,27 @@ def test_stop_escalates_to_sigkill_and_stops_the_others(tmp_path):
             k.proc.kill()
             k.proc.wait(timeout=10)
     assert codes == [-9, 0], codes
+
+
+@pytest.mark.timeout(120)
+def test_a_failed_bag_analysis_keeps_the_bag_and_a_summary(ros_domain, tmp_path, monkeypatch,
+                                                           capsys) -> None:
+    """In sim time with a bag the summary is the bag's analysis (the monitor reads no
+    signals); if that analysis fails, dfls-bench says so and exits 1, but keeps the bag and a
+    summary.json naming the error (the analysis itself is the only thing replaced here)."""
+    import json
+
+    import dfls_ros.launch as launch
+
+    monkeypatch.setattr(launch, "_analyse_bag", lambda run_dir, figures=True: (
+        None, {"analysis_error": "OSError: disk full (injected)"}))
+    out = tmp_path / "run"
+    rc = main(["--sim-time", "--max-speed", "--compose", "--no-progress", "--no-figures",
+               "--duration", "1.0", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 1 and "the bag's analysis failed (OSError: disk full (injected))" in err, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["summary_source"] == "none"
+    assert summary["analysis_error"] == "OSError: disk full (injected)"
+    assert summary["lockstep"]["ticks"] >= 10 and summary["bag"] == str(out / "bag")
+    assert any((out / "bag").glob("*.mcap"))
