@@ -1,5 +1,6 @@
-"""dfls-bench's front end without a graph: plant parameters by scenario name, and stopping
-its children (SIGINT to a whole stop rank at once, escalation to SIGKILL, bounded)."""
+"""dfls-bench's front end: plant parameters by scenario name, stopping its children (SIGINT to
+a whole stop rank at once, escalation to SIGKILL, bounded), and a short sim-time run whose bag
+analysis fails (the summary and the bag are kept)."""
 
 from __future__ import annotations
 
