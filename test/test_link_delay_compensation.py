@@ -52,3 +52,54 @@ def test_predicted_measurement_is_closer_to_the_plant_than_the_old_sample():
     assert ctl.predicted_measurement() is not None
     ctl.reset(u0)
     assert ctl.predicted_measurement() is None
+
+
+def _align_state(applied, sent_u, latest_ns):
+    """The controller node's state that ``AmpcController._align`` reads (its decision alone:
+    the function under test, called on that state)."""
+    import types
+
+    from dfls_ros.nodes.ampc_controller import ACTUATORS, SENSORS
+
+    class Model:  # the controller's one-step prediction is available
+        adaptation = None
+
+        def predicted_measurement(self):
+            return {"engine_torque": 1.0, "engine_speed": 2.0, "lambda_": 1.0, "thrust": 3.0}
+
+    sensors = SENSORS + (ACTUATORS,)
+    st = types.SimpleNamespace(
+        p={"align_to_samples": True, "lockstep": False}, ctl=Model(), sensors=sensors,
+        period_ns=PERIOD, counts={"predicted_periods": 0}, state_ns=None,
+        applied=np.asarray(applied, float), sent_u=[np.asarray(u, float) for u in sent_u],
+        idle=IDLE.copy())
+    st._preview = lambda t: (np.zeros((8, 2)), "")
+    st.latest = {t: (latest_ns.get(t, S10), {}, 0) for t in sensors}
+    return st
+
+
+PERIOD = 100_000_000
+IDLE, C1 = np.array([5.0, 0.0011]), np.array([9.0, 0.0016])
+S10 = 10 * PERIOD + 40_000_000  # period 10's sample (device phase 40 ms)
+
+
+def test_a_late_period_is_predicted_only_while_the_bench_follows_and_nothing_is_new():
+    from dfls_ros.nodes.ampc_controller import SENSORS, AmpcController
+
+    mid = S10 + 50_000_000  # period 11's frame lost: only the mid-period sample arrived
+
+    def period_11(applied, sent_u, late_only=None):
+        st = _align_state(applied, sent_u, {})
+        AmpcController._align(st, 10 * PERIOD, {})  # period 10 steps from its sample
+        newest = {t: (S10 + PERIOD if late_only and t != late_only else mid)
+                  for t in st.sensors}
+        st.latest = {t: (newest[t], {}, 0) for t in st.sensors}
+        t, pred = AmpcController._align(st, 11 * PERIOD, {})
+        return pred is not None, t
+
+    # the bench applied the last command: the state one period on is predicted
+    assert period_11(C1, [IDLE, C1]) == (True, S10 + PERIOD)
+    # a disarmed bench reports idle whatever it is sent: no evidence it follows c1
+    assert period_11(IDLE, [IDLE, C1])[0] is False
+    # one sensor late, the others fresh at the instant: no prediction over the fresh ones
+    assert period_11(C1, [IDLE, C1], late_only=SENSORS[0])[0] is False

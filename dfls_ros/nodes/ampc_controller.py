@@ -367,11 +367,17 @@ class AmpcController(DflsNode):
                 self.ctl, "adaptation", None) is not None:
             return t_ns, None
         stamp = min(self.latest[t][0] for t in self.sensors)
+        newest = max(self.latest[t][0] for t in self.sensors)
         last, self.state_ns = self.state_ns, stamp
+        # the bench follows: it applied one of the last two commands, and not merely the idle
+        # input a disarmed bench reports whatever it is sent (no evidence that it follows)
         follows = self.applied is not None and any(
-            bool(np.all(np.abs(self.applied - u) <= FOLLOW_TOL)) for u in self.sent_u)
+            bool(np.all(np.abs(self.applied - u) <= FOLLOW_TOL))
+            and not bool(np.all(np.abs(self.idle - u) <= FOLLOW_TOL)) for u in self.sent_u)
+        # predicted only when no sensor has anything newer than the last state's mid-period
+        # sample (one late sensor must not replace the fresh samples of the others)
         if follows and last is not None and stamp < t_ns <= last + 2 * self.period_ns and \
-                stamp <= last + self.period_ns * 3 // 5:
+                newest <= last + self.period_ns * 3 // 5:
             pm = getattr(self.ctl, "predicted_measurement", lambda: None)()
             ref = self._preview(last + self.period_ns)[0] if pm is not None else None
             if ref is not None:
@@ -427,6 +433,7 @@ class AmpcController(DflsNode):
                 else:
                     self.ctl.reset(u_start)
                 self.state_ns = None
+                self.sent_u = []  # the follow evidence starts with this tracking episode
             self.mode = "tracking"
             t_ref, predicted = self._align(t_ns, meas)
             if predicted is not None:  # the reference from the instant of the state
