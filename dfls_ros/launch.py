@@ -240,12 +240,12 @@ def make_monitor(data: RunData, sim_time: bool = False, signals: bool = True):
         if data.first_tick_wall is None:
             data.first_tick_wall = time.monotonic()
 
-    if not signals:
-        node.create_subscription(DiagnosticArray, "/diagnostics", diag_cb, 50)
-        node.create_subscription(Header, PROFILE_START_TOPIC, start_cb,
-                                 QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        node.create_subscription(Clock, "/clock", clock_cb, reliable)
+    node.create_subscription(DiagnosticArray, "/diagnostics", diag_cb, 50)
+    node.create_subscription(Header, PROFILE_START_TOPIC, start_cb,
+                             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    node.create_subscription(Clock, "/clock", clock_cb, reliable)
+    if not signals:  # sim time with a bag: the summary's signals come from the bag
         return node
     node.create_subscription(JointState, TRUTH_TOPIC, truth_cb, reliable)
     node.create_subscription(bi.msg_type("/dfls/fan/thrust"), THRUST_TRUTH_TOPIC,
@@ -258,11 +258,6 @@ def make_monitor(data: RunData, sim_time: bool = False, signals: bool = True):
                              bi.qos("/dfls/reference"))
     node.create_subscription(bi.msg_type("/dfls/cmd/actuators"), "/dfls/cmd/actuators",
                              cmd_cb, reliable)
-    node.create_subscription(DiagnosticArray, "/diagnostics", diag_cb, 50)
-    node.create_subscription(Header, PROFILE_START_TOPIC, start_cb,
-                             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                        durability=DurabilityPolicy.TRANSIENT_LOCAL))
-    node.create_subscription(Clock, "/clock", clock_cb, reliable)
     return node
 
 
