@@ -4,8 +4,10 @@ own stream, the bag's ``/diagnostics`` show it (state, updates, the thrust gain 
 the adaptation takes the run's worst thrust error most of the way back. Two composed runs per
 module; each test checks another property.
 
-The issue's bound (+/-2 % thrust) is not met on this scenario in the graph: measured -3.59 %
-(seed 0) with adaptation, -6.51 % without (offline, ``dfls-sim``, seed 0: -1.91 / -5.49 %).
+The issue's bound (+/-2 % thrust) is not met on this scenario in the graph at every seed:
+measured -3.59 % (seed 0; seeds 1-3: -3.23, -1.47, -0.90 %) with adaptation, -6.51 % without
+(offline, ``dfls-sim`` with the node's torque/speed noise, seeds 0-3: -1.91 .. -2.50 %; the
+graph's noise streams differ, so single seeds differ).
 The worst error is the idle start (t = 2-3 s), before the idle's small excitation has taught
 the thrust gain; the summary is held to a regression bound above that, not to the target.
 
