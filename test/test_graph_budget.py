@@ -398,6 +398,7 @@ def test_lean_executor_reraises_task_errors_keeps_guard_triggers_and_times_out(c
         release.set()
         spinner.join(10.0)
         assert not spinner.is_alive()
+        assert ex._plan is None  # the round that outlived the shutdown released its handles
         assert ex.shutdown(timeout_sec=5.0) is True
     finally:
         release.set()

@@ -147,7 +147,7 @@ class LeanExecutor(SingleThreadedExecutor):
         done = super().shutdown(timeout_sec)  # wakes a waiting round, which then returns
         if not self._round_lock.acquire(timeout=-1 if timeout_sec is None or timeout_sec < 0
                                         else max(timeout_sec, 0.0)):
-            return False  # that round closes the plan when it ends (it sees the shutdown)
+            return False  # that round closes the plan when it ends (_round's finally)
         try:
             self._close_plan()
         finally:
@@ -185,92 +185,99 @@ class LeanExecutor(SingleThreadedExecutor):
 
     def _round(self, timeout_ns: int) -> None:
         with self._round_lock:
-            if self._is_shutdown or self._guard is None:
-                self._close_plan()
-                return
+            try:
+                self._round_locked(timeout_ns)
+            finally:
+                if self._is_shutdown:  # also when shutdown(timeout) stopped waiting for us
+                    self._close_plan()
+
+    def _round_locked(self, timeout_ns: int) -> None:
+        if self._is_shutdown or self._guard is None:
+            self._close_plan()
+            return
+        if self._tasks:
+            self._run_tasks()
+        if self._dirty or self._plan is None:
+            self._close_plan()
+            self._dirty = False
+            self._plan = _Plan(self)
+        plan = self._plan
+        ws = plan.ws
+        ws.clear_entities()
+        for add, handle in plan.adders:
+            add(handle)
+        for w in plan.wts:
+            w.add_to_wait_set(ws)
+        ws.wait(timeout_ns)
+        if self._is_shutdown:
+            self._close_plan()
+            return
+        if not self._context.ok():
+            raise ExternalShutdownException()
+        try:
+            ready_gc = ws.get_ready_entities("guard_condition")
+            if plan.guard_ptr in ready_gc:
+                self._dirty = True  # woken: a node or an entity was added or removed
+            ready_wt = [w for w in plan.wts if w.is_ready(ws)]
+            by_ptr = plan.by_ptr
+            for ptr in ws.get_ready_entities("timer"):
+                if self._dirty:
+                    break
+                tmr = by_ptr[ptr]
+                if tmr.handle.is_timer_ready():  # a cancelled timer is not (rcl)
+                    tmr.handle.call_timer()
+                    tmr.callback()
+            for ptr in ws.get_ready_entities("subscription"):
+                if self._dirty:
+                    break
+                self._drain(by_ptr[ptr])
+            for ptr in ws.get_ready_entities("service"):
+                if self._dirty:
+                    break
+                srv = by_ptr[ptr]
+                request, header = srv.handle.service_take_request(srv.srv_type.Request)
+                if header is not None:
+                    srv.send_response(srv.callback(request, srv.srv_type.Response()), header)
+            for ptr in ws.get_ready_entities("client"):
+                if self._dirty:
+                    break
+                cli = by_ptr[ptr]
+                header, response = cli.handle.take_response(cli.srv_type.Response)
+                if header is None:
+                    continue
+                try:
+                    future = cli.get_pending_request(header.request_id.sequence_number)
+                except KeyError:
+                    continue  # the request was cancelled
+                future._set_executor(self)
+                future.set_result(response)
+            for gc in plan.gcs:
+                if gc.handle.pointer in ready_gc and gc.callback:
+                    if self._dirty:
+                        gc.trigger()  # the wait consumed it: ready again next round
+                    else:
+                        gc.callback()
+            for w in ready_wt:
+                if self._dirty:
+                    break
+                data = w.take_data()
+                for f in w._futures:
+                    f._set_executor(self)
+                task = Task(w.execute, (data,), executor=self)
+                task()
+                if not task.done():
+                    with self._tasks_lock:
+                        self._tasks.append((task, w, None))
+                elif task.exception() is not None:
+                    raise task.exception()
             if self._tasks:
                 self._run_tasks()
-            if self._dirty or self._plan is None:
-                self._close_plan()
-                self._dirty = False
-                self._plan = _Plan(self)
-            plan = self._plan
-            ws = plan.ws
-            ws.clear_entities()
-            for add, handle in plan.adders:
-                add(handle)
-            for w in plan.wts:
-                w.add_to_wait_set(ws)
-            ws.wait(timeout_ns)
-            if self._is_shutdown:
-                self._close_plan()
-                return
-            if not self._context.ok():
-                raise ExternalShutdownException()
-            try:
-                ready_gc = ws.get_ready_entities("guard_condition")
-                if plan.guard_ptr in ready_gc:
-                    self._dirty = True  # woken: a node or an entity was added or removed
-                ready_wt = [w for w in plan.wts if w.is_ready(ws)]
-                by_ptr = plan.by_ptr
-                for ptr in ws.get_ready_entities("timer"):
-                    if self._dirty:
-                        break
-                    tmr = by_ptr[ptr]
-                    if tmr.handle.is_timer_ready():  # a cancelled timer is not (rcl)
-                        tmr.handle.call_timer()
-                        tmr.callback()
-                for ptr in ws.get_ready_entities("subscription"):
-                    if self._dirty:
-                        break
-                    self._drain(by_ptr[ptr])
-                for ptr in ws.get_ready_entities("service"):
-                    if self._dirty:
-                        break
-                    srv = by_ptr[ptr]
-                    request, header = srv.handle.service_take_request(srv.srv_type.Request)
-                    if header is not None:
-                        srv.send_response(srv.callback(request, srv.srv_type.Response()), header)
-                for ptr in ws.get_ready_entities("client"):
-                    if self._dirty:
-                        break
-                    cli = by_ptr[ptr]
-                    header, response = cli.handle.take_response(cli.srv_type.Response)
-                    if header is None:
-                        continue
-                    try:
-                        future = cli.get_pending_request(header.request_id.sequence_number)
-                    except KeyError:
-                        continue  # the request was cancelled
-                    future._set_executor(self)
-                    future.set_result(response)
-                for gc in plan.gcs:
-                    if gc.handle.pointer in ready_gc and gc.callback:
-                        if self._dirty:
-                            gc.trigger()  # the wait consumed it: ready again next round
-                        else:
-                            gc.callback()
-                for w in ready_wt:
-                    if self._dirty:
-                        break
-                    data = w.take_data()
-                    for f in w._futures:
-                        f._set_executor(self)
-                    task = Task(w.execute, (data,), executor=self)
-                    task()
-                    if not task.done():
-                        with self._tasks_lock:
-                            self._tasks.append((task, w, None))
-                    elif task.exception() is not None:
-                        raise task.exception()
-                if self._tasks:
-                    self._run_tasks()
-            except (RuntimeError, InvalidHandle) as exc:
-                # a take or a callback on handles that shutdown (SIGINT) destroyed between
-                # the wait and here: a clean exit, as rclpy's executor makes it
-                if self._is_shutdown or not self._context.ok():
-                    raise ExternalShutdownException() from exc
-                raise
+        except (RuntimeError, InvalidHandle) as exc:
+            # a take or a callback on handles that shutdown (SIGINT) destroyed between
+            # the wait and here: a clean exit, as rclpy's executor makes it
+            if self._is_shutdown or not self._context.ok():
+                raise ExternalShutdownException() from exc
+            raise
 
     def _drain(self, sub: Subscription) -> None:
         """Take and serve up to ``drain`` messages (the plan keeps the handle valid)."""
