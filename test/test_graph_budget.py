@@ -342,6 +342,14 @@ def test_real_time_samples_are_on_the_grid_with_the_timer_in_phase(rt_context) -
         # in phase, the timer is kept: re-creating it on every sample (a phase error read
         # against a stale now) wakes the executor and cuts its round short each time
         assert e.counts["sampling_alignments"] - aligned <= 1, e.counts
+        # a command arriving while the plant is prepared up to the next instant: the
+        # watchdog counts from the newest published sample, not from the prepared time
+        assert _spin_until(ex, lambda: e.rt_prepared is not None, timeout=5.0)
+        from dfls_ros.interface import load_interface
+
+        e.command_callback(load_interface().encode(
+            "/dfls/cmd/actuators", {"throttle_cmd": 0.2, "fuel_flow_cmd": 0.002}))
+        assert e.last_cmd_ns == e.sent_out[0] < e.t_ns, (e.last_cmd_ns, e.t_ns)
     finally:
         ex.shutdown()
         e.destroy_node()

@@ -177,7 +177,11 @@ class EngineSim(DflsNode):
         self.counts["commands"] += 1
         self.counts["clamped_commands"] += int(clamped)
         self.u = (tps, fuel)
-        self.last_cmd_ns = self.tick_ns if self.p["lockstep"] else self.t_ns
+        # the command's time for the watchdog: the newest published sample's (in real time
+        # the plant may already be prepared up to the next instant, up to 50 ms ahead of the
+        # command's arrival: that would delay the watchdog by as much)
+        self.last_cmd_ns = self.tick_ns if self.p["lockstep"] else (
+            self.sent_out[0] if self.sent_out is not None else self.t_ns)
         self.watchdog_tripped = False
         if self.awaiting_command:
             self.awaiting_command = False
