@@ -647,8 +647,8 @@ def _bag_signals(bag: Path, analysis: Any) -> tuple[list, list, dict]:
     topic = "/dfls/cmd/actuators"
     mtype = bi.msg_type(topic)
     commands = []
-    for m in BagReader(bag).messages():
-        if m.topic == topic:
+    with BagReader(bag) as reader:  # that topic only (the analysis read the rest)
+        for m in reader.messages(topics=[topic]):
             d = getattr(bi.decode_checked(topic, deserialize_message(bytes(m.data), mtype)),
                         "signals", None)  # None: rejected, as the monitor's guard would
             if d is not None:
