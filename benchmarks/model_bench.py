@@ -20,7 +20,7 @@ import numpy as np
 
 from dfls_ros.models import RBFModel
 from dfls_ros.models.data import DataConfig, generate_dataset, plant_factory
-from dfls_ros.models.train import train_network
+from dfls_ros.models.trainers import train_network
 from dfls_ros.paths import repo_root
 
 

@@ -62,11 +62,11 @@ import pytest
 from dfls_ros.models import RBFModel, load_model
 from dfls_ros.models.base import EngineModel
 from dfls_ros.models.data import DataConfig, EngineDataset, generate_dataset, plant_factory
-from dfls_ros.models.train import (
+from dfls_ros.models.trainers import (
     CONTROLLER_DATA,
     MODEL_FILES,
-    _predict_sets,
     evaluate,
+    predict_sets,
     train_network,
 )
 from dfls_ros.paths import repo_root
@@ -153,7 +153,7 @@ def behaviour(m: EngineModel, ds: EngineDataset, h_op: np.ndarray) -> dict[str, 
     """Normalised predictions (validation, test) and, for RBF, LPV matrices at ``h_op``."""
     span_out = ds.out_scaler.hi - ds.out_scaler.lo
     span_in = ds.in_scaler.hi - ds.in_scaler.lo
-    pv, pt = _predict_sets(m, ds)
+    pv, pt = predict_sets(m, ds)
     out = {"pred_val": pv / span_out, "pred_test": pt / span_out}
     if isinstance(m, RBFModel):
         A, B, _ = m.lpv_matrices(h_op)

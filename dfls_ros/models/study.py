@@ -1,7 +1,7 @@
 """What the controller's RBF needs: training noise, excitation and sample count, measured.
 
 ``python -m dfls_ros.models.study [--out docs/figures/models_controller_study.json]`` trains the
-RBF (same network and trainer as ``dfls-train``: 25 centres, :data:`~dfls_ros.models.train.
+RBF (same network and trainer as ``dfls-train``: 25 centres, :data:`~dfls_ros.models.trainers.
 RBF_SETTINGS`) on a grid of data settings and measures for each model what the AMPC depends on:
 
 * the step-response error of its LPV model against the plant along the take-off closed loop
@@ -29,14 +29,20 @@ from typing import Any
 
 import numpy as np
 
+from dfls_ros.models.trainers import (
+    CLASSES,
+    CONTROLLER_DATA,
+    DEFAULTS,
+    PAPER_TABLE2,
+    train_network,
+)
+
 __all__ = ["NOISE_READINGS", "VARIANTS", "cases", "closed_loop_10", "main", "run_study",
            "run_variants", "table2_markdown", "table2_study"]
 
 
 def cases() -> list[tuple[str, dict[str, Any], tuple[int, ...]]]:
     """(name, DataConfig overrides on top of the defaults, data seeds) of every case."""
-    from dfls_ros.models.train import CONTROLLER_DATA
-
     c = dict(CONTROLLER_DATA)
     snr = dict(c, noise_std=None)
     return [
@@ -77,7 +83,6 @@ def run_study(progress: bool = True) -> dict[str, Any]:
     from dfls_ros.control.ampc import load_ampc_config
     from dfls_ros.models.data import DataConfig, generate_dataset, plant_factory
     from dfls_ros.models.lpv_check import closed_loop_points, compare
-    from dfls_ros.models.train import train_network
 
     cfg = load_ampc_config()
     cfg_net = dataclasses.replace(cfg, speed_row="network")
@@ -250,7 +255,6 @@ def table2_study(seed: int = 0, kinds: Sequence[str] = ("rbf", "mlp", "elman"),
     """
     from dfls_ros.models.base import mape
     from dfls_ros.models.data import DataConfig, generate_dataset, plant_factory
-    from dfls_ros.models.train import CLASSES, DEFAULTS, PAPER_TABLE2
 
     t_start = time.perf_counter()
     cfg = DataConfig(seed=seed)
