@@ -26,7 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from dfls_ros.sweep import store
-from dfls_ros.sweep.spec import Campaign, canonical, sha
+from dfls_ros.sweep.keys import canonical, sha
+from dfls_ros.sweep.spec import Campaign
 from dfls_ros.sweep.worker import run_batch, settings_columns
 
 __all__ = ["batches", "dask_client", "run_campaign"]

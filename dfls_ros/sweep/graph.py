@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from dfls_ros.sweep.spec import canonical, sha
+from dfls_ros.sweep.keys import ampc_settings, canonical, sha
 
 __all__ = ["bench_argv", "graph_runs", "graph_unsupported", "run_graph"]
 
@@ -54,8 +54,6 @@ def _shipped_ampc() -> dict[str, Any]:
 def graph_unsupported(run: dict[str, Any], resources: dict[str, str | None],
                       shipped: dict[str, Any] | None = None) -> str | None:
     """Why dfls-bench cannot run these settings (None: it can)."""
-    from dfls_ros.sweep.worker import ampc_settings
-
     if run["controller"] == "nmpc":
         return "controller nmpc (not a graph controller)"
     if not run["noise"]:
@@ -163,8 +161,6 @@ def _scratch() -> str | None:
 def run_graph(run: dict[str, Any], resources: dict[str, str | None]) -> dict[str, Any]:
     """One graph run in this (worker) process: dfls-bench on a domain of its own -> metrics."""
     from dfls_ros.domain_lock import acquire_domain
-    from dfls_ros.sweep.worker import ampc_settings
-
     base = resources.get(run["ampc_base_sha"])
     if base is None or ampc_settings(base, run["ampc"]) != _shipped_ampc():
         raise ValueError("this worker's config/ampc.yaml is not the campaign's AMPC settings; "

@@ -15,8 +15,8 @@ from typing import Any
 
 import yaml
 
-from dfls_ros.sweep.spec import Campaign, canonical, sha
-from dfls_ros.sweep.worker import ampc_settings
+from dfls_ros.sweep.keys import ampc_settings, canonical, sha
+from dfls_ros.sweep.spec import Campaign
 
 __all__ = ["command", "config_path", "write_configs"]
 

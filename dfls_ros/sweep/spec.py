@@ -29,9 +29,7 @@ files, and the run key changes when a file's content changes.
 
 from __future__ import annotations
 
-import hashlib
 import itertools
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,17 +37,10 @@ from typing import Any
 import numpy as np
 import yaml
 
-__all__ = ["Campaign", "build_campaign", "canonical", "load_spec", "sha"]
+from dfls_ros.sweep.graph import graph_runs
+from dfls_ros.sweep.keys import canonical, sha
 
-
-def canonical(obj: Any) -> str:
-    """Canonical JSON (sorted keys, no spaces): the text every hash is taken of."""
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False)
-
-
-def sha(text: str) -> str:
-    """sha256 hex digest of a text."""
-    return hashlib.sha256(text.encode()).hexdigest()
+__all__ = ["Campaign", "build_campaign", "load_spec"]
 
 
 @dataclass
@@ -239,8 +230,6 @@ def build_campaign(spec: dict[str, Any]) -> Campaign:
     if unknown:
         raise ValueError(f"graph: unknown keys {sorted(unknown)}; known runs, seed, compose")
     if int(graph.get("runs") or 0):
-        from dfls_ros.sweep.graph import graph_runs
-
         runs += graph_runs(runs, resources, int(graph["runs"]), int(graph.get("seed") or 0),
                            bool(graph.get("compose", False)))
     return Campaign(str(spec.get("name", "sweep")), runs, resources, names, design)

@@ -23,7 +23,8 @@ from typing import Any
 
 import yaml
 
-from dfls_ros.sweep.spec import canonical
+from dfls_ros.sweep.graph import run_graph
+from dfls_ros.sweep.keys import ampc_settings, canonical
 
 __all__ = ["flatten", "run_batch", "run_one"]
 
@@ -60,21 +61,6 @@ def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             out[key] = v
     return out
-
-
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
-def ampc_settings(base_text: str, overrides: dict[str, Any]) -> dict[str, Any]:
-    """The run's AMPC settings mapping: the base file's YAML with the design point merged in."""
-    data = yaml.safe_load(base_text) or {}
-    if not isinstance(data, dict):
-        raise ValueError("the base AMPC settings must be a mapping")
-    return _merge(data, overrides)
 
 
 def _text(resources: dict[str, str | None], key: str | None, what: str, ref: Any) -> str:
@@ -162,8 +148,6 @@ def run_one(run: dict[str, Any], resources: dict[str, str | None]) -> dict[str, 
     metrics: dict[str, Any] = {}
     try:
         if run.get("mode") == "graph":  # the ROS graph in sim time (dfls-bench, a subprocess)
-            from dfls_ros.sweep.graph import run_graph
-
             metrics = run_graph(run, resources)
         else:
             with blas_threads(1):
