@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dfls_ros.control.ampc import load_ampc_config  # noqa: E402
 from dfls_ros.control.baselines import make_controller  # noqa: E402
-from dfls_ros.drivers.sample_clock import SampleClock  # noqa: E402
+from dfls_ros.drivers.sample_clock import SampleClock, SampleGrid  # noqa: E402
 from dfls_ros.drivers.supervisor import SafetySupervisor, SupervisorConfig  # noqa: E402
 from dfls_ros.metrics import RunRecord, run_metrics  # noqa: E402
 from dfls_ros.plant import DFLSPlant, load_plant_params  # noqa: E402
@@ -62,12 +62,14 @@ def run(phase: float, seed: int, stamp: str = "device", align: bool = True, copi
         loss: float = 0.11, jitter: float = 0.02, reorder: float = 0.02, base: float = 3e-4,
         max_wait: float = 0.08, compute: float = 2.2e-3, hop: float = 1.2e-3,
         settle: float = 3.0, duration: float = 25.0, arm_at: float | None = None,
-        cfg=None, mode: str = "follow") -> dict:
+        cfg=None, mode: str = "follow", guard: float | None = None) -> dict:
     """One run; ``phase`` [s] of the device's tick grid against the control grid. The loss
     default 0.11 is the proxy's 10 % plus its 1 % corruption (a corrupt frame is lost).
     ``arm_at`` [s]: the bench idles disarmed until then (None: armed and settled from the
     start); ``mode``: "follow" predicts only while the applied input is one of the last two
-    commands (the node), "cmd" always."""
+    commands (the node), "cmd" always; ``guard`` [s]: the node's ``sample_deadline_guard_s``
+    (a late period runs once the sample the measured grid expects is overdue; None: the fixed
+    max_wait only)."""
     rng = random.Random(seed)
     ev: list = []
     order = [0]
@@ -109,6 +111,18 @@ def run(phase: float, seed: int, stamp: str = "device", align: bool = True, copi
         push(t, "timer")
         t += P / 5
     clock = SampleClock()
+    grid = SampleGrid() if guard is not None and align else None
+    late_at = math.inf
+
+    def schedule(tick: float) -> float:  # the node's _schedule: max_wait, or the deadline
+        late = tick + max_wait
+        d = grid.deadline_ns(int(round(tick * 1e9)), int(guard * 1e9)) \
+            if grid is not None else None
+        if d is not None and d * 1e-9 < late:
+            late = max(tick, d * 1e-9)
+            push(late, "deadline")
+        return late
+
     seq_tx = hi_rx = hi_cmd = -1
     seq_cmd = 0
     latest = next_tick = state = None
@@ -151,16 +165,21 @@ def run(phase: float, seed: int, stamp: str = "device", align: bool = True, copi
             continue
         if kind == "sample":
             latest = data
+            if grid is not None:
+                grid.observe(int(round(data[0] * 1e9)), int(round(now * 1e9)))
+
         if next_tick is None:
             next_tick = (math.floor(now / P + 1e-9) + 1) * P
+            late_at = schedule(next_tick)
             continue
         if now < next_tick or latest is None:
             continue
         complete = latest[0] >= next_tick - 1e-9
-        if not (complete or (kind == "timer" and now >= next_tick + max_wait - 1e-9)):
+        if not (complete or (kind in ("timer", "deadline") and now >= late_at - 1e-9)):
             continue
         tick, (st, o) = next_tick, latest
         next_tick = (math.floor(now / P + 1e-9) + 1) * P
+        late_at = schedule(next_tick)
         counts["periods"] += 1
         counts["late_periods"] += not complete
         meas = {"engine_torque": o.engine_torque, "engine_speed": o.engine_speed,
@@ -204,13 +223,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reorder", type=float, default=0.02)
     ap.add_argument("--variant", action="append", choices=list(VARIANTS),
                     help="only these (default: all)")
+    ap.add_argument("--guard", type=float, default=None,
+                    help="sample_deadline_guard_s for the aligned variants (default: none)")
     args = ap.parse_args(argv)
     cfg = load_ampc_config()
     res = {}
     for name in args.variant or list(VARIANTS):
         stamp, align, copies = VARIANTS[name]
         rows = [run(random.Random(100 + i).uniform(0.0, TICK), 100 + i, stamp, align, copies,
-                    args.loss, args.jitter, args.reorder, cfg=cfg) for i in range(args.runs)]
+                    args.loss, args.jitter, args.reorder, cfg=cfg, guard=args.guard)
+                for i in range(args.runs)]
         tmin = sorted(r["thrust_pct"][0] for r in rows)
         amin = sorted(r["afr_pct"][0] for r in rows)
         res[name] = {

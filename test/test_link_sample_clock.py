@@ -100,3 +100,78 @@ def test_driver_link_gives_each_telemetry_frame_its_sample_instant(tmp_path):
     finally:
         link.close()
         dev.sock.close()
+
+
+def _device_stream(rng, phase_ns, n, loss=0.1, jitter_ms=20.0, late=0.02, start=0):
+    """(stamp, arrival) of a 20 Hz device stream as the controller sees it: device stamps
+    (the sample instant, +/-0.3 ms), a delay of 1 ms + 0-jitter_ms, now and then a frame held
+    back 60 ms (reordered, not overtaken), lost frames missing."""
+    for k in range(start, start + n):
+        if rng.random() < loss:
+            continue
+        stamp = phase_ns + k * 50 * MS + int(rng.uniform(-0.3, 0.3) * MS)
+        delay = MS + int(rng.uniform(0, jitter_ms) * MS) + (60 * MS if rng.random() < late else 0)
+        yield stamp, stamp + delay
+
+
+def test_sample_grid_deadline_is_the_expected_sample_plus_the_measured_delay():
+    """Phase 17 ms on a 50 ms grid, 0-20 ms jitter: the first sample at or after an instant is
+    overdue 17 ms + the delay's p95 (~20 ms) + the stamps' residual after it; the 60 ms
+    outliers (2 %) rarely move it (p95 of the last 64); unknown (None) before
+    ``min_samples``."""
+    from dfls_ros.drivers.sample_clock import SampleGrid
+
+    rng = random.Random(7)
+    g = SampleGrid()
+    got = []
+    for i, (stamp, arrival) in enumerate(_device_stream(rng, 17 * MS, 400)):
+        g.observe(stamp, arrival)
+        tick = (arrival // (100 * MS) + 1) * 100 * MS
+        d = g.deadline_ns(tick)
+        if i < 10:
+            assert d is None  # fewer than min_samples stamps
+        elif i >= 64:  # a whole window
+            got.append((d - tick) / MS)
+    # never before the jitter's bulk; in most periods right after it (a clump of 5 outliers
+    # in one window, as here at 300-350, puts it later: the fixed wait caps it in the node)
+    ok = sum(17 + 17 <= x <= 17 + 21 + 1 for x in got)
+    assert len(got) > 250 and min(got) >= 17 + 17 and ok > 0.8 * len(got), (min(got), ok)
+    # an instant just after a sample (within the residual): that sample is the one expected
+    t = 20 * 1000 * MS + 17 * MS + MS // 10
+    assert g.deadline_ns(t) - t < 25 * MS
+
+
+def test_sample_grid_is_unknown_for_jittered_stamps_and_follows_a_restarted_device():
+    """Arrival stamps (0-20 ms of jitter in the stamp) are no grid: no deadline, the caller
+    keeps its fixed wait. A device restart (new phase) restarts the window at the first stamp
+    off the grid; after ``min_samples`` the deadline follows the new phase."""
+    from dfls_ros.drivers.sample_clock import SampleDeadlines, SampleGrid
+
+    rng = random.Random(8)
+    g = SampleGrid()
+    for k in range(200):
+        arrival = 17 * MS + k * 50 * MS + int(rng.uniform(0, 20) * MS)
+        g.observe(arrival, arrival + MS)
+        assert g.deadline_ns(arrival + 10 * MS) is None
+    g = SampleGrid()
+    for stamp, arrival in _device_stream(rng, 17 * MS, 100, late=0.0):
+        g.observe(stamp, arrival)
+        g.deadline_ns(arrival)
+    assert g.deadline_ns(10 * 1000 * MS) is not None and g.restarts == 0
+    after = []
+    for stamp, arrival in _device_stream(rng, 42 * MS, 100, start=200, late=0.0):
+        g.observe(stamp, arrival)
+        after.append(g.deadline_ns(arrival))
+    assert g.restarts == 1 and after[0] is None
+    t = 20 * 1000 * MS
+    assert 42 + 15 <= (g.deadline_ns(t) - t) / MS <= 42 + 21 + 1
+    # a period needs every stream: the latest deadline, none while one stream is unknown
+    sd = SampleDeadlines(("a", "b"))
+    for stamp, arrival in _device_stream(rng, 17 * MS, 100, late=0.0):
+        sd.observe("a", stamp, arrival)
+        sd.observe("b", stamp, arrival + 5 * MS)
+        sd.observe("c", stamp, arrival)  # not one of its streams: ignored
+    t = 5 * 1000 * MS
+    assert sd.deadline_ns(t) == sd.grids["b"].deadline_ns(t) > sd.grids["a"].deadline_ns(t)
+    sd.grids["a"] = SampleGrid()
+    assert sd.deadline_ns(t) is None

@@ -24,9 +24,13 @@ arrival and the frames after it earlier: out of order). Plain Python, no ROS.
 
 from __future__ import annotations
 
+import math
 from collections import deque
+from typing import Any
 
-__all__ = ["SampleClock"]
+import numpy as np
+
+__all__ = ["SampleClock", "SampleDeadlines", "SampleGrid"]
 
 
 class SampleClock:
@@ -69,3 +73,114 @@ class SampleClock:
         self.last_excess_ns = excess
         self.max_excess_seen_ns = max(self.max_excess_seen_ns, excess)
         return excess
+
+
+class SampleGrid:
+    """One sampled stream's grid as its receiver sees it, from ``(stamp, arrival)`` pairs.
+
+    A bench samples on its own clock: every ``period`` at a phase of its own, and each sample
+    arrives after a delay that varies (link jitter, the driver, DDS). With stamps that carry
+    the sample's instant (``stamp_source: device``) both are measurable: a least-squares line
+    through the last ``window`` stamps gives period and phase, ``arrival - stamp`` the delay.
+    :meth:`deadline_ns` is then when the first sample stamped at or after an instant is
+    *overdue*: its expected stamp plus the window's largest delay and stamp residual plus a
+    guard. None while the grid is unknown: fewer than ``min_samples`` stamps, or stamps off a
+    regular grid by more than ``max_residual_s`` (arrival stamps carry the jitter; a restarted
+    device has a new phase: the window restarts at the first stamp off the grid). Plain
+    Python, no ROS.
+    """
+
+    def __init__(self, window: int = 64, min_samples: int = 16,
+                 max_residual_s: float = 0.003, refit: int = 8,
+                 delay_quantile: float = 0.95) -> None:
+        if not 3 <= min_samples <= window or not max_residual_s > 0 or refit < 1:
+            raise ValueError("need window >= min_samples >= 3, max_residual_s > 0, refit >= 1")
+        self._stamps: deque[int] = deque(maxlen=window)
+        self._delays: deque[int] = deque(maxlen=window)
+        self.min_samples, self.refit = min_samples, refit
+        self.delay_quantile = delay_quantile
+        self._delay_q = 0
+        self.max_residual_ns = int(max_residual_s * 1e9)
+        self._fit: tuple[float, int, float] | None = None  # period, a grid instant, residual
+        self._new = 0  # stamps since the fit
+        self.restarts = 0
+
+    def observe(self, stamp_ns: int, arrival_ns: int) -> None:
+        """One sample: its stamp and its arrival on the receiver's clock [ns]. A stamp not
+        newer than the last one (the same sample again) is ignored; one off the grid by more
+        than the residual allows restarts the window (a new phase, or irregular stamps)."""
+        s = self._stamps
+        if s and stamp_ns <= s[-1]:
+            return
+        fit = self._fit
+        if fit is not None:
+            off = (stamp_ns - fit[1]) % fit[0]
+            if min(off, fit[0] - off) > self.max_residual_ns + fit[2]:
+                s.clear()
+                self._delays.clear()
+                self._fit = None
+                self.restarts += 1
+        s.append(stamp_ns)
+        self._delays.append(arrival_ns - stamp_ns)
+        self._new += 1
+
+    def fit(self) -> tuple[float, int, float] | None:
+        """(period [ns], one grid instant [ns], largest |residual| of the window's stamps
+        [ns]), refitted every ``refit`` new stamps; None while unknown."""
+        if self._fit is not None and self._new < self.refit:
+            return self._fit
+        self._fit, self._new = None, 0
+        dl = sorted(self._delays)
+        self._delay_q = dl[int(self.delay_quantile * (len(dl) - 1))] if dl else 0
+        if len(self._stamps) < self.min_samples:
+            return None
+        last = self._stamps[-1]
+        rel = np.fromiter((x - last for x in self._stamps), np.float64, len(self._stamps))
+        d = np.diff(rel)
+        d.sort()
+        p0 = float(d[len(d) // 2])  # one period (lost samples: whole multiples)
+        if not p0 > 0:
+            return None
+        k = np.round(rel / p0)
+        if not bool(np.all(np.diff(k) > 0)):  # two stamps in one period: not a grid
+            return None
+        kc, rc = k - k.mean(), rel - rel.mean()
+        period = float(kc @ rc) / float(kc @ kc)  # least squares: rel = phase + period * k
+        phase = float(rel.mean()) - period * float(k.mean())
+        res = float(np.max(np.abs(rel - (phase + period * k))))
+        if not period > 0 or res > self.max_residual_ns:
+            return None
+        self._fit = (period, last + int(round(phase)), res)
+        return self._fit
+
+    def deadline_ns(self, t_ns: int, guard_ns: int = 0) -> int | None:
+        """When the first sample stamped at or after ``t_ns`` (within the stamps' residual) is
+        overdue on the receiver's clock, or None if the grid is unknown."""
+        fit = self.fit()
+        if fit is None:
+            return None
+        period, base, res = fit
+        expected = base + period * math.ceil((t_ns - res - base) / period)
+        return int(expected + self._delay_q + res) + guard_ns
+
+
+class SampleDeadlines:
+    """The deadline of a set of streams (a period needs a sample of each): the latest of
+    their :class:`SampleGrid` deadlines, None while any grid is unknown."""
+
+    def __init__(self, topics: tuple[str, ...] | list[str], **grid: Any) -> None:
+        self.grids = {t: SampleGrid(**grid) for t in topics}
+
+    def observe(self, topic: str, stamp_ns: int, arrival_ns: int) -> None:
+        g = self.grids.get(topic)
+        if g is not None:
+            g.observe(stamp_ns, arrival_ns)
+
+    def deadline_ns(self, t_ns: int, guard_ns: int = 0) -> int | None:
+        out = None
+        for g in self.grids.values():
+            d = g.deadline_ns(t_ns, guard_ns)
+            if d is None:
+                return None
+            out = d if out is None else max(out, d)
+        return out
