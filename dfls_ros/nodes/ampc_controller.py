@@ -7,7 +7,9 @@ that did not follow the last command (disarmed, watchdog, rate limits) causes no
 
 Timing: control instants are the 0.1 s grid of the node clock. A period runs as soon as every
 sensor has a sample stamped at or after the instant (lowest sensor-to-command latency), or
-``max_wait_s`` after the instant with the latest samples (a slow sensor cannot stall control).
+``max_wait_s`` after the instant with the latest samples (a slow sensor cannot stall control);
+with ``align_to_samples``, as soon as the samples the bench's measured sample grid expects are
+overdue (``sample_deadline_guard_s``; dfls_ros/drivers/sample_clock.py, docs/bench_protocol.md).
 With ``lockstep`` (sim time) it waits for the full set, so runs are repeatable.
 
 Safety: a sensor older than ``stale_periods`` periods, non-finite or outside the plausible
@@ -32,6 +34,7 @@ import numpy as np
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 
+from dfls_ros.drivers.sample_clock import SampleDeadlines
 from dfls_ros.interface import InputGuard, load_interface
 from dfls_ros.nodes.common import (
     DIAG_ERROR,
@@ -84,6 +87,11 @@ PARAMS = {
                                "reference from the sample's stamp: a bench sampling on its own "
                                "clock) and from the model's prediction when no newer sample "
                                "came (lost or late); not in lockstep, nor with adaptation"),
+    "sample_deadline_guard_s": (0.002, "align_to_samples: a late period runs once the samples "
+                                       "its instant expects are overdue on the bench's measured "
+                                       "grid (stamp phase + the largest recent delay + this), "
+                                       "max_wait_s at the latest or while the grid is unknown; "
+                                       "< 0: max_wait_s only"),
     "solver_time_budget": (1.0, "real time only: fraction of the control period one OSQP "
                                 "solve may take on the wall clock (a solve stopped by it falls "
                                 "back to the shifted plan, counted); off in sim time, where the "
@@ -150,6 +158,12 @@ class AmpcController(DflsNode):
                      "reason": ""}
         if not p["lockstep"]:
             self.create_timer(p["period_s"] / 5.0, self.timer_callback)
+        # sample_deadline_guard_s: the measured sample grid, a one-shot timer at the deadline
+        self.late_ns, self.deadlines, self.deadline_timer = 0, None, None
+        if not p["lockstep"] and p["align_to_samples"] and p["sample_deadline_guard_s"] >= 0:
+            self.deadlines = SampleDeadlines(self.sensors)
+            self.deadline_timer = self.create_timer(p["period_s"], self._deadline_callback)
+            self.deadline_timer.cancel()
         # lockstep: tick ledger of the command and prediction (the recorder's completeness)
         self.lockstep = LockstepParticipant(
             self, [self.cmd_pub, self.pred_pub], ack=False,
@@ -219,6 +233,8 @@ class AmpcController(DflsNode):
         stamp = decoded.stamp_ns if decoded.stamp_ns is not None else \
             self.get_clock().now().nanoseconds
         self.latest[topic] = (stamp, values, self.get_clock().now().nanoseconds)
+        if self.deadlines is not None:
+            self.deadlines.observe(topic, stamp, self.latest[topic][2])
         self.get_logger().debug(f"{topic} @ {stamp}")
         if self.p["lockstep"]:
             # samples of an instant may arrive interleaved with the next ones (separate
@@ -288,21 +304,40 @@ class AmpcController(DflsNode):
     def timer_callback(self) -> None:
         self._maybe_run(late=True)
 
+    def _deadline_callback(self) -> None:
+        self.deadline_timer.cancel()  # one-shot: re-armed for each period
+        self._maybe_run(late=True)
+
+    def _schedule(self, now: int) -> None:
+        """The latest start of the period at next_tick_ns without all of its samples:
+        max_wait_s after it, or when the samples the measured grid expects are overdue
+        (delay compensation steps from the prediction then: not with adaptation)."""
+        tick = self.next_tick_ns
+        self.late_ns = tick + int(self.p["max_wait_s"] * 1e9)
+        if self.deadlines is None or getattr(self.ctl, "adaptation", None) is not None:
+            return
+        d = self.deadlines.deadline_ns(tick, int(self.p["sample_deadline_guard_s"] * 1e9))
+        self.late_ns = min(self.late_ns, max(tick, d if d is not None else self.late_ns))
+        self.deadline_timer.timer_period_ns = max(self.late_ns - now, 100_000)
+        self.deadline_timer.reset()
+
     def _maybe_run(self, late: bool) -> None:
         now = self.get_clock().now().nanoseconds
         if self.next_tick_ns is None:
             self.next_tick_ns = (now // self.period_ns + 1) * self.period_ns
+            self._schedule(now)
             return
         tick = self.next_tick_ns
         if now < tick:
             return
         complete = len(self.latest) == len(self.sensors) and all(
             self.latest[t][0] >= tick for t in self.sensors)
-        if complete or (late and now >= tick + int(self.p["max_wait_s"] * 1e9)):
+        if complete or (late and now >= self.late_ns):
             if not complete:
                 self.counts["late_periods"] += 1
             self.next_tick_ns = (now // self.period_ns + 1) * self.period_ns
             self.run_period(tick)
+            self._schedule(self.get_clock().now().nanoseconds)
 
     def _measurement(self, now_ns: int) -> tuple[dict[str, float] | None, str]:
         stale_ns = self.p["stale_periods"] * self.period_ns
@@ -405,7 +440,7 @@ class AmpcController(DflsNode):
                 self._preview_for(t_ns)
             if preview is None:
                 self.counts["reference_faults"] += 1
-        cmd_u, level, pred = self.idle, DIAG_ERROR, None
+        cmd_u, level, pred, t_pred = self.idle, DIAG_ERROR, None, t_ns
         if meas is None or preview is None:
             reason = why or why_ref
             if self.mode == "starting":  # no valid data yet: the bench idles meanwhile
@@ -436,6 +471,7 @@ class AmpcController(DflsNode):
                 self.sent_u = []  # the follow evidence starts with this tracking episode
             self.mode = "tracking"
             t_ref, predicted = self._align(t_ns, meas)
+            t_pred = t_ref  # the prediction starts from the state's instant
             if predicted is not None:  # the reference from the instant of the state
                 meas, preview = predicted
             else:
@@ -460,7 +496,7 @@ class AmpcController(DflsNode):
         cmd_sent_ns = self.get_clock().now().nanoseconds
         if pred is not None and np.all(np.isfinite(pred)):
             offs = [self.period_ns * (j + 1) for j in range(pred.shape[0])]
-            self.pred_pub.publish(self.bi.encode_trajectory_cdr(PREDICTION, t_ns, offs, pred))
+            self.pred_pub.publish(self.bi.encode_trajectory_cdr(PREDICTION, t_pred, offs, pred))
         newest = max((v[0] for v in self.latest.values()), default=t_ns)
         if not self.p["lockstep"] and self.latest:  # the slowest sensor's stamp -> arrival
             self.last["input_delay_ms"] = max(v[2] - v[0] for v in self.latest.values()) * 1e-6
