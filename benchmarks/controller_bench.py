@@ -35,6 +35,7 @@ if str(ROOT) not in sys.path:
 
 from dfls_ros.control.ampc import load_ampc_config  # noqa: E402
 from dfls_ros.metrics import percentiles_ms  # noqa: E402
+from dfls_ros.plots import pyplot, save_figure  # noqa: E402
 from dfls_ros.sim import run_closed_loop  # noqa: E402
 
 DEFAULT = "ampc,ampc-paper,ampc-power,ampc-noest,linear-mpc,linear-mpc-paper,sl-mpc,pi-lut,nmpc"
@@ -58,10 +59,7 @@ def report(fig_dir: Path, n_seeds: int, out_json: Path | None) -> dict:
     linear MPC vs the AMPC, the C-matrix / speed-row choice, the hover disturbance with and
     without the estimator.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from dfls_ros.models.rbf import RBFModel
     from dfls_ros.paths import config_dir
@@ -118,8 +116,7 @@ def report(fig_dir: Path, n_seeds: int, out_json: Path | None) -> dict:
     ax[1].set_xlabel("time [s]")
     fig.suptitle(f"AMPC relative errors, {len(runs['ampc'])} noise seeds")
     fig.tight_layout()
-    fig.savefig(fig_dir / "control_takeoff_seeds.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, fig_dir / "control_takeoff_seeds.png")
     # linear MPC vs AMPC (paper's figs. 21-22 vs 23-24)
     cmp_ = [runs["linear-mpc-paper"][0], runs["ampc-paper"][0], runs["ampc"][0]]
     fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
@@ -134,8 +131,7 @@ def report(fig_dir: Path, n_seeds: int, out_json: Path | None) -> dict:
     ax[0].legend(fontsize=8)
     fig.suptitle("Linear MPC (frozen at idle) vs AMPC, take-off preparation, seed 0")
     fig.tight_layout()
-    fig.savefig(fig_dir / "control_linear_vs_ampc.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, fig_dir / "control_linear_vs_ampc.png")
     # C / speed-row choice
     names = [n for n in ("ampc-power", "ampc-speed-network", "ampc") if n in runs]
     fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
@@ -152,8 +148,7 @@ def report(fig_dir: Path, n_seeds: int, out_json: Path | None) -> dict:
     ax[0].legend(fontsize=8)
     fig.suptitle("C matrix / speed row: power map + network speed (paper) vs speed-based C")
     fig.tight_layout()
-    fig.savefig(fig_dir / "control_c_choice.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, fig_dir / "control_c_choice.png")
     # hover disturbance, estimator on / off
     hov = [run_closed_loop("hover_hold", n, 0, ampc_config=cfg, engine_model=model)
            for n in ("ampc", "ampc-noest")]
@@ -167,8 +162,7 @@ def report(fig_dir: Path, n_seeds: int, out_json: Path | None) -> dict:
     ax.legend(fontsize=8)
     fig.suptitle("Hover hold with a 4 kgf load: output-disturbance estimator on / off")
     fig.tight_layout()
-    fig.savefig(fig_dir / "control_hover_disturbance.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, fig_dir / "control_hover_disturbance.png")
     table["other_profiles"] = {}
     for prof in ("steps_up_down", "hover_hold", "takeoff_preparation_sharp"):
         for name in ("ampc", "nmpc", "sl-mpc", "pi-lut"):

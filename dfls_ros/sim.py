@@ -41,6 +41,7 @@ import numpy as np
 import yaml
 
 from dfls_ros.metrics import tracking_metrics
+from dfls_ros.plots import pyplot, save_figure
 from dfls_ros.profiles import Profile, load_profile
 from dfls_ros.units import KGF
 
@@ -238,10 +239,7 @@ def run_closed_loop(
 def plot_result(results: SimResult | list[SimResult], path: str | Path,
                 title: str | None = None) -> Path:
     """Figure like the paper's figs. 23-26: thrust, lambda, inputs, engine speed and torque."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from dfls_ros.units import RPM_PER_RAD_S
 
@@ -281,11 +279,7 @@ def plot_result(results: SimResult | list[SimResult], path: str | Path,
     ax[0, 0].legend(fontsize=7)
     fig.suptitle(title or f"{r0.profile}: {', '.join(sorted({r.controller for r in rs}))}")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _json_default(o: Any) -> Any:

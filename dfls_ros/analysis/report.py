@@ -25,6 +25,7 @@ import numpy as np
 
 from dfls_ros.analysis.extract import BagSignals, extract_bag
 from dfls_ros.metrics import percentiles_ms, run_metrics, tracking_metrics
+from dfls_ros.plots import pyplot, save_figure
 from dfls_ros.units import KGF, RPM_PER_RAD_S
 
 __all__ = ["MEASURED_NOTE", "Analysis", "analyze", "bag_metrics", "markdown_report",
@@ -126,10 +127,7 @@ def plot_tracking(analyses: Sequence[Analysis], path: str | Path, t_skip: float 
                   title: str | None = None) -> Path:
     """Paper-style figure: thrust and lambda tracking with relative errors, TPS and fuel
     (commanded solid, measured dashed), engine speed and torque; kgf / % / g/s / rpm axes."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(4, 2, figsize=(12, 11), sharex=True)
     for i, a in enumerate(analyses):
@@ -177,11 +175,7 @@ def plot_tracking(analyses: Sequence[Analysis], path: str | Path, t_skip: float 
         a.legend(fontsize=6, loc="best")
     fig.suptitle(title or "dfls-analyze: " + " vs ".join(a.label for a in analyses))
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_timing(analyses: Sequence[Analysis], path: str | Path) -> Path | None:
@@ -189,10 +183,7 @@ def plot_timing(analyses: Sequence[Analysis], path: str | Path) -> Path | None:
     None (no file) if no bag has any."""
     if not any(np.isfinite(a.signals.solve_s).any() for a in analyses if a.signals.solve_s.size):
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.5))
     for i, a in enumerate(analyses):
@@ -210,11 +201,7 @@ def plot_timing(analyses: Sequence[Analysis], path: str | Path) -> Path | None:
         a.grid(True, lw=0.3)
         a.legend(fontsize=7)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # ------------------------------------------------------------------------ Markdown

@@ -7,16 +7,14 @@ from pathlib import Path
 import numpy as np
 
 from dfls_ros.models.data import EngineDataset
+from dfls_ros.plots import pyplot, save_figure
 
 __all__ = ["controller_figures", "table2_figures"]
 
 
 def table2_figures(ds: EngineDataset, results: dict[str, dict], fig_dir: Path) -> list[Path]:
     """Figs. 13-15 analogues: validation prediction vs plant (a) and proportional error (b)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig_dir.mkdir(parents=True, exist_ok=True)
     t = np.arange(ds.p_val.shape[0])
@@ -45,8 +43,7 @@ def table2_figures(ds: EngineDataset, results: dict[str, dict], fig_dir: Path) -
         ax2.legend(fontsize=8)
         fig.tight_layout()
         path = fig_dir / f"models_{fname}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        save_figure(fig, path)
         paths.append(path)
     # test-set overview (RBF vs plant)
     fig, axes = plt.subplots(3, 1, figsize=(11, 7), sharex=True)
@@ -60,8 +57,7 @@ def table2_figures(ds: EngineDataset, results: dict[str, dict], fig_dir: Path) -
     axes[-1].set_xlabel("test sample (0.1 s)")
     fig.tight_layout()
     path = fig_dir / "models_test_rbf.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     paths.append(path)
     return paths
 
@@ -69,10 +65,7 @@ def table2_figures(ds: EngineDataset, results: dict[str, dict], fig_dir: Path) -
 def controller_figures(cds: EngineDataset, results: dict[str, dict], lpv: dict | None,
                         fig_dir: Path) -> list[Path]:
     """The controller's RBF on its test set; associated-network Jacobian vs the plant."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig_dir.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -88,8 +81,7 @@ def controller_figures(cds: EngineDataset, results: dict[str, dict], lpv: dict |
     axes[-1].set_xlabel("test sample (0.1 s)")
     fig.tight_layout()
     path = fig_dir / "models_controller_test.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     paths.append(path)
     if lpv is None:
         return paths
@@ -121,8 +113,7 @@ def controller_figures(cds: EngineDataset, results: dict[str, dict], lpv: dict |
     fig.suptitle("Associated-network Jacobian (eqs. 15.3-15.4) vs the plant along the closed loop")
     fig.tight_layout()
     path = fig_dir / "models_jacobian_closed_loop.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     paths.append(path)
     return paths
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from dfls_ros.plant.dfls import DFLSPlant
 from dfls_ros.plant.params import load_plant_params
+from dfls_ros.plots import pyplot, save_figure
 from dfls_ros.units import KGF, rad_s_to_rpm
 
 TPS_GRID = (5.0, 10.0, 15.0, 20.0, 30.0, 45.0, 60.0, 75.0, 90.0)
@@ -36,10 +37,7 @@ def envelope(plant: DFLSPlant, tps_grid=TPS_GRID, fuel_grid=FUEL_GRID) -> dict[s
 
 def plot_envelope(plant: DFLSPlant, path: str) -> None:
     """Contour figure of thrust [kgf] and lambda over TPS [%] x fuel [g/s] (edge units)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     tps = np.linspace(5.0, 90.0, 24)
     fuel = np.linspace(0.0011, 0.0055, 20)
@@ -58,8 +56,7 @@ def plot_envelope(plant: DFLSPlant, path: str) -> None:
         ax.set_xlabel("fuel injection m_fi [g/s]")
         ax.set_ylabel("throttle TPS [%]")
         ax.set_title(f"steady-state {label}")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv: list[str] | None = None) -> int:

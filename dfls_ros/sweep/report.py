@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from dfls_ros.plots import pyplot, save_figure
 from dfls_ros.sweep.repro import command
 
 __all__ = ["GRAPH_METRICS", "graph_pairs", "score", "write_report"]
@@ -63,10 +64,7 @@ def _summary(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def _boxplots(rows: list[dict[str, Any]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     scens = sorted({r["scenario"] for r in rows})
     ctls = sorted({r["controller"] for r in rows})
@@ -98,18 +96,14 @@ def _boxplots(rows: list[dict[str, Any]], path: Path) -> None:
     axes[0].legend(fontsize=8, ncol=min(4, len(ctls)))
     axes[0].set_title("per scenario and controller (all seeds and settings)")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
 
 
 def _heatmap(rows: list[dict[str, Any]], params: list[str], path: Path) -> bool:
     """Median score over seeds (and scenarios, other parameters) on the first two parameters."""
     if len(params) < 2:
         return False
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     px, py = (f"set.{p}" for p in params[:2])
     xs = sorted({r[px] for r in rows if r.get(px) is not None})
@@ -137,8 +131,7 @@ def _heatmap(rows: list[dict[str, Any]], params: list[str], path: Path) -> bool:
         ax.set_title(f"{ctl}: median worst |thrust err| [%]", fontsize=9)
         fig.colorbar(im, ax=ax)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
     return True
 
 
