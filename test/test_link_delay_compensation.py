@@ -70,7 +70,8 @@ def _align_state(applied, sent_u, latest_ns):
     sensors = SENSORS + (ACTUATORS,)
     st = types.SimpleNamespace(
         p={"align_to_samples": True, "lockstep": False}, ctl=Model(), sensors=sensors,
-        period_ns=PERIOD, counts={"predicted_periods": 0}, state_ns=None,
+        period_ns=PERIOD, counts={"predicted_periods": 0, "unaligned_periods": 0},
+        state_ns=None, deadlines=None,
         applied=np.asarray(applied, float), sent_u=[np.asarray(u, float) for u in sent_u],
         idle=IDLE.copy())
     st._preview = lambda t: (np.zeros((8, 2)), "")
@@ -103,3 +104,29 @@ def test_a_late_period_is_predicted_only_while_the_bench_follows_and_nothing_is_
     assert period_11(IDLE, [IDLE, C1])[0] is False
     # one sensor late, the others fresh at the instant: no prediction over the fresh ones
     assert period_11(C1, [IDLE, C1], late_only=SENSORS[0])[0] is False
+
+
+def test_arrival_stamps_are_not_aligned_to():
+    """``stamp_source: arrival`` with ``align_to_samples``: stamps that carry the link's jitter
+    are no sample instants, so the period keeps its grid instant (no alignment, no prediction;
+    counted ``unaligned_periods``); device stamps on a regular grid are aligned to. Decided
+    on the node's measured sample grid (SampleDeadlines, fed as the node's callback does)."""
+    import random
+
+    from dfls_ros.drivers.sample_clock import SampleDeadlines
+    from dfls_ros.nodes.ampc_controller import AmpcController
+
+    rng = random.Random(3)
+    for jitter_ms, aligned in ((20.0, False), (0.3, True)):
+        st = _align_state(C1, [IDLE, C1], {})
+        st.deadlines = SampleDeadlines(st.sensors)
+        for k in range(40):  # 2 s of 20 Hz samples, device phase 40 ms
+            stamp = 40_000_000 + k * 50_000_000 + int(rng.uniform(0, jitter_ms) * 1e6)
+            for t in st.sensors:
+                st.deadlines.observe(t, stamp, stamp + 1_000_000)
+                st.latest[t] = (stamp, {}, stamp + 1_000_000)
+        t_ns = 20 * PERIOD  # the period after the last sample (stamped 1.99 s + jitter)
+        got, pred = AmpcController._align(st, t_ns, {})
+        assert pred is None
+        assert (got == stamp) is aligned and (got == t_ns) is not aligned, (jitter_ms, got)
+        assert st.counts["unaligned_periods"] == (0 if aligned else 1)

@@ -216,7 +216,9 @@ def test_paper_profile_tracks_through_the_faulty_link_and_stays_armed(proxied_ru
     sent = {f.payload.thrust: f.t_ns for f in frames if f.payload.thrust in once}
     offs = sorted(k - sent[v] for k, v in rec.thrust_meas.items() if v in sent)
     spread_ms = (offs[int(0.99 * len(offs))] - offs[int(0.01 * len(offs))]) * 1e-6
-    print(f"stamp - device send time: spread p1..p99 {spread_ms:.2f} ms ({len(offs)} samples)")
+    phase = sorted(k % 50_000_000 for k in rec.thrust_meas)[len(rec.thrust_meas) // 2]
+    print(f"stamp - device send time: spread p1..p99 {spread_ms:.2f} ms ({len(offs)} samples)"
+          f"; device phase {phase * 1e-6:.1f} ms (stamps mod 50 ms)")
     assert len(offs) > 0.6 * len(rec.thrust_meas) and spread_ms < 5.0, (len(offs), spread_ms)
     t, a = m["thrust_rel_err_pct"], m["afr_rel_err_pct"]
     assert PROXY_THRUST_PCT[0] <= t["min"] and t["max"] <= PROXY_THRUST_PCT[1], t
@@ -231,6 +233,8 @@ def test_paper_profile_tracks_through_the_faulty_link_and_stays_armed(proxied_ru
     # the controller saw fresh inputs all along (a lost frame is replaced by the next one),
     # and the driver never timed out on telemetry
     st = _statuses(probe, "ampc_controller", run["t_start"] + 1.0, run["t_cut"])
+    print("controller periods:", {k: _values(st[-1][1]).get(k) for k in (
+        "periods", "late_periods", "predicted_periods")} if st else None)
     assert st and all(_level(s) == 0 for _, s in st), [s.message for _, s in st if _level(s)]
     drv = [_values(s)["telemetry_timeouts"]
            for _, s in _statuses(probe, ": link", run["t_start"], run["t_cut"])]

@@ -176,6 +176,10 @@ class SampleDeadlines:
         if g is not None:
             g.observe(stamp_ns, arrival_ns)
 
+    def known(self) -> bool:
+        """Every stream's grid is known (its stamps are measurably sample instants)."""
+        return all(g.fit() is not None for g in self.grids.values())
+
     def deadline_ns(self, t_ns: int, guard_ns: int = 0) -> int | None:
         out = None
         for g in self.grids.values():

@@ -89,7 +89,7 @@ PARAMS = {
                                "came (lost or late); not in lockstep, nor with adaptation"),
     "sample_deadline_guard_s": (0.002, "align_to_samples: a late period runs once the samples "
                                        "its instant expects are overdue on the bench's measured "
-                                       "grid (stamp phase + the largest recent delay + this), "
+                                       "grid (stamp phase + p95 of the recent delays + this), "
                                        "max_wait_s at the latest or while the grid is unknown; "
                                        "< 0: max_wait_s only"),
     "solver_time_budget": (1.0, "real time only: fraction of the control period one OSQP "
@@ -150,7 +150,8 @@ class AmpcController(DflsNode):
         self.mode = "starting"
         self.counts = {"periods": 0, "waiting_periods": 0, "safe_periods": 0,
                        "stale_inputs": 0, "invalid_inputs": 0, "reference_faults": 0,
-                       "late_periods": 0, "skipped_periods": 0, "predicted_periods": 0}
+                       "late_periods": 0, "skipped_periods": 0, "predicted_periods": 0,
+                       "unaligned_periods": 0}
         self.state_ns: int | None = None  # align_to_samples: the last period's state instant
         self.sent_u: list[np.ndarray] = []  # the last two commands [TPS %, kg/s]
         self.last = {"solve_ms": float("nan"), "latency_ms": float("nan"),
@@ -158,12 +159,14 @@ class AmpcController(DflsNode):
                      "reason": ""}
         if not p["lockstep"]:
             self.create_timer(p["period_s"] / 5.0, self.timer_callback)
-        # sample_deadline_guard_s: the measured sample grid, a one-shot timer at the deadline
+        # align_to_samples: the measured sample grid (stamps that are sample instants), and
+        # with sample_deadline_guard_s a one-shot timer at the deadline
         self.late_ns, self.deadlines, self.deadline_timer = 0, None, None
-        if not p["lockstep"] and p["align_to_samples"] and p["sample_deadline_guard_s"] >= 0:
+        if not p["lockstep"] and p["align_to_samples"]:
             self.deadlines = SampleDeadlines(self.sensors)
-            self.deadline_timer = self.create_timer(p["period_s"], self._deadline_callback)
-            self.deadline_timer.cancel()
+            if p["sample_deadline_guard_s"] >= 0:
+                self.deadline_timer = self.create_timer(p["period_s"], self._deadline_callback)
+                self.deadline_timer.cancel()
         # lockstep: tick ledger of the command and prediction (the recorder's completeness)
         self.lockstep = LockstepParticipant(
             self, [self.cmd_pub, self.pred_pub], ack=False,
@@ -314,7 +317,7 @@ class AmpcController(DflsNode):
         (delay compensation steps from the prediction then: not with adaptation)."""
         tick = self.next_tick_ns
         self.late_ns = tick + int(self.p["max_wait_s"] * 1e9)
-        if self.deadlines is None or getattr(self.ctl, "adaptation", None) is not None:
+        if self.deadline_timer is None or getattr(self.ctl, "adaptation", None) is not None:
             return
         d = self.deadlines.deadline_ns(tick, int(self.p["sample_deadline_guard_s"] * 1e9))
         self.late_ns = min(self.late_ns, max(tick, d if d is not None else self.late_ns))
@@ -397,9 +400,14 @@ class AmpcController(DflsNode):
         newer than the last state's mid-period sample (lost, late) and the bench follows the
         commands (its applied input is one of the last two), the model's prediction one period
         after the last state (delay compensation: the command acts from about then).
+        Only on stamps that are sample instants (a measured regular grid): arrival stamps
+        carry the link's jitter, so the grid instant then (counted: unaligned_periods).
         -> (instant, (predicted measurement, its preview) or None)."""
         if not self.p["align_to_samples"] or self.p["lockstep"] or getattr(
                 self.ctl, "adaptation", None) is not None:
+            return t_ns, None
+        if self.deadlines is not None and not self.deadlines.known():
+            self.counts["unaligned_periods"] += 1
             return t_ns, None
         stamp = min(self.latest[t][0] for t in self.sensors)
         newest = max(self.latest[t][0] for t in self.sensors)
