@@ -56,16 +56,24 @@ BAND = {"thrust": 2.0, "afr": 1.5}            # % (the issue's targets)
 RECOVERY_S = 3.0
 TODAY_NOMINAL = {"thrust": (-1.44, 1.69), "afr": (-0.45, 0.51)}   # 10 seeds, issue 12
 EXTRA_NOISE = {"engine_torque": 0.2, "engine_speed": 0.5}        # the ROS engine_sim's
+SIM_READINGS = {"torque": 0.0, "speed": 0.0}
+"""Noise std of dfls-sim's torque [N.m] and speed [rad/s] readings: exact (the torque and
+speed unit, dfls_ros/sim.py). The controller is told the readings it has (the adaptation's
+``rest_noise``); config/ampc.yaml keeps the ROS engine_sim's 0.2 N.m / 0.5 rad/s."""
 
 
-def variant_config(name: str, base: AMPCConfig | None = None) -> AMPCConfig:
-    """The AMPC config of a variant (see the module docstring)."""
+def variant_config(name: str, base: AMPCConfig | None = None,
+                   readings: dict[str, float] | None = None) -> AMPCConfig:
+    """The AMPC config of a variant (see the module docstring); ``readings``: the torque and
+    speed readings' noise std (default dfls-sim's, :data:`SIM_READINGS`)."""
     cfg = base if base is not None else load_ampc_config()
     est = name in ("estimator", "both")
     ad = name in ("adaptation", "both")
     return dataclasses.replace(
         cfg, estimator=dataclasses.replace(cfg.estimator, enabled=est),
-        adaptation=dataclasses.replace(cfg.adaptation, enabled=ad))
+        adaptation=dataclasses.replace(
+            cfg.adaptation, enabled=ad,
+            rest_noise=dict(SIM_READINGS if readings is None else readings)))
 
 
 def scenario_info(name: str | None) -> dict[str, Any]:
@@ -245,7 +253,8 @@ def hover(duration_s: float, scenarios: list[str | None], seed: int = 0,
     from dfls_ros.profiles import load_profile
     from dfls_ros.sim import run_closed_loop
 
-    cfg = variant_config("both")
+    cfg = variant_config("both", readings={"torque": EXTRA_NOISE["engine_torque"],
+                                           "speed": EXTRA_NOISE["engine_speed"]})
     out: dict[str, Any] = {"duration_s": duration_s, "seed": seed,
                            "extra_noise": EXTRA_NOISE, "runs": {}}
     series: dict[str, dict[str, Any]] = {}

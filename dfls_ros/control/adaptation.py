@@ -123,6 +123,26 @@ class AdaptationSettings:
     """Per-step bound of a fan factor's change (-)."""
     fan_range: tuple[float, float] = (0.75, 1.25)
     """Bounds of each fan factor (offline model: 1)."""
+    rest_start: bool = True
+    """Fan gains from the first sample's equilibrium (needs the shaft row): at the first
+    sample after a reset the plant is at rest (the AMPC's estimator assumes it too), so the
+    engine torque equals the fan's load and r = Q / Q_load,nom(n) measures the load gain,
+    and for an air-density drift (pressure, temperature: thrust and power both scale with
+    the density) the thrust gain as well. Each gain starts towards 1 + w (r - 1), w the
+    sample's weight as for the force meter's samples (fan_resolution / its relative noise,
+    from ``rest_noise``: with the ROS engine_sim's 0.2 N.m at idle (5 %) w = 0.08, with the
+    exact torque and speed of dfls-sim w = 1), moved at most ``fan_max_step`` per period;
+    the force meter then corrects what is no density (a blade set). False: both start at
+    1."""
+    rest_noise: dict[str, float] | None = None
+    """Noise std of the torque [N.m] and speed [rad/s] readings themselves, for the rest
+    start (default ``noise``'s). ``noise.torque`` / ``noise.speed`` are also the unit of the
+    load gain's shaft-equation error, whose speed derivative and discretisation make it far
+    larger than the readings' own noise; here the readings are used as they are."""
+    rest_thrust_std: float = 0.0
+    """Relative std of the thrust gain about the load gain (the part of a drift that is no
+    air density, e.g. a blade pitch: 8 % less pitch gives thrust 0.917, load 0.893), added
+    to the rest sample's noise for the thrust gain's weight."""
     learn_after_command: bool = True
     """The AMPC runs the learning update of the network rows and the load gain after the
     period's command is computed (off the sample -> command path: :meth:`AMPC.learn` after
@@ -155,7 +175,7 @@ class AdaptationSettings:
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         if kw.get("row_terms") is not None:
             kw["row_terms"] = {str(k): str(v) for k, v in dict(kw["row_terms"]).items()}
-        for key in ("noise", "row_scale", "model_residual"):
+        for key in ("noise", "row_scale", "model_residual", "rest_noise"):
             if kw.get(key) is not None:
                 kw[key] = {str(k): float(v) for k, v in dict(kw[key]).items()}
         s = cls(**kw)
@@ -175,7 +195,7 @@ class AdaptationSettings:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
         for name in ("trace_min", "dead_zone", "monitor_floor", "max_total", "input_margin",
-                     "fan_resolution",
+                     "fan_resolution", "rest_thrust_std",
                      "monitor_min_s",
                      "fallback_hold_s", "reset_error", "reset_interval_s"):
             v = float(getattr(self, name))
@@ -204,6 +224,9 @@ class AdaptationSettings:
             if row not in ENGINE_ROWS or not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"model_residual.{row} must name a row of "
                                  f"{sorted(ENGINE_ROWS)} and be >= 0, got {v}")
+        for ch, v in (self.rest_noise or {}).items():
+            if ch not in ("torque", "speed") or not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"rest_noise.{ch} must be torque | speed and >= 0, got {v}")
         for ch, v in (self.noise or {}).items():
             if ch not in DEFAULT_NOISE:
                 raise ValueError(f"unknown noise channel {ch!r}; known {sorted(DEFAULT_NOISE)}")
@@ -575,6 +598,15 @@ class ModelAdaptation:
         self._part_thrust = self.parts.get("thrust")
         self._part_load = self.parts.get("load") if self.shaft is not None else None
         self._inv_t_scale = 1.0 / self._t_scale
+        self._rest_on = bool(settings.rest_start and self.shaft is not None
+                             and (self._part_thrust is not None
+                                  or self._part_load is not None))
+        rn = settings.rest_noise or {}
+        self._noise_q = float(rn.get("torque", settings.noise_of("torque")))
+        self._noise_n = float(rn.get("speed", settings.noise_of("speed")))
+        self.rest_ratio = float("nan")
+        """Q / Q_load,nom(n) at the first sample (the rest start; NaN: none)."""
+        self.rest_weight = 0.0
         self.delta_x = np.zeros(3)
         """Change of the one-step prediction of x(t) [Q, n, lambda] made by the last
         :meth:`observe` (new minus old model at the sample): the estimator moves it from its
@@ -610,6 +642,10 @@ class ModelAdaptation:
             part.reset()
         self._prev: tuple[float, float] | None = None
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._rest_first = self._rest_on
+        self._rest_target: dict[str, float] = {}
+        self.rest_ratio = float("nan")
+        self.rest_weight = 0.0
         self.frozen_reason = "starting"
         self.counts = {"samples": 0, "frozen": 0}
         self._apply()
@@ -643,6 +679,7 @@ class ModelAdaptation:
         if self._pending is not None:
             self.learn()
         self._prev = None
+        self._rest_first = False      # the next sample is no rest point (nor the first)
         self.delta_x[:] = 0.0
         self.delta_thrust = 0.0
         self.frozen_reason = reason
@@ -654,6 +691,7 @@ class ModelAdaptation:
         if self._pending is not None:
             self.learn()
         self._prev = None
+        self._rest_first = False
 
     def _apply(self, engine: bool = True, rows: tuple[int, ...] | None = None) -> None:
         """Push the current parameters into the LPV model (the network only if ``engine``:
@@ -714,8 +752,71 @@ class ModelAdaptation:
         """The thrust gain's update alone (y(t) vs x(t)): on the controller's path when the
         rest is deferred (:meth:`defer`); sets :attr:`delta_thrust`."""
         self.delta_thrust = 0.0
-        if self._part_thrust is not None and self._thrust_step(x, y):
+        pulled = self._rest_step(x) if self._rest_target or self._rest_first else ()
+        if self._part_thrust is not None and "thrust" not in pulled and self._thrust_step(x, y):
+            pulled = pulled or ("thrust",)
+        if pulled:
             self._apply(engine=False)
+
+    def _rest_step(self, x: np.ndarray) -> tuple[str, ...]:
+        """The rest start (``rest_start``): at the first sample set the fan gains' targets
+        from its equilibrium, then move each towards its target by at most ``fan_max_step``
+        per period (the period's update of that gain; its dead-zone filter restarts from
+        zero). Sets :attr:`delta_thrust` and, for the load gain, :attr:`delta_x` [1] (the
+        handover to the estimator). Returns the names of the gains it moved."""
+        if self._rest_first:
+            self._rest_first = False
+            self._rest_init(x)
+        moved: list[str] = []
+        for name, target in list(self._rest_target.items()):
+            part = self.parts[name]
+            blk = part.block
+            g = float(blk.theta[0])
+            d = max(-blk.max_step, min(blk.max_step, target - g))
+            blk.theta[0] = g + d
+            blk.updates += 1
+            part.e_filt = 0.0
+            part.last = "rest start"
+            if abs(target - blk.theta[0]) <= 1e-12:
+                del self._rest_target[name]
+            moved.append(name)
+            if name == "thrust":
+                self.delta_thrust = d * self._thrust_nominal(x)
+            elif self._prev is not None and self.shaft is not None:
+                # the prediction of n(t) from n(t-1): the load term changed by d
+                self.delta_x[1] -= self.shaft._k * d * ShaftRow.load_torque(
+                    self.shaft, self._prev[0])
+        return tuple(moved)
+
+    def _rest_init(self, x: np.ndarray) -> None:
+        q, n = float(x[0]), float(x[1])
+        sh = self.shaft
+        if sh is None or not (math.isfinite(q) and math.isfinite(n) and q > 0 and n > 0):
+            return
+        load = ShaftRow.load_torque(sh, n)
+        if not load > 0:
+            return
+        r = q / load
+        lo, hi = (float(v) for v in self.s.fan_range)
+        if not lo <= r <= hi:     # no rest, or a drift beyond the box: leave the gains at 1
+            return
+        # relative noise of r: torque noise, and the load's n^2 through the speed noise
+        rho = math.hypot(self._noise_q / q, 2.0 * self._noise_n / n)
+        res = float(self.s.fan_resolution)
+        self.rest_ratio = r
+        for name, extra in (("load", 0.0), ("thrust", float(self.s.rest_thrust_std))):
+            part = self.parts.get(name)
+            if part is None or (name == "load" and self._part_load is None):
+                continue
+            rho_p = math.hypot(rho, extra)
+            w = min(1.0, res / rho_p) if res > 0 and rho_p > 0 else (
+                1.0 if rho_p == 0 else float(self.s.max_sample_weight))
+            if name == "load":
+                self.rest_weight = w
+                blk = part.block   # P shrinks by what the sample taught (as a capped update)
+                blk.P[0, 0] = max(blk.trace_min, (1.0 - w) * float(blk.P[0, 0]))
+                blk.tr = float(blk.P[0, 0])
+            self._rest_target[name] = 1.0 + w * (r - 1.0)
 
     def _thrust_step(self, x: np.ndarray, y: np.ndarray) -> bool:
         th = self._part_thrust
@@ -746,10 +847,14 @@ class ModelAdaptation:
         changed = False
         dx = self.delta_x
         dx.fill(0.0)
+        pulled: tuple[str, ...] = ()
         if thrust:
             self.delta_thrust = 0.0
-            if self._part_thrust is not None:
-                changed = self._thrust_step(x, y)
+            if self._rest_target or self._rest_first:
+                pulled = self._rest_step(x)
+                changed = bool(pulled)
+            if self._part_thrust is not None and "thrust" not in pulled:
+                changed = self._thrust_step(x, y) or changed
         if prev is None:
             self.frozen_reason = "no previous sample"
             if changed:
@@ -804,7 +909,9 @@ class ModelAdaptation:
         sh = self.shaft
         if sh is not None:
             ld = self._part_load
-            if ld is not None:
+            if ld is not None and "load" in self._rest_target:   # the rest start moves it
+                dx[1] += sh._k * dx[0]
+            elif ld is not None:
                 q_scale = self._q_scale
                 load = ShaftRow.load_torque(sh, n0) / q_scale        # nominal load
                 target = (float(x[0]) - (n1 - n0) / sh._k) / q_scale
@@ -848,6 +955,9 @@ class ModelAdaptation:
             out[f"adapt_{name}_updates"] = p.block.updates
             out[f"adapt_{name}_fallbacks"] = p.fallbacks
             out[f"adapt_{name}_cov_resets"] = p.cov_resets
+        if self._rest_on:
+            out["adapt_rest_ratio"] = f(self.rest_ratio)
+            out["adapt_rest_weight"] = self.rest_weight
         if "thrust" in self.parts:
             out["adapt_thrust_gain"] = self.output.gain
         if "load" in self.parts and self.shaft is not None:
