@@ -114,6 +114,16 @@ adaptation:                          # online adaptation of the model (dfls_ros/
                                      # row (~10 % of a row's weight norm: 6.8 torque, 5.7 lambda)
   fan_max_step: 0.02                 # per-step change of a fan factor [-]
   fan_range: [0.75, 1.25]            # bounds of a fan factor (offline: 1)
+  rest_start: true                   # fan gains from the first sample's rest point: Q /
+                                     # modelled load = load gain = (air density) thrust gain,
+                                     # weighted by the readings' precision (rest_noise) as a
+                                     # force-meter sample (fan_resolution), fan_max_step/period
+  rest_thrust_std: 0.0               # rel. std of the thrust gain about the load gain (blade
+                                     # sets: 8 % less pitch = thrust 0.917, load 0.893)
+  rest_noise:                        # the torque / speed readings' own noise (not the shaft
+    torque: 0.2                      # equation's): N.m, the ROS engine_sim's (at idle 5 %:
+    speed: 0.5                       # weight 0.08); dfls-sim's are exact (adaptation_bench
+                                     # sets 0 / 0: weight 1)
   learn_after_command: true          # the learning update runs after the command is out
                                      # (off the sample -> command path; the node calls
                                      # AMPC.learn(), else the next step runs it first)

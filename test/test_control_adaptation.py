@@ -413,3 +413,83 @@ def test_drifted_plant_adaptation_tracks_better(thin_air_runs):
     # the fan is in 10 % thinner air: the thrust gain learnt ~0.9
     assert 0.85 < d["adapt_thrust_gain"] < 0.95
     assert all(d[f"adapt_{p}_fallbacks"] == 0 for p in ("torque", "lambda", "thrust", "load"))
+
+
+# ----------------------------------------------------------------------------- rest start
+def _rest_sample(ad: ModelAdaptation, gain: float, n: float = 188.0) -> np.ndarray:
+    """A measured state at rest on a fan whose load is ``gain`` x the controller's."""
+    from dfls_ros.control.lpv import ShaftRow
+
+    return np.array([gain * ShaftRow.load_torque(ad.shaft, n), n, 0.82])
+
+
+def test_rest_start_takes_both_fan_gains_from_the_equilibrium(parts):
+    """rest_start: at the first sample (rest) Q / modelled load = the load gain, and for an
+    air-density drift the thrust gain; weighted by the readings' precision (exact readings:
+    all of it; the ROS engine_sim's 0.2 N.m at a 3.9 N.m idle: 0.004 / 5.1 % ~ 8 %), each
+    period's move bounded by fan_max_step, handed over to the estimator (delta_thrust)."""
+    gains = {}
+    for readings in ({"torque": 0.0, "speed": 0.0}, None):
+        ad = _adaptive(parts, rest_noise=readings).adaptation
+        x = _rest_sample(ad, 0.9)
+        y = np.array([0.9 * ad._thrust_nominal(x), 0.82])
+        track = []
+        for _ in range(8):
+            g0 = ad.output.gain
+            ad.observe_thrust(x, y)
+            assert abs(ad.output.gain - g0) <= ad.s.fan_max_step + 1e-12
+            assert ad.delta_thrust == pytest.approx((ad.output.gain - g0)
+                                                    * ad._thrust_nominal(x))
+            ad.learn()
+            track.append((ad.output.gain, ad.shaft.gain))
+        gains[readings is None] = track
+        assert ad.rest_ratio == pytest.approx(0.9, rel=1e-12)
+        d = ad.diagnostics()
+        assert d["adapt_rest_ratio"] == pytest.approx(0.9) and "adapt_rest_weight" in d
+    exact, noisy = gains[False], gains[True]
+    assert exact[0] == pytest.approx((0.98, 0.98))        # 0.02 per period ...
+    assert exact[-1] == pytest.approx((0.9, 0.9), abs=1e-9)   # ... to the rest ratio
+    q = _rest_sample(_adaptive(parts).adaptation, 0.9)[0]
+    w = 0.004 / math.hypot(0.2 / q, 2 * 0.5 / 188.0)
+    assert w < 0.1
+    # both gains at 1 + w (0.9 - 1) after the first period (then the force meter goes on)
+    assert noisy[0] == pytest.approx((1.0 - 0.1 * w, 1.0 - 0.1 * w), abs=1e-12)
+
+
+def test_rest_start_only_at_the_first_sample_after_a_reset(parts):
+    """Not after a freeze (safe state, invalid input: the next sample is no rest point), not
+    after a restart keeping the model (forget_sample), not with rest_start off, and not for a
+    ratio outside the fan box (no rest, or a drift the box does not allow)."""
+    exact = {"torque": 0.0, "speed": 0.0}
+    cases = {"freeze": lambda a: a.freeze("safe state"), "forget": lambda a: a.forget_sample(),
+             "off": None, "outside": None}
+    for name, before in cases.items():
+        ad = _adaptive(parts, rest_noise=exact, rest_start=name != "off").adaptation
+        if before is not None:
+            before(ad)
+        x = _rest_sample(ad, 0.6 if name == "outside" else 0.9)
+        t = ad._thrust_nominal(x)
+        ad.observe_thrust(x, np.array([t, 0.82]))   # the force meter agrees with the model
+        ad.learn()
+        assert ad.output.gain == 1.0 and ad.shaft.gain == 1.0, name
+        assert math.isnan(ad.rest_ratio), name
+
+
+def test_rest_start_closes_the_start_up_gap_at_altitude(parts):
+    """altitude_2000m (air density x0.836), seed 6, the take-off profile's first 4 s, dfls-sim's
+    exact torque and speed readings: without the rest start the thrust gain stops in the
+    force meter's dead zone at idle (0.861 at t = 2 s) and the ramp's first second misses
+    -3.1 %; with it the gain is the plant's from t ~ 0.8 s (measured: 0.836, -1.4 %)."""
+    from dfls_ros.sim import run_closed_loop
+
+    worst, gain = {}, {}
+    for on in (False, True):
+        ctl = _adaptive(parts, rest_start=on, rest_noise={"torque": 0.0, "speed": 0.0})
+        res = run_closed_loop("takeoff_preparation", "ampc", 6, 4.0, "altitude_2000m",
+                              ctl.config, controller_obj=ctl)
+        e = 100.0 * (res.output[:, 0] - res.reference[:, 0]) / res.reference[:, 0]
+        worst[on] = float(np.abs(e[res.t >= 2.0]).max())
+        gain[on] = ctl.adaptation.output.gain
+        assert not res.metrics["diverged"] and res.metrics["fallbacks"] == 0
+    assert worst[False] > 2.5 and worst[True] < 2.0, worst
+    assert gain[True] == pytest.approx(0.836, abs=0.005), gain
