@@ -21,6 +21,8 @@ stamps against the reference (``dfls_ros.metrics.run_metrics``). Prints JSON.
 
     python benchmarks/link_timing_model.py --runs 24            # the variants of the docs
     python benchmarks/link_timing_model.py --runs 8 --loss 0 --jitter 0 --reorder 0
+    python benchmarks/link_timing_model.py --runs 24 --paired --variant "all (device stamps + \
+        align + 3 copies)" [--guard 0.002]                      # the sample deadline, A/B
 """
 
 from __future__ import annotations
@@ -62,14 +64,16 @@ def run(phase: float, seed: int, stamp: str = "device", align: bool = True, copi
         loss: float = 0.11, jitter: float = 0.02, reorder: float = 0.02, base: float = 3e-4,
         max_wait: float = 0.08, compute: float = 2.2e-3, hop: float = 1.2e-3,
         settle: float = 3.0, duration: float = 25.0, arm_at: float | None = None,
-        cfg=None, mode: str = "follow", guard: float | None = None) -> dict:
+        cfg=None, mode: str = "follow", guard: float | None = None,
+        paired: bool = False) -> dict:
     """One run; ``phase`` [s] of the device's tick grid against the control grid. The loss
     default 0.11 is the proxy's 10 % plus its 1 % corruption (a corrupt frame is lost).
     ``arm_at`` [s]: the bench idles disarmed until then (None: armed and settled from the
     start); ``mode``: "follow" predicts only while the applied input is one of the last two
     commands (the node), "cmd" always; ``guard`` [s]: the node's ``sample_deadline_guard_s``
     (a late period runs once the sample the measured grid expects is overdue; None: the fixed
-    max_wait only)."""
+    max_wait only); ``paired``: one random stream per direction (the telemetry's faults then
+    do not depend on when the set-points are sent: variants compared on the same faults)."""
     rng = random.Random(seed)
     ev: list = []
     order = [0]
@@ -98,7 +102,11 @@ def run(phase: float, seed: int, stamp: str = "device", align: bool = True, copi
                                                     out.lambda_]), u0=u0)
     ctl.reset(u0)
 
-    def link(t: float) -> float | None:
+    streams = {"d2h": random.Random(seed * 7 + 1), "h2d": random.Random(seed * 7 + 2)} \
+        if paired else {"d2h": rng, "h2d": rng}
+
+    def link(t: float, direction: str = "d2h") -> float | None:
+        rng = streams[direction]
         if rng.random() < loss:
             return None
         return t + base + rng.uniform(0.0, jitter) + (0.06 if rng.random() < reorder else 0.0)
@@ -204,7 +212,7 @@ def run(phase: float, seed: int, stamp: str = "device", align: bool = True, copi
         sent = [*sent[-1:], np.array([cmd.tps, cmd.fuel])]
         for _ in range(copies):
             seq_cmd += 1
-            ta = link(now + compute + 5e-4)
+            ta = link(now + compute + 5e-4, "h2d")
             if ta is not None:
                 push(ta, "setpoint", (seq_cmd, cmd.tps / 100.0, cmd.fuel))
     m = run_metrics(RunRecord(thrust_meas=thrust, lambda_meas=lam), prof.values,
@@ -225,13 +233,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="only these (default: all)")
     ap.add_argument("--guard", type=float, default=None,
                     help="sample_deadline_guard_s for the aligned variants (default: none)")
+    ap.add_argument("--paired", action="store_true",
+                    help="one random stream per direction (variants on the same faults)")
     args = ap.parse_args(argv)
     cfg = load_ampc_config()
     res = {}
     for name in args.variant or list(VARIANTS):
         stamp, align, copies = VARIANTS[name]
         rows = [run(random.Random(100 + i).uniform(0.0, TICK), 100 + i, stamp, align, copies,
-                    args.loss, args.jitter, args.reorder, cfg=cfg, guard=args.guard)
+                    args.loss, args.jitter, args.reorder, cfg=cfg, guard=args.guard,
+                    paired=args.paired)
                 for i in range(args.runs)]
         tmin = sorted(r["thrust_pct"][0] for r in rows)
         amin = sorted(r["afr_pct"][0] for r in rows)

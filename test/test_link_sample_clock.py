@@ -144,7 +144,8 @@ def test_sample_grid_deadline_is_the_expected_sample_plus_the_measured_delay():
 def test_sample_grid_is_unknown_for_jittered_stamps_and_follows_a_restarted_device():
     """Arrival stamps (0-20 ms of jitter in the stamp) are no grid: no deadline, the caller
     keeps its fixed wait. A device restart (new phase) restarts the window at the first stamp
-    off the grid; after ``min_samples`` the deadline follows the new phase."""
+    off the grid; after ``min_samples`` the deadline follows the new phase. A stream that
+    loses no sample gets no deadline."""
     from dfls_ros.drivers.sample_clock import SampleDeadlines, SampleGrid
 
     rng = random.Random(8)
@@ -174,4 +175,13 @@ def test_sample_grid_is_unknown_for_jittered_stamps_and_follows_a_restarted_devi
     t = 5 * 1000 * MS
     assert sd.deadline_ns(t) == sd.grids["b"].deadline_ns(t) > sd.grids["a"].deadline_ns(t)
     sd.grids["a"] = SampleGrid()
-    assert sd.deadline_ns(t) is None
+    assert sd.deadline_ns(t) is None and not sd.known()
+    # a stream that loses nothing (DDS on one host, the simulated bench): a known grid to
+    # align to, but no early deadline (a late sample is only late: it is waited for)
+    g = SampleGrid()
+    for stamp, arrival in _device_stream(rng, 17 * MS, 100, loss=0.0, late=0.0):
+        g.observe(stamp, arrival)
+    assert g.fit() is not None and g.lost == 0 and g.deadline_ns(t) is None
+    for j in range(2, 2 + g.refit):  # one sample missing: deadlines from the next refit on
+        g.observe(stamp + j * 50 * MS, stamp + j * 50 * MS + MS)
+    assert g.fit() is not None and g.lost == 1 and g.deadline_ns(t) is not None

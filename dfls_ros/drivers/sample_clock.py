@@ -83,11 +83,12 @@ class SampleGrid:
     the sample's instant (``stamp_source: device``) both are measurable: a least-squares line
     through the last ``window`` stamps gives period and phase, ``arrival - stamp`` the delay.
     :meth:`deadline_ns` is then when the first sample stamped at or after an instant is
-    *overdue*: its expected stamp plus the window's largest delay and stamp residual plus a
-    guard. None while the grid is unknown: fewer than ``min_samples`` stamps, or stamps off a
-    regular grid by more than ``max_residual_s`` (arrival stamps carry the jitter; a restarted
-    device has a new phase: the window restarts at the first stamp off the grid). Plain
-    Python, no ROS.
+    *overdue*: its expected stamp plus the p95 (``delay_quantile``) of the window's delays and
+    the stamps' largest residual plus a guard, on a stream that loses samples (one at least
+    missing from the window's grid). None while the grid is unknown: fewer than
+    ``min_samples`` stamps, or stamps off a regular grid by more than ``max_residual_s``
+    (arrival stamps carry the jitter; a restarted device has a new phase: the window restarts
+    at the first stamp off the grid). Plain Python, no ROS.
     """
 
     def __init__(self, window: int = 64, min_samples: int = 16,
@@ -102,6 +103,7 @@ class SampleGrid:
         self._delay_q = 0
         self.max_residual_ns = int(max_residual_s * 1e9)
         self._fit: tuple[float, int, float] | None = None  # period, a grid instant, residual
+        self.lost = 0  # samples missing from the window's grid (as of the fit)
         self._new = 0  # stamps since the fit
         self.restarts = 0
 
@@ -151,13 +153,16 @@ class SampleGrid:
         if not period > 0 or res > self.max_residual_ns:
             return None
         self._fit = (period, last + int(round(phase)), res)
+        self.lost = int(k[-1] - k[0]) + 1 - len(k)
         return self._fit
 
     def deadline_ns(self, t_ns: int, guard_ns: int = 0) -> int | None:
         """When the first sample stamped at or after ``t_ns`` (within the stamps' residual) is
-        overdue on the receiver's clock, or None if the grid is unknown."""
+        overdue on the receiver's clock; None if the grid is unknown or no sample of the
+        window is missing (a stream that does not lose samples: a late one is only late, and
+        waiting for it costs nothing but its delay)."""
         fit = self.fit()
-        if fit is None:
+        if fit is None or self.lost == 0:
             return None
         period, base, res = fit
         expected = base + period * math.ceil((t_ns - res - base) / period)
