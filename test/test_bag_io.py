@@ -209,6 +209,19 @@ def test_corrupt_chunk_is_skipped_and_reported(tmp_path: Path, bench_bag: Path):
     assert 'CRC mismatch' in r.report.describe() or 'decompression' in r.report.describe()
 
 
+def test_metadata_yaml_that_is_not_utf8_falls_back_to_the_mcap_files(tmp_path: Path,
+                                                                     bench_bag: Path):
+    """Found by a mutation fuzz of a recorded bag: one non-UTF-8 byte in metadata.yaml raised
+    UnicodeDecodeError out of BagReader; it is an unusable metadata file like any other."""
+    bag = tmp_path / 'bad_utf8'
+    shutil.copytree(bench_bag, bag)
+    with open(bag / 'metadata.yaml', 'ab') as f:
+        f.write(b'\xe4\xff')
+    r = BagReader(bag)
+    assert 'not UTF-8' in r.report.describe() and r.report.damaged
+    assert r.message_count == BagReader(bench_bag).message_count
+
+
 def test_garbage_missing_and_empty(tmp_path: Path):
     (tmp_path / 'g.mcap').write_bytes(b'not an mcap file at all')
     with pytest.raises(BagError, match='not an MCAP file'):

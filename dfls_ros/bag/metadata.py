@@ -307,4 +307,6 @@ class BagMetadata:
             text = path.read_text(encoding='utf-8')
         except OSError as exc:
             raise MetadataError(f'cannot read {path}: {exc}') from None
+        except UnicodeDecodeError as exc:
+            raise MetadataError(f'{path} is not UTF-8 text: {exc}') from None
         return cls.from_yaml(text)
