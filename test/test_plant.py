@@ -7,7 +7,9 @@ import math
 
 import numpy as np
 import pytest
+import yaml
 
+from dfls_ros.paths import config_file
 from dfls_ros.plant import DFLSPlant, load_plant_params
 from dfls_ros.plant.engine import normalised_afr
 from dfls_ros.plant.fan import DuctedFan, solve_bemt
@@ -245,6 +247,20 @@ def test_bad_parameter_file(tmp_path) -> None:
         load_plant_params(overrides=bad)
     with pytest.raises(ValueError, match="not found"):
         load_plant_params(overrides=tmp_path / "missing.yaml")
+
+
+def test_full_parameter_file_must_have_every_key(tmp_path) -> None:
+    """A full file (not overrides) with a key missing failed deep in the plant with an
+    AttributeError (found by a config fuzz); an extra key was silently unused."""
+    tree = yaml.safe_load(config_file("plant.yaml").read_text())
+    full = tmp_path / "full.yaml"
+    full.write_text(yaml.safe_dump(tree))
+    assert load_plant_params(full).as_dict() == load_plant_params().as_dict()
+    del tree["ambient"]["T_amb"]
+    tree["fan"]["R_tipp"] = {"value": 0.5}
+    full.write_text(yaml.safe_dump(tree))
+    with pytest.raises(ValueError, match=r"missing ambient\.T_amb; unknown fan\.R_tipp"):
+        load_plant_params(full)
 
 
 def test_hot_path_matches_documented_submodels(plant: DFLSPlant) -> None:

@@ -163,6 +163,21 @@ def _apply_overrides(tree: dict, overrides: Mapping[str, Any], origin: str) -> N
             tree[group][key]["value"] = val
 
 
+def _check_complete(tree: Mapping[str, Any], reference: Mapping[str, Any], origin: str) -> None:
+    """A full parameter file other than the shipped one has exactly its groups and keys (a
+    missing one would fail deep in the plant, an extra one would be silently unused)."""
+    ref = {g: set(e) for g, e in reference.items() if g not in MODEL_OPTIONS}
+    have = {g: set(e) for g, e in tree.items()}
+    missing = sorted(f"{g}.{k}" for g, keys in ref.items() for k in keys - have.get(g, set()))
+    extra = sorted([g for g in have if g not in ref]
+                   + [f"{g}.{k}" for g in have if g in ref for k in have[g] - ref[g]])
+    if missing or extra:
+        what = ([f"missing {', '.join(missing)}"] if missing else []) + (
+            [f"unknown {', '.join(extra)}"] if extra else [])
+        raise ValueError(f"{origin}: not a complete plant parameter file (compare "
+                         f"config/{DEFAULT_FILE}): " + "; ".join(what))
+
+
 def _validate(tree: Mapping[str, Any], origin: str) -> None:
     if not isinstance(tree, Mapping) or not tree:
         raise ValueError(f"{origin}: expected a mapping of parameter groups")
@@ -212,6 +227,9 @@ def load_plant_params(
     if isinstance(tree, dict):
         _take_options(tree, str(base), options)
     _validate(tree, str(base))
+    default = config_file(DEFAULT_FILE)
+    if base.resolve() != default.resolve():
+        _check_complete(tree, _read_yaml(default), str(base))
     source = str(base)
     schedule: tuple[DriftEvent, ...] = ()
     description = ""
