@@ -493,3 +493,15 @@ def test_rest_start_closes_the_start_up_gap_at_altitude(parts):
         assert not res.metrics["diverged"] and res.metrics["fallbacks"] == 0
     assert worst[False] > 2.5 and worst[True] < 2.0, worst
     assert gain[True] == pytest.approx(0.836, abs=0.005), gain
+
+
+def test_rest_thrust_std_keeps_the_thrust_gain_nearer_its_prior(parts):
+    """rest_thrust_std (the part of a drift that is no air density, e.g. a blade set): the
+    thrust gain's rest weight is fan_resolution / hypot(readings, rest_thrust_std); the load
+    gain's stays that of the readings (exact: 1)."""
+    ad = _adaptive(parts, rest_noise={"torque": 0.0, "speed": 0.0},
+                   rest_thrust_std=0.02).adaptation
+    x = _rest_sample(ad, 0.99)
+    ad.observe_thrust(x, np.array([ad._thrust_nominal(x), 0.82]))
+    assert ad.shaft.gain == pytest.approx(0.99, abs=1e-12)
+    assert ad.output.gain == pytest.approx(1.0 - 0.01 * 0.004 / 0.02, abs=1e-12)
