@@ -95,7 +95,12 @@ def test_the_bag_shows_the_adaptation_learning_the_thinner_air(runs) -> None:
         assert float(last[f"adapt_{part}_err_adapted"]) < float(
             last[f"adapt_{part}_err_offline"]), part
     gain = np.array([float(s["adapt_thrust_gain"]) for s in st])
-    assert gain[0] == 1.0
+    # the rest start at the first sample: the gain moves from 1 by the readings' weight x
+    # (Q / modelled load - 1); the engine_sim's torque noise (0.2 N.m, 5 % at idle) weighs
+    # 0.004 / 5 % ~ 8 %, so the gain starts within 1 % of 1 (dfls-sim's exact readings: all)
+    r, w = float(first["adapt_rest_ratio"]), float(first["adapt_rest_weight"])
+    assert 0.75 <= r <= 1.25 and 0.0 < w < 0.1, (r, w)
+    assert gain[0] == pytest.approx(1.0 + w * (r - 1.0), abs=1e-6)
     assert 0.85 <= gain[-1] <= 0.95, gain[-1]  # 10 % thinner air: about 0.9
     # the run without adaptation reports it off, not frozen at a stale model
     fixed = runs["fixed"]["statuses"][-1]
