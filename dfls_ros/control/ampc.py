@@ -35,6 +35,7 @@ import yaml
 
 from dfls_ros.control.adaptation import AdaptationSettings, ModelAdaptation
 from dfls_ros.control.estimator import DisturbanceEstimator, EstimatorSettings
+from dfls_ros.control.field_types import typed_fields
 from dfls_ros.control.lpv import Linearisation, LPVSource
 from dfls_ros.control.qp import AffineModel, CondensedQP, MPCSettings
 
@@ -129,14 +130,17 @@ class AMPCConfig:
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"unknown AMPC settings {sorted(unknown)}")
+        d = typed_fields(cls, d, "")
         kw: dict[str, Any] = {}
         for k, v in d.items():
             if k == "mpc":
-                kw[k] = MPCSettings.from_dict(dict(v or {}))
+                kw[k] = MPCSettings.from_dict(typed_fields(MPCSettings, v or {}, "mpc"))
             elif k == "estimator":
-                kw[k] = EstimatorSettings.from_dict(dict(v or {}))
+                kw[k] = EstimatorSettings.from_dict(
+                    typed_fields(EstimatorSettings, v or {}, "estimator"))
             elif k == "adaptation":
-                kw[k] = AdaptationSettings.from_dict(dict(v or {}))
+                kw[k] = AdaptationSettings.from_dict(
+                    typed_fields(AdaptationSettings, v or {}, "adaptation"))
             elif k == "measurement_limits":
                 lim = AMPCConfig().measurement_limits
                 for name, rng in dict(v).items():
