@@ -133,49 +133,18 @@ def test_config_from_nested_and_dotted_dicts():
         AMPCConfig.from_dict({"output_map": "torque"})
 
 
-
-#: values a config file may carry by mistake (YAML: null, text, numbers, lists, mappings)
-WRONG_VALUES = (None, "x", "", True, -1, 0, 1e12, float("nan"), float("inf"), [], [1, 2], {},
-                {"a": 1})
-
-
-def _leaves(tree, path=()):
-    if isinstance(tree, dict):
-        for k, v in tree.items():
-            yield from _leaves(v, (*path, k))
-    elif isinstance(tree, list):
-        for i, v in enumerate(tree):
-            yield from _leaves(v, (*path, i))
-    if path:
-        yield path
-
-
 def test_every_wrong_value_in_the_shipped_config_is_a_value_error_naming_its_key():
     """Each leaf and section of config/ampc.yaml replaced by each of WRONG_VALUES: the config
     loads or raises ValueError, never another exception (a config fuzz found 24 places that
     raised TypeError: a text weight, a number where a pair goes, null for a horizon); a
     wrongly typed value is named by its key."""
-    import copy
-
     import yaml
+    from config_fuzz import unexpected_errors
 
     from dfls_ros.paths import config_file
 
     shipped = yaml.safe_load(config_file("ampc.yaml").read_text())
-    tried = 0
-    for path in _leaves(shipped):
-        for value in WRONG_VALUES:
-            tree = copy.deepcopy(shipped)
-            node = tree
-            for k in path[:-1]:
-                node = node[k]
-            node[path[-1]] = value
-            tried += 1
-            try:
-                AMPCConfig.from_dict(tree)
-            except ValueError:
-                pass
-    assert tried > 500
+    assert unexpected_errors(shipped, AMPCConfig.from_dict) == []
     with pytest.raises(ValueError, match=r"mpc\.xi must be a number, got 'x'"):
         AMPCConfig.from_dict({"mpc": {"xi": "x"}})
     with pytest.raises(ValueError, match=r"u_init must be a list of 2"):
@@ -184,6 +153,7 @@ def test_every_wrong_value_in_the_shipped_config_is_a_value_error_naming_its_key
         AMPCConfig.from_dict({"adaptation": {"noise": {"torque": [1, 2]}}})
     with pytest.raises(ValueError, match=r"mpc must be a mapping"):
         AMPCConfig.from_dict({"mpc": 3})
+
 
 def test_short_preview_is_held_and_long_one_truncated():
     """A preview shorter than N2 is completed with its last row (not its first, not zeros),

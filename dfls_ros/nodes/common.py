@@ -306,14 +306,51 @@ class ParameterError(ValueError):
 
 
 def declare(node: Node, specs: Mapping[str, tuple[Any, str]]) -> dict[str, Any]:
-    """Declare ``{name: (default, description)}`` and return their values."""
+    """Declare ``{name: (default, description)}`` and return their values, each in its
+    default's type (:func:`typed_parameter`: ``20`` for a rate of ``20.0`` is accepted, a text
+    for a number is a :class:`ParameterError` naming it, not rclpy's traceback)."""
     from rcl_interfaces.msg import ParameterDescriptor
 
     values = {}
     for name, (default, doc) in specs.items():
-        node.declare_parameter(name, default, ParameterDescriptor(description=doc))
-        values[name] = node.get_parameter(name).value
+        node.declare_parameter(name, default,
+                               ParameterDescriptor(description=doc, dynamic_typing=True))
+        try:
+            values[name] = typed_parameter(name, node.get_parameter(name).value, default)
+        except ParameterError as exc:
+            raise ParameterError(f"{node.get_name()}: {exc}") from None
     return values
+
+
+def typed_parameter(name: str, value: Any, default: Any) -> Any:
+    """``value`` as the type of ``default`` (bool, int, float, str or a list of them; an
+    integer is accepted for a float); ParameterError naming ``name`` otherwise."""
+    def is_a(v: Any, like: Any) -> bool:
+        if isinstance(like, bool):
+            return isinstance(v, bool)
+        if isinstance(like, int):
+            return isinstance(v, int) and not isinstance(v, bool)
+        if isinstance(like, float):
+            return isinstance(v, (int, float)) and not isinstance(v, bool)
+        if isinstance(like, str):
+            return isinstance(v, str)
+        return True
+
+    def as_type(v: Any, like: Any) -> Any:
+        return float(v) if isinstance(like, float) else v
+
+    if isinstance(default, (list, tuple)):
+        like = default[0] if default else None
+        ok = (not isinstance(value, (str, bytes)) and hasattr(value, "__len__")
+              and all(is_a(v, like) for v in value))
+        if ok:
+            return [as_type(v, like) for v in value]
+        want = f"a list of {type(like).__name__}" if like is not None else "a list"
+    else:
+        if is_a(value, default):
+            return as_type(value, default)
+        want = f"a {type(default).__name__}"
+    raise ParameterError(f"parameter '{name}' must be {want}, got {value!r}")
 
 
 def reject_unknown(node: Node) -> None:
