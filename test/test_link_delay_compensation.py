@@ -130,3 +130,35 @@ def test_arrival_stamps_are_not_aligned_to():
         assert pred is None
         assert (got == stamp) is aligned and (got == t_ns) is not aligned, (jitter_ms, got)
         assert st.counts["unaligned_periods"] == (0 if aligned else 1)
+
+
+def test_a_period_runs_at_the_sample_deadline_only_if_nothing_of_its_instant_came():
+    """``AmpcController._maybe_run`` (the node's period trigger, on the node's state): past
+    the sample deadline (late_ns) with no sample of the instant the period runs (the frame is
+    lost: the prediction steps in); with part of the frame there (one sensor's sample came)
+    it waits for the rest, up to max_wait_s (wait_ns); a complete set runs it at once."""
+    import types
+
+    from dfls_ros.nodes.ampc_controller import ACTUATORS, SENSORS, AmpcController
+
+    tick = 10 * PERIOD
+    sensors = SENSORS + (ACTUATORS,)
+
+    def state(now, stamps):
+        ran = []
+        clock = types.SimpleNamespace(now=lambda: types.SimpleNamespace(nanoseconds=now))
+        st = types.SimpleNamespace(
+            get_clock=lambda: clock, next_tick_ns=tick, period_ns=PERIOD, sensors=sensors,
+            latest={t: (stamps.get(t, tick - 60_000_000), {}, 0) for t in sensors},
+            late_ns=tick + 30_000_000, wait_ns=tick + 80_000_000,
+            counts={"late_periods": 0}, run_period=ran.append, _schedule=lambda now: None)
+        AmpcController._maybe_run(st, late=True)
+        return ran
+
+    frame = {t: tick + 5_000_000 for t in sensors}
+    assert state(tick + 20_000_000, {}) == []  # before the deadline: wait
+    assert state(tick + 31_000_000, {}) == [tick]  # overdue, nothing came: run (predicted)
+    part = {SENSORS[0]: tick + 5_000_000}
+    assert state(tick + 31_000_000, part) == []  # part of the frame came: wait for the rest
+    assert state(tick + 81_000_000, part) == [tick]  # up to max_wait_s
+    assert state(tick + 6_000_000, frame) == [tick]  # complete: at once

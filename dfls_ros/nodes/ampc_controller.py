@@ -161,7 +161,8 @@ class AmpcController(DflsNode):
             self.create_timer(p["period_s"] / 5.0, self.timer_callback)
         # align_to_samples: the measured sample grid (stamps that are sample instants), and
         # with sample_deadline_guard_s a one-shot timer at the deadline
-        self.late_ns, self.deadlines, self.deadline_timer = 0, None, None
+        self.late_ns = self.wait_ns = 0
+        self.deadlines, self.deadline_timer = None, None
         if not p["lockstep"] and p["align_to_samples"]:
             self.deadlines = SampleDeadlines(self.sensors)
             if p["sample_deadline_guard_s"] >= 0:
@@ -313,10 +314,10 @@ class AmpcController(DflsNode):
 
     def _schedule(self, now: int) -> None:
         """The latest start of the period at next_tick_ns without all of its samples:
-        max_wait_s after it, or when the samples the measured grid expects are overdue
-        (delay compensation steps from the prediction then: not with adaptation)."""
+        max_wait_s after it (wait_ns), or when the frame the measured grid expects is overdue
+        (late_ns; delay compensation steps from the prediction then: not with adaptation)."""
         tick = self.next_tick_ns
-        self.late_ns = tick + int(self.p["max_wait_s"] * 1e9)
+        self.late_ns = self.wait_ns = tick + int(self.p["max_wait_s"] * 1e9)
         if self.deadline_timer is None or getattr(self.ctl, "adaptation", None) is not None:
             return
         d = self.deadlines.deadline_ns(tick, int(self.p["sample_deadline_guard_s"] * 1e9))
@@ -335,7 +336,10 @@ class AmpcController(DflsNode):
             return
         complete = len(self.latest) == len(self.sensors) and all(
             self.latest[t][0] >= tick for t in self.sensors)
-        if complete or (late and now >= self.late_ns):
+        # at the sample deadline only if nothing of the instant came (part of a frame came: the
+        # rest is on its way, and a period on a mix of old and new samples is worse)
+        if complete or (late and (now >= self.wait_ns or now >= self.late_ns and not any(
+                v[0] >= tick for v in self.latest.values()))):
             if not complete:
                 self.counts["late_periods"] += 1
             self.next_tick_ns = (now // self.period_ns + 1) * self.period_ns
