@@ -146,8 +146,15 @@ class BenchInterface:
         self.source = source
         if not isinstance(data, Mapping) or "topics" not in data:
             raise InterfaceError(f"{source}: expected a mapping with 'topics'")
-        self.version = int(data.get("version", 0))
+        try:
+            self.version = int(data.get("version", 0))
+        except (TypeError, ValueError, OverflowError):
+            raise InterfaceError(f"{source}: version must be an integer, got "
+                                 f"{data.get('version')!r}") from None
         self.namespace = str(data.get("namespace", "/dfls"))
+        if not isinstance(data["topics"], list):
+            raise InterfaceError(f"{source}: topics must be a list of topic entries, got "
+                                 f"{data['topics']!r}")
         #: the optional ``bench_semantics`` mapping (what a bench does with commands: limits,
         #: idle, watchdog, arming names); its consumer, dfls_ros.conformance, validates it
         semantics = data.get("bench_semantics") or {}

@@ -241,7 +241,11 @@ def _disturbances(src: str, raw: Any) -> tuple[Disturbance, ...]:
         if kind == "thrust_output":
             if ("value_n" in d) == ("value_kgf" in d):
                 raise ProfileError(f"{where}: give exactly one of 'value_n' or 'value_kgf'")
-            value = float(d["value_n"]) if "value_n" in d else float(d["value_kgf"]) * KGF
+            key = "value_n" if "value_n" in d else "value_kgf"
+            try:
+                value = float(d[key]) * (1.0 if key == "value_n" else KGF)
+            except (TypeError, ValueError) as exc:
+                raise ProfileError(f"{where}: '{key}' must be a number, got {d[key]!r}") from exc
             name = ""
         else:
             name = d.get("name")
