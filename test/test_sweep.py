@@ -361,3 +361,33 @@ def test_graph_sample_seeded_and_only_what_dfls_bench_takes() -> None:
     assert "nmpc" in str(exc.value) and "AMPC settings differ" in str(exc.value)
     with pytest.raises(ValueError, match="noise off"):
         build_campaign(dict(spec, noise=False, graph=1))
+
+
+def test_a_bad_spec_is_a_value_error_and_a_typo_cannot_expand_past_max_runs() -> None:
+    """Each leaf of the shipped specs (and of a random design) x config_fuzz.WRONG_VALUES: the
+    campaign builds or raises ValueError / FileNotFoundError (a fuzz found TypeError,
+    AttributeError, KeyError and OverflowError), and a number meant small cannot ask for the
+    machine's memory: ``n: 1e12`` in a random design was killed by the OOM killer."""
+    import yaml
+    from config_fuzz import unexpected_errors
+
+    from dfls_ros.paths import config_dir
+    from dfls_ros.sweep.spec import MAX_RUNS, build_campaign
+
+    specs = {n: yaml.safe_load((config_dir() / "sweeps" / f"{n}.yaml").read_text())
+             for n in ("robustness", "tuning_grid", "graph_check")}
+    specs["robustness"]["seeds"] = 1  # 100 runs, not 1000, per mutant (the test's time)
+    specs["random"] = {"settings": {"design": "random", "n": 3, "params": {
+        "mpc.xi": {"uniform": [0.1, 1.0]}, "mpc.nc": {"integers": [3, 8]},
+        "mpc.n2": {"choice": [8, 10]}}}}
+    for name, spec in specs.items():
+        assert unexpected_errors(spec, build_campaign, (ValueError, FileNotFoundError)) == [], \
+            name
+    big = [{"seeds": MAX_RUNS + 1},
+           {"settings": {"design": "random", "n": MAX_RUNS + 1, "params": {}}},
+           {"settings": {"design": "grid", "params": {"mpc.xi": list(range(1000)),
+                                                      "mpc.nc": list(range(1000))}}},
+           {"seeds": list(range(MAX_RUNS // 2)), "controllers": ["ampc", "linear-mpc", "ampc"]}]
+    for spec in big:
+        with pytest.raises(ValueError, match=str(MAX_RUNS)):
+            build_campaign(spec)

@@ -6,6 +6,8 @@ them has to import another for them.
 
 from __future__ import annotations
 
+import copy
+import functools
 import hashlib
 import json
 from typing import Any
@@ -32,9 +34,15 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _parsed(text: str) -> Any:
+    return yaml.safe_load(text) or {}
+
+
 def ampc_settings(base_text: str, overrides: dict[str, Any]) -> dict[str, Any]:
-    """The run's AMPC settings mapping: the base file's YAML with the design point merged in."""
-    data = yaml.safe_load(base_text) or {}
+    """The run's AMPC settings mapping: the base file's YAML with the design point merged in
+    (the base parsed once per text: a campaign asks for it once per run)."""
+    data = _parsed(base_text)
     if not isinstance(data, dict):
         raise ValueError("the base AMPC settings must be a mapping")
-    return _merge(data, overrides)
+    return _merge(copy.deepcopy(data), overrides)

@@ -30,6 +30,7 @@ files, and the run key changes when a file's content changes.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -113,10 +114,14 @@ def _design(settings: dict[str, Any] | None) -> tuple[str, list[str], list[dict[
         for k in names:
             v = params[k]
             lists.append(list(v) if isinstance(v, (list, tuple)) else [v])
+        if math.prod(len(v) for v in lists) > MAX_RUNS:
+            raise ValueError(f"grid design: more than {MAX_RUNS} points")
         combos = itertools.product(*lists)
         return design, names, [dict(zip(names, c, strict=True)) for c in combos]
     if design == "random":
-        n = int(settings.get("n", 10))
+        n = settings.get("n", 10)
+        if not (_is_int(n) and 1 <= n <= MAX_RUNS):
+            raise ValueError(f"random design: n must be an integer in 1..{MAX_RUNS}, got {n!r}")
         rng = np.random.default_rng(int(settings.get("seed", 0)))
         points: list[dict[str, Any]] = [{} for _ in range(n)]
         for k in names:  # one parameter at a time, in spec order: a seeded, stable design
@@ -153,6 +158,25 @@ def _nested(flat: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+#: the most runs one campaign may expand to (a spec typo such as ``seeds: 1e9`` must be an
+#: error, not the memory of the machine)
+MAX_RUNS = 200_000
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _names(spec: dict[str, Any], key: str, default: str) -> list[str]:
+    """A list of names (one name alone is a list of one); the default when absent or empty."""
+    v = spec.get(key) or [default]
+    if isinstance(v, str):
+        v = [v]
+    if not isinstance(v, list) or not all(isinstance(x, str) and x for x in v):
+        raise ValueError(f"{key} must be a list of names, got {v!r}")
+    return v
+
+
 def build_campaign(spec: dict[str, Any]) -> Campaign:
     """Expand a spec (see the module docstring) into its runs, in a fixed order."""
     from dfls_ros.control.baselines import CONTROLLERS
@@ -166,8 +190,8 @@ def build_campaign(spec: dict[str, Any]) -> Campaign:
         resources[key] = text
         return key
 
-    profiles = spec.get("profiles") or ["takeoff_preparation"]
-    controllers = spec.get("controllers") or ["ampc"]
+    profiles = _names(spec, "profiles", "takeoff_preparation")
+    controllers = _names(spec, "controllers", "ampc")
     for c in controllers:
         if c not in CONTROLLERS:
             raise ValueError(f"unknown controller {c!r}; known: {sorted(CONTROLLERS)}")
@@ -176,20 +200,41 @@ def build_campaign(spec: dict[str, Any]) -> Campaign:
         from dfls_ros.plant.drift import list_scenarios
 
         scenarios = {"nominal": None, **{n: n for n in list_scenarios()}}
-    if isinstance(scenarios, list):  # a list of files: named by their stems
-        scenarios = {Path(s).stem if s else "nominal": s for s in scenarios}
-    if not isinstance(scenarios, dict):
+    if isinstance(scenarios, list) and all(isinstance(s, str) or s is None for s in scenarios):
+        scenarios = {Path(s).stem if s else "nominal": s for s in scenarios}  # named by stems
+    if not isinstance(scenarios, dict) or not all(
+            isinstance(v, str) or v is None for v in scenarios.values()):
         raise ValueError(f"scenarios must be a mapping name -> file, a list of files or "
                          f"'library', got {scenarios!r}")
     seeds = spec.get("seeds", 1)
-    seeds = list(range(int(seeds))) if isinstance(seeds, int) else [int(s) for s in seeds]
+    if _is_int(seeds) and 0 <= seeds <= MAX_RUNS:
+        seeds = list(range(seeds))
+    elif isinstance(seeds, list) and all(_is_int(x) and x >= 0 for x in seeds):
+        seeds = [int(x) for x in seeds]
+    else:
+        raise ValueError(f"seeds must be a count (at most {MAX_RUNS}) or a list of seeds "
+                         f"(integers >= 0), got {seeds!r}")
     duration = spec.get("duration_s")
+    if duration is not None and not (isinstance(duration, (int, float))
+                                     and not isinstance(duration, bool) and duration > 0
+                                     and math.isfinite(duration)):
+        raise ValueError(f"duration_s must be a positive number of seconds or null, got "
+                         f"{duration!r}")
     duration = None if duration is None else float(duration)
-    noise = bool(spec.get("noise", True))
+    noise = spec.get("noise", True)
+    if not isinstance(noise, bool):
+        raise ValueError(f"noise must be true or false, got {noise!r}")
     base_ref = spec.get("ampc_config")
     base_path = _resolve(base_ref, spec_dir) if base_ref else config_file("ampc.yaml")
     base_sha = add(base_path.read_text())
-    design, names, points = _design(spec.get("settings"))
+    settings = spec.get("settings")
+    if settings is not None and not (isinstance(settings, dict)
+                                     and isinstance(settings.get("params") or {}, dict)):
+        raise ValueError(f"settings must be a mapping with a mapping 'params', got {settings!r}")
+    try:
+        design, names, points = _design(settings)
+    except (TypeError, IndexError, KeyError, OverflowError) as exc:
+        raise ValueError(f"settings: a design value is not what it needs to be: {exc}") from None
 
     prof_sha = {p: add(_profile_text(p, spec_dir)) for p in profiles}
     scen: dict[str, tuple[str | None, str | None]] = {}
@@ -206,6 +251,9 @@ def build_campaign(spec: dict[str, Any]) -> Campaign:
                     path = lib
             scen[str(name)] = (str(path), add(_read(path)))
 
+    n_runs = len(profiles) * len(controllers) * len(scen) * len(points) * len(seeds)
+    if n_runs > MAX_RUNS:
+        raise ValueError(f"the spec expands to {n_runs} runs, more than {MAX_RUNS}")
     runs = []
     for prof, ctl, (sname, (ppath, psha)), (ip, point), seed in itertools.product(
             profiles, controllers, scen.items(), enumerate(points), seeds):
@@ -229,7 +277,10 @@ def build_campaign(spec: dict[str, Any]) -> Campaign:
     unknown = set(graph) - {"runs", "seed", "compose"}
     if unknown:
         raise ValueError(f"graph: unknown keys {sorted(unknown)}; known runs, seed, compose")
-    if int(graph.get("runs") or 0):
-        runs += graph_runs(runs, resources, int(graph["runs"]), int(graph.get("seed") or 0),
-                           bool(graph.get("compose", False)))
+    k, gseed, compose = graph.get("runs") or 0, graph.get("seed") or 0, graph.get("compose", False)
+    if not (_is_int(k) and k >= 0 and _is_int(gseed) and isinstance(compose, bool)):
+        raise ValueError(f"graph: runs and seed must be integers >= 0 and compose true or "
+                         f"false, got {graph!r}")
+    if k:
+        runs += graph_runs(runs, resources, k, gseed, compose)
     return Campaign(str(spec.get("name", "sweep")), runs, resources, names, design)
