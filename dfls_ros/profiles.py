@@ -64,6 +64,9 @@ __all__ = [
 #: Plausibility bounds used by validation (not the controller's constraints).
 THRUST_MAX_N = 500.0 * KGF
 LAMBDA_RANGE = (0.3, 3.0)
+#: the longest profile [s] (24 h: a day on the bench; a typo such as 1e12 s would be an
+#: allocation of the run's arrays far beyond any machine's memory)
+MAX_DURATION_S = 86400.0
 DISTURBANCE_KINDS = ("thrust_output", "plant_param")
 
 
@@ -300,8 +303,9 @@ def profile_from_dict(data: Any, source: str = "<dict>") -> Profile:
         duration = float(data.get("duration_s", default_duration))
     except (TypeError, ValueError) as exc:
         raise ProfileError(f"{src}: 'duration_s' must be a number [s]") from exc
-    if not (np.isfinite(duration) and duration > 0.0):
-        raise ProfileError(f"{src}: 'duration_s' must be positive and finite, got {duration}")
+    if not (np.isfinite(duration) and 0.0 < duration <= MAX_DURATION_S):
+        raise ProfileError(f"{src}: 'duration_s' must be positive and at most "
+                           f"{MAX_DURATION_S:g} s, got {duration}")
     sm = data.get("smooth_s", 0.0)
     try:
         if isinstance(sm, dict):

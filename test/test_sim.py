@@ -130,3 +130,20 @@ def test_cli_json_and_plant_override(tmp_path, rbf):
 def test_cli_rejects_unknown_profile(capsys):
     assert main(["--profile", "no_such_profile", "--json", "-"]) == 2
     assert "no_such_profile" in capsys.readouterr().err
+
+
+def test_cli_rejects_an_impossible_duration_and_a_broken_ampc_file(tmp_path, capsys):
+    """--duration 1e12 asked numpy for the run's arrays (a MemoryError traceback), a profile's
+    duration_s the same; an AMPC file that is not YAML raised yaml's error: each exit 2."""
+    assert main(["--profile", "takeoff_preparation", "--duration", "1e12", "--json", "-"]) == 2
+    assert "at most 86400 s" in capsys.readouterr().err
+    prof = tmp_path / "long.yaml"
+    prof.write_text("thrust_kgf: [[0, 10], [10, 20]]\nlambda: [[0, 0.9]]\n"
+                    "duration_s: 1.0e12\n")
+    assert main(["--profile", str(prof), "--json", "-"]) == 2
+    assert "duration_s' must be positive and at most 86400 s" in capsys.readouterr().err
+    bad = tmp_path / "ampc.yaml"
+    bad.write_text("mpc: [1, 2\n")
+    assert main(["--profile", "takeoff_preparation", "--ampc-config", str(bad), "--json",
+                 "-"]) == 2
+    assert "is not valid YAML" in capsys.readouterr().err

@@ -184,7 +184,10 @@ def load_ampc_config(path: str | Path | None = None) -> AMPCConfig:
     from dfls_ros.paths import config_file
 
     p = Path(path) if path is not None else config_file("ampc.yaml")
-    data = yaml.safe_load(p.read_text()) or {}
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{p} is not valid YAML: {exc}") from None
     if not isinstance(data, dict):
         raise ValueError(f"{p}: expected a mapping")
     return AMPCConfig.from_dict(data)
