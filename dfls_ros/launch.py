@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from dfls_ros.cli_args import seed as seed_arg
 from dfls_ros.metrics import CONTROLLER_COUNTS as _CONTROLLER_COUNTS
 from dfls_ros.metrics import PeriodRecord, RunRecord, dumps_strict, run_metrics
 from dfls_ros.paths import bags_dir, config_dir
@@ -368,7 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--plant-params", help="YAML overriding the simulated plant's parameters, "
                                            "or a scenario name of config/scenarios (dfls-sim "
                                            "--list-scenarios; the controller keeps its model)")
-    ap.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    ap.add_argument("--seed", type=seed_arg, default=0, help="sensor noise seed")
     ap.add_argument("--adaptation", action="store_true",
                     help="the AMPC adapts its model online (adaptation.enabled; issue 12)")
     ap.add_argument("--no-record", action="store_true", help="do not record a bag")

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from dfls_ros.cli_args import seed as seed_arg
 from dfls_ros.metrics import tracking_metrics
 from dfls_ros.plots import pyplot, save_figure
 from dfls_ros.profiles import MAX_DURATION_S, Profile, load_profile
@@ -302,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", default="takeoff_preparation",
                     help="profile name in config/profiles or a YAML file")
     ap.add_argument("--controller", default="ampc", choices=sorted(CONTROLLERS))
-    ap.add_argument("--seed", type=int, default=0, help="measurement-noise seed")
+    ap.add_argument("--seed", type=seed_arg, default=0, help="measurement-noise seed")
     ap.add_argument("--duration", type=float, default=None, help="[s], default the profile's")
     ap.add_argument("--json", default=None, help="write the metrics JSON here ('-' = stdout)")
     ap.add_argument("--plant-params", default=None,

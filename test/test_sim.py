@@ -147,3 +147,18 @@ def test_cli_rejects_an_impossible_duration_and_a_broken_ampc_file(tmp_path, cap
     assert main(["--profile", "takeoff_preparation", "--ampc-config", str(bad), "--json",
                  "-"]) == 2
     assert "is not valid YAML" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("module", ["dfls_ros.sim", "dfls_ros.launch", "dfls_ros.models.train",
+                                    "dfls_ros.drivers.bench_device",
+                                    "dfls_ros.conformance.runner"])
+def test_a_negative_seed_is_a_usage_error_of_every_command(module, capsys):
+    """``--seed -1`` reached numpy's generator (dfls-train: a traceback; dfls-bench: a node's
+    ValueError): now argparse's usage error, exit 2, before anything runs."""
+    import importlib
+
+    main_ = importlib.import_module(module).main
+    with pytest.raises(SystemExit) as exc:
+        main_(["--seed", "-1"])
+    assert exc.value.code == 2
+    assert "invalid seed -1: an integer >= 0" in capsys.readouterr().err

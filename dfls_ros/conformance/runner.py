@@ -25,6 +25,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from dfls_ros.cli_args import seed as seed_arg
 from dfls_ros.conformance import report
 from dfls_ros.conformance.clauses import (
     ConformanceError,
@@ -386,7 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--launch", choices=("sim", "device"),
                     help="first start the project's own simulated or device bench on the domain "
                          "(a reference run; stopped at the end)")
-    ap.add_argument("--seed", type=int, default=0, help="--launch: sensor noise seed")
+    ap.add_argument("--seed", type=seed_arg, default=0, help="--launch: sensor noise seed")
     ap.add_argument("--bench-name", default="", help="what is under test, for the report")
     ap.add_argument("--contract", help="contract file (default config/bench_interface.yaml)")
     tol = ap.add_argument_group("tolerances")

@@ -40,6 +40,7 @@ from typing import Any
 
 import yaml
 
+from dfls_ros.cli_args import seed as seed_arg
 from dfls_ros.drivers import protocol as proto
 from dfls_ros.drivers.link import HOST_TO_DEVICE, MOVING_TYPES, DeviceEndpoint
 from dfls_ros.drivers.link_auth import KeyFileError, KeyRing
@@ -304,7 +305,7 @@ def build_arg_parser() -> argparse.ArgumentParser:
                     help="YAML overrides of config/plant.yaml")
     ap.add_argument("--supervisor-config", default=None,
                     help="YAML mapping of supervisor limits (SupervisorConfig fields)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of plant and sensor noise")
+    ap.add_argument("--seed", type=seed_arg, default=0, help="seed of plant and sensor noise")
     ap.add_argument("--noise-speed", type=float, default=0.0,
                     help="std of additive engine speed measurement noise, rad/s")
     ap.add_argument("--noise-torque", type=float, default=0.0,

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from dfls_ros.cli_args import seed as seed_arg
 from dfls_ros.models.base import EngineModel
 from dfls_ros.models.data import DataConfig, generate_dataset, plant_factory
 from dfls_ros.models.figures import controller_figures, table2_figures
@@ -70,7 +71,7 @@ def _parser() -> argparse.ArgumentParser:
                     "the controller's RBF, write the model files, the report and figures "
                     "(paper sections 3, 4.2).",
     )
-    ap.add_argument("--seed", type=int, default=0, help="data, noise and training seed (0)")
+    ap.add_argument("--seed", type=seed_arg, default=0, help="data, noise and training seed (0)")
     ap.add_argument("--snr-db", type=float, default=5.0,
                     help="SNR of the Table-2 training-sample noise in dB (paper 5; 'inf' = none)")
     ap.add_argument("--noise-on", choices=("outputs", "inputs", "both"), default="outputs",
