@@ -286,7 +286,10 @@ def test_adaptation_off_is_todays_controller_bit_for_bit():
     ctls = {"by_hand": by_hand,
             "shipped": build_ampc(cfg, engine_model=model, fan=fan),
             "no_key": build_ampc(no_key, engine_model=model, fan=fan),
-            "on_no_learning": build_ampc(on(dead_zone=1e12), engine_model=model, fan=fan),
+            # no learning: the dead zone stops the updates, and the rest start (a one-shot
+            # estimate at the first sample, not gated by the dead zone) is off
+            "on_no_learning": build_ampc(on(dead_zone=1e12, rest_start=False),
+                                         engine_model=model, fan=fan),
             "on_no_parts": build_ampc(on(engine=False, fan_thrust=False, fan_load=False),
                                       engine_model=model, fan=fan)}
     assert ctls["shipped"].adaptation is None and ctls["no_key"].adaptation is None
