@@ -4,6 +4,8 @@ the plant than stepping from the sample it replaces (docs/bench_protocol.md, "Ti
 
 from __future__ import annotations
 
+import types
+
 import numpy as np
 
 
@@ -57,9 +59,7 @@ def test_predicted_measurement_is_closer_to_the_plant_than_the_old_sample():
 def _align_state(applied, sent_u, latest_ns):
     """The controller node's state that ``AmpcController._align`` reads (its decision alone:
     the function under test, called on that state)."""
-    import types
-
-    from dfls_ros.nodes.ampc_controller import ACTUATORS, SENSORS
+    from dfls_ros.nodes.ampc_controller import ACTUATORS, SENSORS, AmpcController
 
     class Model:  # the controller's one-step prediction is available
         adaptation = None
@@ -75,6 +75,7 @@ def _align_state(applied, sent_u, latest_ns):
         applied=np.asarray(applied, float), sent_u=[np.asarray(u, float) for u in sent_u],
         idle=IDLE.copy())
     st._preview = lambda t: (np.zeros((8, 2)), "")
+    st._would_predict = lambda *a: AmpcController._would_predict(st, *a)
     st.latest = {t: (latest_ns.get(t, S10), {}, 0) for t in sensors}
     return st
 
@@ -132,33 +133,36 @@ def test_arrival_stamps_are_not_aligned_to():
         assert st.counts["unaligned_periods"] == (0 if aligned else 1)
 
 
-def test_a_period_runs_at_the_sample_deadline_only_if_nothing_of_its_instant_came():
+def test_a_period_runs_at_the_sample_deadline_only_if_it_will_be_predicted():
     """``AmpcController._maybe_run`` (the node's period trigger, on the node's state): past
-    the sample deadline (late_ns) with no sample of the instant the period runs (the frame is
-    lost: the prediction steps in); with part of the frame there (one sensor's sample came)
-    it waits for the rest, up to max_wait_s (wait_ns); a complete set runs it at once."""
-    import types
-
+    the sample deadline (late_ns) with no sample of the instant and a bench that follows, the
+    period runs (the frame is lost: the prediction steps in); with part of the frame there
+    (one sensor's sample came) or a bench that does not follow (no prediction: a newer sample
+    is better than running early on the old one) it waits, up to max_wait_s (wait_ns); a
+    complete set runs it at once."""
     from dfls_ros.nodes.ampc_controller import ACTUATORS, SENSORS, AmpcController
 
-    tick = 10 * PERIOD
-    sensors = SENSORS + (ACTUATORS,)
+    tick, last = 11 * PERIOD, S10  # the last period stepped from its sample (phase 40 ms)
+    mid = S10 + 50_000_000
 
-    def state(now, stamps):
-        ran = []
+    def ran(now, stamps, applied=C1):
+        st = _align_state(applied, [IDLE, C1], {})
+        out = []
         clock = types.SimpleNamespace(now=lambda: types.SimpleNamespace(nanoseconds=now))
-        st = types.SimpleNamespace(
-            get_clock=lambda: clock, next_tick_ns=tick, period_ns=PERIOD, sensors=sensors,
-            latest={t: (stamps.get(t, tick - 60_000_000), {}, 0) for t in sensors},
-            late_ns=tick + 30_000_000, wait_ns=tick + 80_000_000,
-            counts={"late_periods": 0}, run_period=ran.append, _schedule=lambda now: None)
+        st.latest = {t: (stamps.get(t, mid), {}, 0) for t in st.sensors}
+        st.__dict__.update(
+            get_clock=lambda: clock, next_tick_ns=tick, state_ns=last,
+            late_ns=tick + 70_000_000, wait_ns=tick + 80_000_000, counts={"late_periods": 0},
+            run_period=out.append, _schedule=lambda now: None,
+            _latest_applied=lambda: np.asarray(applied, float))
         AmpcController._maybe_run(st, late=True)
-        return ran
+        return out
 
-    frame = {t: tick + 5_000_000 for t in sensors}
-    assert state(tick + 20_000_000, {}) == []  # before the deadline: wait
-    assert state(tick + 31_000_000, {}) == [tick]  # overdue, nothing came: run (predicted)
-    part = {SENSORS[0]: tick + 5_000_000}
-    assert state(tick + 31_000_000, part) == []  # part of the frame came: wait for the rest
-    assert state(tick + 81_000_000, part) == [tick]  # up to max_wait_s
-    assert state(tick + 6_000_000, frame) == [tick]  # complete: at once
+    frame = {t: S10 + PERIOD for t in SENSORS + (ACTUATORS,)}
+    assert ran(tick + 60_000_000, {}) == []  # before the deadline: wait
+    assert ran(tick + 71_000_000, {}) == [tick]  # overdue, nothing came: run (predicted)
+    part = {SENSORS[0]: S10 + PERIOD}
+    assert ran(tick + 71_000_000, part) == []  # part of the frame came: wait for the rest
+    assert ran(tick + 71_000_000, {}, applied=IDLE) == []  # not following: wait
+    assert ran(tick + 81_000_000, part) == [tick]  # up to max_wait_s
+    assert ran(tick + 45_000_000, frame) == [tick]  # complete: at once

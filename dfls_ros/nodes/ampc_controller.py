@@ -336,10 +336,12 @@ class AmpcController(DflsNode):
             return
         complete = len(self.latest) == len(self.sensors) and all(
             self.latest[t][0] >= tick for t in self.sensors)
-        # at the sample deadline only if nothing of the instant came (part of a frame came: the
-        # rest is on its way, and a period on a mix of old and new samples is worse)
-        if complete or (late and (now >= self.wait_ns or now >= self.late_ns and not any(
-                v[0] >= tick for v in self.latest.values()))):
+        # at the sample deadline only if the period will step from the prediction: nothing of
+        # the instant came (part of a frame came: the rest is on its way, and a period on a mix
+        # of old and new samples is worse) and the bench follows (else a newer sample is better)
+        if complete or (late and (now >= self.wait_ns or now >= self.late_ns and
+                                  self._would_predict(tick, self.state_ns,
+                                                      self._latest_applied()))):
             if not complete:
                 self.counts["late_periods"] += 1
             self.next_tick_ns = (now // self.period_ns + 1) * self.period_ns
@@ -414,17 +416,8 @@ class AmpcController(DflsNode):
             self.counts["unaligned_periods"] += 1
             return t_ns, None
         stamp = min(self.latest[t][0] for t in self.sensors)
-        newest = max(self.latest[t][0] for t in self.sensors)
         last, self.state_ns = self.state_ns, stamp
-        # the bench follows: it applied one of the last two commands, and not merely the idle
-        # input a disarmed bench reports whatever it is sent (no evidence that it follows)
-        follows = self.applied is not None and any(
-            bool(np.all(np.abs(self.applied - u) <= FOLLOW_TOL))
-            and not bool(np.all(np.abs(self.idle - u) <= FOLLOW_TOL)) for u in self.sent_u)
-        # predicted only when no sensor has anything newer than the last state's mid-period
-        # sample (one late sensor must not replace the fresh samples of the others)
-        if follows and last is not None and stamp < t_ns <= last + 2 * self.period_ns and \
-                newest <= last + self.period_ns * 3 // 5:
+        if self._would_predict(t_ns, last, self.applied):
             pm = getattr(self.ctl, "predicted_measurement", lambda: None)()
             ref = self._preview(last + self.period_ns)[0] if pm is not None else None
             if ref is not None:
@@ -432,6 +425,27 @@ class AmpcController(DflsNode):
                 self.counts["predicted_periods"] += 1
                 return self.state_ns, (pm, ref)
         return stamp, None
+
+    def _would_predict(self, t_ns: int, last: int | None, applied: np.ndarray | None) -> bool:
+        """A late period at t_ns steps from the prediction (``_align``): the bench follows (it
+        applied one of the last two commands, and not merely the idle input a disarmed bench
+        reports whatever it is sent), and no sensor has anything newer than the last state's
+        (``last``) mid-period sample (one late sensor must not replace the fresh samples of
+        the others; nothing of the instant came)."""
+        if last is None or len(self.latest) < len(self.sensors):
+            return False
+        follows = applied is not None and any(
+            bool(np.all(np.abs(applied - u) <= FOLLOW_TOL))
+            and not bool(np.all(np.abs(self.idle - u) <= FOLLOW_TOL)) for u in self.sent_u)
+        return follows and min(v[0] for v in self.latest.values()) < t_ns <= \
+            last + 2 * self.period_ns and \
+            max(v[0] for v in self.latest.values()) <= last + self.period_ns * 3 // 5
+
+    def _latest_applied(self) -> np.ndarray | None:
+        """The bench's applied input of the newest sample [TPS %, kg/s] (use_applied_input)."""
+        a = self.latest.get(ACTUATORS) if self.p["use_applied_input"] else None
+        return None if a is None else np.array([100.0 * a[1]["throttle_actual"],
+                                                a[1]["fuel_flow_actual"]])
 
     # -- one control period --------------------------------------------------------------
     def run_period(self, t_ns: int,
