@@ -175,18 +175,24 @@ def test_lean_executor_serves_every_entity(context) -> None:
 
 
 def test_prepared_lockstep_samples_are_the_samples_of_the_tick(context) -> None:
-    """Two lockstep engine_sims in one process get the same ticks and commands (changing
-    every tick, a repeated tick, a repeated command and a second, different command for an
-    acknowledged tick among them: a late command after an acknowledgement timeout, then the
-    tick's own); one prepares the next tick's samples after each command, the other computes
-    them at the tick. Every message either publishes is identical (every field, exactly) and
-    in the same order, and /diagnostics report the published sample, not the plant prepared
-    ahead of it."""
+    """Two lockstep engine_sims in one process get the same ticks and commands, as the graph
+    delivers them: a command changing every tick; a repeated tick (sim_clock's retry: the
+    samples are sent again) followed by the command and its resend (the controller's answer
+    to the repeated samples); a missed command (the clock advanced on its timeout), then the
+    late command and the tick's own, different one; and, for the first engine only, commands
+    that arrive before the /clock of their tick (the controller ran on samples published
+    ahead). One prepares the next tick's samples after each command and publishes them at
+    once (work ahead of the clock), the other computes them at the tick. Every message either
+    publishes (samples, acknowledgements, ledgers) is identical (every field, exactly) and in
+    the same order; the first publishes the next tick's samples before that tick's /clock,
+    except after a repeated tick or a missed command; and /diagnostics report the sample of
+    the tick in force, not the plant prepared or published ahead of it."""
     from rclpy.serialization import deserialize_message
     from rosgraph_msgs.msg import Clock
 
     from dfls_ros.interface import load_interface
     from dfls_ros.nodes.engine_sim import EngineSim
+    from dfls_ros.nodes.sim_clock import parse_ledger_cdr
 
     bi = load_interface()
     engines, logs = [], []
@@ -208,34 +214,76 @@ def test_prepared_lockstep_samples_are_the_samples_of_the_tick(context) -> None:
             pub.publish = recording
         engines.append(e)
         logs.append(log)
-    reference = engines[1]
+    ahead, reference = engines
     reference._prepare = lambda: None  # computes every sample at its tick
+    reference._run_ahead = lambda: False
+
+    def clock(t: int) -> Clock:
+        c = Clock()
+        c.clock.sec, c.clock.nanosec = divmod(t, 1_000_000_000)
+        return c
+
+    def cmd(k: int) -> Any:
+        return bi.encode("/dfls/cmd/actuators", {"throttle_cmd": 0.08 + 0.004 * (k % 17),
+                                                 "fuel_flow_cmd": 0.0012 + 1e-5 * k})
+
+    def stamps_out(log: list, since: int) -> set[int]:
+        return {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                for topic, m in log[since:] if topic == "/dfls/sim/truth"}
+
+    missed = (12, 28)         # no command for these ticks (the clock's timeout)
+    early = range(18, 24)     # the first engine gets these ticks' commands before the clock
+    published_ahead = []
     try:
         for k in range(40):
             t = k * 100_000_000
-            clock = Clock()
-            clock.clock.sec, clock.clock.nanosec = divmod(t, 1_000_000_000)
-            cmd = bi.encode("/dfls/cmd/actuators", {"throttle_cmd": 0.08 + 0.004 * (k % 17),
-                                                    "fuel_flow_cmd": 0.0012 + 1e-5 * k})
+            n0 = len(logs[0])
             for e in engines:
-                e.clock_callback(clock)
+                if not (e is ahead and k in early):
+                    e.clock_callback(clock(t))
                 if k == 7:
-                    e.clock_callback(clock)   # a repeated tick (sim_clock's retry)
-                e.command_callback(cmd)
-                if k == 11:
-                    e.command_callback(cmd)  # a repeated command
-                if k in (13, 29):  # a second, different command for the acknowledged tick
-                    e.command_callback(bi.encode("/dfls/cmd/actuators", {
-                        "throttle_cmd": 0.3, "fuel_flow_cmd": 0.002}))
+                    e.clock_callback(clock(t))   # a repeated tick (sim_clock's retry)
+                if k in missed:
+                    continue
+                if k - 1 in missed:
+                    e.command_callback(cmd(k - 1))  # the late command, then the tick's own
+                e.command_callback(cmd(k))
+                if k == 7:
+                    e.command_callback(cmd(k))  # the controller's resend for the repeat
+                if e is ahead and k in early:
+                    e.clock_callback(clock(t))  # its /clock after its command
+            # the next tick's samples are out after this tick's command, before its /clock
+            published_ahead.append((t + 100_000_000) in stamps_out(logs[0], n0))
             if k % 5 == 4:  # /diagnostics: the plant time and output of the tick's sample
                 for e in engines:
                     e.diagnostics_callback()
-        assert engines[0].counts["lockstep_prepared_samples"] >= 70
-        assert engines[0].counts["lockstep_prepare_mismatches"] == 0
+        assert ahead.counts["lockstep_prepared_samples"] >= 70
+        assert ahead.counts["lockstep_prepare_mismatches"] == 0
         assert reference.counts["lockstep_prepared_samples"] == 0
-        assert len(logs[0]) == len(logs[1]) > 500
-        assert logs[0] == logs[1]
-        assert engines[0].counts["lockstep_prepare_redone"] == 2
+        assert ahead.counts["lockstep_missed_commands"] == 2
+        # per topic the same messages in the same order (the order across topics differs:
+        # the engine working ahead sends the fan shaft first), and beyond them only tick
+        # 4.0 s's samples, published ahead after its command
+        by_topic = [{}, {}]
+        for i, log in enumerate(logs):
+            for topic, m in log:
+                by_topic[i].setdefault(topic, []).append(m)
+        assert sum(map(len, by_topic[1].values())) > 500
+        assert by_topic[0].keys() == by_topic[1].keys()
+        for topic, ms in by_topic[1].items():
+            extra = by_topic[0][topic][len(ms):]
+            assert by_topic[0][topic][:len(ms)] == ms, topic
+            assert len(extra) == (0 if topic.startswith(("/lockstep", "/dfls/sim/ready"))
+                                  else 2), topic
+            assert all(m.header.stamp.sec == 4 or m.header.stamp.nanosec == 950_000_000
+                       for m in extra), topic
+        assert ahead.counts["lockstep_prepare_redone"] == 2
+        held = {0, 7, *missed, *(m + 1 for m in missed)}  # (tick 0: nothing prepared yet)
+        assert [k for k, a in enumerate(published_ahead) if not a] == sorted(held)
+        assert ahead.counts["lockstep_ticks_ahead"] == 40 - len(held)
+        ledgers = [parse_ledger_cdr(m) for topic, m in logs[0] if topic == "/lockstep/ledger"]
+        truth_count = [c["/dfls/sim/truth"] for _node, _t, c in ledgers]
+        assert truth_count[:3] == [1, 3, 5]  # each ledger counts its tick's samples only
         diags = [deserialize_message(m, DiagnosticArray) for e in engines
                  for m in diag_logs[e]]
         assert len(diags) == 16

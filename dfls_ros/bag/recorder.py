@@ -349,6 +349,12 @@ class _Lockstep:
         self.seen: dict[int, set] = {}                        # tick -> {(topic, payload)}
         self.duplicates = 0
         self.given_up_ticks = 0
+        # per tick: {topic: messages the ledgers of that tick announce}; and the announced
+        # counts of every tick acknowledged (a tick is complete once both are taken)
+        self.announced: dict[int, dict[str, int]] = defaultdict(dict)
+        self.required: dict[str, int] = {}
+        self.clock_ticks: deque = deque()                     # ticks seen, not acknowledged
+        self.ahead_dropped = 0
 
     def start(self) -> None:
         """Join the lockstep (executor thread): sim_clock waits for this publisher."""
@@ -365,6 +371,7 @@ class _Lockstep:
                 self.ticks_seen += 1
                 if t > self.tick or self.ticks_seen == 1:
                     self.tick = t
+                    self.clock_ticks.append(t)
             elif name == LEDGER_TOPIC:
                 try:
                     self._ledger(*parse_ledger_cdr(data))
@@ -404,8 +411,11 @@ class _Lockstep:
         if node not in self.ledger_tick:
             return
         self.ledger_tick[node] = max(self.ledger_tick[node], t)
+        ann = self.announced[t] if t > self.acked else self.required  # (a late repeat)
         for topic, c in counts.items():
             self.owner[topic] = node
+            if c > ann.get(topic, 0):
+                ann[topic] = c
             if c > self.covered[topic]:
                 self.segments[topic].append((c, t))
                 self.covered[topic] = c
@@ -452,32 +462,70 @@ class _Lockstep:
                   if c > got[k] and c > waived[k]}
         return nodes, topics
 
-    def check(self) -> None:
-        """After each take round: acknowledge the current tick once it is complete."""
-        if self.ready_pub is None or self.ticks_seen == 0 or self.tick <= self.acked:
-            return
-        nodes, topics = self.missing()
-        if nodes or topics:
-            now = time.monotonic()
-            if self.incomplete_since is None:
-                self.incomplete_since = now
-                return
-            if now - self.incomplete_since < self.timeout_s:
-                return
-            self.given_up_ticks += 1
-            self.rec.get_logger().warning(
-                f'lockstep: tick {self.tick * 1e-9:.3f} s incomplete after '
-                f'{self.timeout_s} s (ledgers missing from {nodes}, messages missing {topics}); '
-                'acknowledging it anyway', throttle_duration_sec=2.0)
-            for k in topics:
-                self.waived[k] = self.covered[k]
-        self.incomplete_since = None
-        self.flush(self.tick)
-        self.acked = self.tick
+    def _next_complete(self) -> int | None:
+        """The oldest tick not acknowledged yet if it is complete: every ledger has reached
+        it and every message the ledgers of it and of the ticks before announce is taken
+        (messages of the next tick may be missing: the clock runs up to one tick ahead of
+        this acknowledgement, sim_clock ``lagging``). None if it is not."""
+        ticks = self.clock_ticks
+        while ticks and ticks[0] <= self.acked:
+            ticks.popleft()
+        if not ticks or any(lt < ticks[0] for lt in self.ledger_tick.values()):
+            return None
+        t = ticks[0]
+        self._require(t)
+        got, waived = self.got, self.waived
+        if any(c > got[k] and c > waived[k] for k, c in self.required.items()):
+            return None
+        return t
+
+    def _require(self, t: int) -> None:
+        """Fold the counts the ledgers of ticks <= t announce into ``required``."""
+        req = self.required
+        for k in [k for k in self.announced if k <= t]:
+            for topic, c in self.announced.pop(k).items():
+                if c > req.get(topic, 0):
+                    req[topic] = c
+
+    def _ack(self, t: int) -> None:
+        """Write tick t and acknowledge it (once per tick, in order: the bag records the
+        acknowledgements too)."""
+        self.flush(t)
+        self.acked = t
         h = Header()
-        h.stamp.sec, h.stamp.nanosec = divmod(self.tick, 1_000_000_000)
+        h.stamp.sec, h.stamp.nanosec = divmod(t, 1_000_000_000)
         h.frame_id = self.rec.get_name()
         self.ready_pub.publish(h)
+
+    def check(self) -> None:
+        """After each take round: acknowledge every complete tick, oldest first."""
+        if self.ready_pub is None or self.ticks_seen == 0 or self.tick <= self.acked:
+            return
+        progressed = False
+        while self.tick > self.acked and (t := self._next_complete()) is not None:
+            self._ack(t)
+            progressed = True
+        if self.tick <= self.acked or progressed:  # the next tick is timed from now
+            self.incomplete_since = None if self.tick <= self.acked else time.monotonic()
+            return
+        now = time.monotonic()
+        if self.incomplete_since is None:
+            self.incomplete_since = now
+            return
+        if now - self.incomplete_since < self.timeout_s:
+            return
+        nodes, topics = self.missing()
+        self.given_up_ticks += 1
+        self.rec.get_logger().warning(
+            f'lockstep: tick {self.tick * 1e-9:.3f} s incomplete after '
+            f'{self.timeout_s} s (ledgers missing from {nodes}, messages missing {topics}); '
+            'acknowledging it anyway', throttle_duration_sec=2.0)
+        for k in topics:
+            self.waived[k] = self.covered[k]
+        self.incomplete_since = None
+        for t in [t for t in self.clock_ticks if self.acked < t <= self.tick]:
+            self._require(t)
+            self._ack(t)
 
     def flush(self, upto: int | None = None) -> None:
         """Write the buffered ticks (<= ``upto``; all if None), each sorted by topic and
@@ -490,10 +538,20 @@ class _Lockstep:
                 self._write(st, data, tick, pub, seq)
 
     def close(self) -> dict[str, int]:
-        """Write everything still held; lost messages per topic."""
-        for q in self.pending.values():   # published after the node's last ledger
+        """Write everything still held; lost messages per topic. Messages a node published
+        after its ledger of the newest tick are work for a tick the clock never reached
+        (engine_sim publishes the next tick's samples once it has acknowledged one, and
+        fan_sim and the controller work on them): not part of the run, dropped and counted
+        (``ahead_dropped``). Messages of a node whose ledger did not reach the newest tick
+        are written at the tick they were taken in, as before."""
+        for topic, q in self.pending.items():   # published after the node's last ledger
+            node = self.owner.get(topic)
+            ahead = node is not None and self.ledger_tick.get(node, -1) >= self.tick
             while q:
                 seq, st, data, pub, tick = q.popleft()
+                if ahead and seq > self.covered[topic]:
+                    self.ahead_dropped += 1
+                    continue
                 self._place(st, seq, data, pub, tick)
         self.flush()
         return {k: c - self.received[k] for k, c in self.covered.items()
@@ -902,6 +960,7 @@ class McapRecorder(Node):
         if ls is not None:
             self._writer.custom_data['recorder_lockstep'] = json.dumps(
                 {'ticks_acknowledged': ls.acked, 'ticks_given_up': ls.given_up_ticks,
+                 'ahead_dropped': ls.ahead_dropped,
                  'repeats_dropped': ls.duplicates})
         log = self.get_logger()
         if total:

@@ -60,6 +60,7 @@ FOLLOW_TOL = np.array([0.01, 1e-6])  # applied input = a command [TPS %, kg/s] (
 REFERENCE = "/dfls/reference"
 COMMAND = "/dfls/cmd/actuators"
 PREDICTION = "/dfls/controller/prediction"
+LOCKSTEP_HISTORY = 10  # lockstep: publisher history of the command and prediction (_out_qos)
 
 PARAMS = {
     "controller": ("ampc", "ampc | ampc-paper | ampc-speed | linear-mpc | linear-mpc-paper | "
@@ -136,9 +137,9 @@ class AmpcController(DflsNode):
         self.create_subscription(self.bi.msg_type(REFERENCE), REFERENCE,
                                  self.reference_callback, self.bi.qos(REFERENCE))
         self.cmd_pub = self.create_publisher(self.bi.msg_type(COMMAND), COMMAND,
-                                             self.bi.qos(COMMAND))
+                                             self._out_qos(COMMAND))
         self.pred_pub = self.create_publisher(self.bi.msg_type(PREDICTION), PREDICTION,
-                                              self.bi.qos(PREDICTION))
+                                              self._out_qos(PREDICTION))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.next_tick_ns: int | None = None
         self.last_done_ns = -1
@@ -176,6 +177,18 @@ class AmpcController(DflsNode):
                                f"N2={self.n2}, Nc={self.cfg.mpc.nc}, "
                                f"estimator={'on' if self.cfg.estimator.enabled else 'off'}, "
                                f"adaptation={'on' if self.cfg.adaptation.enabled else 'off'}")
+
+    def _out_qos(self, topic: str) -> Any:
+        """The contract's QoS; in lockstep with a history of LOCKSTEP_HISTORY: engine_sim
+        publishes a tick's samples as soon as it has the previous command, so the command and
+        prediction of period k go out while the recorder may not have taken those of k - 1
+        (it has those of k - 2: the samples of k follow the clock's tick k - 1, which follows
+        the recorder's acknowledgement of k - 2). A reliable keep-last(1) writer would drop a
+        message not yet taken; two suffice, more cost nothing at one message per tick."""
+        qos = self.bi.qos(topic)
+        if self.p["lockstep"]:
+            qos.depth = max(qos.depth, LOCKSTEP_HISTORY)
+        return qos
 
     # -- configuration -------------------------------------------------------------------
     def _load_config(self):
@@ -563,7 +576,9 @@ class AmpcController(DflsNode):
         msg = {DIAG_OK: "tracking", DIAG_WARN: "fallback command",
                DIAG_ERROR: "safe state" if self.mode != "starting" else
                "waiting for valid data (safe state)"}[level]
-        self.diag_pub.publish(diagnostics_cdr(self.get_clock().now().nanoseconds,
+        # lockstep: stamped at the period's instant (it may run before /clock reaches it)
+        stamp = t_ns if self.p["lockstep"] else self.get_clock().now().nanoseconds
+        self.diag_pub.publish(diagnostics_cdr(stamp,
                                               [(level, "ampc_controller", msg, "dfls", values)]))
 
 

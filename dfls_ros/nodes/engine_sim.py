@@ -128,7 +128,8 @@ class EngineSim(DflsNode):
         self.counts = {"commands": 0, "rejected_commands": 0, "clamped_commands": 0,
                        "watchdog_trips": 0, "lockstep_missed_commands": 0,
                        "lockstep_prepared_samples": 0, "lockstep_prepare_mismatches": 0,
-                       "lockstep_prepare_redone": 0, "sampling_alignments": 0}
+                       "lockstep_prepare_redone": 0, "lockstep_ticks_ahead": 0,
+                       "sampling_alignments": 0}
         self.watchdog_tripped = True  # idle until the first valid command
         self.last_cmd_ns: int | None = None
         # plant time moves in whole STEP_QUANTUM_NS from a start on that grid, so the sample
@@ -143,6 +144,14 @@ class EngineSim(DflsNode):
         self.prepared: deque = deque()  # lockstep: (sample ns, its messages, output) built ahead
         self._undo: tuple | None = None  # lockstep: the state before the preparation
         self._prep_u: tuple[float, float] | None = None  # and the command it assumed
+        # lockstep, work ahead: the tick whose prepared samples are out before its /clock, the
+        # newest of them (for /diagnostics once the tick comes), whether the command for that
+        # tick came before its /clock too, and whether this tick began with a missed command
+        # (then the preparation is held: a late command may be followed by the tick's own)
+        self.ahead_ns: int | None = None
+        self._ahead_out: tuple[int, object] | None = None
+        self.command_ahead = False
+        self._hold_ahead = False
         self.rt_prepared: tuple[int, list, object] | None = None  # real time: the next instant
         self.sent: list = []
         self.sent_out: tuple[int, object] | None = None  # the newest published sample's output
@@ -185,8 +194,12 @@ class EngineSim(DflsNode):
         self.watchdog_tripped = False
         if self.awaiting_command:
             self.awaiting_command = False
-            self.ready(self.tick_ns)
-            self._prepare()
+            self._acknowledge()
+        elif self.ahead_ns is not None:
+            # the command for the tick whose samples are already out (the controller ran on
+            # them before /clock reached that tick): acknowledged when the tick comes
+            self.command_ahead = True
+            self.last_cmd_ns = self.ahead_ns
         elif self.prepared and self._undo is not None and self.u != self._prep_u:
             # another command for a tick already acknowledged (e.g. a late one after an
             # acknowledgement timeout, then this tick's own): the prepared samples assumed the
@@ -284,27 +297,44 @@ class EngineSim(DflsNode):
             # was not matched yet): send the identical messages again, or the ack
             if self.awaiting_command:
                 self.republish()
+                # the controller answers repeated samples by resending its command, which may
+                # come after this tick's own: not taken for the next tick's (work ahead held)
+                self._hold_ahead = True
             else:
                 self.ready(t_ns)
             return
+        self._hold_ahead = self.awaiting_command  # this tick begins with a missed command
         if self.awaiting_command:
             self.counts["lockstep_missed_commands"] += 1
             self.awaiting_command = False
         self.ticks += 1
         self.tick_step_ns = t_ns - self.tick_ns if self.ticks > 1 else 0
-        # one tick may span several sensor periods: publish every sample in between (the
-        # sensor streams keep their rate; the clock only steps as often as it must)
-        first = self.tick_ns + self.dt_ns if self.ticks > 1 else t_ns
-        last = self.tick_ns
-        for sample_ns in range(first, t_ns + 1, self.dt_ns):
-            self._send(*self._sample(sample_ns), sample_ns)
-            last = sample_ns
-        if last != t_ns:  # a tick off the sample grid
-            self._send(*self._sample(t_ns), t_ns)
+        ahead, self.ahead_ns = self.ahead_ns, None
+        if ahead == t_ns:  # its samples went out ahead, after the previous tick's command
+            self.sent_out = self._ahead_out
+        else:
+            if ahead is not None:  # cannot happen with a clock stepping by the control period
+                self.counts["lockstep_prepare_mismatches"] += 1
+                self.get_logger().error(f"lockstep: samples published ahead for {ahead} ns, "
+                                        f"tick is {t_ns} ns (the run is not repeatable)")
+                self.command_ahead = False
+            # one tick may span several sensor periods: publish every sample in between (the
+            # sensor streams keep their rate; the clock only steps as often as it must)
+            first = self.tick_ns + self.dt_ns if self.ticks > 1 else t_ns
+            last = self.tick_ns
+            for sample_ns in range(first, t_ns + 1, self.dt_ns):
+                self._send(*self._sample(sample_ns), sample_ns)
+                last = sample_ns
+            if last != t_ns:  # a tick off the sample grid
+                self._send(*self._sample(t_ns), t_ns)
         self.tick_ns = t_ns
         self._undo = None  # the preparation (if any) is published: nothing to undo
         if t_ns % CONTROL_PERIOD_NS == 0:
-            self.awaiting_command = True
+            if self.command_ahead:  # its command is here already
+                self.command_ahead = False
+                self._acknowledge()
+            else:
+                self.awaiting_command = True
         else:
             self.ready(t_ns)
 
@@ -416,6 +446,56 @@ class EngineSim(DflsNode):
             self.advance_to(s)
             self.prepared.append((s, *self._build(s)))
             s += self.dt_ns
+
+    def _acknowledge(self) -> None:
+        """Lockstep: the command for the current tick is here: acknowledge the tick and
+        prepare the next one's samples; publish them at once (work ahead) where allowed."""
+        if not self._run_ahead():
+            self.ready(self.tick_ns)
+            self._prepare()
+
+    def _run_ahead(self) -> bool:
+        """Lockstep, once the command for tick t has arrived: step the plant to the next tick
+        and publish its samples now, not when its /clock comes, so fan_sim and the controller
+        work on them while the clock collects the other acknowledgements (the tick's chain
+        loses the clock -> engine hop). The messages are the ones the tick would publish (the
+        same steps and noise draws in the same order); the ledger of t is marked before them,
+        so they count in the next tick's and log at that tick. Order: each fan shaft sample as
+        soon as the plant is there (fan_sim's hop is the longest path to the controller), the
+        contract samples, then the acknowledgement and ledger of t, then the truth.
+        Not after a tick that began with a missed command (a late command may then be
+        followed by the tick's own, and the preparation must stay undoable), nor after a
+        repeated tick whose samples were sent again (the controller resends its command for
+        them: it must not pass for the next tick's, commands carry no stamp), nor where
+        :meth:`_prepare` would not prepare. -> whether it ran (and acknowledged t)."""
+        t = self.tick_ns
+        nxt = t + CONTROL_PERIOD_NS
+        if self._hold_ahead or self.prepared or self.tick_step_ns != CONTROL_PERIOD_NS or (
+                self.plant.drift is not None and self.profile_start_ns is None):
+            return False
+        self.lockstep.mark(t)  # everything out so far is tick t's
+        contract, truths, last = [], [], None
+        for s in range(t + self.dt_ns, nxt + 1, self.dt_ns):
+            self.advance_to(s)
+            msgs, out = self._build(s)
+            fan_pub, fan_msg = msgs[0]
+            fan_pub.publish(fan_msg)
+            contract += msgs[1:-1]
+            truths.append(msgs[-1])
+            last = (s, msgs, out)
+            self.counts["lockstep_prepared_samples"] += 1
+        for pub, msg in contract:
+            pub.publish(msg)
+        self.lockstep.mark(nxt)  # (before t's ledger: it must not count them as t's)
+        self.ready(t)
+        for pub, msg in truths:
+            pub.publish(msg)
+        if last is not None:
+            self.sent, self._ahead_out = last[1], (last[0], last[2])
+        self.ahead_ns = nxt
+        self._undo = None  # published: nothing to undo
+        self.counts["lockstep_ticks_ahead"] += 1
+        return True
 
     def republish(self) -> None:
         """(Re)send the messages of the current sample (identical on a repeated tick)."""

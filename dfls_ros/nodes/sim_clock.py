@@ -28,6 +28,7 @@ import json
 import os
 import sys
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,9 @@ PARAMS = {
     "speed": (0.0, "wall-clock pacing: sim seconds per wall second (0 = as fast as possible)"),
     "duration_s": (0.0, "stop advancing after this much sim time (0 = run until stopped)"),
     "participants": (["engine_sim"], "nodes whose /dfls/sim/ready acknowledgements are awaited"),
+    "lagging": (["mcap_recorder"], "participants whose acknowledgement may lag one tick: tick t "
+                "is published once they have acknowledged t - step (the others t - step too); "
+                "the last tick waits for all ([''] = none)"),
     "ack_timeout_s": (10.0, "wall-clock bound on waiting for an acknowledgement [s] (a tick "
                       "advanced without every acknowledgement makes the run unrepeatable)"),
     "retry_s": (0.25, "repeat an unacknowledged tick after this long (wall) [s]"),
@@ -106,6 +110,15 @@ class LockstepParticipant:
     helper then follows ``/clock`` itself and finishes tick t once progress reaches t (at once
     for ticks at which ``works_at`` is false). Progress at or before a finished tick is a
     repeat (a retried tick): the ledger of that tick is sent again.
+
+    Work ahead of the clock: engine_sim publishes the next tick's samples as soon as it has
+    acknowledged a tick (the clock is still at it), so fan_sim and the controller may do the
+    work of tick t + 1 before ``/clock`` reaches t + 1, or even before it reaches t in their
+    own queue. The ledger of tick t therefore counts what was published *for* ticks <= t, not
+    what was published so far: :meth:`progress` and :meth:`mark` snapshot the counts after the
+    work of a tick, and a ledger carries the newest snapshot at or before its tick (the same
+    counts on a repeat), so the log time of every message stays the tick its work belongs to
+    whatever the order of arrivals (docs/graph.md, "Sim time in lockstep").
     """
 
     def __init__(self, node: Any, publishers: Iterable[Any], *, ack: bool = True,
@@ -122,6 +135,8 @@ class LockstepParticipant:
         self.finished_ns = -1          # newest tick finished
         self.pending_ns: int | None = None
         self.progress_ns = -1
+        # (tick, counts after the work of ticks <= it), oldest first; the first is the base
+        self.marks: deque[tuple[int, dict[str, int]]] = deque([(-1, dict(self.counts))])
         if works_at is not None:
             follow_clock(node, self._clock_callback, LOCKSTEP_QOS)
 
@@ -138,9 +153,29 @@ class LockstepParticipant:
 
         pub.publish = counted
 
+    def mark(self, t_ns: int) -> None:
+        """Everything published so far is the work of ticks <= t_ns (the node works ahead of
+        the clock: its next messages belong to a later tick)."""
+        snap = (max(t_ns, self.marks[-1][0]), dict(self.counts))
+        if snap[0] == self.marks[-1][0]:
+            self.marks[-1] = snap
+        else:
+            self.marks.append(snap)
+
+    def ledger_counts(self, t_ns: int) -> dict[str, int]:
+        """The counts of tick t_ns's ledger: the messages published for ticks <= t_ns. With no
+        work of a later tick published, all so far (a repeat's resent messages included)."""
+        if self.marks[-1][0] <= t_ns:
+            self.mark(t_ns)
+            return self.marks[-1][1]
+        while len(self.marks) > 1 and self.marks[1][0] <= t_ns:
+            self.marks.popleft()  # older snapshots are no tick's ledger any more
+        return self.marks[0][1]
+
     def done(self, t_ns: int) -> None:
         """Tick t_ns finished (or repeated): acknowledge it, then publish the ledger."""
         self.finished_ns = max(self.finished_ns, t_ns)
+        counts = self.ledger_counts(t_ns)
         sec, nsec = divmod(t_ns, 1_000_000_000)
         if self.ready_pub is not None:
             h = Header()
@@ -148,7 +183,7 @@ class LockstepParticipant:
             h.frame_id = self.name
             self.ready_pub.publish(h)
         # as CDR bytes (diagnostics_cdr): the same message, without building its objects
-        self.ledger_pub.publish(diagnostics_cdr(t_ns, [(0, self.name, "", "", self.counts)],
+        self.ledger_pub.publish(diagnostics_cdr(t_ns, [(0, self.name, "", "", counts)],
                                                 frame_id=self.name))
 
     def progress(self, t_ns: int) -> None:
@@ -156,6 +191,7 @@ class LockstepParticipant:
         if t_ns <= self.finished_ns:
             self.done(self.finished_ns)  # a repeat: its messages belong to that tick
             return
+        self.mark(t_ns)
         self.progress_ns = max(self.progress_ns, t_ns)
         if self.pending_ns is not None and self.progress_ns >= self.pending_ns:
             t, self.pending_ns = self.pending_ns, None
@@ -236,6 +272,9 @@ class SimClock(DflsNode):
         self.create_subscription(Header, READY_TOPIC, self.ready_callback, LOCKSTEP_QOS)
         self.acks: dict[str, int] = {}
         self.step_ns = int(round(p["step_s"] * 1e9))
+        # a lagging participant (the recorder) acknowledges tick t while the graph works on
+        # t + 1: its round trip is off the tick's chain (docs/graph.md, "Sim time in lockstep")
+        self.lagging = {n for n in p["lagging"] if n}
         self.timeouts = 0
         self.retries = 0
         self.ticks = 0
@@ -259,8 +298,12 @@ class SimClock(DflsNode):
         c.clock.sec, c.clock.nanosec = divmod(self.t_ns, 1_000_000_000)
         self.pub.publish(c)
 
-    def acked(self) -> bool:
-        return all(self.acks.get(n, -1) >= self.t_ns for n in self.p["participants"])
+    def acked(self, lag: bool = True) -> bool:
+        """Every participant has acknowledged the current tick (a ``lagging`` one, with
+        ``lag``, the tick before it): the next tick may be published."""
+        lagging = self.lagging if lag else ()
+        return all(self.acks.get(n, -1) >= (self.t_ns - self.step_ns if n in lagging
+                                            else self.t_ns) for n in self.p["participants"])
 
     def missing_participants(self) -> list[str]:
         """Participants (by node name) not yet subscribed to /clock or publishing acks."""
@@ -287,6 +330,22 @@ class SimClock(DflsNode):
         except OSError as exc:
             self.get_logger().error(f"cannot write status_file {path}: {exc}")
 
+    def _final_acked(self, wall0: float) -> bool:
+        """At the end: the lagging participants have acknowledged the last tick too (spins
+        once while not; bounded by ``ack_timeout_s``)."""
+        last = self.t_ns - self.step_ns
+        if all(self.acks.get(n, -1) >= last for n in self.p["participants"]):
+            return True
+        if self._final_wait is None:
+            self._final_wait = time.monotonic() + self.p["ack_timeout_s"]
+        if time.monotonic() > self._final_wait:
+            self.timeouts += 1
+            self.get_logger().warn(f"no acknowledgement of the last tick from "
+                                   f"{sorted(self.lagging)}: finishing")
+            return True
+        self._executor_spin(0.01)
+        return False
+
     def run(self, executor: Executor) -> None:
         deadline = time.monotonic() + self.p["start_timeout_s"]
         while not self.started or self.missing_participants():
@@ -295,11 +354,15 @@ class SimClock(DflsNode):
                                      f"{self.missing_participants()}")
             executor.spin_once(timeout_sec=0.05)
         end_ns = int(self.p["duration_s"] * 1e9) if self.p["duration_s"] > 0 else None
+        self._final_wait: float | None = None
+        self._executor_spin = lambda timeout: executor.spin_once(timeout_sec=timeout)
         wall0 = time.monotonic()
         self.get_logger().info(f"lockstep clock starts: step {self.p['step_s']} s, "
                                f"speed {self.p['speed'] or 'max'}")
         while rclpy.ok():
             if end_ns is not None and self.t_ns > end_ns:  # done: hold the last time
+                if not self.finished and self.lagging and not self._final_acked(wall0):
+                    continue
                 if not self.finished:
                     self.finished = True
                     self.wall_s = time.monotonic() - wall0
