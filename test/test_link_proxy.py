@@ -34,14 +34,17 @@ PROFILE_S = 25.0
 BLACKOUT_AT, BLACKOUT_S = 25.1, 1.0
 RUN_S = 31.5  # the blackout, ~2 s until the loss window is clean (arming refused), arming
 WATCHDOG, PERIOD = 0.5, 0.05  # device command watchdog, telemetry period
-#: bounds of the proxied run. The issue's target, +/-2 % thrust and +/-1.5 % AFR, is met since
-#: the driver stamps each sample with its instant and the controller steps from it
-#: (align_to_samples, with delay compensation for a late sample) and 3 set-point copies
-#: (docs/bench_protocol.md, "Tracking through a bad link"): 13 proxied runs on this 2-core host
-#: (load 1-5) gave thrust -1.19 .. -1.40 % / +0.61 .. +1.18 %, AFR -0.49 .. -1.56 % /
-#: +0.78 .. +1.16 % (one run -1.56 % AFR, one sample); before, thrust min -1.8 .. -6.8 %.
-#: Thrust is held to the target, AFR to +/-2 % (a measured margin: the suite runs this loaded).
-PROXY_THRUST_PCT, PROXY_AFR_PCT = (-2.0, 2.0), (-2.0, 2.0)
+#: bounds of the proxied run: the issue's target, +/-2 % thrust and +/-1.5 % AFR. Met since the
+#: driver stamps each sample with its instant, the controller steps from it (align_to_samples,
+#: delay compensation for a lost or late sample), declares a lost frame lost once it is overdue
+#: on the device's measured sample grid (sample_deadline_guard_s; the fixed 80 ms wait put the
+#: command a device tick late on the lambda ramp: -1.56 % AFR once in 21 runs) and sends 3
+#: set-point copies (docs/bench_protocol.md, "Tracking through a bad link"). Session 7, this
+#: 2-core host at load 3-7: with the deadline AFR min -0.45 .. -0.51 %, max +0.42 .. +1.16 %
+#: (the maximum is the controller's own lead at the lambda step, 15 s), thrust -1.17 .. -1.23 %
+#: (runs not starved; see docs for the two that were); without it (break check, 5 runs) AFR
+#: min -0.65 .. -1.09 %.
+PROXY_THRUST_PCT, PROXY_AFR_PCT = (-2.0, 2.0), (-1.5, 1.5)
 FAULTS = dict(loss=0.10, jitter=0.020, dup=0.02, reorder=0.02, corrupt=0.01, forge_hz=2.0,
               replay_hz=2.0)
 
@@ -217,9 +220,21 @@ def test_paper_profile_tracks_through_the_faulty_link_and_stays_armed(proxied_ru
     offs = sorted(k - sent[v] for k, v in rec.thrust_meas.items() if v in sent)
     spread_ms = (offs[int(0.99 * len(offs))] - offs[int(0.01 * len(offs))]) * 1e-6
     phase = sorted(k % 50_000_000 for k in rec.thrust_meas)[len(rec.thrust_meas) // 2]
+    late = sorted(((k - sent[v] - offs[0]) * 1e-6, round((k - run["start_ns"]) * 1e-9, 2))
+                  for k, v in rec.thrust_meas.items() if v in sent)[-3:]
+    print("stamp - send time above its minimum: p50 "
+          f"{(offs[len(offs) // 2] - offs[0]) * 1e-6:.2f} ms, largest (ms, s):", late)
     print(f"stamp - device send time: spread p1..p99 {spread_ms:.2f} ms ({len(offs)} samples)"
           f"; device phase {phase * 1e-6:.1f} ms (stamps mod 50 ms)")
     assert len(offs) > 0.6 * len(rec.thrust_meas) and spread_ms < 5.0, (len(offs), spread_ms)
+    # what the run went through (before the verdicts, so a failed run says it): the
+    # controller's late and predicted periods, safe periods, the device's tick overruns (a
+    # starved host) and watchdog trips up to the blackout
+    st = _statuses(probe, "ampc_controller", run["t_start"] + 1.0, run["t_cut"])
+    print("controller periods:", {k: _values(st[-1][1]).get(k) for k in (
+        "periods", "late_periods", "predicted_periods", "safe_periods")} if st else None,
+        "device:", {k: _device_diag(run, run["t_cut"]).counters.get(k) for k in (
+            "overruns", "watchdog_trips")})
     t, a = m["thrust_rel_err_pct"], m["afr_rel_err_pct"]
     assert PROXY_THRUST_PCT[0] <= t["min"] and t["max"] <= PROXY_THRUST_PCT[1], t
     assert PROXY_AFR_PCT[0] <= a["min"] and a["max"] <= PROXY_AFR_PCT[1], a
@@ -233,8 +248,6 @@ def test_paper_profile_tracks_through_the_faulty_link_and_stays_armed(proxied_ru
     # the controller saw fresh inputs all along (a lost frame is replaced by the next one),
     # and the driver never timed out on telemetry
     st = _statuses(probe, "ampc_controller", run["t_start"] + 1.0, run["t_cut"])
-    print("controller periods:", {k: _values(st[-1][1]).get(k) for k in (
-        "periods", "late_periods", "predicted_periods")} if st else None)
     assert st and all(_level(s) == 0 for _, s in st), [s.message for _, s in st if _level(s)]
     drv = [_values(s)["telemetry_timeouts"]
            for _, s in _statuses(probe, ": link", run["t_start"], run["t_cut"])]
