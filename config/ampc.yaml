@@ -117,7 +117,8 @@ adaptation:                          # online adaptation of the model (dfls_ros/
   rest_start: true                   # fan gains from the first sample's rest point: Q /
                                      # modelled load = load gain = (air density) thrust gain,
                                      # weighted by the readings' precision (rest_noise) as a
-                                     # force-meter sample (fan_resolution), fan_max_step/period
+                                     # force-meter sample (fan_resolution), fan_max_step/period;
+                                     # the thrust target dropped if the force meter disagrees
   rest_thrust_std: 0.0               # rel. std of the thrust gain about the load gain (blade
                                      # sets: 8 % less pitch = thrust 0.917, load 0.893)
   rest_noise:                        # the torque / speed readings' own noise (not the shaft

@@ -505,3 +505,27 @@ def test_rest_thrust_std_keeps_the_thrust_gain_nearer_its_prior(parts):
     ad.observe_thrust(x, np.array([ad._thrust_nominal(x), 0.82]))
     assert ad.shaft.gain == pytest.approx(0.99, abs=1e-12)
     assert ad.output.gain == pytest.approx(1.0 - 0.01 * 0.004 / 0.02, abs=1e-12)
+
+
+def test_rest_start_dropped_when_the_force_meter_disagrees(parts):
+    """A first sample that was no rest point (torque 20 % above the load: the shaft
+    accelerating), exact readings, at 80 kgf: the thrust gain's rest target (1.2) is checked
+    against the force meter through the gain's dead zone and dropped at once (the meter reads
+    the offline fan's thrust), so the gain stays where the force meter has it; the load gain
+    keeps its own guards (the monitor)."""
+    from dfls_ros.control.lpv import ShaftRow
+
+    ad = _adaptive(parts, rest_noise={"torque": 0.0, "speed": 0.0}).adaptation
+    n = 490.0
+    x = np.array([ShaftRow.load_torque(ad.shaft, n), n, 1.0])
+    t = ad._thrust_nominal(x)
+    rng = np.random.default_rng(1)
+    ad.observe_thrust(np.array([1.2 * x[0], n, 1.0]), np.array([t, 1.0]))
+    gains = [ad.output.gain]
+    for _ in range(20):
+        ad.observe_thrust(x, np.array([t + 3.68 * rng.standard_normal(), 1.0]))
+        gains.append(ad.output.gain)
+    assert ad.rest_ratio == pytest.approx(1.2) and ad.rest_dropped
+    assert ad.diagnostics()["adapt_rest_dropped"] is True
+    assert max(abs(g - 1.0) for g in gains) < 0.01, gains
+    assert ad.shaft.gain == pytest.approx(1.2)     # the load's target is not the meter's

@@ -132,8 +132,9 @@ class AdaptationSettings:
     sample's weight as for the force meter's samples (fan_resolution / its relative noise,
     from ``rest_noise``: with the ROS engine_sim's 0.2 N.m at idle (5 %) w = 0.08, with the
     exact torque and speed of dfls-sim w = 1), moved at most ``fan_max_step`` per period;
-    the force meter then corrects what is no density (a blade set). False: both start at
-    1."""
+    the force meter then corrects what is no density (a blade set). The force meter checks
+    the thrust gain's target through the gain's dead zone and drops it when it disagrees (a
+    first sample that was no rest point). False: both start at 1."""
     rest_noise: dict[str, float] | None = None
     """Noise std of the torque [N.m] and speed [rad/s] readings themselves, for the rest
     start (default ``noise``'s). ``noise.torque`` / ``noise.speed`` are also the unit of the
@@ -607,6 +608,8 @@ class ModelAdaptation:
         self.rest_ratio = float("nan")
         """Q / Q_load,nom(n) at the first sample (the rest start; NaN: none)."""
         self.rest_weight = 0.0
+        self.rest_dropped = False
+        """The force meter disagreed with the thrust gain's rest target (dropped)."""
         self.delta_x = np.zeros(3)
         """Change of the one-step prediction of x(t) [Q, n, lambda] made by the last
         :meth:`observe` (new minus old model at the sample): the estimator moves it from its
@@ -646,6 +649,7 @@ class ModelAdaptation:
         self._rest_target: dict[str, float] = {}
         self.rest_ratio = float("nan")
         self.rest_weight = 0.0
+        self.rest_dropped = False
         self.frozen_reason = "starting"
         self.counts = {"samples": 0, "frozen": 0}
         self._apply()
@@ -752,18 +756,22 @@ class ModelAdaptation:
         """The thrust gain's update alone (y(t) vs x(t)): on the controller's path when the
         rest is deferred (:meth:`defer`); sets :attr:`delta_thrust`."""
         self.delta_thrust = 0.0
-        pulled = self._rest_step(x) if self._rest_target or self._rest_first else ()
+        pulled = self._rest_step(x, y) if self._rest_target or self._rest_first else ()
         if self._part_thrust is not None and "thrust" not in pulled and self._thrust_step(x, y):
             pulled = pulled or ("thrust",)
         if pulled:
             self._apply(engine=False)
 
-    def _rest_step(self, x: np.ndarray) -> tuple[str, ...]:
+    def _rest_step(self, x: np.ndarray, y: np.ndarray) -> tuple[str, ...]:
         """The rest start (``rest_start``): at the first sample set the fan gains' targets
         from its equilibrium, then move each towards its target by at most ``fan_max_step``
-        per period (the period's update of that gain; its dead-zone filter restarts from
-        zero). Sets :attr:`delta_thrust` and, for the load gain, :attr:`delta_x` [1] (the
-        handover to the estimator). Returns the names of the gains it moved."""
+        per period (the period's update of that gain). The force meter checks the thrust
+        gain's target: its a-priori error against the target, through the gain's dead-zone
+        filter, must stay inside the dead zone, else the target is dropped (the first sample
+        was no rest point, or the drift is no air density beyond the force meter's noise)
+        and the gain learns from the force meter as usual from where it is. Sets
+        :attr:`delta_thrust` and, for the load gain, :attr:`delta_x` [1] (the handover to
+        the estimator). Returns the names of the gains it moved."""
         if self._rest_first:
             self._rest_first = False
             self._rest_init(x)
@@ -771,11 +779,21 @@ class ModelAdaptation:
         for name, target in list(self._rest_target.items()):
             part = self.parts[name]
             blk = part.block
+            if name == "thrust":
+                t_nom = self._thrust_nominal(x)
+                e = (float(y[0]) - target * t_nom) * self._inv_t_scale
+                part.e_filt += part.alpha_dz * (e - part.e_filt)
+                if not abs(part.e_filt) <= part.zone:       # NaN too: no target then
+                    del self._rest_target[name]
+                    self.rest_dropped = True
+                    part.last = "rest start dropped: force meter disagrees"
+                    continue
             g = float(blk.theta[0])
             d = max(-blk.max_step, min(blk.max_step, target - g))
             blk.theta[0] = g + d
             blk.updates += 1
-            part.e_filt = 0.0
+            if name != "thrust":
+                part.e_filt = 0.0
             part.last = "rest start"
             if abs(target - blk.theta[0]) <= 1e-12:
                 del self._rest_target[name]
@@ -851,7 +869,7 @@ class ModelAdaptation:
         if thrust:
             self.delta_thrust = 0.0
             if self._rest_target or self._rest_first:
-                pulled = self._rest_step(x)
+                pulled = self._rest_step(x, y)
                 changed = bool(pulled)
             if self._part_thrust is not None and "thrust" not in pulled:
                 changed = self._thrust_step(x, y) or changed
@@ -958,6 +976,7 @@ class ModelAdaptation:
         if self._rest_on:
             out["adapt_rest_ratio"] = f(self.rest_ratio)
             out["adapt_rest_weight"] = self.rest_weight
+            out["adapt_rest_dropped"] = self.rest_dropped
         if "thrust" in self.parts:
             out["adapt_thrust_gain"] = self.output.gain
         if "load" in self.parts and self.shaft is not None:
