@@ -213,20 +213,23 @@ def test_paper_profile_tracks_through_the_faulty_link_and_stays_armed(proxied_ru
     assert m["n_samples"] > 0.8 * (PROFILE_S - 2.0) / PERIOD  # 10 % loss each way
     # each sample carries its instant, not its arrival: stamp - the device's send time (the
     # frame's t_ns, seen by the proxy; matched by value) is one clock offset, whatever the
-    # 0-20 ms jitter (stamp_source: device; arrival stamps spread by the jitter and more)
+    # 0-20 ms jitter (stamp_source: device; arrival stamps spread by the jitter and more).
+    # Over the scored window (from 2 s into the profile): right after the session opens the
+    # minimum-delay filter has seen few frames, and its floor is the least delay so far
     frames = [f for _, f in _device_telemetry(run)]
     once = {v for v, n in Counter(f.payload.thrust for f in frames).items() if n == 1}
     sent = {f.payload.thrust: f.t_ns for f in frames if f.payload.thrust in once}
-    offs = sorted(k - sent[v] for k, v in rec.thrust_meas.items() if v in sent)
+    scored = {k: v for k, v in rec.thrust_meas.items() if k >= run["start_ns"] + 2e9}
+    offs = sorted(k - sent[v] for k, v in scored.items() if v in sent)
     spread_ms = (offs[int(0.99 * len(offs))] - offs[int(0.01 * len(offs))]) * 1e-6
     phase = sorted(k % 50_000_000 for k in rec.thrust_meas)[len(rec.thrust_meas) // 2]
     late = sorted(((k - sent[v] - offs[0]) * 1e-6, round((k - run["start_ns"]) * 1e-9, 2))
-                  for k, v in rec.thrust_meas.items() if v in sent)[-3:]
+                  for k, v in scored.items() if v in sent)[-3:]
     print("stamp - send time above its minimum: p50 "
           f"{(offs[len(offs) // 2] - offs[0]) * 1e-6:.2f} ms, largest (ms, s):", late)
     print(f"stamp - device send time: spread p1..p99 {spread_ms:.2f} ms ({len(offs)} samples)"
           f"; device phase {phase * 1e-6:.1f} ms (stamps mod 50 ms)")
-    assert len(offs) > 0.6 * len(rec.thrust_meas) and spread_ms < 5.0, (len(offs), spread_ms)
+    assert len(offs) > 0.6 * len(scored) and spread_ms < 5.0, (len(offs), spread_ms)
     # what the run went through (before the verdicts, so a failed run says it): the
     # controller's late and predicted periods, safe periods, the device's tick overruns (a
     # starved host) and watchdog trips up to the blackout
