@@ -25,10 +25,12 @@ Measured (``dfls-bench``, paper profile):
 controller step p50) and <= 3 ms. Every node is its own process; on a shared 2-core host these
 numbers measure the scheduler as much as the code, so compare the ratios of one run.
 
-With ``DFLS_RT_LOCK=FILE`` set, the wall-clock parts (the round trip, the real-time runs) hold
-an flock on FILE, one section at a time, so that real-time measurements of several users of a
-shared host do not overlap; the lockstep runs do not take it. Unset (the default, and the
-test suite's smoke run): no lock, nothing to wait for.
+With ``DFLS_RT_LOCK=FILE`` set, the wall-clock parts (the round trip, the lockstep runs, the
+real-time runs) hold an flock on FILE, one section at a time, so that measurements of several
+users of a shared host do not overlap (the lockstep runs are CPU-bound: another user's
+real-time run would set their speed). ``--lockstep-nice -10`` runs the lockstep graph ahead of
+the host's other (default-priority or niced) work, as SCHED_RR does for the real-time runs.
+Unset (the default, and the test suite's smoke run): no lock, nothing to wait for.
 """
 
 from __future__ import annotations
@@ -78,9 +80,11 @@ def _cpu_of(tag: str) -> dict[str, int]:
     return out
 
 
-def bench_run(extra: list[str], domain: int, duration: float, cpu: bool = False) -> dict:
+def bench_run(extra: list[str], domain: int, duration: float, cpu: bool = False,
+              nice: int = 0) -> dict:
     """One dfls-bench run's summary; with ``cpu``, ``cpu_samples``: (monotonic s, CPU ticks
-    by process role) every 0.25 s while it runs."""
+    by process role) every 0.25 s while it runs. ``nice``: its processes' niceness change
+    (negative: ahead of the host's other work; needs root)."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "m.json"
         log = Path(tmp) / "launch.log"
@@ -89,7 +93,8 @@ def bench_run(extra: list[str], domain: int, duration: float, cpu: bool = False)
                                      "--no-figures", "--duration", str(duration), "--out",
                                      str(Path(tmp) / "run"), "--json", str(out), *extra],
                                     env=_env(domain), stdout=f, stderr=subprocess.STDOUT,
-                                    cwd=ROOT)
+                                    cwd=ROOT,
+                                    preexec_fn=(lambda: os.nice(nice)) if nice else None)
             samples = []
             t_end = time.monotonic() + 900
             while cpu and proc.poll() is None and time.monotonic() < t_end:
@@ -257,13 +262,13 @@ def cpu_per_tick(samples: list, speed: float | None) -> dict | None:
     return {k: round(v, 2) for k, v in out.items()}
 
 
-def lockstep(extra: list[str], domain: int, duration: float) -> dict:
-    m = bench_run(["--sim-time", "--max-speed", *extra], domain, duration, cpu=True)
+def lockstep(extra: list[str], domain: int, duration: float, nice: int = 0) -> dict:
+    m = bench_run(["--sim-time", "--max-speed", *extra], domain, duration, cpu=True, nice=nice)
     ls = m.get("lockstep") or {}
     wall = ls.get("wall_s") or m.get("wall_s")
     sim = ls.get("sim_time_s") or m["duration_s"]
     speed = sim / wall if wall else None
-    return {"sim_s": sim, "wall_s": wall, "speed": speed,
+    return {"sim_s": sim, "wall_s": wall, "speed": speed, "nice": nice,
             "cpu_ms_per_tick": cpu_per_tick(m.get("cpu_samples") or [], speed),
             "repeated_ticks": ls.get("repeated_ticks"), "ack_timeouts": ls.get("ack_timeouts"),
             "thrust_rel_err_pct": m.get("thrust_rel_err_pct"),
@@ -336,8 +341,12 @@ def report(a: argparse.Namespace) -> dict:
     floor = _section(dfls_sim_floor, *((1.0, 3.0) if a.smoke else (5.0, 25.0)))
     rtt = _section(dds_round_trip, a.domain, 30 if a.smoke else 300, 10 if a.smoke else 100,
                    lock=True)
-    per_process = None if a.smoke else _section(lockstep, [], a.domain, a.duration)
-    composed = _section(lockstep, ["--compose"], a.domain, a.duration)
+    # the lockstep runs are CPU-bound: under the lock too (other users' real-time runs would
+    # take their cores), ``--lockstep-nice`` ahead of the host's other work
+    per_process = None if a.smoke else _section(lockstep, [], a.domain, a.duration,
+                                                a.lockstep_nice, lock=True)
+    composed = _section(lockstep, ["--compose"], a.domain, a.duration, a.lockstep_nice,
+                        lock=True)
     rt = _section(real_time, ["--no-realtime"], a.domain, a.duration, a.repeats, lock=True)
     rr = (_section(real_time, ["--realtime"], a.domain, a.duration, a.repeats, lock=True)
           if os.geteuid() == 0 and not a.smoke else None)
@@ -381,6 +390,9 @@ def main() -> None:
     ap.add_argument("--domain", type=int, default=None,
                     help="ROS_DOMAIN_ID (default: a free one, locked as the tests do)")
     ap.add_argument("--repeats", type=int, default=3, help="real-time runs per scheduling")
+    ap.add_argument("--lockstep-nice", type=int, default=0,
+                    help="niceness change of the lockstep runs (e.g. -10: ahead of the host's "
+                         "other work, which otherwise sets their speed; needs root)")
     ap.add_argument("--smoke", action="store_true",
                     help="tiny run (3 s; floors, composed lockstep, one real-time run; SCHED_RR "
                          "and per-process lockstep skipped) to check that the benchmark works")

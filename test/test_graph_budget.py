@@ -460,3 +460,157 @@ def test_lean_executor_reraises_task_errors_keeps_guard_triggers_and_times_out(c
         release.set()
         ex.shutdown()
         node.destroy_node()
+
+
+def _clock_msg(t: int) -> Any:
+    from rosgraph_msgs.msg import Clock
+
+    c = Clock()
+    c.clock.sec, c.clock.nanosec = divmod(t, 1_000_000_000)
+    return c
+
+
+def test_ledger_counts_the_work_of_its_tick_when_the_node_works_ahead(context) -> None:
+    """A participant that has done the work of later samples before /clock reaches their
+    tick (fan_sim and the controller on samples engine_sim published ahead, or its /clock
+    late in its queue) sends, for tick t, the counts after its work for t, not all it has
+    published: the recorder dates each message by the first ledger that counts it. A
+    repeated sample of a finished tick sends that tick's ledger again, counting the resend."""
+    from rclpy.node import Node
+    from std_msgs.msg import Header
+
+    from dfls_ros.nodes.sim_clock import LockstepParticipant, parse_ledger_cdr
+
+    node = Node("fan_sim", context=context)
+    pub = node.create_publisher(Header, "/budget/thrust", 10)
+    part = LockstepParticipant(node, [pub], ack=False, works_at=lambda t: True)
+    ledgers: list[tuple[int, int]] = []
+    send = part.ledger_pub.publish
+    part.ledger_pub.publish = lambda data: (ledgers.append(parse_ledger_cdr(data)[1:]), send(data))
+    ms = 50_000_000
+
+    def work(k: int) -> None:  # the sample k * 50 ms: one message, then progress
+        pub.publish(Header())
+        part.progress(k * ms)
+
+    try:
+        part._clock_callback(_clock_msg(0))
+        work(0)
+        work(1), work(2), work(3), work(4)          # ticks 0.1 and 0.2 before /clock 0.1
+        part._clock_callback(_clock_msg(2 * ms))
+        part._clock_callback(_clock_msg(2 * ms))    # a repeated tick: nothing new
+        part._clock_callback(_clock_msg(4 * ms))
+        work(4)                                     # a repeated sample of tick 0.2
+        work(5)                                     # tick 0.3's, before its /clock
+        assert [(t, c["/budget/thrust"]) for t, c in ledgers] == [
+            (0, 1), (100_000_000, 3), (200_000_000, 5), (200_000_000, 6)]
+    finally:
+        node.destroy_node()
+
+
+def test_recorder_acknowledges_every_tick_once_with_the_clock_a_tick_ahead(context,
+                                                                           tmp_path) -> None:
+    """sim_clock publishes tick t + 1 once the recorder has acknowledged t - 1 (``lagging``):
+    the recorder must acknowledge t as soon as t is complete although /clock is at t + 1 and
+    messages of t + 1 are still missing, each tick once and in order (the bag records the
+    acknowledgements), log every message at its tick, and drop (and count) the work a node
+    published for a tick the clock never reached."""
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import Header
+
+    from dfls_ros.bag import BagReader
+    from dfls_ros.bag.recorder import McapRecorder, recorded_sequence
+    from dfls_ros.nodes.common import LeanExecutor
+    from dfls_ros.nodes.sim_clock import LOCKSTEP_QOS, READY_TOPIC, LockstepParticipant
+
+    rec = McapRecorder(parameter_overrides=[
+        Parameter("output", value=str(tmp_path / "bag")),
+        Parameter("lockstep_nodes", value=["engine_sim", "ampc_controller"])])
+    engine, ctrl, clk = (Node(n, context=context) for n in ("engine_sim", "ampc_controller",
+                                                            "sim_clock"))
+    reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    shaft = engine.create_publisher(Header, "/dfls/budget/shaft", reliable)
+    cmd = ctrl.create_publisher(Header, "/dfls/budget/cmd", reliable)
+    pe = LockstepParticipant(engine, [shaft])
+    pc = LockstepParticipant(ctrl, [cmd], ack=False)
+    clock_pub = clk.create_publisher(Clock, "/clock", reliable)
+    acks: list[int] = []
+    clk.create_subscription(Header, READY_TOPIC, lambda h: acks.append(
+        h.stamp.sec * 10**9 + h.stamp.nanosec) if h.frame_id == "mcap_recorder" else None,
+        LOCKSTEP_QOS)
+    ex = LeanExecutor(context=context)
+    for n in (rec, engine, ctrl, clk):
+        ex.add_node(n)
+    tick = 100_000_000
+
+    def msg(pub, t: int) -> None:
+        h = Header()
+        h.stamp.sec, h.stamp.nanosec = divmod(t, 1_000_000_000)
+        pub.publish(h)
+
+    try:
+        assert _spin_until(ex, lambda: rec._lockstep.ready_pub is not None, timeout=20.0)
+        assert _spin_until(ex, lambda: clock_pub.get_subscription_count() >= 1)
+        clock_pub.publish(_clock_msg(0))
+        msg(shaft, 0), pe.done(0), msg(cmd, 0), pc.done(0)
+        assert _spin_until(ex, lambda: acks == [0])
+        clock_pub.publish(_clock_msg(tick))
+        msg(shaft, tick), msg(cmd, tick)
+        clock_pub.publish(_clock_msg(2 * tick))  # the clock a tick ahead of the recorder
+        pe.done(tick), pc.done(tick)
+        msg(shaft, 2 * tick), pe.done(2 * tick)
+        msg(shaft, 3 * tick)                       # the engine's work ahead (tick 0.3)
+        assert _spin_until(ex, lambda: len(acks) >= 2)
+        assert acks == [0, tick]                   # 0.2 lacks the controller's command
+        msg(cmd, 2 * tick), pc.done(2 * tick)
+        assert _spin_until(ex, lambda: len(acks) >= 3)
+        msg(cmd, 3 * tick)                         # the controller's work ahead
+        assert _spin_until(ex, lambda: rec._lockstep.received["/dfls/budget/cmd"] == 4)
+        assert acks == [0, tick, 2 * tick]
+    finally:
+        rec.finish()
+        for n in (rec, engine, ctrl, clk):
+            ex.remove_node(n)
+            n.destroy_node()
+        ex.shutdown()
+    seq = recorded_sequence(tmp_path / "bag")
+    logs = {topic: [log for t, log, _ in seq if t == topic]
+            for topic in ("/dfls/budget/shaft", "/dfls/budget/cmd")}
+    assert logs == {"/dfls/budget/shaft": [0, tick, 2 * tick],
+                    "/dfls/budget/cmd": [0, tick, 2 * tick]}
+    custom = BagReader(tmp_path / "bag").custom_data
+    assert custom["recorder_lost_messages"] == "0"
+    assert '"ahead_dropped": 2' in custom["recorder_lockstep"]
+
+
+def test_lockstep_keep_last_writers_hold_the_ticks_the_recorder_may_lag(context) -> None:
+    """The controller's command and prediction of tick k go out (on samples published ahead)
+    once the clock has published k - 1, i.e. once the recorder has acknowledged k - 2 (it
+    lags a tick): those of k - 1 may not be taken yet, and a reliable keep-last(1) writer
+    would drop them from the bag. In lockstep these writers keep more. (A preview of tick k
+    goes out at /clock k, after the recorder has taken k - 1's: keep-last(1) is enough.)"""
+    from dfls_ros.nodes.ampc_controller import AmpcController
+
+    ctrl = AmpcController()
+    try:
+        for pub in (ctrl.cmd_pub, ctrl.pred_pub):
+            assert pub.qos_profile.depth >= 2, pub.topic_name
+    finally:
+        ctrl.destroy_node()
+
+
+def test_sim_clock_lets_a_lagging_participant_acknowledge_a_tick_late() -> None:
+    """Tick t + 1 may be published once the others have acknowledged t and a ``lagging``
+    one (the recorder) t - 1; the recorder is lagging by default."""
+    from dfls_ros.nodes.sim_clock import PARAMS, tick_acked
+
+    assert PARAMS["lagging"][0] == ["mcap_recorder"]
+    who, lag, t, step = ["engine_sim", "mcap_recorder"], ["mcap_recorder"], 200, 100
+    assert tick_acked({"engine_sim": 200, "mcap_recorder": 100}, who, lag, t, step)
+    assert not tick_acked({"engine_sim": 200, "mcap_recorder": 100}, who, [], t, step)
+    assert not tick_acked({"engine_sim": 200, "mcap_recorder": 0}, who, lag, t, step)
+    assert not tick_acked({"engine_sim": 100, "mcap_recorder": 200}, who, lag, t, step)
+    assert not tick_acked({"mcap_recorder": 200}, who, lag, t, step)

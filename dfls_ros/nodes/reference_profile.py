@@ -35,7 +35,6 @@ from dfls_ros.profiles import ProfileError, load_profile
 REFERENCE_TOPIC = "/dfls/reference"
 PROFILE_START_TOPIC = "/dfls/sim/profile_start"
 READY_TOPIC = "/dfls/sim/ready"  # the lockstep acknowledgement topic of sim_clock
-LOCKSTEP_HISTORY = 10  # lockstep: the preview publisher's history (see __init__)
 
 PARAMS = {
     "profile": ("takeoff_preparation", "profile name in config/profiles/ or a YAML file path"),
@@ -62,14 +61,8 @@ class ReferenceProfile(DflsNode):
         step_ns = int(round(p["preview_dt_s"] * 1e9))
         self.offsets_ns = [k * step_ns for k in range(n + 1)]  # n >= 1
         self.bi = load_interface()
-        qos = self.bi.qos(REFERENCE_TOPIC)
-        if p["lockstep"]:
-            # the recorder acknowledges a tick while the clock is at the next one (sim_clock
-            # ``lagging``): two previews may be out that it has not taken yet, which a
-            # keep-last(1) writer would drop (a late joiner still gets the newest first)
-            qos.depth = max(qos.depth, LOCKSTEP_HISTORY)
         self.pub = self.create_publisher(self.bi.msg_type(REFERENCE_TOPIC), REFERENCE_TOPIC,
-                                         qos)
+                                         self.bi.qos(REFERENCE_TOPIC))
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.start_pub = self.create_publisher(Header, PROFILE_START_TOPIC, latched)

@@ -209,6 +209,15 @@ class LockstepParticipant:
             self.pending_ns = t  # a newer tick supersedes one that never completed
 
 
+def tick_acked(acks: dict[str, int], participants: Iterable[str], lagging: Iterable[str],
+               t_ns: int, step_ns: int) -> bool:
+    """Every participant has acknowledged tick t_ns, a ``lagging`` one the tick before it
+    (the recorder: it then acknowledges t while the graph works on t + 1): the next tick may
+    be published. ``acks``: the newest tick acknowledged per node."""
+    lag = set(lagging)
+    return all(acks.get(n, -1) >= (t_ns - step_ns if n in lag else t_ns) for n in participants)
+
+
 def parse_ledger(msg: DiagnosticArray) -> tuple[str, int, dict[str, int]]:
     """(node, tick ns, {topic: messages published so far}) of a ledger message."""
     counts = {kv.key: int(kv.value) for st in msg.status for kv in st.values}
@@ -298,12 +307,9 @@ class SimClock(DflsNode):
         c.clock.sec, c.clock.nanosec = divmod(self.t_ns, 1_000_000_000)
         self.pub.publish(c)
 
-    def acked(self, lag: bool = True) -> bool:
-        """Every participant has acknowledged the current tick (a ``lagging`` one, with
-        ``lag``, the tick before it): the next tick may be published."""
-        lagging = self.lagging if lag else ()
-        return all(self.acks.get(n, -1) >= (self.t_ns - self.step_ns if n in lagging
-                                            else self.t_ns) for n in self.p["participants"])
+    def acked(self) -> bool:
+        return tick_acked(self.acks, self.p["participants"], self.lagging, self.t_ns,
+                          self.step_ns)
 
     def missing_participants(self) -> list[str]:
         """Participants (by node name) not yet subscribed to /clock or publishing acks."""
@@ -333,8 +339,7 @@ class SimClock(DflsNode):
     def _final_acked(self, wall0: float) -> bool:
         """At the end: the lagging participants have acknowledged the last tick too (spins
         once while not; bounded by ``ack_timeout_s``)."""
-        last = self.t_ns - self.step_ns
-        if all(self.acks.get(n, -1) >= last for n in self.p["participants"]):
+        if tick_acked(self.acks, self.p["participants"], (), self.t_ns - self.step_ns, 0):
             return True
         if self._final_wait is None:
             self._final_wait = time.monotonic() + self.p["ack_timeout_s"]
