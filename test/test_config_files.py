@@ -44,10 +44,12 @@ def test_plant_parameter_overrides_and_scenarios(tmp_path: Path) -> None:
     """Three groups of the plant file as overrides of itself (the whole file takes ~9 s), and
     three scenarios (one with a schedule)."""
     plant = _yaml(config_file("plant.yaml"))
-    trees = {"plant.yaml": {g: plant[g] for g in ("ambient", "fan", "actuators")}}
+    trees = {"plant.yaml": {g: {k: e["value"] for k, e in plant[g].items()}
+                            for g in ("ambient", "fan", "actuators")}}
     for n in ("thin_air", "step_thin_air", "hot_altitude_worn"):
         trees[n] = _yaml(config_dir() / "scenarios" / f"{n}.yaml")
     for name, tree in trees.items():
+        load_plant_params(overrides=tree)  # unmutated, it loads: each mutant tests its value
         bad = unexpected_errors(tree, lambda t: load_plant_params(overrides=t))
         assert bad == [], (name, bad)
 

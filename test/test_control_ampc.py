@@ -153,6 +153,11 @@ def test_every_wrong_value_in_the_shipped_config_is_a_value_error_naming_its_key
         AMPCConfig.from_dict({"adaptation": {"noise": {"torque": [1, 2]}}})
     with pytest.raises(ValueError, match=r"mpc must be a mapping"):
         AMPCConfig.from_dict({"mpc": 3})
+    # numpy scalars and arrays are numbers and lists (what a Python caller may pass)
+    cfg = AMPCConfig.from_dict({"mpc": {"n2": np.int64(8), "u_min": np.array([5.0, 0.0011])},
+                                "estimator": {"enabled": np.bool_(False)}})
+    assert cfg.mpc.n2 == 8 and type(cfg.mpc.n2) is int and cfg.mpc.u_min == (5.0, 0.0011)
+    assert cfg.estimator.enabled is False
 
 
 def test_short_preview_is_held_and_long_one_truncated():

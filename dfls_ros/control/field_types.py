@@ -12,10 +12,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
+
+import numpy as np
 
 __all__ = ["typed_fields"]
 
@@ -68,17 +71,19 @@ def _convert(value: Any, hint: Any, name: str) -> Any:
             return value
         raise bad()
     if hint is bool:
-        if isinstance(value, bool):
-            return value
+        if isinstance(value, (bool, np.bool_)):
+            return bool(value)
+        raise bad()
+    if isinstance(value, (bool, np.bool_)) and hint in (int, float):
         raise bad()
     if hint is int:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise bad()
-        if isinstance(value, float) and not value.is_integer():
-            raise bad()
-        return int(value)
+        if isinstance(value, numbers.Integral):
+            return int(value)
+        if isinstance(value, numbers.Real) and float(value).is_integer():
+            return int(value)
+        raise bad()
     if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+        if not isinstance(value, numbers.Real) or math.isnan(value):
             raise bad()
         return float(value)
     if hint is str:
@@ -99,7 +104,9 @@ def _convert(value: Any, hint: Any, name: str) -> Any:
                 continue
         raise bad()
     if origin is tuple:
-        if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, (list, tuple)):
+        if isinstance(value, np.ndarray):
+            value = value.tolist() if value.ndim else value.item()
+        if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Sequence):
             raise bad()
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(v, args[0], f"{name}[{i}]") for i, v in enumerate(value))
