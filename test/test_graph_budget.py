@@ -372,15 +372,15 @@ def test_real_time_samples_are_on_the_grid_with_the_timer_in_phase(rt_context) -
         publish(msg)
 
     e.fan_pub.publish = on_fan
-    callback = e.timer_callback
+    callback = e.grid.callback
 
     def timed() -> None:
         callback()
-        phase.append(e._phase_error_ns())
+        phase.append(e.grid.phase_error_ns())
 
-    e.timer_callback = timed
-    e._align_sampling(0)  # again, now with the wrapped callback
-    aligned = e.counts["sampling_alignments"]
+    e.grid.callback = timed
+    e.grid.align()  # again, now with the wrapped callback
+    aligned = e.grid.alignments
     ex = LeanExecutor(context=rt_context)
     ex.add_node(e)
     try:
@@ -389,10 +389,14 @@ def test_real_time_samples_are_on_the_grid_with_the_timer_in_phase(rt_context) -
         assert max(phase[1:]) <= 100_000, phase
         # in phase, the timer is kept: re-creating it on every sample (a phase error read
         # against a stale now) wakes the executor and cuts its round short each time
-        assert e.counts["sampling_alignments"] - aligned <= 1, e.counts
+        assert e.grid.alignments - aligned <= 1, e.grid.alignments
         # a command arriving while the plant is prepared up to the next instant: the
         # watchdog counts from the newest published sample, not from the prepared time
         assert _spin_until(ex, lambda: e.rt_prepared is not None, timeout=5.0)
+        # the instant's fan shaft is out already, ahead of its instant (fan_sim holds its
+        # reading until then); the other messages of that sample wait for the instant
+        assert stamps[-1] == e.rt_prepared[0] > e.get_clock().now().nanoseconds
+        assert all(pub is not e.fan_pub for pub, _ in e.rt_prepared[1])
         from dfls_ros.interface import load_interface
 
         e.command_callback(load_interface().encode(
@@ -614,3 +618,49 @@ def test_sim_clock_lets_a_lagging_participant_acknowledge_a_tick_late() -> None:
     assert not tick_acked({"engine_sim": 200, "mcap_recorder": 0}, who, lag, t, step)
     assert not tick_acked({"engine_sim": 100, "mcap_recorder": 200}, who, lag, t, step)
     assert not tick_acked({"mcap_recorder": 200}, who, lag, t, step)
+
+
+def test_real_time_force_meter_reading_ahead_of_its_instant_is_published_at_it(
+        rt_context) -> None:
+    """fan_sim in real time: a shaft sample stamped ahead of the node clock (engine_sim sends
+    the control instant's fan shaft once it has prepared it) gives the same reading as at
+    once, held and published by the grid timer at its instant, not before; a newer sample
+    releases a held one first (the order stays)."""
+    from sensor_msgs.msg import JointState
+
+    from dfls_ros.nodes.common import LeanExecutor
+    from dfls_ros.nodes.fan_sim import FanSim
+
+    fans = [FanSim(), FanSim()]
+    fans[1].grid = None  # publishes every reading at once
+    out: list[list[tuple[int, Any]]] = [[], []]
+    for f, log in zip(fans, out, strict=True):
+        publish = f.pub.publish
+        f.pub.publish = lambda m, f=f, log=log, publish=publish: (
+            log.append((f.get_clock().now().nanoseconds, m)), publish(m))
+    ex = LeanExecutor(context=rt_context)
+    ex.add_node(fans[0])
+
+    def shaft(t: int, speed: float) -> JointState:
+        m = JointState()
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(t, 1_000_000_000)
+        m.velocity = [speed]
+        return m
+
+    try:
+        now = fans[0].get_clock().now().nanoseconds
+        t0 = (now // 100_000_000 + 1) * 100_000_000  # the next control instant
+        for f in fans:
+            f.shaft_callback(shaft(t0, 300.0))
+        assert out[0] == [] and fans[0].held is not None and len(out[1]) == 1
+        assert _spin_until(ex, lambda: len(out[0]) == 1, timeout=5.0)
+        assert out[0][0][0] >= t0  # at its instant, not before
+        for f in fans:  # held, then released by a newer sample before it is handled
+            f.shaft_callback(shaft(t0 + 200_000_000, 310.0))
+            f.shaft_callback(shaft(t0 + 250_000_000, 311.0))
+        assert [m for _, m in out[0]] == [m for _, m in out[1]][:2]
+        assert len(out[0]) == 2 and fans[0].held is not None and fans[0].held_readings == 3
+    finally:
+        ex.shutdown()
+        for f in fans:
+            f.destroy_node()

@@ -301,6 +301,49 @@ class LeanExecutor(SingleThreadedExecutor):
                     return
 
 
+class GridTimer:
+    """A node-clock timer whose calls fall on the grid k * ``period_ns`` (engine_sim's sample
+    timer, fan_sim's instant timer). rcl counts a timer's calls from its first one (next =
+    previous + period, missed calls skipped), so one timer whose first call is the next grid
+    instant and whose period is then set keeps the phase of its creation: the few us between
+    the clock read and the timer's own (a one-shot timer that started a periodic one put the
+    phase at the one-shot's wake-up, 0.2-0.5 ms late). After each call a timer whose next call
+    is more than ``tolerance_ns`` off the grid (a clock step) is created again (counted in
+    ``alignments``)."""
+
+    def __init__(self, node: Node, period_ns: int, callback: Callable[[], None],
+                 tolerance_ns: int = 100_000) -> None:
+        self.node, self.period_ns, self.callback = node, int(period_ns), callback
+        self.tolerance_ns = tolerance_ns
+        self.timer: Any = None
+        self.alignments = 0
+        self.align()
+
+    def align(self) -> None:
+        """(Re)start the timer at the next grid instant."""
+        if self.timer is not None:
+            self.node.destroy_timer(self.timer)
+        self.alignments += 1
+        now_ns = self.node.get_clock().now().nanoseconds
+        p = self.period_ns
+        self.timer = self.node.create_timer(((-now_ns) % p or p) * 1e-9, self._call)
+        self.timer.timer_period_ns = p
+
+    def phase_error_ns(self) -> int:
+        """How far the next call is off the grid [ns]. The clock is read right beside
+        ``time_until_next_call`` (both relative to the same now: a ``now`` from the callback's
+        start would add the callback's own run time, 0.2-3 ms, and rebuild the timer on every
+        call)."""
+        nxt = self.node.get_clock().now().nanoseconds + self.timer.time_until_next_call()
+        p = self.period_ns
+        return abs((nxt + p // 2) % p - p // 2)
+
+    def _call(self) -> None:
+        self.callback()
+        if self.phase_error_ns() > self.tolerance_ns:
+            self.align()
+
+
 class ParameterError(ValueError):
     """A node parameter is missing, of the wrong type or out of range (message names it)."""
 

@@ -41,6 +41,7 @@ from dfls_ros.nodes.common import (
     DIAG_OK,
     DIAG_WARN,
     DflsNode,
+    GridTimer,
     ParameterError,
     declare,
     diagnostics_cdr,
@@ -162,8 +163,8 @@ class EngineSim(DflsNode):
         else:
             # phase-lock the sample instants to the period grid of the clock (k / rate), so a
             # controller on the 0.1 s grid gets a fresh sample right after each of its instants
-            self._sampler = None
-            self._align_sampling(self.get_clock().now().nanoseconds)
+            # (GridTimer: the phase of its creation, a few us; aligned again after a clock step)
+            self.grid = GridTimer(self, self.dt_ns, self.timer_callback, ALIGN_TOLERANCE_NS)
             self.publish(self.t_ns)
         self.create_timer(1.0, self.diagnostics_callback)
         self.get_logger().info(
@@ -232,33 +233,6 @@ class EngineSim(DflsNode):
             self.plant.step(u, step_ns * 1e-9, t_end=(self.t_ns + step_ns) * 1e-9)
             self.t_ns += step_ns
 
-    def _align_sampling(self, now_ns: int) -> None:
-        """(Re)start the sample timer at the next instant of the grid k / rate. A periodic
-        timer keeps the phase it was started with, so it is started from a one-shot timer
-        that fires on the grid; if that fired late (start-up work, a loaded host), the first
-        sample shows it and the timer is aligned again."""
-        if self._sampler is not None:
-            self.destroy_timer(self._sampler)
-            self._sampler = None
-        self.counts["sampling_alignments"] += 1
-        # one timer whose first call is the next grid instant, then every dt from there: rcl
-        # counts a timer's calls from its first one (next = previous + period, missed calls
-        # skipped), so its phase is the few us between this clock read and the timer's own.
-        # (A one-shot timer that started the periodic one put the phase at the one-shot's
-        # wake-up, 0.2-0.5 ms late on every sample.)
-        now_ns = self.get_clock().now().nanoseconds
-        self._sampler = self.create_timer(((-now_ns) % self.dt_ns or self.dt_ns) * 1e-9,
-                                          self.timer_callback)
-        self._sampler.timer_period_ns = self.dt_ns
-
-    def _phase_error_ns(self) -> int:
-        """How far the sample timer's next call is off the grid k / rate [ns]. The clock is
-        read right beside ``time_until_next_call`` (both relative to the same now: a ``now``
-        from the callback's start would add the callback's own run time, 0.2-3 ms, and
-        rebuild the timer on every sample)."""
-        nxt = self.get_clock().now().nanoseconds + self._sampler.time_until_next_call()
-        return abs((nxt + self.dt_ns // 2) % self.dt_ns - self.dt_ns // 2)
-
     def timer_callback(self) -> None:
         now = self.get_clock().now().nanoseconds
         rt = self.rt_prepared
@@ -270,8 +244,6 @@ class EngineSim(DflsNode):
         else:
             self.advance_to(now)
             self.publish(self.t_ns)
-        if self._phase_error_ns() > ALIGN_TOLERANCE_NS:
-            self._align_sampling(now)
         nxt = (self.t_ns // self.dt_ns + 1) * self.dt_ns
         if nxt % CONTROL_PERIOD_NS == 0:
             # preparation: the plant step up to the next control instant and that sample's
@@ -283,7 +255,13 @@ class EngineSim(DflsNode):
             self.advance_to(nxt)
             if self.t_ns == nxt:
                 msgs, out = self._build(nxt)
-                self.rt_prepared = (nxt, msgs, out)
+                # the fan shaft sample goes out now, ahead of its instant: fan_sim computes
+                # the force meter's reading now and publishes it at the instant itself (its
+                # own grid timer), so the thrust no longer waits for this node's wake-up and
+                # a second hop (issue 16: the fan_sim hop was ~0.5-1 ms of every period)
+                fan_pub, fan_msg = msgs[0]
+                fan_pub.publish(fan_msg)
+                self.rt_prepared = (nxt, msgs[1:], out)
 
     def clock_callback(self, msg: Clock) -> None:
         """Lockstep tick: step to the new time, publish, acknowledge (after the command if
@@ -511,6 +489,8 @@ class EngineSim(DflsNode):
         # the newest published sample, not the plant itself: that may be prepared ahead
         t_ns, out = self.sent_out if self.sent_out is not None else (self.t_ns,
                                                                     self.plant.output())
+        if not self.p["lockstep"]:
+            self.counts["sampling_alignments"] = self.grid.alignments
         values = dict(self.counts)
         values.update(self.guard.rejects.diagnostics())
         values.update(tps_pct=out.throttle, fuel_kg_s=out.fuel_flow, thrust_n=out.thrust,

@@ -25,13 +25,14 @@ from std_msgs.msg import Header
 from dfls_ros.interface import load_interface, stamp_to_ns
 from dfls_ros.nodes.common import (
     DflsNode,
+    GridTimer,
     ParameterError,
     declare,
     reject_unknown,
     require_nonneg,
     run_node,
 )
-from dfls_ros.nodes.engine_sim import FAN_SHAFT_TOPIC
+from dfls_ros.nodes.engine_sim import CONTROL_PERIOD_NS, FAN_SHAFT_TOPIC
 from dfls_ros.nodes.reference_profile import PROFILE_START_TOPIC
 from dfls_ros.nodes.sim_clock import LockstepParticipant
 from dfls_ros.plant import DuctedFan, load_plant_params
@@ -41,6 +42,9 @@ THRUST_TOPIC = "/dfls/fan/thrust"
 #: true thrust (with disturbances, without the force meter's noise, lag and offset), N in
 #: wrench.force.z; internal to the simulated bench, for analysing emulated runs
 THRUST_TRUTH_TOPIC = "/dfls/sim/thrust_truth"
+#: real time: a shaft sample stamped this far ahead of the node clock is one engine_sim sent
+#: ahead of its instant: its reading is held until the instant (the grid timer)
+EARLY_NS = 1_000_000
 
 PARAMS = {
     "plant_params": ("", "YAML file overriding config/plant.yaml values ('' = nominal)"),
@@ -96,15 +100,34 @@ class FanSim(DflsNode):
         self.profile_start_ns: int | None = None
         self.filtered: float | None = None
         self.last_ns: int | None = None
+        # real time: the reading of a shaft sample that came ahead of its instant (engine_sim
+        # sends the control instant's fan shaft once it has prepared it, after the mid-period
+        # sample), published at the instant by a timer on the control grid
+        self.held: tuple[int, object, object] | None = None
+        self.held_readings = 0
+        self.grid = None if p["lockstep"] else GridTimer(self, CONTROL_PERIOD_NS,
+                                                         self.release_held)
         self.get_logger().info("fan_sim up (force meter on the fan shaft)")
 
     def start_callback(self, msg: Header) -> None:
         self.profile_start_ns = stamp_to_ns(msg.stamp)
 
+    def release_held(self) -> None:
+        """Publish the held reading once its instant has come (the grid timer's call)."""
+        held = self.held
+        if held is not None and held[0] <= self.get_clock().now().nanoseconds + EARLY_NS:
+            self.held = None
+            self.pub.publish(held[1])
+            self.truth_pub.publish(held[2])
+
     def shaft_callback(self, msg: JointState) -> None:
         if not msg.velocity or not math.isfinite(msg.velocity[0]):
             return
         t_ns = stamp_to_ns(msg.header.stamp)
+        if self.held is not None:  # a newer sample: the held one is due (the order stays)
+            held, self.held = self.held, None
+            self.pub.publish(held[1])
+            self.truth_pub.publish(held[2])
         if self.sent is not None and self.sent[0] == t_ns:  # repeated sample (lockstep retry)
             self.pub.publish(self.sent[1])
             self.truth_pub.publish(self.sent[2])
@@ -132,11 +155,15 @@ class FanSim(DflsNode):
         measured = reading + self.p["offset_n"] + self.p["noise_thrust_n"] * float(
             self.rng.standard_normal())
         meas = self.bi.encode(THRUST_TOPIC, {"thrust": measured}, t_ns)
-        self.pub.publish(meas)  # the controller waits for this one: the truth comes after
         truth = self.bi.encode(THRUST_TOPIC, {"thrust": thrust}, t_ns)
         truth.header.frame_id = "fan_truth"
-        self.truth_pub.publish(truth)
         self.sent = (t_ns, meas, truth)
+        if self.grid is not None and t_ns > self.get_clock().now().nanoseconds + EARLY_NS:
+            self.held = (t_ns, meas, truth)  # published at its instant (release_held)
+            self.held_readings += 1
+            return
+        self.pub.publish(meas)  # the controller waits for this one: the truth comes after
+        self.truth_pub.publish(truth)
         if self.lockstep is not None:
             self.lockstep.progress(t_ns)
 
