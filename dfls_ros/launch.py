@@ -441,12 +441,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from dfls_ros.nodes.common import make_executor
     from dfls_ros.plant import DFLSPlant, load_plant_params
     from dfls_ros.plant.trim import steady_state_inputs
-    from dfls_ros.profiles import load_profile
+    from dfls_ros.profiles import check_duration, load_profile
 
     profile = load_profile(args.profile)
-    duration = float(args.duration if args.duration is not None else profile.duration_s)
-    if not duration > 0:
-        raise LaunchError("--duration must be > 0")
+    try:
+        duration = check_duration(args.duration if args.duration is not None
+                                  else profile.duration_s, "--duration")
+    except ValueError as exc:
+        raise LaunchError(str(exc)) from None
     plant_file = ""
     if args.plant_params:  # a file, or a scenario of config/scenarios by name (as dfls-sim)
         from dfls_ros.plant.drift import resolve_scenario

@@ -41,6 +41,7 @@ Disturbance kinds (validated here, applied by the simulator):
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,6 +68,17 @@ LAMBDA_RANGE = (0.3, 3.0)
 #: the longest profile [s] (24 h: a day on the bench; a typo such as 1e12 s would be an
 #: allocation of the run's arrays far beyond any machine's memory)
 MAX_DURATION_S = 86400.0
+
+
+def check_duration(value: Any, what: str = "duration") -> float:
+    """A run's or profile's duration [s]: a number in (0, :data:`MAX_DURATION_S`]; ValueError
+    naming ``what`` otherwise (the one check dfls-sim, dfls-bench, dfls-sweep and the profiles
+    share)."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (ok and math.isfinite(value) and 0.0 < value <= MAX_DURATION_S):
+        raise ValueError(f"{what} must be positive and at most {MAX_DURATION_S:g} s, got "
+                         f"{value!r}")
+    return float(value)
 DISTURBANCE_KINDS = ("thrust_output", "plant_param")
 
 
@@ -303,9 +315,10 @@ def profile_from_dict(data: Any, source: str = "<dict>") -> Profile:
         duration = float(data.get("duration_s", default_duration))
     except (TypeError, ValueError) as exc:
         raise ProfileError(f"{src}: 'duration_s' must be a number [s]") from exc
-    if not (np.isfinite(duration) and 0.0 < duration <= MAX_DURATION_S):
-        raise ProfileError(f"{src}: 'duration_s' must be positive and at most "
-                           f"{MAX_DURATION_S:g} s, got {duration}")
+    try:
+        check_duration(duration, "'duration_s'")
+    except ValueError as exc:
+        raise ProfileError(f"{src}: {exc}") from None
     sm = data.get("smooth_s", 0.0)
     try:
         if isinstance(sm, dict):

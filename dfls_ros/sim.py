@@ -31,7 +31,6 @@ noise-free reading against the reference (what the controller tracks).
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -44,7 +43,7 @@ import yaml
 from dfls_ros.cli_args import seed as seed_arg
 from dfls_ros.metrics import tracking_metrics
 from dfls_ros.plots import pyplot, save_figure
-from dfls_ros.profiles import MAX_DURATION_S, Profile, load_profile
+from dfls_ros.profiles import Profile, check_duration, load_profile
 from dfls_ros.units import KGF
 
 __all__ = ["SimResult", "main", "plot_result", "run_closed_loop"]
@@ -145,10 +144,7 @@ def run_closed_loop(
     if not isinstance(cfg, AMPCConfig):
         cfg = AMPCConfig.from_dict(cfg)
     dt = cfg.mpc.dt
-    T_end = float(duration if duration is not None else prof.duration_s)
-    if not (math.isfinite(T_end) and 0.0 < T_end <= MAX_DURATION_S):
-        raise ValueError(f"duration must be positive and at most {MAX_DURATION_S:g} s, got "
-                         f"{T_end}")
+    T_end = check_duration(duration if duration is not None else prof.duration_s)
     n_steps = int(round(T_end / dt))
     overrides = _load_overrides(plant_params)
     if plant_factory is None:

@@ -58,6 +58,16 @@ def test_unknown_plant_params_name_is_a_clear_error_before_anything_starts(tmp_p
     assert not out.exists()
 
 
+@pytest.mark.parametrize("duration", ["inf", "1e12", "0", "nan"])
+def test_an_impossible_duration_is_a_clear_error_before_anything_starts(duration, tmp_path,
+                                                                        capsys):
+    """``--duration inf`` passed the old ``> 0`` check and the run would wait for ever."""
+    out = tmp_path / "run"
+    assert main(["--no-progress", "--sim-time", "--duration", duration, "--out", str(out)]) == 1
+    assert "--duration must be positive and at most 86400 s" in capsys.readouterr().err
+    assert not out.exists()
+
+
 @pytest.mark.integration
 def test_a_stop_rank_gets_sigint_at_once(tmp_path):
     """Every child of a rank gets SIGINT before the stop waits for any of them (stopping them

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from dfls_ros.profiles import check_duration
 from dfls_ros.sweep.graph import graph_runs
 from dfls_ros.sweep.keys import canonical, sha
 
@@ -215,12 +216,7 @@ def build_campaign(spec: dict[str, Any]) -> Campaign:
         raise ValueError(f"seeds must be a count (at most {MAX_RUNS}) or a list of seeds "
                          f"(integers >= 0), got {seeds!r}")
     duration = spec.get("duration_s")
-    if duration is not None and not (isinstance(duration, (int, float))
-                                     and not isinstance(duration, bool) and duration > 0
-                                     and math.isfinite(duration)):
-        raise ValueError(f"duration_s must be a positive number of seconds or null, got "
-                         f"{duration!r}")
-    duration = None if duration is None else float(duration)
+    duration = None if duration is None else check_duration(duration, "duration_s")
     noise = spec.get("noise", True)
     if not isinstance(noise, bool):
         raise ValueError(f"noise must be true or false, got {noise!r}")
