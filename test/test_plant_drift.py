@@ -362,3 +362,18 @@ def test_scenario_loads_and_runs_a_short_dfls_sim(ampc_parts, nominal, name) -> 
                           ampc_config=cfg, engine_model=model, fan=fan)
     assert np.all(np.isfinite(res.output)) and np.all(np.isfinite(res.inputs))
     assert ("measured_view" in res.metrics) == sched.has_sensor_error
+
+
+def test_the_device_bench_reads_its_plant_file_as_overrides() -> None:
+    """``bench_device --plant-params`` (what dfls-bench --bench device passes: a scenario or
+    an override file) loaded the file as a full parameter file and refused every scenario;
+    now the same overrides as engine_sim and dfls-sim, schedule included."""
+    from dfls_ros.drivers.bench_device import _make_plant
+    from dfls_ros.paths import config_dir
+
+    for name in ("thin_air", "step_thin_air"):
+        f = config_dir() / "scenarios" / f"{name}.yaml"
+        plant = _make_plant(str(f), 0)
+        assert plant.params.as_dict() == load_plant_params(overrides=f).as_dict()
+        assert plant.params.schedule == load_plant_params(overrides=f).schedule
+    assert _make_plant(None, 0).params.as_dict() == load_plant_params().as_dict()

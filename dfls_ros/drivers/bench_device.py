@@ -261,7 +261,7 @@ def _is_loopback(host: str) -> bool:
 def _make_plant(plant_params: str | None, seed: int) -> Any:
     from dfls_ros.plant import DFLSPlant, load_plant_params
 
-    params = load_plant_params(plant_params) if plant_params else load_plant_params()
+    params = load_plant_params(overrides=plant_params or None)  # the flag: overrides
     if "seed" in inspect.signature(DFLSPlant).parameters:
         return DFLSPlant(params, seed=seed)
     return DFLSPlant(params)
