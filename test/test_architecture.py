@@ -15,9 +15,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "dfls_ros"
 #: the plain-numpy layers (physics, models, control): no ROS, no node code
 ROS_FREE = ("dfls_ros.plant", "dfls_ros.models", "dfls_ros.control")
-ROS_PACKAGES = ("rclpy", "std_msgs", "sensor_msgs", "geometry_msgs", "diagnostic_msgs",
-                "rosgraph_msgs", "builtin_interfaces", "lifecycle_msgs", "std_srvs",
-                "trajectory_msgs", "dfls_ros.nodes", "dfls_ros.live")
+ROS_PACKAGES = ("rclpy", "rcl_interfaces", "rosidl_runtime_py", "rosbag2_py",
+                "ament_index_python", "std_msgs", "sensor_msgs", "geometry_msgs",
+                "diagnostic_msgs", "rosgraph_msgs", "builtin_interfaces", "lifecycle_msgs",
+                "std_srvs", "trajectory_msgs", "dfls_ros.nodes", "dfls_ros.live")
 
 
 def _modules() -> dict[str, Path]:
@@ -109,3 +110,23 @@ def test_physics_models_and_control_import_no_ros(layer: str) -> None:
             if hits:
                 bad[m] = hits
     assert bad == {}, f"ROS imports below the nodes: {bad}"
+
+
+def test_importing_those_layers_loads_no_ros_at_run_time() -> None:
+    """The import statements above are direct ones; this imports every module of the plain
+    layers in a fresh interpreter and checks that nothing of ROS came along indirectly."""
+    import subprocess
+    import sys
+
+    mods = [m for m in _modules() if any(m == layer or m.startswith(layer + ".")
+                                         for layer in ROS_FREE)]
+    code = ("import importlib, sys\n"
+            f"for m in {mods!r}:\n    importlib.import_module(m)\n"
+            f"roots = {tuple(r.split('.')[0] for r in ROS_PACKAGES if '.' not in r)!r}\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in roots"
+            " or m.startswith(('dfls_ros.nodes', 'dfls_ros.live')))\n"
+            "print(' '.join(bad))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "", f"ROS modules loaded: {out.stdout[:400]}"
