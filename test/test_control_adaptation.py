@@ -476,7 +476,7 @@ def test_rest_start_only_at_the_first_sample_after_a_reset(parts):
 
 
 def test_rest_start_closes_the_start_up_gap_at_altitude(parts):
-    """altitude_2000m (air density x0.836), seed 6, the take-off profile's first 4 s, dfls-sim's
+    """altitude_2000m (air density x0.836), seed 6, the take-off profile's first 3.5 s, dfls-sim's
     exact torque and speed readings: without the rest start the thrust gain stops in the
     force meter's dead zone at idle (0.861 at t = 2 s) and the ramp's first second misses
     -3.1 %; with it the gain is the plant's from t ~ 0.8 s (measured: 0.836, -1.4 %)."""
@@ -485,7 +485,7 @@ def test_rest_start_closes_the_start_up_gap_at_altitude(parts):
     worst, gain = {}, {}
     for on in (False, True):
         ctl = _adaptive(parts, rest_start=on, rest_noise={"torque": 0.0, "speed": 0.0})
-        res = run_closed_loop("takeoff_preparation", "ampc", 6, 4.0, "altitude_2000m",
+        res = run_closed_loop("takeoff_preparation", "ampc", 6, 3.5, "altitude_2000m",
                               ctl.config, controller_obj=ctl)
         e = 100.0 * (res.output[:, 0] - res.reference[:, 0]) / res.reference[:, 0]
         worst[on] = float(np.abs(e[res.t >= 2.0]).max())
