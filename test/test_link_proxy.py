@@ -214,12 +214,14 @@ def test_paper_profile_tracks_through_the_faulty_link_and_stays_armed(proxied_ru
     # each sample carries its instant, not its arrival: stamp - the device's send time (the
     # frame's t_ns, seen by the proxy; matched by value) is one clock offset, whatever the
     # 0-20 ms jitter (stamp_source: device; arrival stamps spread by the jitter and more).
-    # Over the scored window (from 2 s into the profile): right after the session opens the
+    # Over the scored window (2 s into the profile to its end, before the blackout): right
+    # after a session opens (the first one; the re-handshake after the blackout) the
     # minimum-delay filter has seen few frames, and its floor is the least delay so far
     frames = [f for _, f in _device_telemetry(run)]
     once = {v for v, n in Counter(f.payload.thrust for f in frames).items() if n == 1}
     sent = {f.payload.thrust: f.t_ns for f in frames if f.payload.thrust in once}
-    scored = {k: v for k, v in rec.thrust_meas.items() if k >= run["start_ns"] + 2e9}
+    scored = {k: v for k, v in rec.thrust_meas.items()
+              if run["start_ns"] + 2e9 <= k <= run["start_ns"] + PROFILE_S * 1e9}
     offs = sorted(k - sent[v] for k, v in scored.items() if v in sent)
     spread_ms = (offs[int(0.99 * len(offs))] - offs[int(0.01 * len(offs))]) * 1e-6
     phase = sorted(k % 50_000_000 for k in rec.thrust_meas)[len(rec.thrust_meas) // 2]
