@@ -39,8 +39,26 @@ def test_wrong_type_exits_2_naming_it_and_an_integer_is_a_float(node, ros_env, t
     name = FLOAT_PARAMETER[node]
     rc, err = _run(node, f"    {name}: fast\n", tmp_path, ros_env)
     assert rc == 2, err
-    assert f"{node}: parameter '{name}' must be a float, got 'fast'" in err, err
+    assert f"{node}: parameter '{name}' must be a number, got 'fast'" in err, err
     assert "Traceback" not in err, err
     # an integer passes the type check: the node then stops at the typo below it instead
     rc, err = _run(node, f"    {name}: 1\n    no_such_parameter: 1\n", tmp_path, ros_env)
     assert rc == 2 and "unknown parameter(s) ['no_such_parameter']" in err, err
+
+
+def test_typed_parameter_each_kind() -> None:
+    """The rule of common.declare for every kind of default: bool, int, float (an integer is
+    taken), str and lists (of a kind; an empty default list takes any list)."""
+    from dfls_ros.nodes.common import ParameterError, typed_parameter
+
+    ok = [(True, False, False), (3, 7, 7), (0.5, 2, 2.0), (0.5, 2.5, 2.5), ("a", "b", "b"),
+          (["x"], ["y", "z"], ["y", "z"]), ([1.0], [2, 3.5], [2.0, 3.5]), ([], [1, "a"], [1, "a"])]
+    for default, value, want in ok:
+        got = typed_parameter("p", value, default)
+        assert got == want and type(got) is type(want), (default, value, got)
+    bad = [(True, 1, "a boolean"), (3, 2.5, "an integer"), (3, True, "an integer"),
+           (0.5, "x", "a number"), (0.5, True, "a number"), ("a", 1, "a text"),
+           (["x"], "xy", "a list of texts"), ([1.0], [1.0, "a"], "a list of numbers")]
+    for default, value, want in bad:
+        with pytest.raises(ParameterError, match=f"parameter 'p' must be {want}, got"):
+            typed_parameter("p", value, default)

@@ -356,13 +356,19 @@ def declare(node: Node, specs: Mapping[str, tuple[Any, str]]) -> dict[str, Any]:
 
     values = {}
     for name, (default, doc) in specs.items():
-        node.declare_parameter(name, default,
-                               ParameterDescriptor(description=doc, dynamic_typing=True))
+        # dynamic typing so that typed_parameter, not rclpy, judges the file's value; read
+        # only: the nodes read their parameters once, a later `param set` would change nothing
+        node.declare_parameter(name, default, ParameterDescriptor(
+            description=doc, dynamic_typing=True, read_only=True))
         try:
             values[name] = typed_parameter(name, node.get_parameter(name).value, default)
         except ParameterError as exc:
             raise ParameterError(f"{node.get_name()}: {exc}") from None
     return values
+
+
+_KIND = {bool: "boolean", int: "integer", float: "number", str: "text"}
+_ARTICLE = {"integer": "an"}
 
 
 def typed_parameter(name: str, value: Any, default: Any) -> Any:
@@ -388,11 +394,12 @@ def typed_parameter(name: str, value: Any, default: Any) -> Any:
               and all(is_a(v, like) for v in value))
         if ok:
             return [as_type(v, like) for v in value]
-        want = f"a list of {type(like).__name__}" if like is not None else "a list"
+        want = f"a list of {_KIND[type(like)]}s" if type(like) in _KIND else "a list"
     else:
         if is_a(value, default):
             return as_type(value, default)
-        want = f"a {type(default).__name__}"
+        kind = _KIND.get(type(default), type(default).__name__)
+        want = f"{_ARTICLE.get(kind, 'a')} {kind}"
     raise ParameterError(f"parameter '{name}' must be {want}, got {value!r}")
 
 
