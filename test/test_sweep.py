@@ -391,3 +391,13 @@ def test_a_bad_spec_is_a_value_error_and_a_typo_cannot_expand_past_max_runs() ->
     for spec in big:
         with pytest.raises(ValueError, match=str(MAX_RUNS)):
             build_campaign(spec)
+    # a design's value is named by its key
+    for params, key in [({"mpc.xi": {"uniform": [0.1]}}, r"mpc\.xi\.uniform must be \[lo, hi\]"),
+                        ({"mpc.xi": {"uniform": [1, 0.1]}}, r"mpc\.xi\.uniform: need lo < hi"),
+                        ({"mpc.xi": {"loguniform": [-1, 1]}}, r"mpc\.xi\.loguniform: need"),
+                        ({"mpc.nc": {"integers": [3.5, 8]}}, r"mpc\.nc\.integers must be"),
+                        ({"mpc.xi": {"choice": []}}, r"mpc\.xi\.choice must be a non-empty")]:
+        with pytest.raises(ValueError, match=key):
+            build_campaign({"settings": {"design": "random", "n": 2, "params": params}})
+    with pytest.raises(ValueError, match=r"settings\.params\.mpc\.xi: an empty list"):
+        build_campaign({"settings": {"params": {"mpc.xi": []}}})

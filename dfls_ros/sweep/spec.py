@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -115,6 +116,8 @@ def _design(settings: dict[str, Any] | None) -> tuple[str, list[str], list[dict[
         for k in names:
             v = params[k]
             lists.append(list(v) if isinstance(v, (list, tuple)) else [v])
+            if not lists[-1]:
+                raise ValueError(f"settings.params.{k}: an empty list (a grid of no points)")
         if math.prod(len(v) for v in lists) > MAX_RUNS:
             raise ValueError(f"grid design: more than {MAX_RUNS} points")
         combos = itertools.product(*lists)
@@ -123,7 +126,10 @@ def _design(settings: dict[str, Any] | None) -> tuple[str, list[str], list[dict[
         n = settings.get("n", 10)
         if not (_is_int(n) and 1 <= n <= MAX_RUNS):
             raise ValueError(f"random design: n must be an integer in 1..{MAX_RUNS}, got {n!r}")
-        rng = np.random.default_rng(int(settings.get("seed", 0)))
+        dseed = settings.get("seed", 0)
+        if not (_is_int(dseed) and dseed >= 0):
+            raise ValueError(f"random design: seed must be an integer >= 0, got {dseed!r}")
+        rng = np.random.default_rng(dseed)
         points: list[dict[str, Any]] = [{} for _ in range(n)]
         for k in names:  # one parameter at a time, in spec order: a seeded, stable design
             dist = params[k]
@@ -131,6 +137,7 @@ def _design(settings: dict[str, Any] | None) -> tuple[str, list[str], list[dict[
                 raise ValueError(f"random design: {k} needs one of uniform/loguniform/integers/"
                                  f"choice, got {dist!r}")
             (kind, arg), = dist.items()
+            _check_distribution(f"settings.params.{k}.{kind}", kind, arg)
             if kind == "uniform":
                 vals = [float(x) for x in rng.uniform(float(arg[0]), float(arg[1]), n)]
             elif kind == "loguniform":
@@ -146,6 +153,26 @@ def _design(settings: dict[str, Any] | None) -> tuple[str, list[str], list[dict[
                 p[k] = v
         return design, names, points
     raise ValueError(f"settings.design must be 'grid' or 'random', got {design!r}")
+
+
+def _check_distribution(where: str, kind: str, arg: Any) -> None:
+    """A random design's distribution argument: [lo, hi] numbers (lo < hi; lo > 0 for
+    loguniform), [lo, hi] integers (lo <= hi), or a non-empty list for choice."""
+    if kind == "choice":
+        if not (isinstance(arg, list) and arg):
+            raise ValueError(f"{where} must be a non-empty list of values, got {arg!r}")
+        return
+    if kind not in ("uniform", "loguniform", "integers"):
+        return  # named by the caller
+    num = _is_int if kind == "integers" else (
+        lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
+    if not (isinstance(arg, list) and len(arg) == 2 and all(num(v) for v in arg)):
+        what = "integers" if kind == "integers" else "numbers"
+        raise ValueError(f"{where} must be [lo, hi] ({what}), got {arg!r}")
+    lo, hi = arg
+    if lo > hi or (kind != "integers" and lo == hi) or (kind == "loguniform" and lo <= 0):
+        raise ValueError(f"{where}: need lo {'<=' if kind == 'integers' else '<'} hi"
+                         f"{' and lo > 0' if kind == 'loguniform' else ''}, got {arg!r}")
 
 
 def _nested(flat: dict[str, Any]) -> dict[str, Any]:
@@ -201,6 +228,11 @@ def build_campaign(spec: dict[str, Any]) -> Campaign:
         from dfls_ros.plant.drift import list_scenarios
 
         scenarios = {"nominal": None, **{n: n for n in list_scenarios()}}
+    if isinstance(scenarios, (list, tuple)):
+        scenarios = [os.fspath(s) if isinstance(s, os.PathLike) else s for s in scenarios]
+    elif isinstance(scenarios, dict):
+        scenarios = {k: os.fspath(v) if isinstance(v, os.PathLike) else v
+                     for k, v in scenarios.items()}
     if isinstance(scenarios, list) and all(isinstance(s, str) or s is None for s in scenarios):
         scenarios = {Path(s).stem if s else "nominal": s for s in scenarios}  # named by stems
     if not isinstance(scenarios, dict) or not all(
@@ -210,7 +242,7 @@ def build_campaign(spec: dict[str, Any]) -> Campaign:
     seeds = spec.get("seeds", 1)
     if _is_int(seeds) and 0 <= seeds <= MAX_RUNS:
         seeds = list(range(seeds))
-    elif isinstance(seeds, list) and all(_is_int(x) and x >= 0 for x in seeds):
+    elif isinstance(seeds, (list, tuple)) and all(_is_int(x) and x >= 0 for x in seeds):
         seeds = [int(x) for x in seeds]
     else:
         raise ValueError(f"seeds must be a count (at most {MAX_RUNS}) or a list of seeds "
