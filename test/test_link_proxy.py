@@ -40,10 +40,10 @@ WATCHDOG, PERIOD = 0.5, 0.05  # device command watchdog, telemetry period
 #: on the device's measured sample grid (sample_deadline_guard_s; the fixed 80 ms wait put the
 #: command a device tick late on the lambda ramp: -1.56 % AFR once in 21 runs) and sends 3
 #: set-point copies (docs/bench_protocol.md, "Tracking through a bad link"). Session 7, this
-#: 2-core host at load 3-7: with the deadline AFR min -0.45 .. -0.51 %, max +0.42 .. +1.16 %
-#: (the maximum is the controller's own lead at the lambda step, 15 s), thrust -1.17 .. -1.23 %
-#: (runs not starved; see docs for the two that were); without it (break check, 5 runs) AFR
-#: min -0.65 .. -1.09 %.
+#: 2-core host at load 2-7, 10 runs of this test + 4 recorded: thrust -1.15 .. -1.24 % /
+#: +0.57 .. +0.62 %, AFR -0.47 .. -0.49 % / +0.57 .. +1.13 % (the maximum is the controller's
+#: own lead at the lambda step, 15 s); with the fixed wait (break check, 6 runs) AFR min
+#: -0.65 .. -1.09 %.
 PROXY_THRUST_PCT, PROXY_AFR_PCT = (-2.0, 2.0), (-1.5, 1.5)
 FAULTS = dict(loss=0.10, jitter=0.020, dup=0.02, reorder=0.02, corrupt=0.01, forge_hz=2.0,
               replay_hz=2.0)
