@@ -195,7 +195,8 @@ def tracking_metrics(
 # ------------------------------------------------------------------------ a bench run
 #: The controller's counters in its ``/diagnostics`` entry, carried into a run's summary.
 CONTROLLER_COUNTS = ("periods", "waiting_periods", "safe_periods", "stale_inputs",
-                     "invalid_inputs", "reference_faults", "late_periods", "skipped_periods")
+                     "invalid_inputs", "reference_faults", "late_periods", "skipped_periods",
+                     "predicted_periods", "unaligned_periods")
 #: Leading values of ``/dfls/sim/truth`` (``position``) a run's metrics use, in order.
 TRUTH_FIELDS = ("engine_speed", "engine_torque", "lambda", "thrust_fan_map", "throttle_pct",
                 "fuel_kg_s")
