@@ -502,7 +502,7 @@ def test_driver_bad_parameters_exit_2(ros_env: dict[str, str], tmp_path: Path):
                     "insecure_loopback needs loopback", "accessible by group/others",
                     "chmod 600"],
               typo: ["unknown parameter(s)", "telemetry_timout"],
-              wrong_type: ["device_port must be a int"]}
+              wrong_type: ["parameter 'device_port' must be an integer"]}
     for f, texts in expect.items():
         proc = start_process([PY, "-m", "dfls_ros.drivers.bench_driver", "--ros-args",
                               "--params-file", str(f)], env=ros_env, cwd=ROOT)

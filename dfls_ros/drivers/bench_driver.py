@@ -71,6 +71,7 @@ from dfls_ros.interface import (
     Rejection,
     load_interface,
 )
+from dfls_ros.parameters import typed_parameter
 from dfls_ros.process import freeze_startup_heap
 
 NODE_NAME = "bench_driver"
@@ -200,19 +201,11 @@ PARAM_NAMES = tuple(DriverParams.__dataclass_fields__)
 
 
 def _coerce_params(values: dict[str, Any]) -> DriverParams:
-    """Type-check parameter values (int accepted for float) -> DriverParams (not validated)."""
+    """Type-check parameter values (dfls_ros.parameters: an int accepted for a float) ->
+    DriverParams (not validated)."""
     defaults = DriverParams()
-    out: dict[str, Any] = {}
-    for name, v in values.items():
-        want = type(getattr(defaults, name))
-        ok = (isinstance(v, bool) if want is bool else
-              isinstance(v, int) and not isinstance(v, bool) if want is int else
-              isinstance(v, (int, float)) and not isinstance(v, bool) if want is float else
-              isinstance(v, str))
-        if not ok:
-            raise ValueError(f"parameter {name} must be a {want.__name__}, got {v!r}")
-        out[name] = float(v) if want is float else v
-    return DriverParams(**out)
+    return DriverParams(**{name: typed_parameter(name, v, getattr(defaults, name))
+                           for name, v in values.items()})
 
 
 # --------------------------------------------------------------------------- UDP link

@@ -22,6 +22,7 @@ from rclpy.subscription import Subscription
 from rclpy.task import Task
 
 from dfls_ros.cdr import CdrWriter
+from dfls_ros.parameters import ParameterError, typed_parameter
 from dfls_ros.process import freeze_startup_heap
 
 #: diagnostic levels as ints (DiagnosticStatus stores them as one byte)
@@ -344,10 +345,6 @@ class GridTimer:
             self.align()
 
 
-class ParameterError(ValueError):
-    """A node parameter is missing, of the wrong type or out of range (message names it)."""
-
-
 def declare(node: Node, specs: Mapping[str, tuple[Any, str]]) -> dict[str, Any]:
     """Declare ``{name: (default, description)}`` and return their values, each in its
     default's type (:func:`typed_parameter`: ``20`` for a rate of ``20.0`` is accepted, a text
@@ -365,42 +362,6 @@ def declare(node: Node, specs: Mapping[str, tuple[Any, str]]) -> dict[str, Any]:
         except ParameterError as exc:
             raise ParameterError(f"{node.get_name()}: {exc}") from None
     return values
-
-
-_KIND = {bool: "boolean", int: "integer", float: "number", str: "text"}
-_ARTICLE = {"integer": "an"}
-
-
-def typed_parameter(name: str, value: Any, default: Any) -> Any:
-    """``value`` as the type of ``default`` (bool, int, float, str or a list of them; an
-    integer is accepted for a float); ParameterError naming ``name`` otherwise."""
-    def is_a(v: Any, like: Any) -> bool:
-        if isinstance(like, bool):
-            return isinstance(v, bool)
-        if isinstance(like, int):
-            return isinstance(v, int) and not isinstance(v, bool)
-        if isinstance(like, float):
-            return isinstance(v, (int, float)) and not isinstance(v, bool)
-        if isinstance(like, str):
-            return isinstance(v, str)
-        return True
-
-    def as_type(v: Any, like: Any) -> Any:
-        return float(v) if isinstance(like, float) else v
-
-    if isinstance(default, (list, tuple)):
-        like = default[0] if default else None
-        ok = (not isinstance(value, (str, bytes)) and hasattr(value, "__len__")
-              and all(is_a(v, like) for v in value))
-        if ok:
-            return [as_type(v, like) for v in value]
-        want = f"a list of {_KIND[type(like)]}s" if type(like) in _KIND else "a list"
-    else:
-        if is_a(value, default):
-            return as_type(value, default)
-        kind = _KIND.get(type(default), type(default).__name__)
-        want = f"{_ARTICLE.get(kind, 'a')} {kind}"
-    raise ParameterError(f"parameter '{name}' must be {want}, got {value!r}")
 
 
 def reject_unknown(node: Node) -> None:
