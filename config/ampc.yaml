@@ -119,6 +119,13 @@ adaptation:                          # online adaptation of the model (dfls_ros/
                                      # weighted by the readings' precision (rest_noise) as a
                                      # force-meter sample (fan_resolution), fan_max_step/period;
                                      # the thrust target dropped if the force meter disagrees
+  rest_window_s: 2.0                 # noisy readings: the rest start also fits the shaft
+                                     # equation over the idle hold (reference held, speed in
+                                     # the band, <= 2 s; ends at the first sign of motion) and
+                                     # moves both gains towards it by fan_resolution / its
+                                     # std. error (graph: 19 samples, SE 1.5 %); 0 = first only
+  rest_speed_band: 0.05              # the window ends when the speed leaves +/-5 % of the
+                                     # first sample's (a fast transient)
   rest_thrust_std: 0.0               # rel. std of the thrust gain about the load gain (blade
                                      # sets: 8 % less pitch = thrust 0.917, load 0.893)
   rest_noise:                        # the torque / speed readings' own noise (not the shaft

@@ -529,3 +529,99 @@ def test_rest_start_dropped_when_the_force_meter_disagrees(parts):
     assert ad.diagnostics()["adapt_rest_dropped"] is True
     assert max(abs(g - 1.0) for g in gains) < 0.01, gains
     assert ad.shaft.gain == pytest.approx(1.2)     # the load's target is not the meter's
+
+
+def _idle_window(ad: ModelAdaptation, gain: float, seed: int, n_idle: int = 19,
+                 move_at: int | None = None, jitter: float = 1.0, n_eq: float = 180.0,
+                 noise: tuple[float, float] = (0.2, 0.5), accel: float = 0.0,
+                 speeds: list[float] | None = None) -> list[float]:
+    """An idle hold as the closed loop has it: the plant starts at rest on a fan whose load is
+    ``gain`` x the controller's, then the commands jitter (engine torque +/- ``jitter`` N.m
+    about the load, the shaft moving by the shaft equation), measured with torque / speed
+    noise ``noise``; the reference is held for ``n_idle`` samples after the first and then
+    changes (or from ``move_at`` on). ``accel``: a torque excess [N.m] from the second sample
+    on (the shaft accelerates). The force meter reads the fan's thrust at that gain. Returns
+    the load gain after each period; the measured speeds appended to ``speeds``."""
+    from dfls_ros.control.lpv import ShaftRow
+
+    rng = np.random.default_rng(seed)
+    k = ad.shaft._k
+    n = n_eq
+    q_eq = gain * ShaftRow.load_torque(ad.shaft, n_eq)
+    gains = []
+    for i in range(n_idle + 6):
+        q = q_eq if i == 0 else q_eq + accel + jitter * rng.standard_normal()
+        if i:
+            n = n + k * (q - gain * ShaftRow.load_torque(ad.shaft, n))
+        moving = i > n_idle or (move_at is not None and i >= move_at)
+        ad.note_reference(np.array([98.0665 * (1.2 if moving else 1.0), 0.82]))
+        x = np.array([q + noise[0] * rng.standard_normal(),
+                      n + noise[1] * rng.standard_normal(), 0.82])
+        if speeds is not None:
+            speeds.append(float(x[1]))
+        ad.observe_thrust(x, np.array([gain * ad._thrust_nominal(np.array([q, n, 0.82])),
+                                       0.82]))
+        ad.learn()
+        gains.append(ad.shaft.gain)
+    return gains
+
+
+def test_rest_window_averages_the_idle_hold_with_its_standard_error(parts):
+    """rest_window_s: with noisy readings (the ROS engine_sim's 0.2 N.m / 0.5 rad/s) the
+    rest start gathers the idle hold (19 samples after the first, the plant moving as the
+    closed loop moves it) and fits the shaft equation: over 300 seeds the window's estimate
+    is unbiased and its scatter is the standard error it reports (within 15 %), the combined
+    ratio's error ~2.5 x smaller than the first sample's, and the weight ~3x the first
+    sample's (w = fan_resolution / SE); the window closes at the reference change."""
+    ad = _adaptive(parts).adaptation
+    est, se, first, comb, w = [], [], [], [], []
+    for seed in range(300):
+        ad.reset()
+        _idle_window(ad, 0.9, seed)
+        assert ad.rest_samples == 20 and ad._win is None, ad.rest_samples
+        est.append(ad.rest_window_ratio)
+        se.append(ad.rest_window_se)
+        comb.append(ad.rest_ratio)
+        w.append(ad.rest_weight)
+    ad0 = _adaptive(parts, rest_window_s=0.0).adaptation
+    for seed in range(300):                        # the first sample alone (window off)
+        ad0.reset()
+        _idle_window(ad0, 0.9, seed)
+        assert ad0.rest_samples == 1
+        first.append(ad0.rest_ratio)
+    est, se, comb, first = map(np.asarray, (est, se, comb, first))
+    sd = float(est.std())
+    print("window: mean", est.mean(), "sd", sd, "se", se.mean(), "| first sd", first.std(),
+          "| combined sd", comb.std(), "| weight", np.mean(w), "vs", ad0.rest_weight)
+    assert abs(est.mean() - 0.9) < 3 * sd / math.sqrt(est.size)
+    assert se.mean() == pytest.approx(sd, rel=0.15)
+    assert comb.std() < first.std() / 2.5
+    assert np.mean(w) > 2.5 * ad0.rest_weight
+
+
+def test_rest_window_ends_at_the_first_sign_of_motion(parts):
+    """A profile that moves at once (the reference changes at the second sample), a shaft
+    that leaves the speed band at once, or a freeze in the window: nothing changes against
+    the first sample's rest start (bit for bit; a freeze discards the window); exact
+    readings: no window (the first sample is exact)."""
+    first = _adaptive(parts, rest_window_s=0.0).adaptation
+    ad = _adaptive(parts).adaptation
+    for case in ({"move_at": 1}, {"jitter": 40.0}):   # 40 N.m: 10 % of the speed at once
+        first.reset()
+        ad.reset()
+        assert _idle_window(ad, 0.9, 3, **case) == _idle_window(first, 0.9, 3, **case), case
+        assert ad.rest_samples == 1 and not ad.diagnostics()["adapt_rest_window_open"], case
+    ad.reset()                 # the shaft accelerating (torque 3 N.m above the load): the
+    speeds: list[float] = []   # window ends at the first speed outside the band, without it
+    _idle_window(ad, 0.9, 3, jitter=0.0, accel=3.0, speeds=speeds)
+    out = next(i for i, v in enumerate(speeds) if abs(v - speeds[0]) > 0.05 * speeds[0])
+    assert 3 <= out < 15 and ad.rest_samples == out, (out, ad.rest_samples)
+    ad.reset()
+    x = _rest_sample(ad, 0.9, 180.0)
+    ad.observe_thrust(x, np.array([0.9 * ad._thrust_nominal(x), 0.82]))
+    assert ad.diagnostics()["adapt_rest_window_open"]
+    ad.freeze("safe state")
+    assert ad._win is None and ad.rest_samples == 1
+    exact = _adaptive(parts, rest_noise={"torque": 0.0, "speed": 0.0}).adaptation
+    _idle_window(exact, 0.9, 3, noise=(0.0, 0.0))
+    assert exact.rest_samples == 1 and exact.shaft.gain == pytest.approx(0.9, abs=1e-12)

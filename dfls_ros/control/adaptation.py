@@ -140,6 +140,26 @@ class AdaptationSettings:
     start (default ``noise``'s). ``noise.torque`` / ``noise.speed`` are also the unit of the
     load gain's shaft-equation error, whose speed derivative and discretisation make it far
     larger than the readings' own noise; here the readings are used as they are."""
+    rest_window_s: float = 2.0
+    """The rest start's idle window [s] (0: the first sample only). With noisy readings
+    (``rest_noise`` > 0) the samples after the first are gathered while the profile holds its
+    first value: the reference unchanged (the AMPC tells it, :meth:`ModelAdaptation.
+    note_reference`), the speed within ``rest_speed_band`` of the first sample's, no freeze,
+    at most this long. The closed loop does not hold the plant still (the estimator passes
+    the reading noise into the commands: TPS +/-0.8 % at idle), so the window does not
+    assume rest: it fits the shaft equation n(b) = n(0) + k sum(Q(j) - g Q_load,nom(n(j-1)))
+    to the speed trajectory (least squares in n(0) and g) and takes g's standard error from
+    the readings' noise (white speed noise, the torque's as a random walk through the sum).
+    At the window's end (the first sign of motion) each gain gets a measurement update from
+    where it is (the first sample's rest start and, for the thrust gain, the force meter's
+    updates since are in it): target g + w (g_window - g), w = fan_resolution / SE (the
+    first sample's rule; P shrinks by 1 - w); the gains move towards it by ``fan_max_step``
+    per period and the force meter checks the thrust gain's target as before.
+    ``adapt_rest_ratio`` / ``adapt_rest_se``: the window and the first sample combined by
+    inverse variance. Exact readings: the first sample is exact, no window."""
+    rest_speed_band: float = 0.05
+    """The window ends when the speed leaves +/- this fraction of the first sample's (the
+    plant moves: the fitted shaft equation's discretisation error grows in a fast transient)."""
     rest_thrust_std: float = 0.0
     """Relative std of the thrust gain about the load gain (the part of a drift that is no
     air density, e.g. a blade pitch: 8 % less pitch gives thrust 0.917, load 0.893), added
@@ -196,7 +216,7 @@ class AdaptationSettings:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
         for name in ("trace_min", "dead_zone", "monitor_floor", "max_total", "input_margin",
-                     "fan_resolution", "rest_thrust_std",
+                     "fan_resolution", "rest_thrust_std", "rest_window_s", "rest_speed_band",
                      "monitor_min_s",
                      "fallback_hold_s", "reset_error", "reset_interval_s"):
             v = float(getattr(self, name))
@@ -234,6 +254,10 @@ class AdaptationSettings:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"noise.{ch} must be > 0, got {v}")
 
+
+REST_REF_TOL = 1e-3
+"""Relative change of the reference that ends the rest start's idle window (the profile's
+interpolation jitters by ~1e-5 of the value)."""
 
 DEFAULT_NOISE = {"torque": 0.2, "lambda": 0.00145, "thrust": 3.68, "speed": 0.5}
 """Sensor noise std (N.m, -, N, rad/s): the dfls-sim force meter and lambda sensor (0.375 kgf,
@@ -610,6 +634,11 @@ class ModelAdaptation:
         self.rest_weight = 0.0
         self.rest_dropped = False
         """The force meter disagreed with the thrust gain's rest target (dropped)."""
+        self.rest_se = float("nan")
+        """Standard error of rest_ratio (relative; from the readings' noise)."""
+        self.rest_samples = 0
+        """Samples behind rest_ratio: 1 (the first) + the idle window's."""
+        self._win_max = int(round(float(settings.rest_window_s) / self.dt))
         self.delta_x = np.zeros(3)
         """Change of the one-step prediction of x(t) [Q, n, lambda] made by the last
         :meth:`observe` (new minus old model at the sample): the estimator moves it from its
@@ -647,9 +676,15 @@ class ModelAdaptation:
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._rest_first = self._rest_on
         self._rest_target: dict[str, float] = {}
+        self._win: dict[str, Any] | None = None
+        self._ref: tuple[float, float] | None = None
         self.rest_ratio = float("nan")
         self.rest_weight = 0.0
         self.rest_dropped = False
+        self.rest_se = float("nan")
+        self.rest_samples = 0
+        self.rest_window_ratio = float("nan")
+        self.rest_window_se = float("nan")
         self.frozen_reason = "starting"
         self.counts = {"samples": 0, "frozen": 0}
         self._apply()
@@ -684,6 +719,7 @@ class ModelAdaptation:
             self.learn()
         self._prev = None
         self._rest_first = False      # the next sample is no rest point (nor the first)
+        self._win = None              # nor are the window's next samples: it is discarded
         self.delta_x[:] = 0.0
         self.delta_thrust = 0.0
         self.frozen_reason = reason
@@ -696,6 +732,12 @@ class ModelAdaptation:
             self.learn()
         self._prev = None
         self._rest_first = False
+        self._win = None
+
+    def note_reference(self, ref: np.ndarray) -> None:
+        """The period's reference [thrust N, lambda] (the preview's first row): the rest
+        start's idle window ends when it changes. Two floats."""
+        self._ref = (float(ref[0]), float(ref[1]))
 
     def _apply(self, engine: bool = True, rows: tuple[int, ...] | None = None) -> None:
         """Push the current parameters into the LPV model (the network only if ``engine``:
@@ -756,7 +798,8 @@ class ModelAdaptation:
         """The thrust gain's update alone (y(t) vs x(t)): on the controller's path when the
         rest is deferred (:meth:`defer`); sets :attr:`delta_thrust`."""
         self.delta_thrust = 0.0
-        pulled = self._rest_step(x, y) if self._rest_target or self._rest_first else ()
+        pulled = (self._rest_step(x, y) if self._rest_target or self._rest_first
+                  or self._win is not None else ())
         if self._part_thrust is not None and "thrust" not in pulled and self._thrust_step(x, y):
             pulled = pulled or ("thrust",)
         if pulled:
@@ -775,6 +818,8 @@ class ModelAdaptation:
         if self._rest_first:
             self._rest_first = False
             self._rest_init(x)
+        elif self._win is not None:
+            self._window_step(x)
         moved: list[str] = []
         for name, target in list(self._rest_target.items()):
             part = self.parts[name]
@@ -795,7 +840,7 @@ class ModelAdaptation:
             if name != "thrust":
                 part.e_filt = 0.0
             part.last = "rest start"
-            if abs(target - blk.theta[0]) <= 1e-12:
+            if abs(target - blk.theta[0]) <= 1e-12 and self._win is None:
                 del self._rest_target[name]
             moved.append(name)
             if name == "thrust":
@@ -820,21 +865,112 @@ class ModelAdaptation:
             return
         # relative noise of r: torque noise, and the load's n^2 through the speed noise
         rho = math.hypot(self._noise_q / q, 2.0 * self._noise_n / n)
+        ld = self._part_load
+        p_load = float(ld.block.P[0, 0]) if ld is not None else 0.0
+        self.rest_samples = 1
+        self._set_rest_targets(r, rho, p_load)
+        if rho > 0 and self._win_max >= 2:   # noisy readings: gather the idle window
+            self._win = {"r0": r, "se0": rho, "p_load": p_load, "ref": self._ref,
+                         "n": [n], "q": [], "load": [load]}
+
+    def _set_rest_targets(self, r: float, se: float, p_load: float) -> None:
+        """Both gains' rest targets 1 + w (r - 1) from a ratio r of relative standard error
+        se (w = fan_resolution / se, at most 1); the load gain's P shrinks from ``p_load``
+        by what the estimate taught. A thrust target the force meter dropped stays dropped."""
         res = float(self.s.fan_resolution)
-        self.rest_ratio = r
+        self.rest_ratio, self.rest_se = r, se
         for name, extra in (("load", 0.0), ("thrust", float(self.s.rest_thrust_std))):
             part = self.parts.get(name)
             if part is None or (name == "load" and self._part_load is None):
                 continue
-            rho_p = math.hypot(rho, extra)
+            if name == "thrust" and self.rest_dropped:
+                continue
+            rho_p = math.hypot(se, extra)
             w = min(1.0, res / rho_p) if res > 0 and rho_p > 0 else (
                 1.0 if rho_p == 0 else float(self.s.max_sample_weight))
             if name == "load":
                 self.rest_weight = w
                 blk = part.block   # P shrinks by what the sample taught (as a capped update)
-                blk.P[0, 0] = max(blk.trace_min, (1.0 - w) * float(blk.P[0, 0]))
+                blk.P[0, 0] = max(blk.trace_min, (1.0 - w) * p_load)
                 blk.tr = float(blk.P[0, 0])
             self._rest_target[name] = 1.0 + w * (r - 1.0)
+
+    def _window_step(self, x: np.ndarray) -> None:
+        """One sample of the rest start's idle window: kept while the profile holds (the
+        reference as at the window's start, the speed within ``rest_speed_band``, at most
+        ``rest_window_s``); the first sample that is not ends the window (:meth:`_close_window`),
+        without it."""
+        win = self._win
+        q, n = float(x[0]), float(x[1])
+        n0 = win["n"][0]
+        ref0, ref = win["ref"], self._ref
+        held = (math.isfinite(q) and math.isfinite(n) and q > 0
+                and abs(n - n0) <= float(self.s.rest_speed_band) * n0
+                and (ref0 is None or ref is None
+                     or (abs(ref[0] - ref0[0]) <= REST_REF_TOL * max(abs(ref0[0]), 1.0)
+                         and abs(ref[1] - ref0[1]) <= REST_REF_TOL * max(abs(ref0[1]), 1.0))))
+        if not held:
+            self._close_window()
+            return
+        win["q"].append(q)
+        win["n"].append(n)
+        win["load"].append(ShaftRow.load_torque(self.shaft, n))
+        if len(win["q"]) >= self._win_max:
+            self._close_window()
+
+    def _close_window(self) -> None:
+        """The idle window's estimate of the load gain: least squares of the shaft equation
+        n(b) - k sum_{j<=b} Q(j) = n(0) - g k sum_{j<b} Q_load,nom(n(j)), b = 0..N, in n(0)
+        and g; var(g) from white speed-reading noise and the torque readings' noise summed
+        (a random walk in b); the gains' measurement update (see ``rest_window_s``). With
+        fewer than 2 window samples, or an estimate outside the fan box, nothing changes."""
+        win, self._win = self._win, None
+        if win is None or len(win["q"]) < 2 or self.shaft is None:
+            return
+        k = self.shaft._k
+        nb = np.asarray(win["n"])
+        z = np.zeros(nb.size)
+        z[1:] = -k * np.cumsum(win["load"][:-1])
+        w = nb.copy()
+        w[1:] -= k * np.cumsum(win["q"])
+        zc = z - z.mean()
+        szz = float(zc @ zc)
+        if not szz > 0:
+            return
+        c = zc / szz                        # g = c . w (the OLS slope on z)
+        g = float(c @ w)
+        tail = np.cumsum(c[::-1])[::-1][1:]   # sum_{b >= j} c_b, j = 1..N
+        var = (self._noise_n ** 2 * float(c @ c)
+               + (k * self._noise_q) ** 2 * float(tail @ tail))
+        se_w = math.sqrt(var)
+        lo, hi = (float(v) for v in self.s.fan_range)
+        if not (math.isfinite(g) and lo <= g <= hi and se_w > 0):
+            return
+        r0, se0 = win["r0"], win["se0"]
+        iv = 1.0 / se0 ** 2 + 1.0 / se_w ** 2
+        self.rest_ratio = (r0 / se0 ** 2 + g / se_w ** 2) / iv
+        self.rest_se = 1.0 / math.sqrt(iv)
+        self.rest_samples = nb.size
+        self.rest_window_ratio, self.rest_window_se = g, se_w
+        # a measurement update of each gain from where it is (the first sample's rest start
+        # and, for the thrust gain, the force meter's updates since are in it): towards the
+        # window's ratio by w = fan_resolution / SE (the first sample's rule)
+        res = float(self.s.fan_resolution)
+        for name, extra in (("load", 0.0), ("thrust", float(self.s.rest_thrust_std))):
+            part = self.parts.get(name)
+            if part is None or (name == "load" and self._part_load is None):
+                continue
+            blk = part.block
+            rho_p = math.hypot(se_w, extra)
+            # (the Kalman weight P / (P + SE^2), ~0.99 here, was measured and dropped: the
+            # window's 1.5 % noise then goes into the gain, nominal plant +4.6 % thrust)
+            w = min(1.0, res / rho_p) if res > 0 else float(self.s.max_sample_weight)
+            g_now = float(blk.theta[0])
+            blk.P[0, 0] = max(blk.trace_min, (1.0 - w) * float(blk.P[0, 0]))
+            blk.tr = float(blk.P[0, 0])
+            if name == "load":
+                self.rest_weight = w
+            self._rest_target[name] = g_now + w * (g - g_now)
 
     def _thrust_step(self, x: np.ndarray, y: np.ndarray) -> bool:
         th = self._part_thrust
@@ -868,7 +1004,7 @@ class ModelAdaptation:
         pulled: tuple[str, ...] = ()
         if thrust:
             self.delta_thrust = 0.0
-            if self._rest_target or self._rest_first:
+            if self._rest_target or self._rest_first or self._win is not None:
                 pulled = self._rest_step(x, y)
                 changed = bool(pulled)
             if self._part_thrust is not None and "thrust" not in pulled:
@@ -977,6 +1113,11 @@ class ModelAdaptation:
             out["adapt_rest_ratio"] = f(self.rest_ratio)
             out["adapt_rest_weight"] = self.rest_weight
             out["adapt_rest_dropped"] = self.rest_dropped
+            out["adapt_rest_se"] = f(self.rest_se)
+            out["adapt_rest_samples"] = self.rest_samples
+            out["adapt_rest_window_ratio"] = f(self.rest_window_ratio)
+            out["adapt_rest_window_se"] = f(self.rest_window_se)
+            out["adapt_rest_window_open"] = self._win is not None
         if "thrust" in self.parts:
             out["adapt_thrust_gain"] = self.output.gain
         if "load" in self.parts and self.shaft is not None:

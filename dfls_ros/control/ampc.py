@@ -374,6 +374,7 @@ class AMPC:
         u_prev = self.u_prev
         sample = False   # learn this period's sample after the command (learn_after_command)
         if self.adaptation is not None:
+            self.adaptation.note_reference(ref[0])   # the rest start's idle window
             if self._after_fallback:  # no sample pair across a fallback command
                 self.adaptation.freeze("after a controller fallback")
                 self._after_fallback = False
