@@ -34,7 +34,7 @@ import yaml
 
 from dfls_ros.cli_args import seed as seed_arg
 from dfls_ros.metrics import CONTROLLER_COUNTS as _CONTROLLER_COUNTS
-from dfls_ros.metrics import PeriodRecord, RunRecord, dumps_strict, run_metrics
+from dfls_ros.metrics import LINK_COUNTS, PeriodRecord, RunRecord, dumps_strict, run_metrics
 from dfls_ros.paths import bags_dir, config_dir
 
 BENCH_NODES = ("engine_sim", "fan_sim")
@@ -229,7 +229,7 @@ def make_monitor(data: RunData, sim_time: bool = False, signals: bool = True):
             try:
                 data.fallbacks = int(kv.get("fallbacks", data.fallbacks))
                 data.controller_counts.update(
-                    {k: int(kv[k]) for k in CONTROLLER_COUNTS if k in kv})
+                    {k: int(kv[k]) for k in CONTROLLER_COUNTS + LINK_COUNTS if k in kv})
             except (KeyError, ValueError):
                 pass
 

@@ -42,7 +42,7 @@ import numpy as np
 
 from dfls_ros.units import KGF
 
-__all__ = ["CONTROLLER_COUNTS", "DEFAULT_LIMITS", "TRUTH_FIELDS", "WALL_CLOCK_KEYS",
+__all__ = ["CONTROLLER_COUNTS", "DEFAULT_LIMITS", "LINK_COUNTS", "TRUTH_FIELDS", "WALL_CLOCK_KEYS",
            "PeriodRecord", "RunRecord", "dumps_strict", "json_safe", "parse_period",
            "percentiles_ms", "run_metrics", "tracking_metrics"]
 
@@ -195,8 +195,11 @@ def tracking_metrics(
 # ------------------------------------------------------------------------ a bench run
 #: The controller's counters in its ``/diagnostics`` entry, carried into a run's summary.
 CONTROLLER_COUNTS = ("periods", "waiting_periods", "safe_periods", "stale_inputs",
-                     "invalid_inputs", "reference_faults", "late_periods", "skipped_periods",
-                     "predicted_periods", "unaligned_periods")
+                     "invalid_inputs", "reference_faults", "late_periods", "skipped_periods")
+#: Counters of the link-delay compensation (issue 15: periods stepped from the prediction,
+#: periods left on the grid instant); in a summary only when the controller reported them
+#: (a bag recorded before they existed analyses to its own summary).
+LINK_COUNTS = ("predicted_periods", "unaligned_periods")
 #: Leading values of ``/dfls/sim/truth`` (``position``) a run's metrics use, in order.
 TRUTH_FIELDS = ("engine_speed", "engine_torque", "lambda", "thrust_fan_map", "throttle_pct",
                 "fuel_kg_s")
@@ -224,7 +227,8 @@ def parse_period(values: Mapping[str, str]) -> tuple[int, PeriodRecord] | None:
         rec = PeriodRecord(int(values["period_start_ns"]), float(values["solve_ms"]),
                            float(values["latency_ms"]),
                            int(values["fallbacks"]) if "fallbacks" in values else None,
-                           {k: int(values[k]) for k in CONTROLLER_COUNTS if k in values})
+                           {k: int(values[k]) for k in CONTROLLER_COUNTS + LINK_COUNTS
+                            if k in values})
     except (KeyError, TypeError, ValueError):
         return None
     return ct, rec
@@ -308,6 +312,7 @@ def run_metrics(rec: RunRecord, reference: Callable[[np.ndarray], np.ndarray],
                          fallbacks=fallbacks, t_skip=t_skip)
     counts = dict(last.counts) if last is not None else {}
     m["controller_counts"] = {k: int(counts.get(k, 0)) for k in CONTROLLER_COUNTS}
+    m["controller_counts"].update({k: int(counts[k]) for k in LINK_COUNTS if k in counts})
     m["safe_periods"] = m["controller_counts"]["safe_periods"]
     m["outputs"] = "measured (sensor noise included)" if measured else "true plant output"
     if not sim_time:
