@@ -625,3 +625,23 @@ def test_rest_window_ends_at_the_first_sign_of_motion(parts):
     exact = _adaptive(parts, rest_noise={"torque": 0.0, "speed": 0.0}).adaptation
     _idle_window(exact, 0.9, 3, noise=(0.0, 0.0))
     assert exact.rest_samples == 1 and exact.shaft.gain == pytest.approx(0.9, abs=1e-12)
+
+
+def test_rest_window_updates_both_gains_from_where_they_are(parts):
+    """At the window's end each gain gets a measurement update from where it is (the thrust
+    gain: where the force meter left it since the first sample): towards the window's ratio
+    by w = fan_resolution / the window's SE; P shrinks by 1 - w."""
+    ad = _adaptive(parts).adaptation
+    _idle_window(ad, 0.9, 5, n_idle=19)
+    g_w, se_w = ad.rest_window_ratio, ad.rest_window_se
+    w = 0.004 / se_w
+    assert ad.rest_weight == pytest.approx(w) and 0.15 < w < 0.5
+    first = _adaptive(parts, rest_window_s=0.0).adaptation
+    _idle_window(first, 0.9, 5, n_idle=19)   # the first sample (and the force meter) only
+    for name, gain in (("thrust", lambda a: a.output.gain), ("load", lambda a: a.shaft.gain)):
+        g0 = gain(first)
+        assert gain(ad) == pytest.approx(g0 + w * (g_w - g0), abs=1e-9), name
+        assert gain(ad) < g0 - 0.005, name
+    p_first = first.parts["load"].block.P[0, 0]
+    assert ad.parts["load"].block.P[0, 0] == pytest.approx(max(
+        ad.parts["load"].block.trace_min, (1 - w) * p_first))
