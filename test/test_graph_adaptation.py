@@ -4,12 +4,15 @@ own stream, the bag's ``/diagnostics`` show it (state, updates, the thrust gain 
 the adaptation takes the run's worst thrust error most of the way back. Two composed runs per
 module; each test checks another property.
 
-The issue's bound (+/-2 % thrust) is not met on this scenario in the graph at every seed:
-measured -3.59 % (seed 0; seeds 1-3: -3.23, -1.47, -0.90 %) with adaptation, -6.51 % without
-(offline, ``dfls-sim`` with the node's torque/speed noise, seeds 0-3: -1.91 .. -2.50 %; the
-graph's noise streams differ, so single seeds differ).
-The worst error is the idle start (t = 2-3 s), before the idle's small excitation has taught
-the thrust gain; the summary is held to a regression bound above that, not to the target.
+The issue's bound (+/-2 % thrust) is not met on this scenario in the graph: measured -3.31 %
+(seed 0, session 7 with the rest start's idle window; -3.66 % with the first sample only,
+-3.59 % in session 6) with adaptation, -6.51 % without (offline, ``dfls-sim`` with the node's
+torque/speed noise, 10 seeds: -2.25 % with the window, -2.60 % without; the graph's noise
+streams differ, so single seeds differ). The worst error is the ramp's start (t = 2-3 s):
+the force meter leaves the thrust gain in its dead zone at idle (0.931 against the plant's
+0.900) and the idle window's shaft-equation estimate (0.909, standard error 1.5 % from the
+engine_sim's 0.2 N.m / 0.5 rad/s readings) moves it by fan_resolution / 1.5 % = 0.26 of the
+difference only (0.925); the summary is held to a regression bound, not to the target.
 
 thin_air (``config/scenarios/thin_air.yaml``): air 10 % thinner for engine and fan, so the fan
 makes about 10 % less thrust at a speed than the network learnt; the adapted thrust gain must
@@ -35,8 +38,9 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(300
 SCENARIO = "thin_air"
 #: the issue's bounds (t >= 2 s after the profile start, true plant output)
 THRUST_PCT, AFR_PCT = 2.0, 1.5
-#: regression bound of the adaptive run's worst thrust error (measured -3.59 %, seed 0)
-REGRESSION_THRUST_MIN_PCT = -4.5
+#: regression bound of the adaptive run's worst thrust error (measured -3.31 %, seed 0; the
+#: rest start's first sample only: -3.66 %)
+REGRESSION_THRUST_MIN_PCT = -3.6
 CONTROLLER_STATUS = "ampc_controller"
 
 
@@ -99,9 +103,21 @@ def test_the_bag_shows_the_adaptation_learning_the_thinner_air(runs) -> None:
     # (Q / modelled load - 1); the engine_sim's torque noise (0.2 N.m, 5 % at idle) weighs
     # 0.004 / 5 % ~ 8 %, so the gain starts within 1 % of 1 (dfls-sim's exact readings: all)
     r, w = float(first["adapt_rest_ratio"]), float(first["adapt_rest_weight"])
+    assert first["adapt_rest_samples"] == "1"
     assert 0.75 <= r <= 1.25 and 0.0 < w < 0.1, (r, w)
     assert gain[0] == pytest.approx(1.0 + w * (r - 1.0), abs=1e-6)
     assert 0.85 <= gain[-1] <= 0.95, gain[-1]  # 10 % thinner air: about 0.9
+    # the idle window (reference held, speed in its band): open through the idle hold,
+    # closed at the ramp (t = 2 s) with ~20 samples; the shaft equation's estimate of the
+    # 0.9 within 3 of its standard errors (measured 0.909, SE 1.5 %), the weight ~sqrt(20)
+    # x the first sample's less the window's speed noise (measured 0.26)
+    assert all(s["adapt_rest_window_open"] == "True" for s in st[1:15])
+    end = st[-1]
+    print("rest window:", {k: end[k] for k in end if k.startswith("adapt_rest")})
+    assert end["adapt_rest_window_open"] == "False" and 15 <= int(end["adapt_rest_samples"]) <= 21
+    g_w, se_w = float(end["adapt_rest_window_ratio"]), float(end["adapt_rest_window_se"])
+    assert 0.005 < se_w < 0.03 and abs(g_w - 0.9) <= 3 * se_w, (g_w, se_w)
+    assert 0.15 < float(end["adapt_rest_weight"]) < 0.5, end["adapt_rest_weight"]
     # the run without adaptation reports it off, not frozen at a stale model
     fixed = runs["fixed"]["statuses"][-1]
     assert not any(k.startswith("adapt_") for k in fixed) or fixed.get("adapt_samples") in (
