@@ -143,8 +143,9 @@ def test_sample_grid_deadline_is_the_expected_sample_plus_the_measured_delay():
 
 def test_sample_grid_is_unknown_for_jittered_stamps_and_follows_a_restarted_device():
     """Arrival stamps (0-20 ms of jitter in the stamp) are no grid: no deadline, the caller
-    keeps its fixed wait. A device restart (new phase) restarts the window at the first stamp
-    off the grid; after ``min_samples`` the deadline follows the new phase. A stream that
+    keeps its fixed wait. A device restart (new phase): the first stamps off the grid are set
+    aside (the old grid holds), the third in a row restarts the window with them; after
+    ``min_samples`` the deadline follows the new phase. A stream that
     loses no sample gets no deadline."""
     from dfls_ros.drivers.sample_clock import SampleDeadlines, SampleGrid
 
@@ -163,7 +164,8 @@ def test_sample_grid_is_unknown_for_jittered_stamps_and_follows_a_restarted_devi
     for stamp, arrival in _device_stream(rng, 42 * MS, 100, start=200, late=0.0):
         g.observe(stamp, arrival)
         after.append(g.deadline_ns(arrival))
-    assert g.restarts == 1 and after[0] is None
+    assert g.restarts == 1 and None not in after[:2] and after[2] is None
+    assert g.off_grid == 3
     t = 20 * 1000 * MS
     assert 42 + 15 <= (g.deadline_ns(t) - t) / MS <= 42 + 21 + 1
     # a period needs every stream: the latest deadline, none while one stream is unknown
@@ -185,3 +187,59 @@ def test_sample_grid_is_unknown_for_jittered_stamps_and_follows_a_restarted_devi
     for j in range(2, 2 + g.refit):  # one sample missing: deadlines from the next refit on
         g.observe(stamp + j * 50 * MS, stamp + j * 50 * MS + MS)
     assert g.fit() is not None and g.lost == 1 and g.deadline_ns(t) is not None
+
+
+def test_an_off_grid_stamp_leaves_the_grid_known():
+    """A device tick delayed 5.5 ms under load (one stamp, then two in a row) on a known grid
+    with 10 % loss: set aside and counted, the grid stays known for every sample and the
+    deadline stays that of the grid (no restart). An outlier taken in before the first fit
+    costs ``min_samples`` stamps (the window trimmed to the newest), not the whole window."""
+    from dfls_ros.drivers.sample_clock import SampleGrid
+
+    rng = random.Random(11)
+    g = SampleGrid()
+    for stamp, arrival in _device_stream(rng, 17 * MS, 200, late=0.0):
+        g.observe(stamp, arrival)
+        g.fit()
+    unknown = 0
+    for i, (stamp, arrival) in enumerate(_device_stream(rng, 17 * MS, 200, start=200,
+                                                        late=0.0)):
+        extra = int(5.5 * MS) if i in (3, 40, 41) else 0  # one, then two in a row
+        g.observe(stamp + extra, arrival + extra)
+        unknown += g.fit() is None
+        if i in (3, 40, 41):  # the next grid instant's deadline: 17 ms + p95 (~20 ms) on
+            t = (stamp // (50 * MS) + 1) * 50 * MS
+            assert 17 + 15 <= (g.deadline_ns(t) - t) / MS <= 17 + 21 + 1
+    assert g.restarts == 0 and g.off_grid == 3 and unknown == 0
+    # before the first fit: the outlier is in the window; the newest min_samples fit
+    g = SampleGrid()
+    known_at = None
+    for i, (stamp, arrival) in enumerate(_device_stream(rng, 17 * MS, 120, late=0.0)):
+        extra = int(5.5 * MS) if i == 2 else 0
+        g.observe(stamp + extra, arrival + extra)
+        if g.fit() is not None and known_at is None:
+            known_at = i
+    assert known_at is not None and known_at <= 2 + g.min_samples + 1, known_at
+
+
+@pytest.mark.parametrize("loss", [0.5, 0.6])
+def test_sample_grid_is_known_when_most_samples_are_lost(loss):
+    """50-60 % loss: most gaps between stamps are two periods or more; the period comes from
+    a low quantile of the gaps, each gap counts its own periods: the grid is known in nearly
+    every sample after the first fit, its period 50 ms, and samples are counted lost."""
+    from dfls_ros.drivers.sample_clock import SampleGrid
+
+    rng = random.Random(12)
+    g = SampleGrid()
+    known = n = 0
+    for stamp, arrival in _device_stream(rng, 17 * MS, 3000, loss=loss, late=0.0):
+        g.observe(stamp, arrival)
+        f = g.fit()
+        n += 1
+        if n > 2 * g.min_samples:
+            known += f is not None
+            if f is not None:
+                assert abs(f[0] - 50 * MS) < 0.05 * MS and g.lost > 0
+    assert known > 0.97 * (n - 2 * g.min_samples), (known, n)
+    t = (stamp // (50 * MS) + 1) * 50 * MS  # the next sample 17 ms after, p95 ~20 ms
+    assert 17 + 15 <= (g.deadline_ns(t) - t) / MS <= 17 + 21 + 1

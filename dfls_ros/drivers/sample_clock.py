@@ -82,49 +82,96 @@ class SampleGrid:
     arrives after a delay that varies (link jitter, the driver, DDS). With stamps that carry
     the sample's instant (``stamp_source: device``) both are measurable: a least-squares line
     through the last ``window`` stamps gives period and phase, ``arrival - stamp`` the delay.
-    :meth:`deadline_ns` is then when the first sample stamped at or after an instant is
-    *overdue*: its expected stamp plus the p95 (``delay_quantile``) of the window's delays and
-    the stamps' largest residual plus a guard, on a stream that loses samples (one at least
-    missing from the window's grid). None while the grid is unknown: fewer than
-    ``min_samples`` stamps, or stamps off a regular grid by more than ``max_residual_s``
-    (arrival stamps carry the jitter; a restarted device has a new phase: the window restarts
-    at the first stamp off the grid). Plain Python, no ROS.
+    The period's first guess is a low quantile (``gap_quantile``) of the gaps between stamps,
+    not their median: with more than half of the samples lost most gaps are several periods;
+    each gap then counts its whole periods on its own. :meth:`deadline_ns` is when the first
+    sample stamped at or after an instant is *overdue*: its expected stamp plus the p95
+    (``delay_quantile``) of the window's delays and the stamps' largest residual plus a guard,
+    on a stream that loses samples (one at least missing from the window's grid).
+
+    None while the grid is unknown: fewer than ``min_samples`` regular stamps (at the start
+    and after a restart), or stamps off a regular grid by more than ``max_residual_s`` (arrival
+    stamps carry the jitter). On a known grid a stamp off it (a device tick delayed under load)
+    is set aside, not fitted: the grid stays known; ``confirm`` off-grid stamps in a row
+    restart the window with them (a restarted device's new phase, or stamps that stopped being
+    regular). A fit that fails on more than ``min_samples`` stamps is retried on the newest
+    ``min_samples`` and the window trimmed to them when those fit (stamps before a new phase
+    or an outlier taken in before the first fit then cost ``min_samples``, not the whole
+    window). Plain Python, no ROS.
     """
 
     def __init__(self, window: int = 64, min_samples: int = 16,
                  max_residual_s: float = 0.003, refit: int = 8,
-                 delay_quantile: float = 0.95) -> None:
-        if not 3 <= min_samples <= window or not max_residual_s > 0 or refit < 1:
-            raise ValueError("need window >= min_samples >= 3, max_residual_s > 0, refit >= 1")
+                 delay_quantile: float = 0.95, confirm: int = 3,
+                 gap_quantile: float = 0.1) -> None:
+        if not 3 <= min_samples <= window or not max_residual_s > 0 or refit < 1 \
+                or confirm < 2 or not 0.0 <= gap_quantile <= 0.5:
+            raise ValueError("need window >= min_samples >= 3, max_residual_s > 0, refit >= 1, "
+                             "confirm >= 2, 0 <= gap_quantile <= 0.5")
         self._stamps: deque[int] = deque(maxlen=window)
         self._delays: deque[int] = deque(maxlen=window)
-        self.min_samples, self.refit = min_samples, refit
-        self.delay_quantile = delay_quantile
+        self._off: list[tuple[int, int]] = []  # off-grid (stamp, delay) in a row, set aside
+        self.min_samples, self.refit, self.confirm = min_samples, refit, confirm
+        self.delay_quantile, self.gap_quantile = delay_quantile, gap_quantile
         self._delay_q = 0
         self.max_residual_ns = int(max_residual_s * 1e9)
         self._fit: tuple[float, int, float] | None = None  # period, a grid instant, residual
         self.lost = 0  # samples missing from the window's grid (as of the fit)
         self._new = 0  # stamps since the fit
         self.restarts = 0
+        self.off_grid = 0  # stamps set aside (off a known grid), counted
 
     def observe(self, stamp_ns: int, arrival_ns: int) -> None:
         """One sample: its stamp and its arrival on the receiver's clock [ns]. A stamp not
-        newer than the last one (the same sample again) is ignored; one off the grid by more
-        than the residual allows restarts the window (a new phase, or irregular stamps)."""
+        newer than the last one (the same sample again) is ignored; one off a known grid by
+        more than the residual allows is set aside, and ``confirm`` of them in a row restart
+        the window (a new phase, or irregular stamps)."""
         s = self._stamps
-        if s and stamp_ns <= s[-1]:
+        last = self._off[-1][0] if self._off else (s[-1] if s else None)
+        if last is not None and stamp_ns <= last:
             return
         fit = self._fit
         if fit is not None:
             off = (stamp_ns - fit[1]) % fit[0]
             if min(off, fit[0] - off) > self.max_residual_ns + fit[2]:
+                self.off_grid += 1
+                self._off.append((stamp_ns, arrival_ns - stamp_ns))
+                if len(self._off) < self.confirm:
+                    return
                 s.clear()
                 self._delays.clear()
                 self._fit = None
                 self.restarts += 1
+                for st, dl in self._off:
+                    s.append(st)
+                    self._delays.append(dl)
+                self._new += len(self._off)
+                self._off.clear()
+                return
+        self._off.clear()  # back on the grid: what was set aside was an outlier
         s.append(stamp_ns)
         self._delays.append(arrival_ns - stamp_ns)
         self._new += 1
+
+    def _grid(self, stamps: list[int]) -> tuple[float, float, float, int] | None:
+        """Least-squares grid of ``stamps`` relative to the last one: (period, phase, largest
+        |residual|, samples missing) [ns], None if they are no regular grid."""
+        rel = np.array([x - stamps[-1] for x in stamps], np.float64)
+        gaps = np.diff(rel)
+        p0 = float(np.sort(gaps)[int(self.gap_quantile * (len(gaps) - 1))])  # one period
+        if not p0 > 0:
+            return None
+        n = np.round(gaps / p0)  # each gap: its whole periods (lost samples in between)
+        if not bool(np.all(n >= 1)):  # two stamps in one period: not a grid
+            return None
+        k = np.concatenate(([0.0], np.cumsum(n)))
+        kc, rc = k - k.mean(), rel - rel.mean()
+        period = float(kc @ rc) / float(kc @ kc)  # least squares: rel = phase + period * k
+        phase = float(rel.mean()) - period * float(k.mean())
+        res = float(np.max(np.abs(rel - (phase + period * k))))
+        if not period > 0 or res > self.max_residual_ns:
+            return None
+        return period, phase, res, int(k[-1]) + 1 - len(k)
 
     def fit(self) -> tuple[float, int, float] | None:
         """(period [ns], one grid instant [ns], largest |residual| of the window's stamps
@@ -136,24 +183,20 @@ class SampleGrid:
         self._delay_q = dl[int(self.delay_quantile * (len(dl) - 1))] if dl else 0
         if len(self._stamps) < self.min_samples:
             return None
-        last = self._stamps[-1]
-        rel = np.fromiter((x - last for x in self._stamps), np.float64, len(self._stamps))
-        d = np.diff(rel)
-        d.sort()
-        p0 = float(d[len(d) // 2])  # one period (lost samples: whole multiples)
-        if not p0 > 0:
+        stamps = list(self._stamps)
+        g = self._grid(stamps)
+        if g is None and len(stamps) > self.min_samples:
+            g = self._grid(stamps[-self.min_samples:])
+            if g is not None:  # the newest fit: drop what came before them
+                for _ in range(len(stamps) - self.min_samples):
+                    self._stamps.popleft()
+                    self._delays.popleft()
+                dl = sorted(self._delays)
+                self._delay_q = dl[int(self.delay_quantile * (len(dl) - 1))]
+        if g is None:
             return None
-        k = np.round(rel / p0)
-        if not bool(np.all(np.diff(k) > 0)):  # two stamps in one period: not a grid
-            return None
-        kc, rc = k - k.mean(), rel - rel.mean()
-        period = float(kc @ rc) / float(kc @ kc)  # least squares: rel = phase + period * k
-        phase = float(rel.mean()) - period * float(k.mean())
-        res = float(np.max(np.abs(rel - (phase + period * k))))
-        if not period > 0 or res > self.max_residual_ns:
-            return None
-        self._fit = (period, last + int(round(phase)), res)
-        self.lost = int(k[-1] - k[0]) + 1 - len(k)
+        period, phase, res, self.lost = g
+        self._fit = (period, stamps[-1] + int(round(phase)), res)
         return self._fit
 
     def deadline_ns(self, t_ns: int, guard_ns: int = 0) -> int | None:
