@@ -46,6 +46,7 @@ from dfls_ros.nodes.common import (
     diagnostics_cdr,
     reject_unknown,
     require,
+    require_nonneg,
     require_positive,
     run_node,
 )
@@ -106,7 +107,10 @@ class AmpcController(DflsNode):
         self.p = p = declare(self, PARAMS)
         reject_unknown(self)
         require_positive(p, "period_s", "stale_periods", "reference_timeout_s")
-        require(p["max_wait_s"] >= 0.0, "max_wait_s must be >= 0")
+        require_nonneg(p, "max_wait_s")  # finite: inf/NaN reach int(x * 1e9) in _schedule
+        require(math.isfinite(p["sample_deadline_guard_s"]),
+                f"parameter 'sample_deadline_guard_s' must be a finite number (< 0: off), got "
+                f"{p['sample_deadline_guard_s']!r}")
         self.cfg = self._load_config()
         self.idle = np.array(self.cfg.mpc.u_min, dtype=float)
         self.u_min = np.array(self.cfg.mpc.u_min, dtype=float)
