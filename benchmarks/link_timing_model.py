@@ -14,7 +14,10 @@ the real-time device bench does in one run of the paper's profile:
   stamped at or after its instant has arrived, or ``max_wait`` (80 ms) after it with the newest
   sample; applied-input feedback; ``--align`` = ``align_to_samples`` (the reference from the
   sample's stamp; a late period with no sample newer than the last state's mid-period one steps
-  from ``AMPC.predicted_measurement``); the real AMPC; ``--copies`` SETPOINT frames per command.
+  from ``AMPC.predicted_measurement``); ``--guard``: the sample deadline, a late period at it
+  only if it will step from the prediction (``would_predict``, the node's ``_would_predict``
+  rule: one trigger for the deadline and the prediction); the real AMPC; ``--copies`` SETPOINT
+  frames per command.
 
 Scored like test_link_proxy.py scores the real run: the thrust and lambda samples at their
 stamps against the reference (``dfls_ros.metrics.run_metrics``). Prints JSON.
@@ -131,12 +134,26 @@ def run(phase: float, seed: int, stamp: str = "device", align: bool = True, copi
             push(late, "deadline")
         return late
 
+    idle = np.array(cfg.mpc.u_min, dtype=float)
+
+    def would_predict(st: float, tick: float, applied: np.ndarray) -> bool:
+        """The node's _would_predict (one message per frame here: the frame's stamp): the
+        period at ``tick`` steps from the prediction. Gates both the deadline and _align."""
+        if state is None:
+            return False
+        last = state[0]
+        follows = mode == "cmd" or any(
+            bool(np.all(np.abs(applied - u) <= FOLLOW_TOL))
+            and not bool(np.all(np.abs(idle - u) <= FOLLOW_TOL)) for u in sent[-2:])
+        return follows and st < tick <= last + 2 * P and st <= last + 0.6 * P
+
     seq_tx = hi_rx = hi_cmd = -1
     seq_cmd = 0
     latest = next_tick = state = None
     sent: list = []  # the last two commands
     thrust, lam = {}, {}
-    counts = {"periods": 0, "late_periods": 0, "predicted_periods": 0}
+    counts = {"periods": 0, "late_periods": 0, "predicted_periods": 0,
+              "deadline_periods": 0, "deadline_unpredicted": 0}  # late, before max_wait
     while ev:
         now, _, kind, data = heapq.heappop(ev)
         if now > end:
@@ -183,27 +200,33 @@ def run(phase: float, seed: int, stamp: str = "device", align: bool = True, copi
         if now < next_tick or latest is None:
             continue
         complete = latest[0] >= next_tick - 1e-9
-        if not (complete or (kind in ("timer", "deadline") and now >= late_at - 1e-9)):
+        # the node's _maybe_run: at max_wait, or at the deadline if the period will predict
+        if not (complete or (kind in ("timer", "deadline") and (
+                now >= next_tick + max_wait - 1e-9 or now >= late_at - 1e-9 and align
+                and would_predict(latest[0], next_tick, np.array([latest[1].throttle,
+                                                                  latest[1].fuel_flow]))))):
             continue
         tick, (st, o) = next_tick, latest
         next_tick = (math.floor(now / P + 1e-9) + 1) * P
         late_at = schedule(next_tick)
         counts["periods"] += 1
         counts["late_periods"] += not complete
+        early = not complete and now < tick + max_wait - 1e-9
         meas = {"engine_torque": o.engine_torque, "engine_speed": o.engine_speed,
                 "lambda_": o.lambda_, "thrust": o.thrust}
         t_ref, predicted = tick, None
         applied = np.array([o.throttle, o.fuel_flow])  # TPS %, kg/s
         if align:  # the node's _align (dfls_ros/nodes/ampc_controller.py)
+            will_predict = would_predict(st, tick, applied)
             last, state, t_ref = state, (st, st), st
-            follows = any(bool(np.all(np.abs(applied - u) <= FOLLOW_TOL)) for u in sent[-2:])
-            if (last is not None and st < tick and st <= last[0] + 0.6 * P
-                    and (mode == "cmd" or follows)):
+            if will_predict:
                 predicted = ctl.predicted_measurement()
                 if predicted is not None:
                     state = (last[0] + P, st)
                     t_ref = state[0]
                     counts["predicted_periods"] += 1
+        counts["deadline_periods"] += early
+        counts["deadline_unpredicted"] += early and predicted is None
         if predicted is not None:
             meas = predicted
         else:
