@@ -112,7 +112,31 @@ def bench_run(extra: list[str], domain: int, duration: float, cpu: bool = False,
         m = json.loads(out.read_text())
         if cpu:
             m["cpu_samples"] = samples
+        if "--sim-time" in extra:
+            m["steady_speed"] = _steady_speed(Path(tmp) / "run" / "bag")
         return m
+
+
+def _steady_speed(bag: Path, skip_s: float = 2.0) -> float | None:
+    """Sim seconds per wall second between the /clock tick at ``skip_s`` and the last one,
+    from the ticks' publish times in the bag (the start-up's repeated ticks, discovery
+    matching, are no part of the graph's speed, as dfls-sim's marginal speed leaves out its
+    start-up; with a 25 s run at ~15x they were 10-50 % of the wall time)."""
+    if not bag.exists():
+        return None
+    from dfls_ros.bag.reader import BagReader
+
+    ticks: dict[int, int] = {}
+    for msg in BagReader(bag).messages():
+        if msg.topic == "/clock":
+            d = bytes(msg.data)
+            t = (int.from_bytes(d[4:8], "little", signed=True) * 1_000_000_000
+                 + int.from_bytes(d[8:12], "little"))
+            ticks.setdefault(t, msg.publish_time_ns)  # a repeated tick: its first publish
+    run = sorted((t, w) for t, w in ticks.items() if t >= skip_s * 1e9)
+    if len(run) < 10 or run[-1][1] <= run[0][1]:
+        return None
+    return (run[-1][0] - run[0][0]) / (run[-1][1] - run[0][1])
 
 
 def _p(values: list[float], q: float) -> float | None:
@@ -269,6 +293,7 @@ def lockstep(extra: list[str], domain: int, duration: float, nice: int = 0) -> d
     sim = ls.get("sim_time_s") or m["duration_s"]
     speed = sim / wall if wall else None
     return {"sim_s": sim, "wall_s": wall, "speed": speed, "nice": nice,
+            "steady_speed": m.get("steady_speed"),
             "cpu_ms_per_tick": cpu_per_tick(m.get("cpu_samples") or [], speed),
             "repeated_ticks": ls.get("repeated_ticks"), "ack_timeouts": ls.get("ack_timeouts"),
             "thrust_rel_err_pct": m.get("thrust_rel_err_pct"),
@@ -361,6 +386,11 @@ def report(a: argparse.Namespace) -> dict:
         "lockstep_per_process_over_dfls_sim": _ratio((per_process or {}).get("speed"),
                                                      marginal),
         "lockstep_composed_over_dfls_sim": _ratio(composed.get("speed"), marginal),
+        # the same from the second 2 s on (start-up's repeated ticks left out)
+        "lockstep_steady_per_process_over_dfls_sim": _ratio(
+            (per_process or {}).get("steady_speed"), marginal),
+        "lockstep_steady_composed_over_dfls_sim": _ratio(composed.get("steady_speed"),
+                                                         marginal),
         "latency_floor_ms": lat_floor,
         "latency_p99_sched_rr_over_floor": _ratio(lat_rr, lat_floor),
         # the same with the round trip of idle ends (50 ms apart, as the period's hops)
