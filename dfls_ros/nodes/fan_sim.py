@@ -6,6 +6,10 @@ fan are one shaft). This node is the force meter's view of it: from the fan shaf
 parameters), adds the force meter's own sensor model (optional first-order lag, Gaussian noise,
 calibration offset), any ``thrust_output`` disturbance of the running profile, and publishes
 ``/dfls/fan/thrust`` (geometry_msgs/WrenchStamped, force.z in N) with the shaft sample's stamp.
+In real time a shaft sample stamped ahead of the node clock (engine_sim sends a control
+instant's fan shaft as soon as it has prepared that sample, after the mid-period one) is read
+at once and its reading published at the instant by a timer on the control grid, so the thrust
+does not wait one more hop after the engine's samples (issue 16).
 
 Scenarios (:mod:`dfls_ros.plant.drift`): the fan's air density (weather) scales the thrust and
 the force meter's gain and bias (sensor_error) act on the reading, both at the scenario time
