@@ -2,7 +2,8 @@
 
 Publishes ``/clock`` in steps of ``step_s``; after each tick it waits (wall clock, bounded by
 ``ack_timeout_s``) until every participant in ``participants`` has acknowledged that time on
-``/dfls/sim/ready``, then advances. ``engine_sim`` acknowledges a control instant only after
+``/dfls/sim/ready`` (a ``lagging`` one, the recorder by default, the tick before it), then
+advances. ``engine_sim`` acknowledges a control instant only after
 the controller's command for it has arrived, so the whole graph moves in lockstep and two runs
 with the same seeds give the same messages. ``speed`` paces it against the wall clock (1.0 =
 real time, 20 = twenty times faster); ``speed: 0`` runs as fast as the graph allows. It starts
@@ -336,7 +337,7 @@ class SimClock(DflsNode):
         except OSError as exc:
             self.get_logger().error(f"cannot write status_file {path}: {exc}")
 
-    def _final_acked(self, wall0: float) -> bool:
+    def _final_acked(self, executor: Executor) -> bool:
         """At the end: the lagging participants have acknowledged the last tick too (spins
         once while not; bounded by ``ack_timeout_s``)."""
         if tick_acked(self.acks, self.p["participants"], (), self.t_ns - self.step_ns, 0):
@@ -348,7 +349,7 @@ class SimClock(DflsNode):
             self.get_logger().warn(f"no acknowledgement of the last tick from "
                                    f"{sorted(self.lagging)}: finishing")
             return True
-        self._executor_spin(0.01)
+        executor.spin_once(timeout_sec=0.01)
         return False
 
     def run(self, executor: Executor) -> None:
@@ -360,13 +361,12 @@ class SimClock(DflsNode):
             executor.spin_once(timeout_sec=0.05)
         end_ns = int(self.p["duration_s"] * 1e9) if self.p["duration_s"] > 0 else None
         self._final_wait: float | None = None
-        self._executor_spin = lambda timeout: executor.spin_once(timeout_sec=timeout)
         wall0 = time.monotonic()
         self.get_logger().info(f"lockstep clock starts: step {self.p['step_s']} s, "
                                f"speed {self.p['speed'] or 'max'}")
         while rclpy.ok():
             if end_ns is not None and self.t_ns > end_ns:  # done: hold the last time
-                if not self.finished and self.lagging and not self._final_acked(wall0):
+                if not self.finished and self.lagging and not self._final_acked(executor):
                     continue
                 if not self.finished:
                     self.finished = True
