@@ -62,3 +62,11 @@ def test_typed_parameter_each_kind() -> None:
     for default, value, want in bad:
         with pytest.raises(ParameterError, match=f"parameter 'p' must be {want}, got"):
             typed_parameter("p", value, default)
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("node", ["engine_sim", "fan_sim"])
+def test_a_negative_seed_is_a_parameter_error(node, ros_env, tmp_path):
+    """seed: -1 reached numpy's generator in the constructor (a ValueError traceback)."""
+    rc, err = _run(node, "    seed: -1\n", tmp_path, ros_env)
+    assert rc == 2 and "seed" in err and "Traceback" not in err, err

@@ -90,7 +90,7 @@ class EngineSim(DflsNode):
         reject_unknown(self)
         require_positive(p, "publish_rate_hz", "command_timeout_s")
         require_nonneg(p, "noise_speed_rad_s", "noise_torque_nm", "noise_lambda",
-                       "noise_pressure_pa")
+                       "noise_pressure_pa", "seed")
         try:
             params = load_plant_params(overrides=p["plant_params"] or None)
         except ValueError as exc:

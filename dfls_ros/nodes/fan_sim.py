@@ -66,7 +66,7 @@ class FanSim(DflsNode):
         super().__init__("fan_sim")
         self.p = p = declare(self, PARAMS)
         reject_unknown(self)
-        require_nonneg(p, "noise_thrust_n", "lag_s")
+        require_nonneg(p, "noise_thrust_n", "lag_s", "seed")
         try:
             params = load_plant_params(overrides=p["plant_params"] or None)
         except ValueError as exc:
