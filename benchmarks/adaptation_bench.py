@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import os
 import platform
@@ -56,24 +57,19 @@ BAND = {"thrust": 2.0, "afr": 1.5}            # % (the issue's targets)
 RECOVERY_S = 3.0
 TODAY_NOMINAL = {"thrust": (-1.44, 1.69), "afr": (-0.45, 0.51)}   # 10 seeds, issue 12
 EXTRA_NOISE = {"engine_torque": 0.2, "engine_speed": 0.5}        # the ROS engine_sim's
-SIM_READINGS = {"torque": 0.0, "speed": 0.0}
-"""Noise std of dfls-sim's torque [N.m] and speed [rad/s] readings: exact (the torque and
-speed unit, dfls_ros/sim.py). The controller is told the readings it has (the adaptation's
-``rest_noise``); config/ampc.yaml keeps the ROS engine_sim's 0.2 N.m / 0.5 rad/s."""
 
 
-def variant_config(name: str, base: AMPCConfig | None = None,
-                   readings: dict[str, float] | None = None) -> AMPCConfig:
-    """The AMPC config of a variant (see the module docstring); ``readings``: the torque and
-    speed readings' noise std (default dfls-sim's, :data:`SIM_READINGS`)."""
+def variant_config(name: str, base: AMPCConfig | None = None) -> AMPCConfig:
+    """The AMPC config of a variant (see the module docstring). The torque / speed readings'
+    noise (the adaptation's ``rest_noise``) is not set here: config/ampc.yaml leaves it to
+    the bench, and ``run_closed_loop`` tells the controller dfls-sim's (exact; the hover's
+    extra noise), as ``dfls-sim --controller ampc-adaptive`` with the shipped file."""
     cfg = base if base is not None else load_ampc_config()
     est = name in ("estimator", "both")
     ad = name in ("adaptation", "both")
     return dataclasses.replace(
         cfg, estimator=dataclasses.replace(cfg.estimator, enabled=est),
-        adaptation=dataclasses.replace(
-            cfg.adaptation, enabled=ad,
-            rest_noise=dict(SIM_READINGS if readings is None else readings)))
+        adaptation=dataclasses.replace(cfg.adaptation, enabled=ad))
 
 
 def scenario_info(name: str | None) -> dict[str, Any]:
@@ -172,7 +168,9 @@ def run_one(job: tuple[str, str | None, int, float | None]) -> dict[str, Any]:
         d = ctl.adaptation.diagnostics()
         out["adaptation"] = {k: v for k, v in d.items()
                              if k.endswith(("_gain", "_change", "_fallbacks", "_updates",
-                                            "_cov_resets"))}
+                                            "_cov_resets", "_rejected", "_dropped"))}
+        out["rest_noise"] = ctl.adaptation.reading_noise
+        out["rest_noise_source"] = ctl.adaptation.reading_noise_source
     return out
 
 
@@ -194,6 +192,10 @@ class _SideBySide:
     def reset(self, u0: Any = None) -> None:
         self.main.reset(u0)
         self.shadow.reset(u0)
+
+    def set_reading_noise(self, torque: float | None, speed: float | None) -> None:
+        self.main.set_reading_noise(torque, speed)
+        self.shadow.set_reading_noise(torque, speed)
 
     def step(self, meas: Any, preview: Any) -> Any:
         self.k += 1
@@ -253,8 +255,7 @@ def hover(duration_s: float, scenarios: list[str | None], seed: int = 0,
     from dfls_ros.profiles import load_profile
     from dfls_ros.sim import run_closed_loop
 
-    cfg = variant_config("both", readings={"torque": EXTRA_NOISE["engine_torque"],
-                                           "speed": EXTRA_NOISE["engine_speed"]})
+    cfg = variant_config("both")   # run_closed_loop tells it the extra noise
     out: dict[str, Any] = {"duration_s": duration_s, "seed": seed,
                            "extra_noise": EXTRA_NOISE, "runs": {}}
     series: dict[str, dict[str, Any]] = {}
@@ -283,7 +284,8 @@ def hover(duration_s: float, scenarios: list[str | None], seed: int = 0,
         t = res.t
         half = t >= duration_s / 2
         et = _rel(res.output[:, 0], res.reference[:, 0])
-        r: dict[str, Any] = {"thrust_pct": _minmax(et[t >= T_SKIP]),
+        r: dict[str, Any] = {"rest_noise": ctl.adaptation.reading_noise,
+                             "thrust_pct": _minmax(et[t >= T_SKIP]),
                              "afr_pct": _minmax(_rel(res.output[:, 1], res.reference[:, 1])
                                                 [t >= T_SKIP]),
                              "diverged": bool(res.metrics["diverged"]), "parts": {}}
@@ -454,6 +456,16 @@ def markdown(summary: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _readings(rs: list[dict[str, Any]]) -> str:
+    out = []
+    for r in rs:
+        v = r.get("readings") or {}
+        src = r.get("source")
+        where = (f" ({src['torque']} / {src['speed']})" if src else "")
+        out.append(f"{v.get('torque', float('nan')):g} / {v.get('speed', float('nan')):g}{where}")
+    return ", ".join(dict.fromkeys(out)) or "n/a"
+
+
 BEGIN, END = "<!-- adaptation_bench:begin -->", "<!-- adaptation_bench:end -->"
 
 
@@ -465,6 +477,7 @@ def write_report(path: Path, doc: dict[str, Any]) -> None:
         raise ValueError(f"{path}: markers {BEGIN} / {END} not found")
     t, tim, hov = doc["targets"], doc["timing"], doc["hover"]
     nom = t.get("nominal", {})
+    hov_runs = list(hov.get("runs", {}).values())
     parts = [BEGIN, "",
              f"Generated by `benchmarks/adaptation_bench.py --seeds {doc['seeds']}` "
              f"({doc['runs']} closed loops, {doc['wall_s']:.0f} s on {doc['cpus']} shared "
@@ -473,6 +486,10 @@ def write_report(path: Path, doc: dict[str, Any]) -> None:
              f"scenarios met (thrust +/-2 %, AFR +/-1.5 % on the true output, t >= 2 s, 10 "
              f"seeds, outside the 3 s after a mid-run step; recovery <= 3 s; no divergence); "
              f"missed: {', '.join(t['missed']) or 'none'}.", "",
+             f"**Torque / speed readings** told to the adaptation's rest start "
+             f"(`rest_noise`, std N.m / rad/s): scenario runs "
+             f"{_readings(doc.get('rest_noise', []))}; hover "
+             f"{_readings([{'readings': r.get('rest_noise')} for r in hov_runs])}.", "",
              f"**Nominal** (`both`, {doc['seeds']} seeds): thrust "
              f"{nom.get('thrust_pct', [None, None])[0]:+.2f} .. "
              f"{nom.get('thrust_pct', [None, None])[1]:+.2f} %, AFR "
@@ -551,6 +568,10 @@ def main(argv: list[str] | None = None) -> int:
             runs = [run_one(j) for j in jobs]
         doc["runs"] = len(runs)
         doc["summary"] = summarise(runs, infos)
+        seen = {dumps_strict([r["rest_noise"], r["rest_noise_source"]]) for r in runs
+                if "rest_noise" in r}
+        doc["rest_noise"] = [dict(zip(("readings", "source"), json.loads(v), strict=True))
+                             for v in sorted(seen)]
         doc["targets"] = targets(doc["summary"])
         doc["targets_adaptation_only"] = targets(doc["summary"], "adaptation")
     except Exception as exc:  # noqa: BLE001 - reported, not raised (benchmark convention)

@@ -128,10 +128,15 @@ adaptation:                          # online adaptation of the model (dfls_ros/
                                      # first sample's (a fast transient)
   rest_thrust_std: 0.0               # rel. std of the thrust gain about the load gain (blade
                                      # sets: 8 % less pitch = thrust 0.917, load 0.893)
-  rest_noise:                        # the torque / speed readings' own noise (not the shaft
-    torque: 0.2                      # equation's): N.m, the ROS engine_sim's (at idle 5 %:
-    speed: 0.5                       # weight 0.08); dfls-sim's are exact (adaptation_bench
-                                     # sets 0 / 0: weight 1)
+  rest_check: 0.02                   # the second sample confirms the rest point: its shaft-
+                                     # equation residual / Q(0) (= the ratio's rel. error)
+                                     # within 0.02 + 4 noise stds, speed within the band
+  rest_noise: null                   # the torque / speed readings' own noise {torque: N.m,
+                                     # speed: rad/s}; null = the bench's: dfls-sim tells its
+                                     # own (exact: weight 1; --noise-torque/--noise-speed:
+                                     # those), the ROS graph's node uses noise.torque/speed
+                                     # (the engine_sim's 0.2 / 0.5: at idle weight 0.08); a
+                                     # value given here wins everywhere
   learn_after_command: true          # the learning update runs after the command is out
                                      # (off the sample -> command path; the node calls
                                      # AMPC.learn(), else the next step runs it first)

@@ -26,6 +26,10 @@ the run, :mod:`dfls_ros.plant.drift`). The scenario clock is the profile's (t = 
 With sensor errors (force meter, lambda sensor) the controller gets the erroneous reading and
 the metrics stay on the true output; ``metrics["measured_view"]`` then holds the errors of the
 noise-free reading against the reference (what the controller tracks).
+The loop tells the controller its torque / speed readings' noise (exact, or ``extra_noise``):
+the adaptive AMPC's rest start weighs its first samples by it unless ``config/ampc.yaml``
+gives ``adaptation.rest_noise`` explicitly (the ROS graph's controller, told nothing, uses
+``adaptation.noise``: the engine_sim's 0.2 N.m / 0.5 rad/s).
 """
 
 from __future__ import annotations
@@ -169,6 +173,10 @@ def run_closed_loop(
     if extra_noise and set(extra_noise) - {"engine_speed", "engine_torque"}:
         raise ValueError(f"extra_noise channels must be engine_speed / engine_torque, got "
                          f"{sorted(extra_noise)}")
+    tell = getattr(ctl, "set_reading_noise", None)
+    if tell is not None:  # this bench's torque / speed readings: exact unless extra_noise
+        tell(float((extra_noise or {}).get("engine_torque", 0.0)),
+             float((extra_noise or {}).get("engine_speed", 0.0)))
     n2 = cfg.mpc.n2
     needs_state = getattr(ctl, "needs_plant_state", False)
     params_active: dict[str, float] = {}

@@ -313,6 +313,9 @@ def test_deferred_learning_runs_after_the_command(parts):
         def reset(self, u0=None):
             self.c.reset(u0)
 
+        def set_reading_noise(self, torque, speed):
+            self.c.set_reading_noise(torque, speed)
+
         def step(self, m, p):
             cmd = self.c.step(m, p)
             self.c.learn()
@@ -427,7 +430,8 @@ def test_rest_start_takes_both_fan_gains_from_the_equilibrium(parts):
     """rest_start: at the first sample (rest) Q / modelled load = the load gain, and for an
     air-density drift the thrust gain; weighted by the readings' precision (exact readings:
     all of it; the ROS engine_sim's 0.2 N.m at a 3.9 N.m idle: 0.004 / 5.1 % ~ 8 %), each
-    period's move bounded by fan_max_step, handed over to the estimator (delta_thrust)."""
+    period's move bounded by fan_max_step, handed over to the estimator (delta_thrust);
+    from the second sample on (it confirms the rest point)."""
     gains = {}
     for readings in ({"torque": 0.0, "speed": 0.0}, None):
         ad = _adaptive(parts, rest_noise=readings).adaptation
@@ -447,13 +451,14 @@ def test_rest_start_takes_both_fan_gains_from_the_equilibrium(parts):
         d = ad.diagnostics()
         assert d["adapt_rest_ratio"] == pytest.approx(0.9) and "adapt_rest_weight" in d
     exact, noisy = gains[False], gains[True]
-    assert exact[0] == pytest.approx((0.98, 0.98))        # 0.02 per period ...
+    assert exact[0] == (1.0, 1.0)                         # the second sample confirms,
+    assert exact[1] == pytest.approx((0.98, 0.98))        # then 0.02 per period ...
     assert exact[-1] == pytest.approx((0.9, 0.9), abs=1e-9)   # ... to the rest ratio
     q = _rest_sample(_adaptive(parts).adaptation, 0.9)[0]
     w = 0.004 / math.hypot(0.2 / q, 2 * 0.5 / 188.0)
     assert w < 0.1
-    # both gains at 1 + w (0.9 - 1) after the first period (then the force meter goes on)
-    assert noisy[0] == pytest.approx((1.0 - 0.1 * w, 1.0 - 0.1 * w), abs=1e-12)
+    # both gains at 1 + w (0.9 - 1) after the second period (then the force meter goes on)
+    assert noisy[1] == pytest.approx((1.0 - 0.1 * w, 1.0 - 0.1 * w), abs=1e-12)
 
 
 def test_rest_start_only_at_the_first_sample_after_a_reset(parts):
@@ -502,7 +507,8 @@ def test_rest_thrust_std_keeps_the_thrust_gain_nearer_its_prior(parts):
     ad = _adaptive(parts, rest_noise={"torque": 0.0, "speed": 0.0},
                    rest_thrust_std=0.02).adaptation
     x = _rest_sample(ad, 0.99)
-    ad.observe_thrust(x, np.array([ad._thrust_nominal(x), 0.82]))
+    for _ in range(2):                       # the second sample confirms the rest point
+        ad.observe_thrust(x, np.array([ad._thrust_nominal(x), 0.82]))
     assert ad.shaft.gain == pytest.approx(0.99, abs=1e-12)
     assert ad.output.gain == pytest.approx(1.0 - 0.01 * 0.004 / 0.02, abs=1e-12)
 
@@ -528,7 +534,118 @@ def test_rest_start_dropped_when_the_force_meter_disagrees(parts):
     assert ad.rest_ratio == pytest.approx(1.2) and ad.rest_dropped
     assert ad.diagnostics()["adapt_rest_dropped"] is True
     assert max(abs(g - 1.0) for g in gains) < 0.01, gains
-    assert ad.shaft.gain == pytest.approx(1.2)     # the load's target is not the meter's
+
+
+def _off_rest_start(ad: ModelAdaptation, seed: int, first: float = 1.2, n: float = 490.0,
+                    periods: int = 50, spool: bool = False) -> list[float]:
+    """The controller starts on a bench that is not at rest, at 80 kgf on the offline fan
+    (gain 1), with the configured readings' noise (``ad``'s rest noise): the first sample's
+    torque is ``first`` x the fan's load. ``spool``: the bench spools down (the torque stays
+    there, the shaft follows the shaft equation); else the first torque was a spike and the
+    plant sits at its equilibrium after it. The AMPC's order per period (thrust on the path,
+    the rest deferred). Returns the load gain after each period."""
+    from dfls_ros.control.lpv import ShaftRow
+
+    rng = np.random.default_rng(seed)
+    sq, sn = ad.reading_noise["torque"], ad.reading_noise["speed"]
+    k = ad.shaft._k
+    q_first = first * ShaftRow.load_torque(ad.shaft, n)
+    u = np.array([36.3, 0.00296])
+    gains = []
+    for i in range(periods):
+        if i and spool:
+            n += k * (q_first - ShaftRow.load_torque(ad.shaft, n))
+        q = q_first if i == 0 or spool else ShaftRow.load_torque(ad.shaft, n)
+        t = ad._thrust_nominal(np.array([q, n, 1.0]))
+        ad.note_reference(np.array([t * (1 + 0.002 * i), 1.0]))   # a restart mid-profile
+        x = np.array([q + sq * rng.standard_normal(), n + sn * rng.standard_normal(), 1.0])
+        y = np.array([t + 3.68 * rng.standard_normal(), 1.0])
+        ad.observe_thrust(x, y)
+        ad.defer(x, y, u)
+        ad.learn()
+        gains.append(ad.shaft.gain)
+    return gains
+
+
+def test_rest_start_rejected_when_the_second_sample_is_no_rest(parts):
+    """A bench spooling down (torque 20 % below the fan's load at 80 kgf): at rest the speed
+    would move by the torque's change only; it falls with the torque held, so the second
+    sample rejects the first as a rest point (exact readings and the ROS engine_sim's: its
+    threshold there is 0.02 + 4 x 4.2 %) and no target is set: both gains stay at the
+    offline fan's (1) within the learning's noise."""
+    for readings in ({"torque": 0.0, "speed": 0.0}, None):
+        ad = _adaptive(parts, rest_noise=readings).adaptation
+        gains = _off_rest_start(ad, 4, first=0.8, spool=True, periods=3)
+        d = ad.diagnostics()
+        assert d["adapt_rest_rejected"] is True, readings
+        assert not ad._rest_target, readings
+        assert max(abs(g - 1.0) for g in gains) < 0.005, (readings, gains)
+        assert abs(ad.output.gain - 1.0) < 0.01, readings
+    ok = _adaptive(parts, rest_noise={"torque": 0.0, "speed": 0.0}).adaptation
+    x = _rest_sample(ok, 0.9, 490.0)
+    for _ in range(2):                                   # a true rest point stands
+        ok.observe_thrust(x, np.array([0.9 * ok._thrust_nominal(x), 1.0]))
+    assert not ok.rest_rejected and ok.rest_residual == 0.0 and ok._rest_target
+
+
+def test_load_rest_target_checked_by_the_shaft_equation(parts):
+    """A first sample that was a torque spike (1.2 x the load at 80 kgf), then the plant at
+    its equilibrium on the offline fan: the second sample cannot tell (the torque's path in
+    the period is unmeasured), so the load gain's rest target (1.2 exact, 1.137 with the
+    engine_sim's noise) is checked against the shaft equation through the load gain's dead
+    zone, dropped within a few periods and its moves undone: the gain stays within 6 % and is
+    back at 1 (was: 1.137 within 10 periods, exact readings 1.2 for good)."""
+    for readings, seed in (({"torque": 0.0, "speed": 0.0}, 0), (None, 0), (None, 1)):
+        ad = _adaptive(parts, rest_noise=readings).adaptation
+        gains = _off_rest_start(ad, seed)
+        assert ad.rest_load_dropped and ad.diagnostics()["adapt_rest_load_dropped"], readings
+        assert max(gains) < 1.061, (readings, gains[:12])
+        assert abs(gains[-1] - 1.0) < 0.005, (readings, gains[-5:])
+        assert not ad.rest_rejected
+
+
+def test_a_dropped_rest_target_stays_dropped_through_the_idle_window(parts):
+    """A blade set at idle (load 0.893; the force meter reads thrust 0.80 of the offline
+    fan's, no density drift): the force meter drops the thrust gain's rest target at once;
+    the idle window's close must not set it again, so the thrust gain's trajectory is the
+    one without a window (bit for bit, same process: it then learns from the force meter
+    alone)."""
+    from dfls_ros.control.lpv import ShaftRow
+
+    def run(window_s: float) -> list[float]:
+        ad = _adaptive(parts, rest_window_s=window_s).adaptation
+        rng = np.random.default_rng(2)
+        n, gl = 180.0, 0.893
+        q = gl * ShaftRow.load_torque(ad.shaft, n)
+        tn = ad._thrust_nominal(np.array([q, n, 0.82]))
+        k = ad.shaft._k
+        out = []
+        for i in range(30):
+            ad.note_reference(np.array([98.0665 * (1.0 if i < 20 else 1.2), 0.82]))
+            qq = q + (0.0 if i == 0 else 1.0 * rng.standard_normal())
+            if i:
+                n = n + k * (qq - gl * ShaftRow.load_torque(ad.shaft, n))
+            x = np.array([qq + 0.2 * rng.standard_normal(), n + 0.5 * rng.standard_normal(),
+                          0.82])
+            y = np.array([tn * 0.80 + 3.68 * rng.standard_normal(), 0.82])
+            ad.observe_thrust(x, y)
+            ad.defer(x, y, HOVER_U)
+            ad.learn()
+            out.append(ad.output.gain)
+        assert ad.rest_dropped and math.isfinite(ad.rest_window_ratio) == (window_s > 0)
+        return out
+
+    assert run(2.0) == run(0.0)
+
+
+def test_rest_start_counts_only_real_updates(parts):
+    """adapt_load_updates counts the periods the load gain moved: the rest start's periods at
+    its target while the idle window is open (d = 0) are no updates."""
+    ad = _adaptive(parts).adaptation
+    gains = [1.0] + _idle_window(ad, 0.9, 5, n_idle=19)
+    moved = sum(1 for a, b in zip(gains, gains[1:], strict=False) if a != b)
+    assert 2 <= moved < 10, gains
+    assert ad.diagnostics()["adapt_load_updates"] == moved
 
 
 def _idle_window(ad: ModelAdaptation, gain: float, seed: int, n_idle: int = 19,
@@ -628,9 +745,11 @@ def test_rest_window_ends_at_the_first_sign_of_motion(parts):
 
 
 def test_rest_window_updates_both_gains_from_where_they_are(parts):
-    """At the window's end each gain gets a measurement update from where it is (the thrust
-    gain: where the force meter left it since the first sample): towards the window's ratio
-    by w = fan_resolution / the window's SE; P shrinks by 1 - w."""
+    """At the window's end each gain gets a measurement update from where it is: towards the
+    window's ratio by w = fan_resolution / the window's SE; P shrinks by 1 - w. Not a gain
+    whose rest target was dropped: here the force meter drops the thrust gain's (its
+    target 1 + 0.08 (0.9 - 1) against the meter's 0.9 at idle), so the window's close sets
+    none (:func:`test_a_dropped_rest_target_stays_dropped_through_the_idle_window`)."""
     ad = _adaptive(parts).adaptation
     _idle_window(ad, 0.9, 5, n_idle=19)
     g_w, se_w = ad.rest_window_ratio, ad.rest_window_se
@@ -638,10 +757,10 @@ def test_rest_window_updates_both_gains_from_where_they_are(parts):
     assert ad.rest_weight == pytest.approx(w) and 0.15 < w < 0.5
     first = _adaptive(parts, rest_window_s=0.0).adaptation
     _idle_window(first, 0.9, 5, n_idle=19)   # the first sample (and the force meter) only
-    for name, gain in (("thrust", lambda a: a.output.gain), ("load", lambda a: a.shaft.gain)):
-        g0 = gain(first)
-        assert gain(ad) == pytest.approx(g0 + w * (g_w - g0), abs=1e-9), name
-        assert gain(ad) < g0 - 0.005, name
+    assert ad.rest_dropped and not ad.rest_load_dropped and "thrust" not in ad._rest_target
+    g0 = first.shaft.gain
+    assert ad.shaft.gain == pytest.approx(g0 + w * (g_w - g0), abs=1e-9)
+    assert ad.shaft.gain < g0 - 0.005
     p_first = first.parts["load"].block.P[0, 0]
     assert ad.parts["load"].block.P[0, 0] == pytest.approx(max(
         ad.parts["load"].block.trace_min, (1 - w) * p_first))

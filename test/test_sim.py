@@ -162,3 +162,46 @@ def test_a_negative_seed_is_a_usage_error_of_every_command(module, capsys):
         main_(["--seed", "-1"])
     assert exc.value.code == 2
     assert "invalid seed -1: an integer >= 0" in capsys.readouterr().err
+
+
+@needs_model
+def test_dfls_sim_tells_the_adaptive_controller_its_readings(tmp_path, rbf):
+    """One path for the readings' noise (issue 12's rest start): with the shipped
+    config/ampc.yaml (``adaptation.rest_noise`` not given) ``dfls-sim --controller
+    ampc-adaptive`` tells the controller its exact torque / speed readings, so its thin-air
+    run is the adaptation benchmark's (`both`, same seed: the same loop, to the bit in one
+    process; was -1.38 % against the benchmark's -0.71 %, the controller assuming the ROS
+    engine_sim's 0.2 N.m / 0.5 rad/s). ``--noise-torque`` / ``--noise-speed`` are told as
+    they are; a value in the config wins."""
+    import dataclasses
+    import importlib.util
+    from pathlib import Path
+
+    from dfls_ros.control.ampc import build_ampc, load_ampc_config
+
+    spec = importlib.util.spec_from_file_location(
+        "adaptation_bench", Path(__file__).resolve().parents[1] / "benchmarks"
+        / "adaptation_bench.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert load_ampc_config().adaptation.rest_noise is None       # the shipped file
+    out = tmp_path / "m.json"
+    assert main(["--controller", "ampc-adaptive", "--plant-params", "thin_air", "--seed", "0",
+                 "--duration", "8", "--json", str(out)]) == 0
+    cli = json.loads(out.read_text())["thrust_rel_err_pct"]
+    ref = bench.run_one(("both", "thin_air", 0, 8.0))
+    assert ref["rest_noise"] == {"torque": 0.0, "speed": 0.0}, ref["rest_noise"]
+    assert ref["rest_noise_source"] == {"torque": "bench", "speed": "bench"}
+    assert cli["min"] == pytest.approx(ref["thrust_pct"][0], abs=1e-9), (cli, ref["thrust_pct"])
+    assert cli["max"] == pytest.approx(ref["thrust_pct"][1], abs=1e-9), (cli, ref["thrust_pct"])
+    cfg = bench.variant_config("both")
+    for extra, given, want in ((None, None, (0.0, 0.0)),
+                               ({"engine_torque": 0.2, "engine_speed": 0.5}, None, (0.2, 0.5)),
+                               ({"engine_torque": 0.2}, {"torque": 0.7}, (0.7, 0.0))):
+        c = dataclasses.replace(cfg, adaptation=dataclasses.replace(cfg.adaptation,
+                                                                    rest_noise=given))
+        ctl = build_ampc(c, engine_model=rbf)
+        run_closed_loop("takeoff_preparation", "ampc", 0, 0.3, None, c, controller_obj=ctl,
+                        extra_noise=extra)
+        got = ctl.adaptation.reading_noise
+        assert (got["torque"], got["speed"]) == want, (extra, given, got)

@@ -134,12 +134,20 @@ class AdaptationSettings:
     exact torque and speed of dfls-sim w = 1), moved at most ``fan_max_step`` per period;
     the force meter then corrects what is no density (a blade set). The force meter checks
     the thrust gain's target through the gain's dead zone and drops it when it disagrees (a
-    first sample that was no rest point). False: both start at 1."""
+    first sample was no rest point). The first sample is only a candidate: the second
+    confirms it (``rest_check``) before any target is set, and while a target stands the
+    shaft equation checks the load gain's as the force meter checks the thrust gain's
+    (through the load gain's dead zone; dropped when it disagrees). A dropped target stays
+    dropped (the idle window does not set it again). False: both start at 1."""
     rest_noise: dict[str, float] | None = None
     """Noise std of the torque [N.m] and speed [rad/s] readings themselves, for the rest
-    start (default ``noise``'s). ``noise.torque`` / ``noise.speed`` are also the unit of the
-    load gain's shaft-equation error, whose speed derivative and discretisation make it far
-    larger than the readings' own noise; here the readings are used as they are."""
+    start. Per channel: a value given here wins; else the bench's own, when the bench knows
+    it and tells it (:meth:`ModelAdaptation.set_reading_noise`: dfls-sim tells its sensor
+    model's, exact unless ``--noise-torque`` / ``--noise-speed``); else ``noise``'s (the ROS
+    engine_sim's 0.2 N.m / 0.5 rad/s: what the graph's controller node uses).
+    ``noise.torque`` / ``noise.speed`` are also the unit of the load gain's shaft-equation
+    error, whose speed derivative and discretisation make it far larger than the readings'
+    own noise; here the readings are used as they are."""
     rest_window_s: float = 2.0
     """The rest start's idle window [s] (0: the first sample only). With noisy readings
     (``rest_noise`` > 0) the samples after the first are gathered while the profile holds its
@@ -160,6 +168,19 @@ class AdaptationSettings:
     rest_speed_band: float = 0.05
     """The window ends when the speed leaves +/- this fraction of the first sample's (the
     plant moves: the fitted shaft equation's discretisation error grows in a fast transient)."""
+    rest_check: float = 0.02
+    """The rest point's confirmation at the second sample: at rest (g Q_load,nom(n(0)) =
+    Q(0)) the shaft equation gives (n(1) - n(0)) / k = mean(Q) - Q(0), the period's mean
+    torque between Q(0) and Q(1) (the torque's path within the period is not measured; the
+    controller's first command moves it: -86 % .. +189 % at idle on drifted plants). The
+    distance of (n(1) - n(0)) / k outside [0, Q(1) - Q(0)], / Q(0), is a lower bound of the
+    first ratio's relative error |r - g| / r (``adapt_rest_residual``). The rest start stands
+    if it is within ``rest_check`` + 4 of its noise stds (the readings' ``rest_noise``; 3:
+    1 in 300 true rest points at idle rejected with the engine_sim's noise) and
+    the speed moved less than ``rest_speed_band``; else no rest start
+    (``adapt_rest_rejected``), the gains learn as usual. A first sample off rest that this
+    cannot see (the torque's step hides it) is left to the shaft equation's check of the
+    load target."""
     rest_thrust_std: float = 0.0
     """Relative std of the thrust gain about the load gain (the part of a drift that is no
     air density, e.g. a blade pitch: 8 % less pitch gives thrust 0.917, load 0.893), added
@@ -217,6 +238,7 @@ class AdaptationSettings:
                 raise ValueError(f"{name} must be > 0, got {v}")
         for name in ("trace_min", "dead_zone", "monitor_floor", "max_total", "input_margin",
                      "fan_resolution", "rest_thrust_std", "rest_window_s", "rest_speed_band",
+                     "rest_check",
                      "monitor_min_s",
                      "fallback_hold_s", "reset_error", "reset_interval_s"):
             v = float(getattr(self, name))
@@ -626,9 +648,7 @@ class ModelAdaptation:
         self._rest_on = bool(settings.rest_start and self.shaft is not None
                              and (self._part_thrust is not None
                                   or self._part_load is not None))
-        rn = settings.rest_noise or {}
-        self._noise_q = float(rn.get("torque", settings.noise_of("torque")))
-        self._noise_n = float(rn.get("speed", settings.noise_of("speed")))
+        self.set_reading_noise()
         self.rest_ratio = float("nan")
         """Q / Q_load,nom(n) at the first sample (the rest start; NaN: none)."""
         self.rest_weight = 0.0
@@ -685,6 +705,14 @@ class ModelAdaptation:
         self.rest_samples = 0
         self.rest_window_ratio = float("nan")
         self.rest_window_se = float("nan")
+        self._rest_cand: dict[str, float] | None = None
+        self._load_pre: tuple[float, float] | None = None
+        self.rest_rejected = False
+        """The second sample disproved the first's rest point: no rest start."""
+        self.rest_load_dropped = False
+        """The shaft equation disagreed with the load gain's rest target (dropped)."""
+        self.rest_residual = float("nan")
+        """The rest check's shaft-equation residual / Q(0) at the second sample (-)."""
         self.frozen_reason = "starting"
         self.counts = {"samples": 0, "frozen": 0}
         self._apply()
@@ -719,6 +747,7 @@ class ModelAdaptation:
             self.learn()
         self._prev = None
         self._rest_first = False      # the next sample is no rest point (nor the first)
+        self._rest_cand = None        # nor confirms one
         self._win = None              # nor are the window's next samples: it is discarded
         self.delta_x[:] = 0.0
         self.delta_thrust = 0.0
@@ -732,7 +761,36 @@ class ModelAdaptation:
             self.learn()
         self._prev = None
         self._rest_first = False
+        self._rest_cand = None
         self._win = None
+
+    def set_reading_noise(self, torque: float | None = None,
+                          speed: float | None = None) -> tuple[float, float]:
+        """The bench's torque [N.m] and speed [rad/s] readings' noise std, for the rest start
+        (before the first sample). Per channel, ``rest_noise`` given in the settings wins,
+        else the value told here, else ``noise``'s. Returns the (torque, speed) in use;
+        :attr:`reading_noise_source` says where each came from."""
+        rn = self.s.rest_noise or {}
+        src = []
+        vals = []
+        for ch, told in (("torque", torque), ("speed", speed)):
+            if ch in rn:
+                vals.append(float(rn[ch]))
+                src.append("config")
+            elif told is not None and math.isfinite(float(told)) and float(told) >= 0:
+                vals.append(float(told))
+                src.append("bench")
+            else:
+                vals.append(self.s.noise_of(ch))
+                src.append("noise")
+        self._noise_q, self._noise_n = vals
+        self.reading_noise_source = {"torque": src[0], "speed": src[1]}
+        return self._noise_q, self._noise_n
+
+    @property
+    def reading_noise(self) -> dict[str, float]:
+        """The torque [N.m] / speed [rad/s] readings' noise std the rest start uses."""
+        return {"torque": self._noise_q, "speed": self._noise_n}
 
     def note_reference(self, ref: np.ndarray) -> None:
         """The period's reference [thrust N, lambda] (the preview's first row): the rest
@@ -799,7 +857,7 @@ class ModelAdaptation:
         rest is deferred (:meth:`defer`); sets :attr:`delta_thrust`."""
         self.delta_thrust = 0.0
         pulled = (self._rest_step(x, y) if self._rest_target or self._rest_first
-                  or self._win is not None else ())
+                  or self._rest_cand is not None or self._win is not None else ())
         if self._part_thrust is not None and "thrust" not in pulled and self._thrust_step(x, y):
             pulled = pulled or ("thrust",)
         if pulled:
@@ -818,6 +876,8 @@ class ModelAdaptation:
         if self._rest_first:
             self._rest_first = False
             self._rest_init(x)
+        elif self._rest_cand is not None:
+            self._rest_confirm(x)
         elif self._win is not None:
             self._window_step(x)
         moved: list[str] = []
@@ -836,9 +896,8 @@ class ModelAdaptation:
             g = float(blk.theta[0])
             d = max(-blk.max_step, min(blk.max_step, target - g))
             blk.theta[0] = g + d
-            blk.updates += 1
-            if name != "thrust":
-                part.e_filt = 0.0
+            if d != 0.0:              # a period at the target is no update
+                blk.updates += 1
             part.last = "rest start"
             if abs(target - blk.theta[0]) <= 1e-12 and self._win is None:
                 del self._rest_target[name]
@@ -867,11 +926,42 @@ class ModelAdaptation:
         rho = math.hypot(self._noise_q / q, 2.0 * self._noise_n / n)
         ld = self._part_load
         p_load = float(ld.block.P[0, 0]) if ld is not None else 0.0
+        self.rest_ratio, self.rest_se = r, rho
         self.rest_samples = 1
-        self._set_rest_targets(r, rho, p_load)
+        # a candidate: the second sample confirms the rest point before any target is set
+        self._rest_cand = {"r": r, "rho": rho, "p_load": p_load, "q": q, "n": n}
         if rho > 0 and self._win_max >= 2:   # noisy readings: gather the idle window
             self._win = {"r0": r, "se0": rho, "p_load": p_load, "ref": self._ref,
                          "n": [n], "q": [], "load": [load]}
+
+    def _rest_confirm(self, x: np.ndarray) -> None:
+        """The second sample confirms the first's rest point (``rest_check``): then both
+        gains' rest targets are set (and the idle window goes on with this sample); else no
+        rest start at all (the window discarded, ``rest_rejected``)."""
+        c, self._rest_cand = self._rest_cand, None
+        q1, n1 = float(x[0]), float(x[1])
+        k = self.shaft._k
+        q0, n0 = c["q"], c["n"]
+        # at rest (g Q_load,nom(n0) = Q0) the speed moves by the torque's change only:
+        # (n1 - n0) / k = mean(Q) - Q0, the mean over the period between Q0 and Q1 (the
+        # torque's path in it unknown): the distance outside [0, Q1 - Q0], / Q0, is at least
+        # the first ratio's relative error |r - g| / r
+        dq, dn = q1 - q0, (n1 - n0) / k
+        resid = (dn - min(max(dn, min(0.0, dq)), max(0.0, dq))) / q0
+        sd = math.sqrt(2.0) * math.hypot(self._noise_n / k, self._noise_q) / q0
+        self.rest_residual = resid
+        ok = (math.isfinite(resid) and abs(resid) <= float(self.s.rest_check) + 4.0 * sd
+              and abs(n1 - n0) <= float(self.s.rest_speed_band) * n0)
+        if not ok:                            # NaN too
+            self.rest_rejected = True
+            self._win = None
+            for name in ("thrust", "load"):
+                if name in self.parts:
+                    self.parts[name].last = "rest start rejected: no rest point"
+            return
+        self._set_rest_targets(c["r"], c["rho"], c["p_load"])
+        if self._win is not None:
+            self._window_step(x)
 
     def _set_rest_targets(self, r: float, se: float, p_load: float) -> None:
         """Both gains' rest targets 1 + w (r - 1) from a ratio r of relative standard error
@@ -883,7 +973,8 @@ class ModelAdaptation:
             part = self.parts.get(name)
             if part is None or (name == "load" and self._part_load is None):
                 continue
-            if name == "thrust" and self.rest_dropped:
+            if (name == "thrust" and self.rest_dropped) or (
+                    name == "load" and self.rest_load_dropped):
                 continue
             rho_p = math.hypot(se, extra)
             w = min(1.0, res / rho_p) if res > 0 and rho_p > 0 else (
@@ -891,6 +982,8 @@ class ModelAdaptation:
             if name == "load":
                 self.rest_weight = w
                 blk = part.block   # P shrinks by what the sample taught (as a capped update)
+                if self._load_pre is None:   # where the rest start found it (undone on a drop)
+                    self._load_pre = (float(blk.theta[0]), float(p_load))
                 blk.P[0, 0] = max(blk.trace_min, (1.0 - w) * p_load)
                 blk.tr = float(blk.P[0, 0])
             self._rest_target[name] = 1.0 + w * (r - 1.0)
@@ -960,12 +1053,16 @@ class ModelAdaptation:
             part = self.parts.get(name)
             if part is None or (name == "load" and self._part_load is None):
                 continue
+            if (self.rest_dropped if name == "thrust" else self.rest_load_dropped):
+                continue                      # a dropped target stays dropped
             blk = part.block
             rho_p = math.hypot(se_w, extra)
             # (the Kalman weight P / (P + SE^2), ~0.99 here, was measured and dropped: the
             # window's 1.5 % noise then goes into the gain, nominal plant +4.6 % thrust)
             w = min(1.0, res / rho_p) if res > 0 else float(self.s.max_sample_weight)
             g_now = float(blk.theta[0])
+            if name == "load" and self._load_pre is None:
+                self._load_pre = (g_now, float(blk.P[0, 0]))
             blk.P[0, 0] = max(blk.trace_min, (1.0 - w) * float(blk.P[0, 0]))
             blk.tr = float(blk.P[0, 0])
             if name == "load":
@@ -1004,7 +1101,8 @@ class ModelAdaptation:
         pulled: tuple[str, ...] = ()
         if thrust:
             self.delta_thrust = 0.0
-            if self._rest_target or self._rest_first or self._win is not None:
+            if (self._rest_target or self._rest_first or self._rest_cand is not None
+                    or self._win is not None):
                 pulled = self._rest_step(x, y)
                 changed = bool(pulled)
             if self._part_thrust is not None and "thrust" not in pulled:
@@ -1064,7 +1162,29 @@ class ModelAdaptation:
         if sh is not None:
             ld = self._part_load
             if ld is not None and "load" in self._rest_target:   # the rest start moves it
-                dx[1] += sh._k * dx[0]
+                # the shaft equation checks the target (as the force meter the thrust
+                # gain's): its a-priori error against the target through the dead zone
+                q_scale = self._q_scale
+                load = ShaftRow.load_torque(sh, n0) / q_scale        # nominal load
+                e = ((float(x[0]) - (n1 - n0) / sh._k) / q_scale
+                     - self._rest_target["load"] * load)
+                ld.e_filt += ld.alpha_dz * (e - ld.e_filt)
+                if not abs(ld.e_filt) <= ld.zone:                   # NaN too
+                    # the rest point was none: its moves undone (gain and P back to where
+                    # the rest start found them); the gain learns as usual from there
+                    del self._rest_target["load"]
+                    self.rest_load_dropped = True
+                    ld.last = "rest start dropped: shaft equation disagrees"
+                    g_pre, p_pre = self._load_pre
+                    dg = g_pre - float(ld.block.theta[0])
+                    ld.block.theta[0] = g_pre
+                    ld.block.P[0, 0] = p_pre
+                    ld.block.tr = p_pre
+                    ld.e_filt = 0.0
+                    changed = True
+                    dx[1] = sh._k * (dx[0] - dg * load * q_scale)
+                else:
+                    dx[1] += sh._k * dx[0]
             elif ld is not None:
                 q_scale = self._q_scale
                 load = ShaftRow.load_torque(sh, n0) / q_scale        # nominal load
@@ -1113,6 +1233,9 @@ class ModelAdaptation:
             out["adapt_rest_ratio"] = f(self.rest_ratio)
             out["adapt_rest_weight"] = self.rest_weight
             out["adapt_rest_dropped"] = self.rest_dropped
+            out["adapt_rest_load_dropped"] = self.rest_load_dropped
+            out["adapt_rest_rejected"] = self.rest_rejected
+            out["adapt_rest_residual"] = f(self.rest_residual)
             out["adapt_rest_se"] = f(self.rest_se)
             out["adapt_rest_samples"] = self.rest_samples
             out["adapt_rest_window_ratio"] = f(self.rest_window_ratio)

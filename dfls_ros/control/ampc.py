@@ -252,6 +252,13 @@ class AMPC:
         self.last_result = None
         self._c0 = time.thread_time()
 
+    def set_reading_noise(self, torque: float | None, speed: float | None) -> None:
+        """The bench tells its torque [N.m] and speed [rad/s] readings' noise std (the
+        adaptation's rest start; ``rest_noise`` given in the config wins). No-op without
+        adaptation."""
+        if self.adaptation is not None:
+            self.adaptation.set_reading_noise(torque, speed)
+
     def learn(self) -> None:
         """The deferred learning update of the last period (``adaptation.learn_after_command``):
         call it after the command went out; if not called, :meth:`step` runs it first (then
