@@ -4,15 +4,17 @@ own stream, the bag's ``/diagnostics`` show it (state, updates, the thrust gain 
 the adaptation takes the run's worst thrust error most of the way back. Two composed runs per
 module; each test checks another property.
 
-The issue's bound (+/-2 % thrust) is not met on this scenario in the graph: measured -3.31 %
-(seed 0, session 7 with the rest start's idle window; -3.66 % with the first sample only,
--3.59 % in session 6) with adaptation, -6.51 % without (offline, ``dfls-sim`` with the node's
+The issue's bound (+/-2 % thrust) is not met on this scenario in the graph: measured -3.54 %
+(seed 0, twice, after review 7b: the idle window no longer sets the thrust target the force
+meter dropped, -3.31 % while it did; -3.66 % with the first sample only, -3.59 % in session 6)
+with adaptation, -6.51 % without (offline, ``dfls-sim`` with the node's
 torque/speed noise, 10 seeds: -2.25 % with the window, -2.60 % without; the graph's noise
 streams differ, so single seeds differ). The worst error is the ramp's start (t = 2-3 s):
 the force meter leaves the thrust gain in its dead zone at idle (0.931 against the plant's
-0.900) and the idle window's shaft-equation estimate (0.909, standard error 1.5 % from the
-engine_sim's 0.2 N.m / 0.5 rad/s readings) moves it by fan_resolution / 1.5 % = 0.26 of the
-difference only (0.925); the summary is held to a regression bound, not to the target.
+0.900); the idle window's shaft-equation estimate (0.909, standard error 1.5 % from the
+engine_sim's 0.2 N.m / 0.5 rad/s readings) moves the load gain by fan_resolution / 1.5 % =
+0.26 of the difference, the thrust gain not (its rest target was dropped); the summary is
+held to a regression bound, not to the target.
 
 thin_air (``config/scenarios/thin_air.yaml``): air 10 % thinner for engine and fan, so the fan
 makes about 10 % less thrust at a speed than the network learnt; the adapted thrust gain must
@@ -38,8 +40,8 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(300
 SCENARIO = "thin_air"
 #: the issue's bounds (t >= 2 s after the profile start, true plant output)
 THRUST_PCT, AFR_PCT = 2.0, 1.5
-#: regression bound of the adaptive run's worst thrust error (measured -3.31 %, seed 0; the
-#: rest start's first sample only: -3.66 %)
+#: regression bound of the adaptive run's worst thrust error (measured -3.54 % twice, seed 0,
+#: review 7b; the rest start's first sample only: -3.66 %)
 REGRESSION_THRUST_MIN_PCT = -3.6
 CONTROLLER_STATUS = "ampc_controller"
 
@@ -99,13 +101,16 @@ def test_the_bag_shows_the_adaptation_learning_the_thinner_air(runs) -> None:
         assert float(last[f"adapt_{part}_err_adapted"]) < float(
             last[f"adapt_{part}_err_offline"]), part
     gain = np.array([float(s["adapt_thrust_gain"]) for s in st])
-    # the rest start at the first sample: the gain moves from 1 by the readings' weight x
-    # (Q / modelled load - 1); the engine_sim's torque noise (0.2 N.m, 5 % at idle) weighs
-    # 0.004 / 5 % ~ 8 %, so the gain starts within 1 % of 1 (dfls-sim's exact readings: all)
-    r, w = float(first["adapt_rest_ratio"]), float(first["adapt_rest_weight"])
-    assert first["adapt_rest_samples"] == "1"
+    # the rest start: the first sample's ratio, confirmed by the second, moves the gain from
+    # 1 by the readings' weight x (Q / modelled load - 1); the engine_sim's torque noise
+    # (0.2 N.m, 5 % at idle) weighs 0.004 / 5 % ~ 8 %, so the gain starts within 1 % of 1
+    # (dfls-sim's exact readings: all)
+    second = st[1]
+    r, w = float(second["adapt_rest_ratio"]), float(second["adapt_rest_weight"])
+    assert first["adapt_rest_samples"] == "1" and second["adapt_rest_rejected"] == "False"
     assert 0.75 <= r <= 1.25 and 0.0 < w < 0.1, (r, w)
-    assert gain[0] == pytest.approx(1.0 + w * (r - 1.0), abs=1e-6)
+    assert gain[0] == 1.0
+    assert gain[1] == pytest.approx(1.0 + w * (r - 1.0), abs=1e-6)
     assert 0.85 <= gain[-1] <= 0.95, gain[-1]  # 10 % thinner air: about 0.9
     # the idle window (reference held, speed in its band): open through the idle hold,
     # closed at the ramp (t = 2 s) with ~20 samples; the shaft equation's estimate of the
