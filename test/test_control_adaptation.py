@@ -758,6 +758,15 @@ def test_rest_window_updates_both_gains_from_where_they_are(parts):
     first = _adaptive(parts, rest_window_s=0.0).adaptation
     _idle_window(first, 0.9, 5, n_idle=19)   # the first sample (and the force meter) only
     assert ad.rest_dropped and not ad.rest_load_dropped and "thrust" not in ad._rest_target
+    # a small density drift (0.98) the idle force meter does not contradict: both gains
+    ad, first = _adaptive(parts).adaptation, _adaptive(parts, rest_window_s=0.0).adaptation
+    _idle_window(ad, 0.98, 5, n_idle=19)
+    _idle_window(first, 0.98, 5, n_idle=19)
+    assert not ad.rest_dropped and not first.rest_dropped
+    g_w, w = ad.rest_window_ratio, 0.004 / ad.rest_window_se
+    for gain in (lambda a: a.output.gain, lambda a: a.shaft.gain):
+        assert gain(ad) == pytest.approx(gain(first) + w * (g_w - gain(first)), abs=1e-9)
+        assert gain(ad) < gain(first) - 0.002, (gain(ad), gain(first))
     g0 = first.shaft.gain
     assert ad.shaft.gain == pytest.approx(g0 + w * (g_w - g0), abs=1e-9)
     assert ad.shaft.gain < g0 - 0.005
