@@ -41,8 +41,10 @@ SCENARIO = "thin_air"
 #: the issue's bounds (t >= 2 s after the profile start, true plant output)
 THRUST_PCT, AFR_PCT = 2.0, 1.5
 #: regression bound of the adaptive run's worst thrust error (measured -3.54 % twice, seed 0,
-#: review 7b; the rest start's first sample only: -3.66 %)
-REGRESSION_THRUST_MIN_PCT = -3.6
+#: review 7b; the rest start's first sample only: -3.66 %; without adaptation -6.51 %). The
+#: margin is for another CPU's floating point, which moves a closed loop's noise-driven peaks:
+#: over seeds the graph's peak spreads -0.9 .. -3.6 % (session 6), so 0.06 points was none.
+REGRESSION_THRUST_MIN_PCT = -4.2
 CONTROLLER_STATUS = "ampc_controller"
 
 
