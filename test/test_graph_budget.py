@@ -178,15 +178,16 @@ def test_prepared_lockstep_samples_are_the_samples_of_the_tick(context) -> None:
     """Two lockstep engine_sims in one process get the same ticks and commands, as the graph
     delivers them: a command changing every tick; a repeated tick (sim_clock's retry: the
     samples are sent again) followed by the command and its resend (the controller's answer
-    to the repeated samples); a missed command (the clock advanced on its timeout), then the
-    late command and the tick's own, different one; and, for the first engine only, commands
-    that arrive before the /clock of their tick (the controller ran on samples published
-    ahead). One prepares the next tick's samples after each command and publishes them at
-    once (work ahead of the clock), the other computes them at the tick. Every message either
-    publishes (samples, acknowledgements, ledgers) is identical (every field, exactly) and in
-    the same order; the first publishes the next tick's samples before that tick's /clock,
-    except after a repeated tick or a missed command; and /diagnostics report the sample of
-    the tick in force, not the plant prepared or published ahead of it."""
+    to the repeated samples), once with the resend after the next tick's /clock; a missed
+    command (the clock advanced on its timeout), then the late command and the tick's own,
+    different one; and, for the first engine only, commands that arrive before the /clock of
+    their tick (the controller ran on samples published ahead). One prepares the next tick's
+    samples after each command and publishes them at once (work ahead of the clock), the
+    other computes them at the tick. Every message either publishes (samples,
+    acknowledgements, ledgers) is identical (every field, exactly) and in the same order; the
+    first publishes the next tick's samples before that tick's /clock, except after a
+    repeated tick or a missed command and the tick after it; and /diagnostics report the
+    sample of the tick in force, not the plant prepared or published ahead of it."""
     from rclpy.serialization import deserialize_message
     from rosgraph_msgs.msg import Clock
 
@@ -241,12 +242,14 @@ def test_prepared_lockstep_samples_are_the_samples_of_the_tick(context) -> None:
             for e in engines:
                 if not (e is ahead and k in early):
                     e.clock_callback(clock(t))
-                if k == 7:
+                if k in (7, 32):
                     e.clock_callback(clock(t))   # a repeated tick (sim_clock's retry)
                 if k in missed:
                     continue
                 if k - 1 in missed:
                     e.command_callback(cmd(k - 1))  # the late command, then the tick's own
+                if k == 33:  # the resend for tick 32's repeat, after /clock 33 (review: it
+                    e.command_callback(cmd(32))  # was taken as 33's and run ahead with)
                 e.command_callback(cmd(k))
                 if k == 7:
                     e.command_callback(cmd(k))  # the controller's resend for the repeat
@@ -277,8 +280,10 @@ def test_prepared_lockstep_samples_are_the_samples_of_the_tick(context) -> None:
                                   else 2), topic
             assert all(m.header.stamp.sec == 4 or m.header.stamp.nanosec == 950_000_000
                        for m in extra), topic
-        assert ahead.counts["lockstep_prepare_redone"] == 2
-        held = {0, 7, *missed, *(m + 1 for m in missed)}  # (tick 0: nothing prepared yet)
+        assert ahead.counts["lockstep_prepare_redone"] == 3  # the late commands' ticks, 33
+        # held: tick 0 (nothing prepared yet), a repeated tick and the one after it, a missed
+        # command's tick and the one after it
+        held = {0, 7, 8, 32, 33, *missed, *(m + 1 for m in missed)}
         assert [k for k, a in enumerate(published_ahead) if not a] == sorted(held)
         assert ahead.counts["lockstep_ticks_ahead"] == 40 - len(held)
         ledgers = [parse_ledger_cdr(m) for topic, m in logs[0] if topic == "/lockstep/ledger"]
@@ -508,6 +513,10 @@ def test_ledger_counts_the_work_of_its_tick_when_the_node_works_ahead(context) -
         work(5)                                     # tick 0.3's, before its /clock
         assert [(t, c["/budget/thrust"]) for t, c in ledgers] == [
             (0, 1), (100_000_000, 3), (200_000_000, 5), (200_000_000, 6)]
+        for k in range(6, 600, 2):  # a long run: the tick snapshots stay few (review: one
+            part._clock_callback(_clock_msg(k * ms))  # was kept per tick, for ever)
+            work(k), work(k + 1)
+        assert len(part.marks) <= 3, len(part.marks)
     finally:
         node.destroy_node()
 

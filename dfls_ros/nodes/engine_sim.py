@@ -153,6 +153,7 @@ class EngineSim(DflsNode):
         self._ahead_out: tuple[int, object] | None = None
         self.command_ahead = False
         self._hold_ahead = False
+        self._hold_next = False  # a repeated tick holds the work ahead of the next one too
         self.rt_prepared: tuple[int, list, object] | None = None  # real time: the next instant
         self.sent: list = []
         self.sent_out: tuple[int, object] | None = None  # the newest published sample's output
@@ -276,12 +277,15 @@ class EngineSim(DflsNode):
             if self.awaiting_command:
                 self.republish()
                 # the controller answers repeated samples by resending its command, which may
-                # come after this tick's own: not taken for the next tick's (work ahead held)
-                self._hold_ahead = True
+                # come after this tick's own, even after the next tick's /clock: not taken for
+                # the next tick's (work ahead held this tick and the next, so a resend taken
+                # as the next tick's command only prepares, and the tick's own redoes it)
+                self._hold_ahead = self._hold_next = True
             else:
                 self.ready(t_ns)
             return
-        self._hold_ahead = self.awaiting_command  # this tick begins with a missed command
+        # held: this tick begins with a missed command, or follows a repeated tick
+        self._hold_ahead, self._hold_next = self.awaiting_command or self._hold_next, False
         if self.awaiting_command:
             self.counts["lockstep_missed_commands"] += 1
             self.awaiting_command = False

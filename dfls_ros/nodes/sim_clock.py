@@ -168,6 +168,8 @@ class LockstepParticipant:
         work of a later tick published, all so far (a repeat's resent messages included)."""
         if self.marks[-1][0] <= t_ns:
             self.mark(t_ns)
+            while len(self.marks) > 1:  # ledger ticks never decrease: the older ones are done
+                self.marks.popleft()
             return self.marks[-1][1]
         while len(self.marks) > 1 and self.marks[1][0] <= t_ns:
             self.marks.popleft()  # older snapshots are no tick's ledger any more
