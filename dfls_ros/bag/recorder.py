@@ -39,20 +39,24 @@ Lockstep (sim time, ``lockstep: true``)
 The recorder joins sim_clock's lockstep as a participant (it acknowledges ticks on
 ``/dfls/sim/ready``) and reads the tick ledgers of the ``lockstep_nodes``
 (:mod:`dfls_ros.nodes.sim_clock`): each says how many messages the node has published on each
-of its topics by the end of tick t.  A message with sequence number n on a topic of node N was
-published in the tick of N's first ledger whose count reaches n; that tick is its log time (a
-message published before the first tick, e.g. a latched one, gets 0).  ``/clock``,
+of its topics for ticks up to t (a node working ahead of the clock, engine_sim, counts the next
+tick's samples in the next tick's ledger). A message with sequence number n on a topic of node
+N belongs to the tick of N's first ledger whose count reaches n; that tick is its log time (a
+message published before the first tick, e.g. a latched one, gets 0). ``/clock``,
 ``/dfls/sim/ready`` and the ledgers are stamped with their tick; other topics (``/rosout``,
-``/diagnostics``, ...) get the newest tick seen.  The recorder acknowledges tick t only when
+``/diagnostics``, ...) get the newest tick seen. The recorder acknowledges tick t only when
 every lockstep node's ledger has reached t and every message those ledgers count has been
-taken, so the clock never runs ahead of the bag (lossless at any speed) and the log times do
-not depend on scheduling.  Each tick's messages are written together, sorted by topic and
-sequence number; an identical payload on the same topic within one tick is a repeat of a
-retried tick and is dropped (counted as ``duplicates``).  It starts the lockstep (creates its
-``/dfls/sim/ready`` publisher, which sim_clock waits for) only once it has subscribed to every
-topic of the lockstep nodes.  A message a ledger announces that does not arrive within
-``lockstep_timeout`` (wall s) is given up for that tick (the run goes on) and counted lost at
-close unless it arrives later.
+taken, each tick once and in order; sim_clock lets this acknowledgement lag one tick
+(``lagging``), so the clock runs at most one tick ahead of the bag (the keep-last writers of
+the lockstep nodes keep enough history for that: lossless at any speed) and the log times do
+not depend on scheduling. Work published for a tick the clock never reached is dropped at close
+and counted (``recorder_lockstep.ahead_dropped``). Each tick's messages are written together,
+sorted by topic and sequence number; an identical payload on the same topic within one tick is
+a repeat of a retried tick and is dropped (counted as ``duplicates``). It starts the lockstep
+(creates its ``/dfls/sim/ready`` publisher, which sim_clock waits for) only once it has
+subscribed to every topic of the lockstep nodes. A message a ledger announces that does not
+arrive within ``lockstep_timeout`` (wall s) is given up for that tick (the run goes on) and
+counted lost at close unless it arrives later.
 
 Losses
 ------
