@@ -316,11 +316,9 @@ def hover(duration_s: float, scenarios: list[str | None], seed: int = 0,
 
 
 def _hover_figure(series: dict[str, dict[str, Any]], path: Path) -> None:
-    import matplotlib
+    from dfls_ros.plots import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, ax = plt.subplots(2, len(series), figsize=(5.5 * len(series), 6), sharex=True,
                            squeeze=False)
     for j, (name, s) in enumerate(series.items()):
@@ -336,9 +334,7 @@ def _hover_figure(series: dict[str, dict[str, Any]], path: Path) -> None:
         ax[1, j].set_yscale("log")
         ax[0, j].legend(fontsize=7)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
 
 
 # ------------------------------------------------------------------------------ summary
