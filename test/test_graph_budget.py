@@ -603,16 +603,19 @@ def test_lockstep_keep_last_writers_hold_the_ticks_the_recorder_may_lag(context)
     """The controller's command and prediction of tick k go out (on samples published ahead)
     once the clock has published k - 1, i.e. once the recorder has acknowledged k - 2 (it
     lags a tick): those of k - 1 may not be taken yet, and a reliable keep-last(1) writer
-    would drop them from the bag. In lockstep these writers keep more. (A preview of tick k
-    goes out at /clock k, after the recorder has taken k - 1's: keep-last(1) is enough.)"""
+    would drop them from the bag. In lockstep these writers keep more. The same for the
+    preview of tick k: it goes out at /clock k, published once the recorder has acknowledged
+    k - 2, so k - 1's may not be taken yet either (review: the docs said k - 1)."""
     from dfls_ros.nodes.ampc_controller import AmpcController
+    from dfls_ros.nodes.reference_profile import ReferenceProfile
 
-    ctrl = AmpcController()
+    ctrl, ref = AmpcController(), ReferenceProfile()
     try:
-        for pub in (ctrl.cmd_pub, ctrl.pred_pub):
+        for pub in (ctrl.cmd_pub, ctrl.pred_pub, ref.pub):
             assert pub.qos_profile.depth >= 2, pub.topic_name
     finally:
         ctrl.destroy_node()
+        ref.destroy_node()
 
 
 def test_sim_clock_lets_a_lagging_participant_acknowledge_a_tick_late() -> None:

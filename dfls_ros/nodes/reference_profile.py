@@ -35,6 +35,7 @@ from dfls_ros.profiles import ProfileError, load_profile
 REFERENCE_TOPIC = "/dfls/reference"
 PROFILE_START_TOPIC = "/dfls/sim/profile_start"
 READY_TOPIC = "/dfls/sim/ready"  # the lockstep acknowledgement topic of sim_clock
+LOCKSTEP_HISTORY = 10  # lockstep: the preview writer's history (see __init__)
 
 PARAMS = {
     "profile": ("takeoff_preparation", "profile name in config/profiles/ or a YAML file path"),
@@ -61,8 +62,15 @@ class ReferenceProfile(DflsNode):
         step_ns = int(round(p["preview_dt_s"] * 1e9))
         self.offsets_ns = [k * step_ns for k in range(n + 1)]  # n >= 1
         self.bi = load_interface()
+        qos = self.bi.qos(REFERENCE_TOPIC)
+        if p["lockstep"]:
+            # the preview of tick k goes out at /clock k, which sim_clock publishes once the
+            # recorder (lagging one tick) has acknowledged k - 2: k - 1's may not be taken
+            # yet, and a reliable keep-last(1) writer would overwrite it if it needed a
+            # retransmit. Measured: the bag of a seed is the same with either depth.
+            qos.depth = max(qos.depth, LOCKSTEP_HISTORY)
         self.pub = self.create_publisher(self.bi.msg_type(REFERENCE_TOPIC), REFERENCE_TOPIC,
-                                         self.bi.qos(REFERENCE_TOPIC))
+                                         qos)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.start_pub = self.create_publisher(Header, PROFILE_START_TOPIC, latched)
