@@ -637,7 +637,7 @@ def test_real_time_force_meter_reading_ahead_of_its_instant_is_published_at_it(
     """fan_sim in real time: a shaft sample stamped ahead of the node clock (engine_sim sends
     the control instant's fan shaft once it has prepared it) gives the same reading as at
     once, held and published by the grid timer at its instant, not before; a newer sample
-    releases a held one first (the order stays)."""
+    releases a held one first (the order stays); the held sample sent again releases it once."""
     from sensor_msgs.msg import JointState
 
     from dfls_ros.nodes.common import LeanExecutor
@@ -672,6 +672,11 @@ def test_real_time_force_meter_reading_ahead_of_its_instant_is_published_at_it(
             f.shaft_callback(shaft(t0 + 250_000_000, 311.0))
         assert [m for _, m in out[0]] == [m for _, m in out[1]][:2]
         assert len(out[0]) == 2 and fans[0].held is not None and fans[0].held_readings == 3
+        # the held sample sent again at its time (engine_sim discarded its prepared instant):
+        # its reading is published once (review: it went out twice)
+        fans[0].shaft_callback(shaft(t0 + 250_000_000, 311.0))
+        assert len(out[0]) == 3 and fans[0].held is None
+        assert out[0][2][1] == out[1][2][1]
     finally:
         ex.shutdown()
         for f in fans:

@@ -132,6 +132,8 @@ class FanSim(DflsNode):
             held, self.held = self.held, None
             self.pub.publish(held[1])
             self.truth_pub.publish(held[2])
+            if held[0] == t_ns:  # the same sample again (engine_sim discarded its prepared
+                return  # instant and sent it at its time): published once, not twice
         if self.sent is not None and self.sent[0] == t_ns:  # repeated sample (lockstep retry)
             self.pub.publish(self.sent[1])
             self.truth_pub.publish(self.sent[2])
