@@ -118,6 +118,7 @@ class SampleGrid:
         self._fit: tuple[float, int, float] | None = None  # period, a grid instant, residual
         self.lost = 0  # samples missing from the window's grid (as of the fit)
         self._new = 0  # stamps since the fit
+        self._fitted = False  # fit() has run: with no new stamp its result stands, even None
         self.restarts = 0
         self.off_grid = 0  # stamps set aside (off a known grid), counted
 
@@ -176,9 +177,11 @@ class SampleGrid:
     def fit(self) -> tuple[float, int, float] | None:
         """(period [ns], one grid instant [ns], largest |residual| of the window's stamps
         [ns]), refitted every ``refit`` new stamps; None while unknown."""
-        if self._fit is not None and self._new < self.refit:
-            return self._fit
-        self._fit, self._new = None, 0
+        if (self._fit is not None and self._new < self.refit) or (self._fitted
+                                                                  and self._new == 0):
+            return self._fit  # (an unknown grid is not refitted before a new stamp: the
+            # controller asks every period, ~0.1 ms per stream on a window of 64)
+        self._fit, self._new, self._fitted = None, 0, True
         dl = sorted(self._delays)
         self._delay_q = dl[int(self.delay_quantile * (len(dl) - 1))] if dl else 0
         if len(self._stamps) < self.min_samples:
