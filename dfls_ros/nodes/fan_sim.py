@@ -116,13 +116,18 @@ class FanSim(DflsNode):
     def start_callback(self, msg: Header) -> None:
         self.profile_start_ns = stamp_to_ns(msg.stamp)
 
+    def _emit(self, reading: tuple[int, object, object]) -> None:
+        """Publish a (stamp, measurement, truth) reading: the measurement first (the
+        controller waits for it), the truth after."""
+        self.pub.publish(reading[1])
+        self.truth_pub.publish(reading[2])
+
     def release_held(self) -> None:
         """Publish the held reading once its instant has come (the grid timer's call)."""
         held = self.held
         if held is not None and held[0] <= self.get_clock().now().nanoseconds + EARLY_NS:
             self.held = None
-            self.pub.publish(held[1])
-            self.truth_pub.publish(held[2])
+            self._emit(held)
 
     def shaft_callback(self, msg: JointState) -> None:
         if not msg.velocity or not math.isfinite(msg.velocity[0]):
@@ -130,13 +135,11 @@ class FanSim(DflsNode):
         t_ns = stamp_to_ns(msg.header.stamp)
         if self.held is not None:  # a newer sample: the held one is due (the order stays)
             held, self.held = self.held, None
-            self.pub.publish(held[1])
-            self.truth_pub.publish(held[2])
+            self._emit(held)
             if held[0] == t_ns:  # the same sample again (engine_sim discarded its prepared
                 return  # instant and sent it at its time): published once, not twice
         if self.sent is not None and self.sent[0] == t_ns:  # repeated sample (lockstep retry)
-            self.pub.publish(self.sent[1])
-            self.truth_pub.publish(self.sent[2])
+            self._emit(self.sent)
             if self.lockstep is not None:
                 self.lockstep.progress(t_ns)
             return
@@ -168,8 +171,7 @@ class FanSim(DflsNode):
             self.held = (t_ns, meas, truth)  # published at its instant (release_held)
             self.held_readings += 1
             return
-        self.pub.publish(meas)  # the controller waits for this one: the truth comes after
-        self.truth_pub.publish(truth)
+        self._emit(self.sent)
         if self.lockstep is not None:
             self.lockstep.progress(t_ns)
 
