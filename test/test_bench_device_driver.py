@@ -729,7 +729,9 @@ def test_link_loss_puts_device_in_safe_state_within_watchdog(ros_env, probe, sup
         assert probe.trigger("arm").success
         probe.cmd = (0.45, 0.003)
         probe.until(lambda: probe.throttle() == pytest.approx(0.45), 10.0, "throttle up")
-        # cut the wire
+        # cut the wire (timeouts counted from here: one may come at start-up, when the
+        # watchdog runs before the device's first frame: the count was 2 in one CI run)
+        timeouts_before = int(probe.diag_value("telemetry_timeouts") or 0)
         proxy.cut = True
         t_cut = time.monotonic()
         last_fwd = proxy.last_setpoint_fwd
@@ -751,7 +753,7 @@ def test_link_loss_puts_device_in_safe_state_within_watchdog(ros_env, probe, sup
         probe.until(lambda: len(probe.actuators) > n_lost + 10, 10.0, "telemetry resumes")
         assert all(m.position[0] == SAFE_THROTTLE for t, m in probe.actuators if t > t_back)
         assert probe.diag_value("device_state", since=t_back) == "DISARMED"
-        assert int(probe.diag_value("telemetry_timeouts", since=t_back)) == 1
+        assert int(probe.diag_value("telemetry_timeouts", since=t_back)) == timeouts_before + 1
         assert int(probe.diag_value("frames_lost", since=t_back)) > 0
         # only re-arming resumes, once the driver's loss window has the outage behind it
         # (link_quality.py: a blackout inside the window is loss)
